@@ -1,0 +1,58 @@
+<!-- walker2d: a planar biped, 9 DoF (root x, z, rotation; thigh, shin, foot per leg), 6 PD servos.
+     Geometry and masses follow the original DART model (metres, kg), with z up instead of y.
+     Joint angles use the original's convention: positive hip = thigh forward, negative knee =
+     shin folding back (all hinges about -y). Only the feet collide with the floor (speed). -->
+<mujoco model="walker2d">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="0.005" integrator="implicitfast" solver="CG" iterations="4" ls_iterations="8"/>
+  <default>
+    <joint damping="0.1" armature="0.01" limited="true"/>
+    <geom contype="0" conaffinity="0" friction="0.9 0.1 0.1" rgba="0.8 0.6 0.4 1"/>
+    <position kp="75" kv="7.5" forcerange="-300 300"/>
+  </default>
+  <worldbody>
+    <light pos="0 0 3" dir="0 0 -1" directional="true"/>
+    <geom name="floor" type="plane" size="0 0 0.05" contype="1" conaffinity="1" rgba="0.85 0.85 0.85 1"/>
+    <body name="pelvis" pos="0 0 1.25">
+      <camera name="track" mode="trackcom" pos="0 -3.2 -0.3" xyaxes="1 0 0 0 0 1"/>
+      <joint name="root_x" type="slide" axis="1 0 0" limited="false" damping="0" armature="0"/>
+      <joint name="root_z" type="slide" axis="0 0 1" limited="false" damping="0" armature="0"/>
+      <joint name="root_rot" type="hinge" axis="0 -1 0" limited="false" damping="0" armature="0"/>
+      <geom name="pelvis" type="capsule" fromto="0 0 -0.2 0 0 0.2" size="0.05" mass="3.52"/>
+      <body name="thigh_r" pos="0 0 -0.2">
+        <joint name="thigh_r" type="hinge" axis="0 -1 0" range="-2.618 2.618"/>
+        <geom name="thigh_r" type="capsule" fromto="0 0 0 0 0 -0.45" size="0.05" mass="3.93"/>
+        <body name="shin_r" pos="0 0 -0.45">
+          <joint name="shin_r" type="hinge" axis="0 -1 0" range="-2.618 0"/>
+          <geom name="shin_r" type="capsule" fromto="0 0 0 0 0 -0.5" size="0.04" mass="2.71"/>
+          <body name="foot_r" pos="0 0 -0.5">
+            <joint name="foot_r" type="hinge" axis="0 -1 0" range="-0.785 0.785"/>
+            <geom name="foot_r" type="capsule" fromto="-0.05 0 0 0.15 0 0" size="0.06" mass="2.94"
+                  contype="1" conaffinity="1"/>
+          </body>
+        </body>
+      </body>
+      <body name="thigh_l" pos="0 0 -0.2">
+        <joint name="thigh_l" type="hinge" axis="0 -1 0" range="-2.618 2.618"/>
+        <geom name="thigh_l" type="capsule" fromto="0 0 0 0 0 -0.45" size="0.05" mass="3.93" rgba="0.5 0.4 0.3 1"/>
+        <body name="shin_l" pos="0 0 -0.45">
+          <joint name="shin_l" type="hinge" axis="0 -1 0" range="-2.618 0"/>
+          <geom name="shin_l" type="capsule" fromto="0 0 0 0 0 -0.5" size="0.04" mass="2.71" rgba="0.5 0.4 0.3 1"/>
+          <body name="foot_l" pos="0 0 -0.5">
+            <joint name="foot_l" type="hinge" axis="0 -1 0" range="-0.785 0.785"/>
+            <geom name="foot_l" type="capsule" fromto="-0.05 0 0 0.15 0 0" size="0.06" mass="2.94"
+                  contype="1" conaffinity="1" rgba="0.5 0.4 0.3 1"/>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <position name="thigh_r" joint="thigh_r"/>
+    <position name="shin_r" joint="shin_r"/>
+    <position name="foot_r" joint="foot_r"/>
+    <position name="thigh_l" joint="thigh_l"/>
+    <position name="shin_l" joint="shin_l"/>
+    <position name="foot_l" joint="foot_l"/>
+  </actuator>
+</mujoco>

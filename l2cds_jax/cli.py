@@ -1,0 +1,74 @@
+"""The `l2cds` command: one verb per job. Each verb lives beside its implementation, in a
+module that exposes `add_cli(subparsers)`; this file only dispatches and turns a UserError
+into one line on stderr and exit code 2."""
+
+import argparse
+import importlib
+import sys
+
+from l2cds_jax.errors import UserError
+
+# Modules that define verbs, in the order `l2cds --help` lists them.
+VERB_MODULES = (
+    "l2cds_jax.collect",
+    "l2cds_jax.train",
+    "l2cds_jax.evaluate",
+    "l2cds_jax.correspond",
+    "l2cds_jax.export",
+    "l2cds_jax.policies.cli",
+)
+
+
+class Parser(argparse.ArgumentParser):
+  """argparse, but a usage error is one line on stderr (and exit code 2)."""
+
+  def error(self, message):
+    sys.stderr.write(f"{self.prog}: error: {message} (see --help)\n")
+    sys.exit(2)
+
+
+def build_parser():
+  parser = Parser(prog="l2cds", description="Learning to Correspond Dynamical Systems, in JAX.")
+  sub = parser.add_subparsers(dest="verb", required=True, parser_class=Parser)
+  for name in VERB_MODULES:
+    try:
+      module = importlib.import_module(name)
+    except ModuleNotFoundError as e:
+      if e.name != name:
+        raise
+      continue  # a verb whose module has not landed yet
+    module.add_cli(sub)
+  return parser
+
+
+def enable_compilation_cache():
+  """Persist XLA compilations across runs (compiles dominate short runs on a CPU)."""
+  import os
+
+  import jax
+
+  from l2cds_jax import paths
+
+  cache = os.environ.get("JAX_COMPILATION_CACHE_DIR", str(paths.REPO_DIR / ".jax_cache"))
+  jax.config.update("jax_compilation_cache_dir", cache)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def main(argv=None):
+  parser = build_parser()
+  enable_compilation_cache()
+  args, extra = parser.parse_known_args(argv)
+  if extra and not getattr(args, "accepts_overrides", False):
+    parser.error(f"unrecognized arguments: {' '.join(extra)}")
+  try:
+    return args.func(args, extra) if getattr(args, "accepts_overrides", False) else args.func(args)
+  except UserError as e:
+    sys.stderr.write(f"l2cds {args.verb}: error: {e}\n")
+    return 2
+  except KeyboardInterrupt:
+    sys.stderr.write(f"l2cds {args.verb}: interrupted\n")
+    return 130
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,102 @@
+"""The transition dataset format shared by collection and training.
+
+An npz file with
+  s        (N, d) float32   state at t
+  s_next   (N, d) float32   state at t + 1 (never across a reset)
+  phase    (N,)   int32     phase clock of `s`, in [0, CYCLE_STEPS)
+  episode  (N,)   int32     episode index of the pair
+  state_names (d,) str
+  meta     ()     str       JSON: system, dt, cycle_steps, seed, episodes, horizon, ...
+"""
+
+import dataclasses
+import json
+import pathlib
+
+import numpy as np
+
+from l2cds_jax import paths
+from l2cds_jax.errors import UserError
+
+KEYS = ("s", "s_next", "phase", "episode", "state_names", "meta")
+
+
+@dataclasses.dataclass(frozen=True)
+class Dataset:
+  s: np.ndarray
+  s_next: np.ndarray
+  phase: np.ndarray
+  episode: np.ndarray
+  state_names: tuple[str, ...]
+  meta: dict
+
+  @property
+  def system(self) -> str:
+    return self.meta.get("system", "?")
+
+  def __len__(self):
+    return self.s.shape[0]
+
+
+def save(path, data: Dataset, force=False):
+  """Writes `data` to `path` atomically; refuses an existing file unless `force`."""
+  path = pathlib.Path(path)
+  if path.suffix != ".npz":
+    raise UserError(f"{path}: a dataset file must end in .npz")
+  with paths.atomic_path(path, force=force) as tmp:
+    with open(tmp, "wb") as f:
+      np.savez(
+          f,
+          s=np.asarray(data.s, np.float32),
+          s_next=np.asarray(data.s_next, np.float32),
+          phase=np.asarray(data.phase, np.int32),
+          episode=np.asarray(data.episode, np.int32),
+          state_names=np.asarray(data.state_names, dtype=str),
+          meta=np.asarray(json.dumps(data.meta, sort_keys=True)),
+      )
+
+
+def load(path, expect_dim=None, require_finite=True) -> Dataset:
+  """Reads and validates a dataset; every problem is a UserError naming file and key."""
+  path = pathlib.Path(path)
+  if not path.is_file():
+    raise UserError(f"{path}: no such dataset file")
+  try:
+    with np.load(path, allow_pickle=False) as z:
+      missing = [k for k in KEYS if k not in z.files]
+      if missing:
+        raise UserError(f"{path}: missing key(s) {', '.join(missing)} (expected {', '.join(KEYS)})")
+      arrays = {k: z[k] for k in KEYS}
+  except UserError:
+    raise
+  except Exception as e:  # a truncated or foreign file
+    raise UserError(f"{path}: not a readable npz file ({type(e).__name__}: {e})") from None
+
+  s, s_next = arrays["s"], arrays["s_next"]
+  if s.ndim != 2:
+    raise UserError(f"{path}: key 's' must have shape (N, d), got {s.shape}")
+  if s_next.shape != s.shape:
+    raise UserError(f"{path}: key 's_next' has shape {s_next.shape}, 's' has {s.shape}")
+  n, d = s.shape
+  for k in ("phase", "episode"):
+    if arrays[k].shape != (n,):
+      raise UserError(f"{path}: key '{k}' must have shape ({n},), got {arrays[k].shape}")
+  names = tuple(str(x) for x in arrays["state_names"])
+  if len(names) != d:
+    raise UserError(f"{path}: key 'state_names' has {len(names)} names for state size {d}")
+  if expect_dim is not None and d != expect_dim:
+    raise UserError(f"{path}: state size {d}, expected {expect_dim}")
+  if require_finite:
+    for k in ("s", "s_next"):
+      bad = ~np.isfinite(arrays[k])
+      if bad.any():
+        row = int(np.argwhere(bad)[0][0])
+        raise UserError(f"{path}: key '{k}' holds {int(bad.sum())} non-finite value(s), first in row {row}")
+  try:
+    meta = json.loads(str(arrays["meta"]))
+  except json.JSONDecodeError as e:
+    raise UserError(f"{path}: key 'meta' is not a JSON string ({e})") from None
+  return Dataset(
+      s=s.astype(np.float32), s_next=s_next.astype(np.float32),
+      phase=arrays["phase"].astype(np.int32), episode=arrays["episode"].astype(np.int32),
+      state_names=names, meta=meta)

@@ -1,0 +1,68 @@
+"""Offscreen rendering of MuJoCo systems: frames, PNG filmstrips, mp4/GIF videos.
+
+Uses mujoco.Renderer, which needs an offscreen GL: MUJOCO_GL=egl (Mesa EGL) or osmesa.
+"""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from l2cds_jax import paths  # noqa: E402
+
+
+def render_qpos(system, qpos_seq, width=320, height=320, camera="track"):
+  """RGB frames (T, H, W, 3) of `system` posed at each row of `qpos_seq` (T, nq)."""
+  model = system.mj_model
+  data = mujoco.MjData(model)
+  frames = []
+  with mujoco.Renderer(model, height=height, width=width) as renderer:
+    for qpos in np.asarray(qpos_seq):
+      data.qpos[:] = qpos
+      mujoco.mj_forward(model, data)
+      renderer.update_scene(data, camera=camera)
+      frames.append(renderer.render().copy())
+  return np.stack(frames)
+
+
+def qpos_from_states(system, s, root_x=None):
+  """Rebuilds qpos rows from L2CDS states (root x is not in the state: pass it, or 0)."""
+  s = np.asarray(s)
+  if system.nq == 1:
+    return s[:, :1]
+  x = np.zeros((len(s), 1)) if root_x is None else np.asarray(root_x).reshape(-1, 1)
+  return np.concatenate([x, s[:, : system.nq - 1]], axis=1)
+
+
+def save_filmstrip(frames, path, labels=None):
+  """Writes frames side by side into one PNG, with optional labels under each frame."""
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  n = len(frames)
+  fig, axes = plt.subplots(1, n, figsize=(1.6 * n, 1.9), squeeze=False)
+  for i, ax in enumerate(axes[0]):
+    ax.imshow(frames[i])
+    ax.set_axis_off()
+    if labels is not None:
+      ax.set_title(labels[i], fontsize=8)
+  fig.tight_layout(pad=0.2)
+  with paths.atomic_path(path, force=True) as tmp:
+    fig.savefig(tmp, dpi=110, format="png")
+  plt.close(fig)
+
+
+def save_video(frames, path, fps=20):
+  """Writes an mp4 (imageio-ffmpeg's bundled ffmpeg) or a GIF, by the suffix of `path`."""
+  import imageio.v2 as imageio
+
+  with paths.atomic_path(path, force=True) as tmp:
+    if str(path).endswith(".gif"):
+      imageio.mimsave(tmp, list(frames), format="GIF", duration=1.0 / fps, loop=0)
+    else:
+      imageio.mimsave(tmp, list(frames), format="FFMPEG", fps=fps, codec="libx264",
+                      macro_block_size=1, output_params=["-pix_fmt", "yuv420p"])
