@@ -1,0 +1,37 @@
+"""walker2d <-> ostrich2d (paper Sec. 4.3): latent 8, AE/NN/FD/PV = 1/1/1e3/1e3, σ 5e-3.
+
+`members` holds the paper's Table 1 ablations over 5 seeds; train them all at once with
+--config.members=... or pick a subset (see README). By default one full-model run.
+"""
+
+from l2cds_jax import config as config_lib
+
+FULL = dict(ae=1.0, nn=1.0, fd=1e3, pv=1e3, speed=0.0)
+NOISE = 5e-3
+
+
+def ablation_members(seeds=(0, 1, 2, 3, 4)):
+  """The paper's ablations (full, no FD+PV, no NN; each with and without noise) × seeds."""
+  variants = {
+      "full": dict(weights=FULL, noise=NOISE),
+      "full_nonoise": dict(weights=FULL, noise=0.0),
+      "no_fdpv": dict(weights=dict(FULL, fd=0.0, pv=0.0), noise=NOISE),
+      "no_fdpv_nonoise": dict(weights=dict(FULL, fd=0.0, pv=0.0), noise=0.0),
+      "no_nn": dict(weights=dict(FULL, nn=0.0), noise=NOISE),
+      "no_nn_nonoise": dict(weights=dict(FULL, nn=0.0), noise=0.0),
+  }
+  return [dict(name=f"{v}/s{s}", group=v, seed=s, **cfg) for v, cfg in variants.items() for s in seeds]
+
+
+def get_config():
+  c = config_lib.base_config()
+  c.systems = ("walker2d", "ostrich2d")
+  c.state_dims = {"walker2d": 17, "ostrich2d": 21}
+  c.model.latent_dim = 8
+  c.loss.weights = dict(FULL)
+  c.loss.noise = NOISE
+  c.train.steps = 72_000
+  c.train.batch_size = 4096
+  c.train.log_every = 100
+  c.train.checkpoint_every = 2000
+  return c

@@ -1,0 +1,87 @@
+"""`l2cds export`: latent codes of every system, and a latent rollout decoded into every system.
+
+Keys of the output npz (one member; --member picks which):
+  z_<system>         (N, latent)     codes of the given states
+  rollout_z          (T + 1, latent) s'_{t+1} = s'_t + F(s'_t) from the encoded start state
+  rollout_<system>   (T + 1, d)      that rollout decoded into each system (raw state space)
+  meta               JSON: member, step, start system and index, steps
+"""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from l2cds_jax import model as model_lib
+from l2cds_jax import paths
+from l2cds_jax import train as train_lib
+from l2cds_jax.errors import UserError
+
+
+def export(run, states, steps, start_system, start_index=0, member=0):
+  """{key: array} as described in the module docstring. states: {system: raw (N, d)}."""
+  spec, params = run.spec, train_lib.member_params(run, member)
+  out = {}
+  for name, s in states.items():
+    out[f"z_{name}"] = np.asarray(model_lib.encode(spec, params, name, run.scalers[name].scale(jnp.asarray(s))))
+  z0 = jnp.asarray(out[f"z_{start_system}"][start_index])
+  zs = jax.jit(lambda p, z: model_lib.rollout(spec, p, z, steps))(params, z0)
+  out["rollout_z"] = np.asarray(zs)
+  for name in spec.systems:
+    out[f"rollout_{name}"] = np.asarray(run.scalers[name].unscale(model_lib.decode(spec, params, name, zs)))
+  return out
+
+
+def add_cli(subparsers):
+  p = subparsers.add_parser(
+      "export", help="latent codes and a decoded latent rollout, to npz",
+      description="Encode each --data file's states, and simulate the latent dynamics from "
+                  "one encoded start state, decoded into every system.")
+  p.add_argument("--workdir", required=True, help="a trained run directory")
+  p.add_argument("--data", action="append", default=[], metavar="NAME=FILE.npz",
+                 help="states of one system to encode (any subset of the run's systems)")
+  p.add_argument("--steps", type=int, required=True, help="latent rollout length T")
+  p.add_argument("--start", metavar="NAME[:INDEX]",
+                 help="start state of the rollout (default: the first --data system, row 0)")
+  p.add_argument("--member", help="which member of a batched run (default: the first)")
+  p.add_argument("--out", required=True, metavar="FILE.npz", help="npz to write")
+  p.add_argument("--force", action="store_true", help="overwrite --out")
+  p.set_defaults(func=run)
+
+
+def run(args):
+  if args.steps < 0:
+    raise UserError(f"--steps must be >= 0, got {args.steps}")
+  if not str(args.out).endswith(".npz"):
+    raise UserError(f"--out {args.out}: must end in .npz")
+  trained = train_lib.load_run(args.workdir)
+  files = train_lib.parse_named_files(args.data, "--data")
+  if not files:
+    raise UserError("--data: give at least one NAME=FILE.npz")
+  from l2cds_jax.correspond import read_states
+  states = {}
+  for name, path in files.items():
+    if name not in trained.spec.systems:
+      raise UserError(f"--data: system {name!r} is not in this run ({', '.join(trained.spec.systems)})")
+    states[name] = read_states(path, trained.spec.dim(name))
+  start, index = (args.start or next(iter(files))), 0
+  if ":" in start:
+    start, idx = start.split(":", 1)
+    try:
+      index = int(idx)
+    except ValueError:
+      raise UserError(f"--start {args.start!r}: INDEX must be an integer") from None
+  if start not in states:
+    raise UserError(f"--start {start!r}: no --data given for that system")
+  if not 0 <= index < len(states[start]):
+    raise UserError(f"--start {args.start!r}: index out of range (0..{len(states[start]) - 1})")
+  member = train_lib.member_index(trained, args.member)
+  with paths.atomic_path(args.out, force=args.force) as tmp:
+    out = export(trained, states, args.steps, start, index, member=member)
+    meta = {"member": trained.members[member].name, "step": trained.step, "start": start,
+            "start_index": index, "steps": args.steps, "systems": list(trained.spec.systems)}
+    with open(tmp, "wb") as f:
+      np.savez(f, **out, meta=np.asarray(json.dumps(meta)))
+  print(f"wrote {', '.join(sorted(out))} to {args.out}")
+  return 0

@@ -1,0 +1,108 @@
+"""The L2CDS losses (paper Sec. 3), each a pure function returning (loss, metrics).
+
+Names follow the paper: FD is the latent forward-dynamics consistency
+‖(s'_t + F(s'_t)) − s'_{t+1}‖², PV the pose–velocity relation ‖(θ'_t + θ̇'_t) − θ'_{t+1}‖².
+(The original code swapped the two names.) Every expectation is a batch mean of a squared
+Euclidean norm summed over the state/latent coordinates; terms over systems are summed, as in
+the paper's two-system equations.
+"""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+
+from l2cds_jax import model as model_lib
+
+
+def ae_loss(s, s_hat):
+  """Autoencoder: E‖ŝ − s‖² for one system (scaled states)."""
+  loss = jnp.mean(jnp.sum((s_hat - s) ** 2, axis=-1))
+  return loss, {"ae": loss}
+
+
+def nearest_index(x, y, *, block=1024):
+  """For each row of x, the index of its nearest row of y (squared Euclidean); no gradient.
+
+  Rows of x are taken `block` at a time, so the largest temporary is a (block, len(y))
+  distance matrix: O(N·block) memory, not O(N²).
+  """
+  x, y = jax.lax.stop_gradient(x), jax.lax.stop_gradient(y)
+  y_sq = jnp.sum(y ** 2, axis=-1)
+
+  def one_block(xb):
+    d = jnp.sum(xb ** 2, axis=-1, keepdims=True) - 2.0 * xb @ y.T + y_sq[None]
+    return jnp.argmin(d, axis=1)
+
+  n = x.shape[0]
+  if n <= block:
+    return one_block(x)
+  pad = (-n) % block
+  xb = jnp.pad(x, ((0, pad), (0, 0))).reshape(-1, block, x.shape[1])
+  return jax.lax.map(one_block, xb).reshape(-1)[:n]
+
+
+def nn_loss(z_a, z_b, *, block=1024):
+  """Symmetric nearest neighbour between two latent batches:
+  E_a min_b ‖z_a − z_b‖² + E_b min_a ‖z_a − z_b‖².
+
+  The argmin is found without gradient (blockwise); the loss is then the distance to the chosen
+  neighbour, whose gradient equals that of the min almost everywhere.
+  """
+  to_b = z_b[nearest_index(z_a, z_b, block=block)]
+  to_a = z_a[nearest_index(z_b, z_a, block=block)]
+  loss = (jnp.mean(jnp.sum((z_a - to_b) ** 2, axis=-1))
+          + jnp.mean(jnp.sum((z_b - to_a) ** 2, axis=-1)))
+  return loss, {"nn": loss}
+
+
+def fd_loss(z, dz, z_next):
+  """Latent forward dynamics: E‖(s'_t + F(s'_t)) − s'_{t+1}‖², with dz = F(s'_t)."""
+  loss = jnp.mean(jnp.sum((z + dz - z_next) ** 2, axis=-1))
+  return loss, {"fd": loss}
+
+
+def pv_loss(z, z_next):
+  """Pose–velocity: the latent's first half is pose θ', the second its velocity θ̇';
+  E‖(θ'_t + θ̇'_t) − θ'_{t+1}‖². Needs an even latent size (config.validate checks)."""
+  k = z.shape[-1] // 2
+  if 2 * k != z.shape[-1]:
+    raise ValueError(f"pv_loss needs an even latent size, got {z.shape[-1]}")
+  loss = jnp.mean(jnp.sum((z[..., :k] + z[..., k:] - z_next[..., :k]) ** 2, axis=-1))
+  return loss, {"pv": loss}
+
+
+def speed_loss(dz):
+  """The original code's extra term (mean ‖F(z)‖ − 1)²; off by default (weight 0)."""
+  loss = (jnp.mean(jnp.linalg.norm(dz, axis=-1)) - 1.0) ** 2
+  return loss, {"speed": loss}
+
+
+def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=1024):
+  """The weighted total over all systems: λ_AE·AE + λ_NN·NN + λ_FD·FD + λ_PV·PV + λ_s·speed.
+
+  batch: {system: (s, s_next)} in scaled space. weights: {term: scalar}; weights and noise
+  may be traced (one value per vmapped member). Gaussian noise σ goes on the inputs of the
+  decoders and of F only; the encoders and the NN/PV terms see clean codes.
+  """
+  terms = {"ae": 0.0, "nn": 0.0, "fd": 0.0, "pv": 0.0}
+  codes, steps = {}, []
+  for i, name in enumerate(spec.systems):
+    s, s_next = batch[name]
+    k_dec, k_dyn = jax.random.split(jax.random.fold_in(key, i))
+    n = s.shape[0]
+    z_both = model_lib.encode(spec, params, name, jnp.concatenate([s, s_next], axis=0))
+    z, z_next = z_both[:n], z_both[n:]
+    codes[name] = z
+    s_hat = model_lib.decode(spec, params, name, z + noise * jax.random.normal(k_dec, z.shape))
+    dz = model_lib.dynamics(spec, params, z + noise * jax.random.normal(k_dyn, z.shape))
+    steps.append(dz)
+    terms["ae"] += ae_loss(s, s_hat)[0]
+    terms["fd"] += fd_loss(z, dz, z_next)[0]
+    terms["pv"] += pv_loss(z, z_next)[0] if spec.latent_dim % 2 == 0 else 0.0
+  for a, b in itertools.combinations(spec.systems, 2):
+    terms["nn"] += nn_loss(codes[a], codes[b], block=nn_block)[0]
+  terms["speed"] = speed_loss(jnp.concatenate(steps, axis=0))[0]
+  total = sum(weights[k] * terms[k] for k in terms)
+  metrics = {"loss": total, **{k: jnp.asarray(v) for k, v in terms.items()}}
+  return total, metrics
