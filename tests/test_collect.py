@@ -1,0 +1,148 @@
+"""Batched collection: schema, determinism, no cross-reset pairs, vmap == a lone episode,
+and bad input refused with one clear line and exit code 2."""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from l2cds_jax import cli, collect, dataset, systems
+
+SMALL = dict(episodes=5, horizon=30, burn_in=7, push_every=11)
+
+
+def small_dataset(name="pendulum", seed=0, **kw):
+  system = systems.get(name)
+  protocol = collect.Protocol(seed=seed, **{**SMALL, **kw})
+  return collect.collect(system, system.controller, protocol, chunk=2, progress=False)
+
+
+def test_same_seed_same_data_other_seed_differs():
+  a, b, c = small_dataset(seed=1), small_dataset(seed=1), small_dataset(seed=2)
+  np.testing.assert_array_equal(a.s, b.s)
+  np.testing.assert_array_equal(a.s_next, b.s_next)
+  assert not np.allclose(a.s, c.s)
+
+
+def test_chunking_does_not_change_the_data():
+  system = systems.get("pendulum")
+  protocol = collect.Protocol(seed=4, **SMALL)
+  a = collect.collect(system, system.controller, protocol, chunk=2, progress=False)
+  b = collect.collect(system, system.controller, protocol, chunk=5, progress=False)
+  np.testing.assert_array_equal(a.s, b.s)
+
+
+def test_no_pair_spans_a_reset_and_layout():
+  data = small_dataset()
+  h = SMALL["horizon"]
+  assert len(data) == SMALL["episodes"] * h
+  np.testing.assert_array_equal(data.episode, np.repeat(np.arange(SMALL["episodes"]), h))
+  same = data.episode[1:] == data.episode[:-1]
+  # Within an episode, each pair continues the previous one, except where a push changed the
+  # velocity in between (at t % push_every == 0); across episodes, it never does.
+  t_next = SMALL["burn_in"] + np.tile(np.arange(h), SMALL["episodes"])[1:]
+  smooth = same & (t_next % SMALL["push_every"] != 0)
+  np.testing.assert_array_equal(data.s_next[:-1][smooth], data.s[1:][smooth])
+  pushed = same & ~smooth
+  assert pushed.sum() > 0 and np.all(data.s_next[:-1][pushed][:, 0] == data.s[1:][pushed][:, 0])
+  assert not np.any(np.all(data.s_next[:-1][~same] == data.s[1:][~same], axis=1))
+  np.testing.assert_array_equal(data.phase[1:][same], (data.phase[:-1][same] + 1) % 20)
+
+
+def test_vmapped_rollout_equals_each_episode_alone():
+  system = systems.get("pendulum")
+  protocol = collect.Protocol(seed=9, **SMALL).resolved(system)
+  data = collect.collect(system, system.controller, protocol, chunk=2, progress=False)
+  steps = protocol.burn_in + protocol.horizon
+  for e in (0, 3, 4):
+    key = jax.random.fold_in(jax.random.PRNGKey(protocol.seed), e)
+    s, s_next, _, _ = jax.jit(lambda k: collect.rollout(
+        system, system.controller, k, steps=steps, action_noise=protocol.action_noise,
+        push_every=protocol.push_every, push_scale=protocol.push_scale))(key)
+    rows = data.episode == e
+    np.testing.assert_allclose(data.s[rows], np.asarray(s)[protocol.burn_in:], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(data.s_next[rows], np.asarray(s_next)[protocol.burn_in:], rtol=1e-5, atol=1e-5)
+
+
+def test_pushes_change_the_pushed_velocity():
+  quiet = small_dataset(push_every=0, action_noise=0.0)
+  pushed = small_dataset(push_every=11, action_noise=0.0)
+  diff = np.abs(quiet.s - pushed.s).max(axis=1)
+  assert diff[: 11 - SMALL["burn_in"]].max() == 0.0  # identical before the first push (t = 11)
+  assert diff.max() > 0.1
+
+
+def test_cli_writes_the_schema(tmp_path, capsys):
+  out = tmp_path / "w.npz"
+  rc = cli.main(["collect", "--system", "wedges_a", "--episodes", "3", "--horizon", "4",
+                 "--burn-in", "2", "--seed", "5", "--out", str(out)])
+  assert rc == 0
+  with np.load(out) as z:
+    assert sorted(z.files) == sorted(dataset.KEYS)
+    assert z["s"].dtype == np.float32 and z["s"].shape == (12, 2)
+    assert z["s_next"].dtype == np.float32 and z["s_next"].shape == (12, 2)
+    assert z["phase"].shape == (12,) and z["phase"].min() >= 0 and z["phase"].max() < 20
+    assert z["episode"].shape == (12,)
+    assert list(z["state_names"]) == ["x", "y"]
+    meta = json.loads(str(z["meta"]))
+  for key in ("system", "dt", "cycle_steps", "seed", "episodes", "horizon", "burn_in",
+              "action_noise", "push_every", "push_scale", "version"):
+    assert key in meta
+  assert meta["system"] == "wedges_a" and meta["seed"] == 5 and meta["burn_in"] == 2
+  assert dataset.load(out).s.shape == (12, 2)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--system", "nope"], "unknown system 'nope'"),
+    (["--system", "pendulum", "--episodes", "0"], "--episodes must be at least 1"),
+    (["--system", "pendulum", "--horizon", "-3"], "--horizon must be at least 1"),
+    (["--system", "pendulum", "--action-noise", "-1"], "--action-noise must be"),
+])
+def test_cli_refuses_bad_input(tmp_path, capsys, args, message):
+  out = tmp_path / "x.npz"
+  rc = cli.main(["collect", *args, "--out", str(out)])
+  err = capsys.readouterr().err
+  assert rc == 2
+  assert message in err and err.count("\n") == 1
+  assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_refuses_to_overwrite(tmp_path, capsys):
+  out = tmp_path / "x.npz"
+  out.write_bytes(b"precious")
+  rc = cli.main(["collect", "--system", "wedges_a", "--out", str(out)])
+  err = capsys.readouterr().err
+  assert rc == 2 and "exists; pass --force" in err and err.count("\n") == 1
+  assert out.read_bytes() == b"precious"
+
+
+def test_cli_usage_error_is_one_line(capsys):
+  with pytest.raises(SystemExit) as e:
+    cli.main(["collect", "--system", "pendulum"])  # no --out
+  assert e.value.code == 2
+  assert capsys.readouterr().err.count("\n") == 1
+
+
+@pytest.mark.parametrize("xml, message", [
+    (None, "MJCF file not found"),
+    ("<mujoco><worldbody><body></mujoco>", "malformed MJCF"),
+])
+def test_cli_refuses_missing_or_malformed_xml(tmp_path, xml, message):
+  xml_dir = tmp_path / "xml"
+  xml_dir.mkdir()
+  if xml is not None:
+    (xml_dir / "pendulum.xml").write_text(xml)
+  out = tmp_path / "p.npz"
+  env = {**os.environ, "L2CDS_XML_DIR": str(xml_dir)}
+  proc = subprocess.run([sys.executable, "-m", "l2cds_jax.cli", "collect", "--system", "pendulum",
+                         "--episodes", "1", "--horizon", "2", "--out", str(out)],
+                        env=env, capture_output=True, text=True, timeout=120)
+  assert proc.returncode == 2, proc.stderr
+  lines = proc.stderr.strip().splitlines()
+  assert len(lines) == 1 and message in lines[0]
+  assert not out.exists()

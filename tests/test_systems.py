@@ -1,0 +1,84 @@
+"""Every system builds, jits and steps; the pendulum settles on a 20-step limit cycle;
+the reference gaits are periodic and mirrored."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from l2cds_jax import gaits, systems
+from l2cds_jax.systems.base import CYCLE_STEPS
+
+STATE_DIMS = {"walker2d": 17, "ostrich2d": 21, "pendulum": 2, "wedges_a": 2, "wedges_b": 2}
+
+
+def run_controller(system, rng, steps):
+  def body(state, _):
+    state = system.step(state, system.controller(state))
+    return state, (state.s, state.phase)
+
+  return jax.jit(lambda k: jax.lax.scan(body, system.reset(k), None, length=steps))(rng)
+
+
+@pytest.mark.parametrize("name", systems.NAMES)
+def test_builds_jits_and_steps(name):
+  system = systems.get(name)
+  assert system.state_dim == STATE_DIMS[name] == len(set(system.state_names))
+  final, (s, phase) = run_controller(system, jax.random.PRNGKey(0), 100)
+  assert s.shape == (100, STATE_DIMS[name])
+  assert np.isfinite(np.asarray(s)).all()
+  np.testing.assert_array_equal(np.asarray(phase), (np.arange(100) + 1) % CYCLE_STEPS)
+  assert int(final.t) == 100
+
+
+def test_biped_joint_layout():
+  walker, ostrich = systems.get("walker2d"), systems.get("ostrich2d")
+  assert (walker.nq, walker.nv, walker.action_dim) == (9, 9, 6)
+  assert (ostrich.nq, ostrich.nv, ostrich.action_dim) == (11, 11, 8)
+  assert walker.state_names[:3] == ("q_root_z", "q_root_rot", "q_thigh_r")
+  assert walker.state_names[walker.push_index] == "v_root_x"
+  assert systems.get("pendulum").state_names == ("q_theta", "v_theta")
+
+
+def test_pendulum_limit_cycle_period_is_20_steps():
+  pendulum = systems.get("pendulum")
+  _, (s, _) = run_controller(pendulum, jax.random.PRNGKey(3), 400)
+  theta = np.asarray(s[200:, 0])  # settled
+  theta = theta - theta.mean()
+  # Autocorrelation over lags 2..60: its first peak is the period.
+  lags = np.arange(2, 61)
+  ac = np.array([np.dot(theta[:-lag], theta[lag:]) / (len(theta) - lag) for lag in lags])
+  assert lags[np.argmax(ac)] == CYCLE_STEPS
+  np.testing.assert_allclose(s[-CYCLE_STEPS:], s[-2 * CYCLE_STEPS:-CYCLE_STEPS], atol=1e-4)
+
+
+@pytest.mark.parametrize("name", ["walker2d", "ostrich2d"])
+def test_gait_is_closed_and_mirrored(name):
+  gait = gaits.load(name)
+  half = CYCLE_STEPS // 2
+  names = gait.joint_names
+  for i, n in enumerate(names):
+    if n.endswith("_r"):
+      j = names.index(n[:-2] + "_l")
+      np.testing.assert_allclose(gait.qpos[half:, i], gait.qpos[:half, j])
+  # Central differences of a linear segment recover its slope between keyframes.
+  np.testing.assert_allclose(gait.qvel[:, 0], 1.0, atol=1e-5)
+  assert gait.qpos.shape == (CYCLE_STEPS, len(names))
+
+
+def test_reset_starts_near_the_reference_pose():
+  walker = systems.get("walker2d")
+  state = walker.reset(jax.random.PRNGKey(0), phase=5)
+  ref = np.asarray(walker.ref_qpos[5])
+  np.testing.assert_allclose(np.asarray(state.data.qpos)[1:], ref[1:], atol=0.021)
+  assert int(state.phase) == 5
+
+
+def test_wedges_are_mirror_images():
+  a, b = systems.get("wedges_a"), systems.get("wedges_b")
+  key = jax.random.PRNGKey(1)
+  sa, sb = a.reset(key), b.reset(key)
+  np.testing.assert_allclose(np.asarray(b.mirror(sa.s)), np.asarray(sb.s))
+  na, nb = a.step(sa, jnp.zeros(2)), b.step(sb, jnp.zeros(2))
+  np.testing.assert_allclose(np.asarray(b.mirror(na.s)), np.asarray(nb.s), atol=1e-6)
+  assert np.linalg.norm(na.s) < np.linalg.norm(sa.s)  # drifting to the common point
