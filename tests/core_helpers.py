@@ -1,0 +1,66 @@
+"""Shared tiny fixtures for the core tests (model, losses, train, evaluate, CLI)."""
+
+import jax
+import numpy as np
+
+from l2cds_jax import config as config_lib
+from l2cds_jax import dataset, systems
+
+
+def wedges_dataset(name, episodes=20, horizon=10, seed=0):
+  """Transitions of a wedges system under its default controller."""
+  sysm = systems.get(name)
+  keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+
+  def episode(k):
+    st = sysm.reset(k)
+
+    def body(st, _):
+      nxt = sysm.step(st, sysm.controller(st))
+      return nxt, (st.s, nxt.s, st.phase)
+
+    return jax.lax.scan(body, st, None, length=horizon)[1]
+
+  s, s_next, phase = jax.vmap(episode)(keys)
+  n = episodes * horizon
+  return dataset.Dataset(
+      s=np.asarray(s).reshape(n, -1), s_next=np.asarray(s_next).reshape(n, -1),
+      phase=np.asarray(phase).reshape(n).astype(np.int32),
+      episode=np.repeat(np.arange(episodes), horizon).astype(np.int32),
+      state_names=sysm.state_names, meta={"system": name, "seed": seed})
+
+
+def synthetic_dataset(name, dim, n=200, seed=0):
+  """Random linear-ish transitions of any size, for systems whose simulator is not needed."""
+  rng = np.random.default_rng(seed)
+  s = rng.normal(size=(n, dim)).astype(np.float32)
+  return dataset.Dataset(s=s, s_next=(0.9 * s + 0.01).astype(np.float32),
+                         phase=np.zeros(n, np.int32), episode=np.zeros(n, np.int32),
+                         state_names=tuple(f"x{i}" for i in range(dim)), meta={"system": name})
+
+
+def tiny_config(**train):
+  """The wedges config shrunk to test size."""
+  c = config_lib.load("wedges")
+  c.model.hidden = (16, 16)
+  c.loss.weights = dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0)
+  c.loss.noise = 0.05
+  c.loss.nn_block = 32
+  c.train.steps = 20
+  c.train.batch_size = 64
+  c.train.log_every = 10
+  c.train.checkpoint_every = 10
+  for k, v in train.items():
+    c.train[k] = v
+  return c
+
+
+def write_wedges(tmp_path, seed=0):
+  """Train and test files for both wedges systems; returns {name: (train_path, test_path)}."""
+  out = {}
+  for i, name in enumerate(("wedges_a", "wedges_b")):
+    tr, te = tmp_path / f"{name}.npz", tmp_path / f"{name}_test.npz"
+    dataset.save(tr, wedges_dataset(name, seed=seed + i))
+    dataset.save(te, wedges_dataset(name, episodes=5, seed=seed + 100 + i))
+    out[name] = (tr, te)
+  return out

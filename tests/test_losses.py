@@ -1,0 +1,165 @@
+"""Each loss against a hand-computed value; the blockwise NN loss against a NumPy loop."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from l2cds_jax import losses
+from l2cds_jax import model as model_lib
+
+
+def test_ae_hand_value():
+  s = jnp.array([[0.0, 0.0], [1.0, 1.0]])
+  s_hat = jnp.array([[1.0, 0.0], [1.0, 3.0]])
+  loss, metrics = losses.ae_loss(s, s_hat)
+  assert float(loss) == pytest.approx((1.0 + 4.0) / 2)
+  assert float(metrics["ae"]) == float(loss)
+
+
+def test_fd_hand_value():
+  z = jnp.array([[0.0, 0.0], [1.0, 1.0]])
+  dz = jnp.array([[1.0, 1.0], [0.0, 0.5]])
+  z_next = jnp.array([[1.0, 0.0], [1.0, 1.0]])
+  # row 0: (1,1)-(1,0) -> 1; row 1: (1,1.5)-(1,1) -> 0.25
+  assert float(losses.fd_loss(z, dz, z_next)[0]) == pytest.approx((1.0 + 0.25) / 2)
+
+
+def test_pv_hand_value():
+  # latent (θ1, θ2, θ̇1, θ̇2): θ + θ̇ = (1+2, 0+1) = (3, 1) vs θ_next (2, 1) -> 1
+  z = jnp.array([[1.0, 0.0, 2.0, 1.0]])
+  z_next = jnp.array([[2.0, 1.0, 9.0, 9.0]])  # the velocity half of z_next plays no part
+  assert float(losses.pv_loss(z, z_next)[0]) == pytest.approx(1.0)
+
+
+def test_pv_odd_latent_refused():
+  with pytest.raises(ValueError, match="even"):
+    losses.pv_loss(jnp.zeros((2, 3)), jnp.zeros((2, 3)))
+
+
+def test_speed_hand_value():
+  dz = jnp.array([[3.0, 4.0], [0.0, 0.0]])  # norms 5 and 0: mean 2.5
+  assert float(losses.speed_loss(dz)[0]) == pytest.approx(1.5 ** 2)
+
+
+def test_nn_hand_value():
+  z_a = jnp.array([[0.0, 0.0], [2.0, 0.0]])
+  z_b = jnp.array([[0.0, 1.0]])
+  # a -> b: 1 and 5 (mean 3); b -> a: min(1, 5) = 1
+  assert float(losses.nn_loss(z_a, z_b)[0]) == pytest.approx(4.0)
+
+
+def _nn_numpy_loop(a, b):
+  a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+  def one_way(x, y):
+    total = 0.0
+    for p in x:
+      total += min(float(np.sum((p - q) ** 2)) for q in y)
+    return total / len(x)
+  return one_way(a, b) + one_way(b, a)
+
+
+@pytest.mark.parametrize("block", [7, 64, 1024])
+def test_nn_matches_numpy_loop(block):
+  rng = np.random.default_rng(0)
+  a = rng.normal(size=(50, 3)).astype(np.float32)
+  b = rng.normal(size=(37, 3)).astype(np.float32)
+  loss = losses.nn_loss(jnp.asarray(a), jnp.asarray(b), block=block)[0]
+  assert float(loss) == pytest.approx(_nn_numpy_loop(a, b), rel=1e-5)
+
+
+def test_nn_gradient_matches_dense_min():
+  """The stop-gradient argmin gives the gradient of the true min formulation."""
+  rng = np.random.default_rng(1)
+  a = jnp.asarray(rng.normal(size=(40, 4)), jnp.float32)
+  b = jnp.asarray(rng.normal(size=(30, 4)), jnp.float32)
+
+  def dense(a, b):
+    d = jnp.sum((a[:, None] - b[None]) ** 2, axis=-1)
+    return jnp.mean(d.min(axis=1)) + jnp.mean(d.min(axis=0))
+
+  g_block = jax.grad(lambda a, b: losses.nn_loss(a, b, block=16)[0], argnums=(0, 1))(a, b)
+  g_dense = jax.grad(dense, argnums=(0, 1))(a, b)
+  for x, y in zip(g_block, g_dense):
+    np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+
+
+def _nn_16384():
+  n, k, block = 16384, 8, 1024
+  rng = np.random.default_rng(2)
+  a = jnp.asarray(rng.normal(size=(n, k)), jnp.float32)
+  b = jnp.asarray(rng.normal(size=(n, k)), jnp.float32)
+  fn = jax.jit(jax.value_and_grad(lambda a, b: losses.nn_loss(a, b, block=block)[0]))
+  return n, block, a, b, fn.lower(a, b).compile()
+
+
+def test_nn_at_batch_16384_stays_blockwise():
+  """At N = 16384 the dense (N, N) float32 distance matrix would be 1 GiB. Blockwise with
+  block 1024 the largest temporary is one (1024, 16384) float32 block = 64 MiB; XLA's buffer
+  plan for loss + gradient measured 67.4 MB of temporaries here. Assert under two blocks."""
+  n, block, _, _, compiled = _nn_16384()
+  temp = compiled.memory_analysis().temp_size_in_bytes
+  assert temp < 2 * block * n * 4, temp
+  assert temp < n * n * 4 // 8
+
+
+@pytest.mark.slow
+def test_nn_at_batch_16384_value():
+  n, _, a, b, compiled = _nn_16384()
+  loss, grad = compiled(a, b)
+  a64, b64 = np.asarray(a, np.float64), np.asarray(b, np.float64)
+
+  def mean_min(x, y):
+    out = [((x[i:i + 2048] ** 2).sum(1)[:, None] - 2 * x[i:i + 2048] @ y.T + (y ** 2).sum(1)[None]).min(1)
+           for i in range(0, n, 2048)]
+    return np.concatenate(out).mean()
+
+  assert grad.shape == (n, 8)
+  assert float(loss) == pytest.approx(mean_min(a64, b64) + mean_min(b64, a64), rel=1e-4)
+
+
+def _spec_params(latent=2, systems=("p", "q", "r"), dims=(3, 2, 4)):
+  spec = model_lib.Spec(systems=systems, state_dims=dims, latent_dim=latent, hidden=(8,))
+  return spec, model_lib.init(spec, jax.random.PRNGKey(0))
+
+
+def _batch(spec, n=16, seed=0):
+  rng = np.random.default_rng(seed)
+  return {name: (jnp.asarray(rng.normal(size=(n, d)), jnp.float32),
+                 jnp.asarray(rng.normal(size=(n, d)), jnp.float32))
+          for name, d in zip(spec.systems, spec.state_dims)}
+
+
+def test_total_is_weighted_sum_over_three_systems():
+  spec, params = _spec_params()
+  batch = _batch(spec)
+  w = dict(ae=1.0, nn=2.0, fd=3.0, pv=4.0, speed=5.0)
+  loss_fn = jax.jit(functools.partial(losses.l2cds_loss, spec=spec, weights=w, noise=0.0))
+  total, m = loss_fn(params, batch, jax.random.PRNGKey(1))
+  assert float(total) == pytest.approx(sum(w[k] * float(m[k]) for k in w), rel=1e-6)
+  # with σ = 0, the AE term is the plain autoencoder error summed over the systems
+  ae = 0.0
+  for name in spec.systems:
+    s = batch[name][0]
+    ae += float(losses.ae_loss(s, model_lib.decode(spec, params, name, model_lib.encode(spec, params, name, s)))[0])
+  assert float(m["ae"]) == pytest.approx(ae, rel=1e-5)
+  # three systems: NN over the three pairs
+  z = {n: model_lib.encode(spec, params, n, batch[n][0]) for n in spec.systems}
+  nn = sum(float(losses.nn_loss(z[a], z[b])[0]) for a, b in (("p", "q"), ("p", "r"), ("q", "r")))
+  assert float(m["nn"]) == pytest.approx(nn, rel=1e-5)
+
+
+def test_noise_only_on_decoder_and_dynamics_inputs():
+  spec, params = _spec_params(systems=("p", "q"), dims=(3, 2))
+  batch = _batch(spec)
+  w = dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=1.0)
+  f = jax.jit(lambda noise: losses.l2cds_loss(params, batch, jax.random.PRNGKey(3), spec=spec,
+                                               weights=w, noise=noise))
+  _, clean = f(0.0)
+  _, noisy = f(0.5)
+  for k in ("nn", "pv"):  # the encoders see clean states
+    assert float(noisy[k]) == float(clean[k])
+  for k in ("ae", "fd", "speed"):  # decoders and F see noisy codes
+    assert float(noisy[k]) != float(clean[k])

@@ -1,0 +1,130 @@
+"""The training step and loop: jit == no jit, resume == unbroken, members == lone runs."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import core_helpers
+from l2cds_jax import config as config_lib
+from l2cds_jax import model as model_lib
+from l2cds_jax import train
+from l2cds_jax.errors import UserError
+
+
+@pytest.fixture(scope="module")
+def wedges():
+  return {n: core_helpers.wedges_dataset(n, seed=i) for i, n in enumerate(("wedges_a", "wedges_b"))}
+
+
+def _setup(config, datasets):
+  spec = model_lib.Spec.from_config(config)
+  mems = config_lib.members(config)
+  opt = train.optimizer(config)
+  scalers = {n: model_lib.Scaler.fit(datasets[n].s) for n in spec.systems}
+  data = {n: (jnp.asarray(scalers[n].scale(datasets[n].s)), jnp.asarray(scalers[n].scale(datasets[n].s_next)))
+          for n in spec.systems}
+  kw = dict(spec=spec, opt=opt, batch_size=int(config.train.batch_size), nn_block=int(config.loss.nn_block))
+  return train.init_state(spec, mems, opt), data, train.hyper(mems), kw
+
+
+def _leaves(tree):
+  return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def test_jitted_step_equals_unjitted(wedges):
+  state, data, hp, kw = _setup(core_helpers.tiny_config(), wedges)
+  step = lambda st: train.batched_step(st, data, hp, **kw)
+  jitted_state, jitted_metrics = jax.jit(step)(state)
+  plain_state, plain_metrics = step(state)  # op by op: no outer jit, no fusion
+  for a, b in zip(_leaves(jitted_state), _leaves(plain_state)):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+  for k in plain_metrics:
+    np.testing.assert_allclose(jitted_metrics[k], plain_metrics[k], rtol=1e-5)
+
+
+def test_same_seed_same_result_and_loss_falls(wedges, tmp_path):
+  config = core_helpers.tiny_config(steps=40)
+  a = train.train(config, tmp_path / "a", wedges, progress=False)
+  b = train.train(config, tmp_path / "b", wedges, progress=False)
+  for x, y in zip(_leaves(a.params), _leaves(b.params)):
+    np.testing.assert_array_equal(x, y)
+  lines = [json.loads(l) for l in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+  assert [l["step"] for l in lines] == [10, 20, 30, 40]
+  first, last = lines[0]["members"]["run"], lines[-1]["members"]["run"]
+  assert set(first) == {"loss", "ae", "nn", "fd", "pv", "speed"}
+  assert last["loss"] < first["loss"]
+  stored = config_lib.from_json((tmp_path / "a" / "config.json").read_text())
+  assert stored.train.steps == 40 and tuple(stored.systems) == ("wedges_a", "wedges_b")
+
+
+def test_resume_after_kill_equals_unbroken_run(wedges, tmp_path, monkeypatch):
+  config = core_helpers.tiny_config(steps=40, checkpoint_every=20)
+  unbroken = train.train(config, tmp_path / "unbroken", wedges, progress=False)
+
+  def kill(step):
+    if step == 30:  # past the step-20 checkpoint, before the step-40 one
+      raise KeyboardInterrupt
+  monkeypatch.setattr(train, "_on_chunk", kill)
+  with pytest.raises(KeyboardInterrupt):
+    train.train(config, tmp_path / "killed", wedges, progress=False)
+  monkeypatch.setattr(train, "_on_chunk", lambda step: None)
+  with pytest.raises(UserError, match="not empty"):
+    train.train(config, tmp_path / "killed", wedges, progress=False)
+  resumed = train.train(config, tmp_path / "killed", wedges, resume=True, progress=False)
+  assert int(resumed.step[0]) == 40
+  for a, b in zip(_leaves(resumed), _leaves(unbroken)):
+    np.testing.assert_array_equal(a, b)
+
+  def strip(path):
+    return [{k: v for k, v in json.loads(l).items() if k != "wall_s"} for l in path.read_text().splitlines()]
+  assert strip(tmp_path / "killed" / "metrics.jsonl") == strip(tmp_path / "unbroken" / "metrics.jsonl")
+  # the run reads back for evaluation at its last step
+  run = train.load_run(tmp_path / "killed")
+  assert run.step == 40
+  for a, b in zip(_leaves(run.params), _leaves(unbroken.params)):
+    np.testing.assert_array_equal(a, b)
+
+
+def test_vmapped_members_equal_lone_runs(wedges, tmp_path):
+  config = core_helpers.tiny_config(steps=20)
+  config.members = [
+      dict(name="full", seed=3),
+      dict(name="no_nn", seed=4, weights=dict(nn=0.0), noise=0.0),
+      dict(name="speed", seed=3, weights=dict(speed=1.0, pv=0.0), noise=0.2),
+  ]
+  batched = train.train(config, tmp_path / "batch", wedges, progress=False)
+  for i, m in enumerate(config.members):
+    lone_cfg = core_helpers.tiny_config(steps=20)
+    lone_cfg.members = [m]
+    lone = train.train(lone_cfg, tmp_path / m["name"], wedges, progress=False)
+    member = jax.tree_util.tree_map(lambda x: x[i:i + 1], batched)
+    for a, b in zip(_leaves(member.params), _leaves(lone.params)):
+      np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5)
+  # and the members did differ from each other
+  p = _leaves(batched.params)[0]
+  assert not np.allclose(p[0], p[1])
+
+
+def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(wedges, tmp_path):
+  config = core_helpers.tiny_config(steps=50, log_every=1, checkpoint_every=1)
+  config.train.lr = 1e12
+  with pytest.raises(UserError, match="non-finite") as e:
+    train.train(config, tmp_path / "run", wedges, progress=False)
+  assert "last good checkpoint" in str(e.value) and "\n" not in str(e.value)
+  run = train.load_run(tmp_path / "run")
+  assert 1 <= run.step < 50
+
+
+def test_workdir_refusals(wedges, tmp_path):
+  config = core_helpers.tiny_config(steps=10)
+  with pytest.raises(UserError, match="no run to resume"):
+    train.train(config, tmp_path / "none", wedges, resume=True, progress=False)
+  train.train(config, tmp_path / "run", wedges, progress=False)
+  train.train(config, tmp_path / "run", wedges, force=True, progress=False)  # start over
+  other = core_helpers.tiny_config(steps=10)
+  other.model.latent_dim = 4
+  with pytest.raises(UserError, match="config differs"):
+    train.train(other, tmp_path / "run", wedges, resume=True, progress=False)
