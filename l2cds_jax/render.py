@@ -36,20 +36,27 @@ def qpos_from_states(system, s, root_x=None):
   return np.concatenate([x, s[:, : system.nq - 1]], axis=1)
 
 
-def save_filmstrip(frames, path, labels=None):
-  """Writes frames side by side into one PNG, with optional labels under each frame."""
+def save_filmstrip(frames, path, labels=None, row_labels=None):
+  """Writes frames side by side into one PNG, with optional labels above each frame.
+
+  `frames` is (T, H, W, 3) for one row, or a list of such arrays for several rows."""
   import matplotlib
 
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
-  n = len(frames)
-  fig, axes = plt.subplots(1, n, figsize=(1.6 * n, 1.9), squeeze=False)
-  for i, ax in enumerate(axes[0]):
-    ax.imshow(frames[i])
-    ax.set_axis_off()
-    if labels is not None:
-      ax.set_title(labels[i], fontsize=8)
+  rows = [frames] if np.asarray(frames[0]).ndim == 3 else list(frames)
+  n = len(rows[0])
+  fig, axes = plt.subplots(len(rows), n, figsize=(1.6 * n, 1.9 * len(rows)), squeeze=False)
+  for r, row in enumerate(rows):
+    for i, ax in enumerate(axes[r]):
+      ax.imshow(row[i])
+      ax.set_axis_off()
+      if labels is not None and r == 0:
+        ax.set_title(labels[i], fontsize=8)
+    if row_labels is not None:
+      axes[r][0].text(-0.05, 0.5, row_labels[r], transform=axes[r][0].transAxes, rotation=90,
+                      ha="right", va="center", fontsize=8)
   fig.tight_layout(pad=0.2)
   with paths.atomic_path(path, force=True) as tmp:
     fig.savefig(tmp, dpi=110, format="png")

@@ -1,0 +1,64 @@
+"""Analyses of a trained correspondence beyond MSNN.
+
+* `perturbation_regression` (paper appendix B): perturb the source's pushed velocity (root
+  x-velocity) by uniform draws, correspond, and regress the target's root x-velocity on the
+  source's, with and without intercept. A slope well above zero means a push on one system maps
+  to a push the same way on the other.
+* `phase_consistency` (not in the paper): map source test states to the target, take the phase
+  of the nearest real target state, and measure how constant the offset Δφ is: the mean
+  resultant length R = |mean exp(2πi·Δφ/CYCLE_STEPS)|, 1 for a perfectly consistent timing,
+  near 0 for none. It turns "qualitatively poor timing" into a number.
+"""
+
+import numpy as np
+from scipy import stats
+
+from l2cds_jax.correspond import correspond
+from l2cds_jax.systems.base import CYCLE_STEPS
+
+
+def perturbation_regression(run, source, target, s_source, *, push_index_source,
+                            push_index_target, width=1.0, draws=10, seed=0, member=0):
+  """Slopes and p-values of target root x-velocity ~ source root x-velocity (appendix B).
+
+  Each state gets `draws` copies with U(-width, width) added to its root x-velocity."""
+  rng = np.random.default_rng(seed)
+  s = np.repeat(np.asarray(s_source, np.float32), draws, axis=0)
+  s[:, push_index_source] += rng.uniform(-width, width, len(s)).astype(np.float32)
+  x = s[:, push_index_source].astype(np.float64)
+  y = correspond(run, source, target, s, member=member)[:, push_index_target].astype(np.float64)
+  fit = stats.linregress(x, y)
+  # Through the origin: beta = Σxy / Σx², t = beta / se with n - 1 degrees of freedom.
+  beta = float(np.dot(x, y) / np.dot(x, x))
+  resid = y - beta * x
+  se = float(np.sqrt(resid @ resid / (len(x) - 1) / np.dot(x, x)))
+  p_origin = float(2 * stats.t.sf(abs(beta / se), len(x) - 1)) if se > 0 else 0.0
+  return {
+      "n": int(len(x)),
+      "no_intercept": {"beta": beta, "se": se, "p": p_origin},
+      "intercept": {"beta0": float(fit.intercept), "beta1": float(fit.slope),
+                    "se1": float(fit.stderr), "p": float(fit.pvalue), "r": float(fit.rvalue)},
+      "x": x, "y": y,
+  }
+
+
+def nearest_index(a, b, block=1024):
+  """For each row of a, the index of its nearest row of b (Euclidean), blockwise."""
+  a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+  b_sq = np.sum(b ** 2, axis=1)
+  return np.concatenate([np.argmin(b_sq[None] - 2.0 * a[i:i + block] @ b.T, axis=1)
+                         for i in range(0, len(a), block)])
+
+
+def phase_offsets(run, source, target, s_source, phase_source, s_target, phase_target, member=0):
+  """Δφ (mod CYCLE_STEPS) between each source state and the real target state nearest to its
+  correspondence, in the target's raw state space."""
+  mapped = correspond(run, source, target, np.asarray(s_source, np.float32), member=member)
+  nearest = nearest_index(mapped, s_target)
+  return (np.asarray(phase_target)[nearest] - np.asarray(phase_source)) % CYCLE_STEPS
+
+
+def phase_consistency(offsets):
+  """Mean resultant length R and circular mean offset (in steps) of phase offsets."""
+  z = np.exp(2j * np.pi * np.asarray(offsets) / CYCLE_STEPS).mean()
+  return {"R": float(np.abs(z)), "mean_offset": float(np.angle(z) * CYCLE_STEPS / (2 * np.pi) % CYCLE_STEPS)}

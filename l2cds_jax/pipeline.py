@@ -1,0 +1,248 @@
+"""One experiment end to end: collect -> train -> evaluate -> export -> analyses -> figures.
+
+  python -m l2cds_jax.pipeline walker_ostrich --workdir runs/walker_ostrich [--full] [--force]
+
+Every stage writes into the workdir and is skipped when its output is already there, so an
+interrupted run continues where it stopped and nothing finished is redone or lost; `--force`
+starts the workdir over. The CPU default is sized to finish in about 30 minutes on 2 cores;
+`--full` runs the paper's scale (DESIGN.md: 100k transitions per system, 72k steps at batch 4096).
+"""
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import shutil
+import sys
+import time
+
+import numpy as np
+
+from l2cds_jax import cli, dataset, systems
+from l2cds_jax.errors import UserError
+
+TEST_SEED = 1000  # test data: another seed, otherwise the same protocol
+TEST_EPISODES = 5  # x 200 steps = the paper's n = 1000 test states
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+  config: str                      # a name in experiments/
+  systems: tuple[str, ...]
+  cpu_overrides: tuple[str, ...]   # --config.* overrides of the CPU default size
+  cpu_episodes: int = 500          # training episodes per system (x 200 steps)
+  figures: bool = True             # latent, perturbation, videos (off for the ablation)
+
+
+EXPERIMENTS = {
+    "walker_ostrich": Experiment(
+        "walker_ostrich", ("walker2d", "ostrich2d"),
+        ("--config.train.steps=3000", "--config.train.checkpoint_every=500")),
+    "walker_pendulum": Experiment(
+        "walker_pendulum", ("walker2d", "pendulum"),
+        ("--config.train.steps=3000", "--config.train.checkpoint_every=500")),
+    "ablation": Experiment(
+        "ablation", ("walker2d", "ostrich2d"),
+        ("--config.train.steps=1000", "--config.train.batch_size=1024",
+         "--config.train.checkpoint_every=250"), figures=False),
+}
+
+
+def log(msg):
+  print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def call(argv):
+  """Runs an `l2cds` verb in this process; a failure stops the pipeline with its message."""
+  rc = cli.main(argv)
+  if rc != 0:
+    raise UserError(f"stage `l2cds {' '.join(argv[:1])}` failed (exit code {rc}); see above")
+
+
+def stage_data(exp, workdir, full):
+  files = {}
+  for name in exp.systems:
+    for split, seed, episodes in (("train", 0, 500 if full else exp.cpu_episodes),
+                                  ("test", TEST_SEED, TEST_EPISODES)):
+      out = workdir / "data" / f"{name}_{split}.npz"
+      files[name, split] = out
+      if out.exists():
+        log(f"data: reusing {out}")
+        continue
+      log(f"data: collecting {name} {split} ({episodes} episodes x 200 steps, seed {seed})")
+      call(["collect", "--system", name, "--episodes", str(episodes), "--seed", str(seed),
+            "--out", str(out)])
+  fell = {n: dataset.load(files[n, "train"]).meta.get("fallen_episodes", 0) for n in exp.systems}
+  for n, f in fell.items():
+    if f:
+      log(f"data: WARNING {f} {n} training episodes fell (no shipped walking policy?): "
+          "the correspondence is learned on falling motions")
+  return files
+
+
+def stage_train(exp, workdir, files, full):
+  model_dir = workdir / "model"
+  if (model_dir / "DONE").exists():
+    log(f"train: reusing {model_dir}")
+    return model_dir
+  argv = ["train", "--config", exp.config, "--workdir", str(model_dir)]
+  argv += [f"--data={n}={files[n, 'train']}" for n in exp.systems]
+  if (model_dir / "model.json").exists():
+    argv.append("--resume")
+  if not full:
+    argv += list(exp.cpu_overrides)
+  log(f"train: {' '.join(argv[1:])}")
+  call(argv)
+  (model_dir / "DONE").write_text("")
+  return model_dir
+
+
+def stage_evaluate(exp, workdir, model_dir, files):
+  out = workdir / "eval.json"
+  if not out.exists():
+    log("evaluate: MSNN for every path")
+    call(["evaluate", "--workdir", str(model_dir), "--out", str(out)]
+         + [f"--test={n}={files[n, 'test']}" for n in exp.systems])
+  return json.loads(out.read_text())
+
+
+def stage_export(exp, workdir, model_dir, files):
+  out = workdir / "latents.npz"
+  if not out.exists():
+    log("export: latent codes of the test states and a 200-step latent rollout")
+    call(["export", "--workdir", str(model_dir), "--steps", "200", "--out", str(out)]
+         + [f"--data={n}={files[n, 'test']}" for n in exp.systems])
+  return out
+
+
+def stage_analysis(exp, workdir, model_dir, files):
+  """Phase consistency for every member and direction; perturbation regression (member 0)."""
+  from l2cds_jax import analysis, train
+
+  out = workdir / "analysis.json"
+  if out.exists():
+    return json.loads(out.read_text())
+  log("analysis: phase consistency and perturbation regression")
+  run = train.load_run(model_dir)
+  tests = {n: dataset.load(files[n, "test"]) for n in exp.systems}
+  result = {"phase": {}, "perturbation": {}}
+  a, b = exp.systems
+  for src, dst in ((a, b), (b, a)):
+    key = f"{src}>{dst}"
+    per_member = {}
+    for i, m in enumerate(run.members):
+      off = analysis.phase_offsets(run, src, dst, tests[src].s, tests[src].phase, tests[dst].s,
+                                   tests[dst].phase, member=i)
+      per_member[m.name] = {**analysis.phase_consistency(off), "group": m.group}
+      if i == 0:
+        np.save(workdir / f"phase_offsets_{src}_{dst}.npy", off)
+    result["phase"][key] = per_member
+    reg = analysis.perturbation_regression(
+        run, src, dst, tests[src].s, push_index_source=systems.get(src).push_index,
+        push_index_target=systems.get(dst).push_index, width=systems.get(src).push_scale or 1.0)
+    np.savez(workdir / f"perturbation_{src}_{dst}.npz", x=reg.pop("x"), y=reg.pop("y"))
+    result["perturbation"][key] = reg
+  out.write_text(json.dumps(result, indent=1))
+  return result
+
+
+def stage_figures(exp, workdir, model_dir, files, result):
+  import jax
+
+  from l2cds_jax import correspond, model, render, train, viz
+
+  plots = workdir / "plots"
+  if (plots / "DONE").exists():
+    return
+  plots.mkdir(parents=True, exist_ok=True)
+  log("figures: latent field, perturbation, phase offsets, filmstrips, videos")
+  run = train.load_run(model_dir)
+  params = train.member_params(run, 0)
+  lat = np.load(workdir / "latents.npz")
+  a, b = exp.systems
+  codes = {n: lat[f"z_{n}"] for n in exp.systems}
+  field = jax.jit(lambda z: model.dynamics(run.spec, params, z))
+  viz.plot_latent(codes, lat["rollout_z"], field, plots / "latent_pca.png")
+  regs = {}
+  for key in result["perturbation"]:
+    src, dst = key.split(">")
+    xy = np.load(workdir / f"perturbation_{src}_{dst}.npz")
+    regs[key] = {**result["perturbation"][key], "x": xy["x"], "y": xy["y"]}
+  viz.plot_perturbation(regs, plots / "perturbation.png")
+  viz.plot_phase_offsets({f"{s}>{d}": np.load(workdir / f"phase_offsets_{s}_{d}.npy")
+                          for s, d in ((a, b), (b, a))}, plots / "phase_offsets.png")
+  # Appendix A: the latent rollout decoded into both systems.
+  decoded = {n: viz.render_states(systems.get(n), lat[f"rollout_{n}"][:61]) for n in exp.systems}
+  render.save_filmstrip([decoded[n][::6][:10] for n in exp.systems], plots / "latent_rollout.png",
+                        labels=[f"t={t}" for t in range(0, 60, 6)], row_labels=list(exp.systems))
+  videos = workdir / "videos"
+  videos.mkdir(exist_ok=True)
+  render.save_video(viz.side_by_side([decoded[n] for n in exp.systems]), videos / "latent_rollout.mp4")
+  # Qualitative: the source under its policy, with pushes, beside its corresponded states.
+  test = dataset.load(files[a, "test"])
+  s_src = test.s[test.episode == test.episode[0]]
+  s_dst = correspond.correspond(run, a, b, s_src)
+  frames = viz.side_by_side([viz.render_states(systems.get(a), s_src),
+                             viz.render_states(systems.get(b), s_dst)])
+  render.save_video(frames, videos / f"{a}_to_{b}.mp4")
+  render.save_filmstrip(frames[::10][:10], plots / f"{a}_to_{b}.png",
+                        labels=[f"t={t}" for t in range(0, 100, 10)])
+  (plots / "DONE").write_text("")
+
+
+def summary(exp, workdir, evaluation, result):
+  lines = [f"== {exp.config}: results in {workdir} =="]
+  lines.append(f"MSNN (raw state space, n={evaluation.get('n')}), mean ± std over members:")
+  for key, v in evaluation["paths"].items():
+    lines.append(f"  {key:<32} {v['mean']:8.3f} ± {v['std']:.3f}")
+  for key, members in result["phase"].items():
+    rs = [m["R"] for m in members.values()]
+    lines.append(f"phase consistency {key}: R = {np.mean(rs):.3f} (1 = constant timing)")
+  for key, r in result["perturbation"].items():
+    lines.append(f"perturbation {key}: beta = {r['no_intercept']['beta']:.3f} "
+                 f"(p = {r['no_intercept']['p']:.1e}); beta1 = {r['intercept']['beta1']:.3f} "
+                 f"(p = {r['intercept']['p']:.1e})")
+  text = "\n".join(lines)
+  (workdir / "summary.txt").write_text(text + "\n")
+  print(text)
+
+
+def run_experiment(name, workdir, full=False, force=False):
+  if name not in EXPERIMENTS:
+    raise UserError(f"unknown experiment {name!r}; known: {', '.join(EXPERIMENTS)}")
+  exp = EXPERIMENTS[name]
+  workdir = pathlib.Path(workdir)
+  if force and workdir.exists():
+    shutil.rmtree(workdir)
+  workdir.mkdir(parents=True, exist_ok=True)
+  start = time.time()
+  files = stage_data(exp, workdir, full)
+  model_dir = stage_train(exp, workdir, files, full)
+  evaluation = stage_evaluate(exp, workdir, model_dir, files)
+  result = stage_analysis(exp, workdir, model_dir, files)
+  if exp.figures:
+    stage_export(exp, workdir, model_dir, files)
+    stage_figures(exp, workdir, model_dir, files, result)
+  summary(exp, workdir, evaluation, result)
+  log(f"done in {time.time() - start:.0f} s")
+  return exp, evaluation, result
+
+
+def main(argv=None):
+  parser = cli.Parser(prog="python -m l2cds_jax.pipeline", description=__doc__.split("\n\n")[0])
+  parser.add_argument("experiment", help=", ".join(EXPERIMENTS))
+  parser.add_argument("--workdir", required=True)
+  parser.add_argument("--full", action="store_true", help="the paper's scale (hours on a CPU)")
+  parser.add_argument("--force", action="store_true", help="start the workdir over")
+  args = parser.parse_args(argv)
+  cli.enable_compilation_cache()
+  try:
+    run_experiment(args.experiment, args.workdir, full=args.full, force=args.force)
+  except UserError as e:
+    sys.stderr.write(f"pipeline {args.experiment}: error: {e}\n")
+    return 2
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

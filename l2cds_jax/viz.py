@@ -1,0 +1,110 @@
+"""Figures of a trained correspondence: the latent in PCA with F as a vector field, the
+perturbation regression, phase offsets, and rendered motions (filmstrips and videos)."""
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from l2cds_jax import paths, render  # noqa: E402
+from l2cds_jax.systems.base import CONTROL_DT  # noqa: E402
+
+COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
+
+
+def _save(fig, path):
+  with paths.atomic_path(path, force=True) as tmp:
+    fig.savefig(tmp, dpi=110, format="png")
+  plt.close(fig)
+
+
+def pca(x):
+  """(mean, components (k, latent)) of the rows of x, largest variance first."""
+  mean = x.mean(axis=0)
+  _, _, vt = np.linalg.svd(x - mean, full_matrices=False)
+  return mean, vt
+
+
+def plot_latent(codes, rollout_z, dynamics_fn, path, grid=15):
+  """codes: {system: (N, latent)}; rollout_z: (T, latent); dynamics_fn: (M, latent) -> F.
+
+  Plotted in the plane of the first two principal components of all codes; the field is F at
+  grid points lifted back into the latent with the other components at their mean."""
+  everything = np.concatenate(list(codes.values()))
+  mean, comps = pca(everything)
+  k = min(2, comps.shape[0])
+  proj = lambda z: (np.asarray(z) - mean) @ comps[:k].T
+  fig, ax = plt.subplots(figsize=(6, 5))
+  for (name, z), color in zip(codes.items(), COLORS):
+    p = proj(z)
+    ax.scatter(p[:, 0], p[:, 1] if k > 1 else np.zeros(len(p)), s=3, alpha=0.35, color=color,
+               label=f"{name} codes")
+  lo, hi = np.percentile(proj(everything), [1, 99], axis=0)
+  gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], grid), np.linspace(lo[-1], hi[-1], grid))
+  plane = np.stack([gx.ravel(), gy.ravel()], axis=1)[:, :k]
+  lifted = mean + plane @ comps[:k]
+  field = np.asarray(dynamics_fn(lifted.astype(np.float32))) @ comps[:k].T
+  ax.quiver(plane[:, 0], plane[:, -1], field[:, 0], field[:, -1], color="0.35", angles="xy",
+            scale_units="xy", scale=1.0, width=0.003, label="F (one step)")
+  r = proj(rollout_z)
+  ax.plot(r[:, 0], r[:, -1], color="tab:purple", lw=1.2, label="latent rollout")
+  ax.plot(r[0, 0], r[0, -1], "o", color="tab:purple")
+  ax.set_xlabel("PC 1")
+  ax.set_ylabel("PC 2")
+  ax.set_title("shared latent (PCA) and latent dynamics F")
+  ax.legend(loc="upper right", fontsize=7, markerscale=3)
+  fig.tight_layout()
+  _save(fig, path)
+
+
+def plot_perturbation(results, path):
+  """results: {"a>b": perturbation_regression(...)}; one panel per direction."""
+  fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 4), squeeze=False)
+  for ax, (key, r) in zip(axes[0], results.items()):
+    x, y = r["x"], r["y"]
+    ax.scatter(x, y, s=2, alpha=0.25, color="tab:blue")
+    xs = np.linspace(x.min(), x.max(), 50)
+    b = r["no_intercept"]
+    ax.plot(xs, b["beta"] * xs, color="tab:red",
+            label=f"y = βx: β={b['beta']:.3f}, p={b['p']:.1e}")
+    c = r["intercept"]
+    ax.plot(xs, c["beta0"] + c["beta1"] * xs, color="tab:orange",
+            label=f"y = β0+β1x: β1={c['beta1']:.3f}, p={c['p']:.1e}")
+    src, dst = key.split(">")
+    ax.set_xlabel(f"{src} root x-velocity (perturbed)")
+    ax.set_ylabel(f"corresponded {dst} root x-velocity")
+    ax.set_title(key)
+    ax.legend(fontsize=7)
+  fig.tight_layout()
+  _save(fig, path)
+
+
+def plot_phase_offsets(offsets, path, cycle=20):
+  """offsets: {label: Δφ array}; a histogram per label."""
+  fig, axes = plt.subplots(1, len(offsets), figsize=(4 * len(offsets), 3), squeeze=False)
+  for ax, (label, off) in zip(axes[0], offsets.items()):
+    z = np.exp(2j * np.pi * np.asarray(off) / cycle).mean()
+    ax.hist(off, bins=np.arange(cycle + 1) - 0.5, color="tab:green")
+    ax.set_title(f"{label}: R = {abs(z):.2f}", fontsize=9)
+    ax.set_xlabel("phase offset Δφ (control steps)")
+  fig.tight_layout()
+  _save(fig, path)
+
+
+def root_x_from_states(system, s):
+  """Root x integrated from the root x-velocity, so rendered walkers travel."""
+  v = np.asarray(s)[:, system.push_index]
+  return np.concatenate([[0.0], np.cumsum(v[:-1] * CONTROL_DT)])
+
+
+def render_states(system, s, width=240, height=240):
+  """Frames of `system` at L2CDS states `s` (root x integrated for bipeds)."""
+  root_x = root_x_from_states(system, s) if system.nq > 1 else None
+  return render.render_qpos(system, render.qpos_from_states(system, s, root_x), width, height)
+
+
+def side_by_side(frame_sets):
+  """Concatenates equally long frame sequences horizontally."""
+  n = min(len(f) for f in frame_sets)
+  return np.concatenate([np.asarray(f[:n]) for f in frame_sets], axis=2)
