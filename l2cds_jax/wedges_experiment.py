@@ -1,0 +1,140 @@
+"""The wedges experiment (paper appendix C): score a trained run against the true mirror map
+and draw the paper's three panels.
+
+  python -m l2cds_jax.wedges_experiment --workdir RUN --data-a A.npz --data-b B.npz \
+      --test-a A_test.npz --test-b B_test.npz --png docs/wedges.png --out runs/wedges/mirror.json
+
+The true correspondence A -> B is (x, y) -> (-x, y) (systems/wedges.py). We report the mean
+Euclidean error of the learned map against it on test states, both directions, next to the
+mean state norm (the error of mapping everything to the origin) for scale.
+"""
+
+import argparse
+import json
+import sys
+
+import jax
+import numpy as np
+
+from l2cds_jax import dataset, paths, systems
+from l2cds_jax import model as model_lib
+from l2cds_jax import train as train_lib
+from l2cds_jax.correspond import correspond
+from l2cds_jax.errors import UserError
+
+A, B = "wedges_a", "wedges_b"
+MIRROR = np.array([-1.0, 1.0], np.float32)
+
+
+def mirror_errors(run, test_a, test_b):
+  """Per member: mean ‖C(s) − mirror(s)‖ for A -> B and B -> A, and the mean ‖s‖ for scale."""
+  out = []
+  for i, m in enumerate(run.members):
+    ab = correspond(run, A, B, test_a, member=i)
+    ba = correspond(run, B, A, test_b, member=i)
+    out.append({
+        "member": m.name,
+        "a>b": float(np.linalg.norm(ab - test_a * MIRROR, axis=1).mean()),
+        "b>a": float(np.linalg.norm(ba - test_b * MIRROR, axis=1).mean()),
+        "mean_norm_a": float(np.linalg.norm(test_a, axis=1).mean()),
+        "mean_norm_b": float(np.linalg.norm(test_b, axis=1).mean()),
+    })
+  return out
+
+
+def draw(run, data_a, data_b, test_a, png, member=0, n_lines=150, seed=0):
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  spec, params = run.spec, train_lib.member_params(run, member)
+  rng = np.random.default_rng(seed)
+  fig, axes = plt.subplots(1, 3, figsize=(15, 5))
+  blue, orange = "tab:blue", "tab:orange"
+
+  ax = axes[0]
+  ax.scatter(data_a.s[:, 0], data_a.s[:, 1], s=2, c=blue, alpha=0.4, label=f"{A} (turns ccw)")
+  ax.scatter(data_b.s[:, 0], data_b.s[:, 1], s=2, c=orange, alpha=0.4, label=f"{B} (turns cw)")
+  for data, color in ((data_a, blue), (data_b, orange)):
+    for e in rng.choice(np.unique(data.episode), 3, replace=False):
+      tr = data.s[data.episode == e]
+      ax.plot(tr[:, 0], tr[:, 1], "-", c=color, lw=1.2)
+      ax.plot(tr[0, 0], tr[0, 1], "o", c=color, ms=5, mec="k")
+  ax.set_title("systems: states (dots), three episodes each (lines, start ●)")
+  ax.set_aspect("equal")
+  ax.legend(loc="lower left", fontsize=8, markerscale=4)
+
+  ax = axes[1]
+  enc = jax.jit(lambda p, name, x: model_lib.encode(spec, p, name, x), static_argnums=1)
+  za = np.asarray(enc(params, A, run.scalers[A].scale(data_a.s)))
+  zb = np.asarray(enc(params, B, run.scalers[B].scale(data_b.s)))
+  ax.scatter(za[:, 0], za[:, 1], s=2, c=blue, alpha=0.35, label=f"E_a({A})")
+  ax.scatter(zb[:, 0], zb[:, 1], s=2, c=orange, alpha=0.35, label=f"E_b({B})")
+  allz = np.concatenate([za, zb])
+  lo, hi = allz.min(0), allz.max(0)
+  pad = 0.1 * (hi - lo)
+  gx, gy = np.meshgrid(np.linspace(lo[0] - pad[0], hi[0] + pad[0], 17),
+                       np.linspace(lo[1] - pad[1], hi[1] + pad[1], 17))
+  grid = np.stack([gx.ravel(), gy.ravel()], 1).astype(np.float32)
+  dz = np.asarray(jax.jit(lambda p, z: model_lib.dynamics(spec, p, z))(params, grid))
+  ax.quiver(grid[:, 0], grid[:, 1], dz[:, 0], dz[:, 1], angles="xy", scale_units="xy", scale=1,
+            color="k", width=0.003, alpha=0.7)
+  ax.set_title("latent: codes of both systems, F(s') as arrows (one step)")
+  ax.set_aspect("equal")
+  ax.legend(loc="lower left", fontsize=8, markerscale=4)
+
+  ax = axes[2]
+  idx = rng.choice(len(test_a), min(n_lines, len(test_a)), replace=False)
+  src = test_a[idx]
+  dst = correspond(run, A, B, src, member=member)
+  ax.scatter(data_b.s[:, 0], data_b.s[:, 1], s=2, c=orange, alpha=0.15, label=f"{B} states")
+  for p, q in zip(src, dst):
+    ax.plot([p[0], q[0]], [p[1], q[1]], "-", c=blue, lw=0.5, alpha=0.6)
+  ax.scatter(src[:, 0], src[:, 1], s=6, c=blue, label=f"{A} test states")
+  ax.scatter(dst[:, 0], dst[:, 1], s=6, c="red", label=f"learned C(s) in {B}")
+  mir = src * MIRROR
+  ax.scatter(mir[:, 0], mir[:, 1], s=14, facecolors="none", edgecolors="k", lw=0.5, label="true mirror(s)")
+  ax.set_title("correspondence A -> B (lines), against the true mirror")
+  ax.set_aspect("equal")
+  ax.legend(loc="lower left", fontsize=8, markerscale=2)
+
+  fig.tight_layout()
+  with paths.atomic_path(png, force=True) as tmp:
+    fig.savefig(tmp, dpi=90, format="png")
+  plt.close(fig)
+
+
+def main(argv=None):
+  p = argparse.ArgumentParser(prog="python -m l2cds_jax.wedges_experiment", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  for k in ("workdir", "data-a", "data-b", "test-a", "test-b", "png", "out"):
+    p.add_argument(f"--{k}", required=True)
+  p.add_argument("--member", help="member to draw (default: the one with the lowest A->B error)")
+  args = p.parse_args(argv)
+  try:
+    run = train_lib.load_run(args.workdir)
+    if tuple(run.spec.systems) != (A, B):
+      raise UserError(f"{args.workdir}: not a wedges run (systems {run.spec.systems})")
+    data_a, data_b = dataset.load(args.data_a, expect_dim=2), dataset.load(args.data_b, expect_dim=2)
+    test_a, test_b = (dataset.load(args.test_a, expect_dim=2).s, dataset.load(args.test_b, expect_dim=2).s)
+    errors = mirror_errors(run, test_a, test_b)
+    best = (train_lib.member_index(run, args.member) if args.member
+            else int(np.argmin([e["a>b"] for e in errors])))
+    summary = {k: {"mean": float(np.mean([e[k] for e in errors])), "std": float(np.std([e[k] for e in errors]))}
+               for k in ("a>b", "b>a", "mean_norm_a", "mean_norm_b")}
+    result = {"members": errors, "summary": summary, "drawn": run.members[best].name, "step": run.step}
+    with paths.atomic_path(args.out, force=True) as tmp:
+      tmp.write_text(json.dumps(result, indent=1))
+    draw(run, data_a, data_b, test_a, args.png, member=best)
+  except UserError as e:
+    sys.stderr.write(f"wedges_experiment: error: {e}\n")
+    return 2
+  for e in errors:
+    print(f"{e['member']:>12s}: mirror error A>B {e['a>b']:.4f}  B>A {e['b>a']:.4f}  "
+          f"(mean |s| {e['mean_norm_a']:.4f})")
+  print(f"drew member {run.members[best].name} to {args.png}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
