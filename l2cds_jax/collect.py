@@ -145,12 +145,14 @@ def resolve_policy(system, policy_arg):
   except ImportError:  # the policies package has not landed in this build
     inference = None
   if policy_arg is None:
-    path = None if inference is None else inference.default_policy_dir(system.name)
-    if path is None or not path.exists():
+    try:
+      policy_arg = str(inference.default_policy_dir(system.name)) if inference else None
+    except UserError:  # no shipped checkpoint
+      policy_arg = None
+    if policy_arg is None:
       sys.stderr.write(f"l2cds collect: no shipped policy for {system.name}; tracking the reference "
                        "open loop with PD (the biped will fall)\n")
       return system.controller, "reference"
-    policy_arg = str(path)
   if inference is None:
     raise UserError("learned policies are not available in this build (l2cds_jax.policies.inference missing)")
   return inference.load(system.name, policy_arg), policy_arg

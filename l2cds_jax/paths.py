@@ -12,6 +12,12 @@ DATA_DIR = PACKAGE_DIR / "data"
 EXPERIMENTS_DIR = REPO_DIR / "experiments"
 
 
+def _umask():
+  mask = os.umask(0)
+  os.umask(mask)
+  return mask
+
+
 @contextlib.contextmanager
 def atomic_path(path, force=False):
   """Yields a temporary path beside `path`; renames it onto `path` only on success.
@@ -29,6 +35,7 @@ def atomic_path(path, force=False):
   os.close(fd)
   try:
     yield pathlib.Path(tmp)
+    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual mode
     os.replace(tmp, path)
   finally:
     if os.path.exists(tmp):

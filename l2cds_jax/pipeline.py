@@ -1,11 +1,11 @@
 """One experiment end to end: collect -> train -> evaluate -> export -> analyses -> figures.
 
-  python -m l2cds_jax.pipeline walker_ostrich --workdir runs/walker_ostrich [--full] [--force]
+  python -m l2cds_jax.pipeline walker_ostrich --workdir runs/walker_ostrich [--scale cpu|full|smoke] [--force]
 
 Every stage writes into the workdir and is skipped when its output is already there, so an
 interrupted run continues where it stopped and nothing finished is redone or lost; `--force`
 starts the workdir over. The CPU default is sized to finish in about 30 minutes on 2 cores;
-`--full` runs the paper's scale (DESIGN.md: 100k transitions per system, 72k steps at batch 4096).
+`--scale full` runs the paper's scale (DESIGN.md: 100k transitions per system, 72k steps at batch 4096).
 """
 
 import argparse
@@ -23,6 +23,10 @@ from l2cds_jax.errors import UserError
 
 TEST_SEED = 1000  # test data: another seed, otherwise the same protocol
 TEST_EPISODES = 5  # x 200 steps = the paper's n = 1000 test states
+# A few steps of everything, for the pipeline's own test: not a result.
+SMOKE = dict(episodes=2, test_episodes=1, overrides=(
+    "--config.train.steps=2", "--config.train.batch_size=64", "--config.train.checkpoint_every=1",
+    "--config.train.log_every=1", "--config.model.hidden=(32,32)"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,11 +63,12 @@ def call(argv):
     raise UserError(f"stage `l2cds {' '.join(argv[:1])}` failed (exit code {rc}); see above")
 
 
-def stage_data(exp, workdir, full):
+def stage_data(exp, workdir, scale):
   files = {}
+  train_episodes = {"full": 500, "cpu": exp.cpu_episodes, "smoke": SMOKE["episodes"]}[scale]
+  test_episodes = SMOKE["test_episodes"] if scale == "smoke" else TEST_EPISODES
   for name in exp.systems:
-    for split, seed, episodes in (("train", 0, 500 if full else exp.cpu_episodes),
-                                  ("test", TEST_SEED, TEST_EPISODES)):
+    for split, seed, episodes in (("train", 0, train_episodes), ("test", TEST_SEED, test_episodes)):
       out = workdir / "data" / f"{name}_{split}.npz"
       files[name, split] = out
       if out.exists():
@@ -80,7 +85,7 @@ def stage_data(exp, workdir, full):
   return files
 
 
-def stage_train(exp, workdir, files, full):
+def stage_train(exp, workdir, files, scale):
   model_dir = workdir / "model"
   if (model_dir / "DONE").exists():
     log(f"train: reusing {model_dir}")
@@ -89,8 +94,7 @@ def stage_train(exp, workdir, files, full):
   argv += [f"--data={n}={files[n, 'train']}" for n in exp.systems]
   if (model_dir / "model.json").exists():
     argv.append("--resume")
-  if not full:
-    argv += list(exp.cpu_overrides)
+  argv += {"full": [], "cpu": list(exp.cpu_overrides), "smoke": list(SMOKE["overrides"])}[scale]
   log(f"train: {' '.join(argv[1:])}")
   call(argv)
   (model_dir / "DONE").write_text("")
@@ -207,7 +211,7 @@ def summary(exp, workdir, evaluation, result):
   print(text)
 
 
-def run_experiment(name, workdir, full=False, force=False):
+def run_experiment(name, workdir, scale="cpu", force=False):
   if name not in EXPERIMENTS:
     raise UserError(f"unknown experiment {name!r}; known: {', '.join(EXPERIMENTS)}")
   exp = EXPERIMENTS[name]
@@ -216,8 +220,8 @@ def run_experiment(name, workdir, full=False, force=False):
     shutil.rmtree(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
   start = time.time()
-  files = stage_data(exp, workdir, full)
-  model_dir = stage_train(exp, workdir, files, full)
+  files = stage_data(exp, workdir, scale)
+  model_dir = stage_train(exp, workdir, files, scale)
   evaluation = stage_evaluate(exp, workdir, model_dir, files)
   result = stage_analysis(exp, workdir, model_dir, files)
   if exp.figures:
@@ -232,12 +236,14 @@ def main(argv=None):
   parser = cli.Parser(prog="python -m l2cds_jax.pipeline", description=__doc__.split("\n\n")[0])
   parser.add_argument("experiment", help=", ".join(EXPERIMENTS))
   parser.add_argument("--workdir", required=True)
-  parser.add_argument("--full", action="store_true", help="the paper's scale (hours on a CPU)")
+  parser.add_argument("--scale", choices=("cpu", "full", "smoke"), default="cpu",
+                      help="cpu: ~30 min on 2 cores (default); full: the paper's scale (hours on "
+                           "a CPU); smoke: a few steps of every stage, to test the pipeline")
   parser.add_argument("--force", action="store_true", help="start the workdir over")
   args = parser.parse_args(argv)
   cli.enable_compilation_cache()
   try:
-    run_experiment(args.experiment, args.workdir, full=args.full, force=args.force)
+    run_experiment(args.experiment, args.workdir, scale=args.scale, force=args.force)
   except UserError as e:
     sys.stderr.write(f"pipeline {args.experiment}: error: {e}\n")
     return 2

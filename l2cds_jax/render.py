@@ -1,16 +1,13 @@
 """Offscreen rendering of MuJoCo systems: frames, PNG filmstrips, mp4/GIF videos.
 
-Uses mujoco.Renderer, which needs an offscreen GL: MUJOCO_GL=egl (Mesa EGL) or osmesa.
+Uses mujoco.Renderer, which needs an offscreen GL: MUJOCO_GL=egl (Mesa EGL, the package's
+default, set in l2cds_jax/__init__.py) or osmesa.
 """
 
-import os
+import mujoco
+import numpy as np
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from l2cds_jax import paths  # noqa: E402
+from l2cds_jax import paths
 
 
 def render_qpos(system, qpos_seq, width=320, height=320, camera="track"):
@@ -65,11 +62,16 @@ def save_filmstrip(frames, path, labels=None, row_labels=None):
 
 def save_video(frames, path, fps=20):
   """Writes an mp4 (imageio-ffmpeg's bundled ffmpeg) or a GIF, by the suffix of `path`."""
+  import warnings
+
   import imageio.v2 as imageio
 
+  # imageio-ffmpeg starts ffmpeg as a subprocess; the fork happens before any JAX work in the
+  # child, so JAX's fork warning does not apply.
+  warnings.filterwarnings("ignore", message="os.fork\\(\\) was called")
   with paths.atomic_path(path, force=True) as tmp:
     if str(path).endswith(".gif"):
       imageio.mimsave(tmp, list(frames), format="GIF", duration=1.0 / fps, loop=0)
     else:
       imageio.mimsave(tmp, list(frames), format="FFMPEG", fps=fps, codec="libx264",
-                      macro_block_size=1, output_params=["-pix_fmt", "yuv420p"])
+                      macro_block_size=1, pixelformat="yuv420p")
