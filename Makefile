@@ -3,9 +3,9 @@ PY      := .venv/bin/python
 STAMP   := .venv/.installed
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
 export MUJOCO_GL ?= egl
-export XLA_FLAGS ?= --xla_force_host_platform_device_count=1
 
-WORKDIR ?= runs/walker_ostrich
+# WORKDIR=DIR overrides an experiment's run directory; FULL=1 runs the paper's scale.
+SCALE := $(if $(FULL),--scale full,)
 
 .PHONY: setup test test-slow train-walker-ostrich train-walker-pendulum wedges policies ablation bench clean-venv
 
@@ -24,7 +24,7 @@ test-slow: $(STAMP)
 	$(PY) -m pytest -m slow
 
 train-walker-ostrich: $(STAMP)
-	$(PY) -m l2cds_jax.pipeline walker_ostrich --workdir $(WORKDIR) $(if $(FULL),--scale full,)
+	$(PY) -m l2cds_jax.pipeline walker_ostrich --workdir $(or $(WORKDIR),runs/walker_ostrich) $(SCALE)
 
 bench: $(STAMP)
 	$(PY) benchmarks/collect.py
@@ -57,3 +57,9 @@ wedges: $(STAMP)
 bench-train: $(STAMP)
 	.venv/bin/pip install --quiet torch==2.13.0
 	$(PY) benchmarks/train_step.py
+
+train-walker-pendulum: $(STAMP)
+	$(PY) -m l2cds_jax.pipeline walker_pendulum --workdir $(or $(WORKDIR),runs/walker_pendulum) $(SCALE)
+
+ablation: $(STAMP)
+	$(PY) -m l2cds_jax.pipeline ablation --workdir $(or $(WORKDIR),runs/ablation) $(SCALE)

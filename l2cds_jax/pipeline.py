@@ -36,6 +36,7 @@ class Experiment:
   cpu_overrides: tuple[str, ...]   # --config.* overrides of the CPU default size
   cpu_episodes: int = 500          # training episodes per system (x 200 steps)
   figures: bool = True             # latent, perturbation, videos (off for the ablation)
+  table: str | None = None         # results file for the ablation table, under experiments/
 
 
 EXPERIMENTS = {
@@ -48,7 +49,8 @@ EXPERIMENTS = {
     "ablation": Experiment(
         "ablation", ("walker2d", "ostrich2d"),
         ("--config.train.steps=1000", "--config.train.batch_size=1024",
-         "--config.train.checkpoint_every=250"), figures=False),
+         "--config.train.checkpoint_every=250"), figures=False,
+        table="results/ablation_walker_ostrich.md"),
 }
 
 
@@ -194,6 +196,28 @@ def stage_figures(exp, workdir, model_dir, files, result):
   (plots / "DONE").write_text("")
 
 
+def stage_table(exp, workdir, evaluation, result, scale):
+  """Writes the ablation table into the workdir and, for a real run, into experiments/."""
+  from l2cds_jax import paths, tables, train
+
+  run = train.load_run(workdir / "model")
+  config = json.loads((workdir / "model" / "config.json").read_text())
+  n_train = {n: len(dataset.load(workdir / "data" / f"{n}_train.npz")) for n in exp.systems}
+  note = (f"Measured by `make ablation` (scale `{scale}`): {len(run.members)} members in one vmapped "
+          f"program, {run.step} steps at batch {config['train']['batch_size']}, "
+          f"{', '.join(f'{v} {k} transitions' for k, v in n_train.items())}; MSNN on n = "
+          f"{evaluation['n']} test states (seed {TEST_SEED}), mean ± std over seeds; R is the "
+          "phase consistency of each cross projection (1 = constant timing).")
+  text = tables.ablation_markdown(evaluation, result, note)
+  (workdir / "ablation.md").write_text(text)
+  if scale != "smoke":
+    target = paths.EXPERIMENTS_DIR / exp.table
+    with paths.atomic_path(target, force=True) as tmp:
+      tmp.write_text(text)
+    log(f"table: wrote {target}")
+  print(text)
+
+
 def summary(exp, workdir, evaluation, result):
   lines = [f"== {exp.config}: results in {workdir} =="]
   lines.append(f"MSNN (raw state space, n={evaluation.get('n')}), mean ± std over members:")
@@ -227,6 +251,8 @@ def run_experiment(name, workdir, scale="cpu", force=False):
   if exp.figures:
     stage_export(exp, workdir, model_dir, files)
     stage_figures(exp, workdir, model_dir, files, result)
+  if exp.table:
+    stage_table(exp, workdir, evaluation, result, scale)
   summary(exp, workdir, evaluation, result)
   log(f"done in {time.time() - start:.0f} s")
   return exp, evaluation, result

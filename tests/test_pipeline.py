@@ -1,0 +1,56 @@
+"""The experiment pipeline end to end at smoke scale: every stage runs and writes its output,
+and a second run reuses what the first one made."""
+
+import json
+
+import numpy as np
+
+from l2cds_jax import analysis, pipeline, tables
+
+
+def test_pipeline_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
+  workdir = tmp_path / "wp"
+  assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "smoke"]) == 0
+  for name in ("eval.json", "analysis.json", "latents.npz", "summary.txt",
+               "plots/latent_pca.png", "plots/perturbation.png", "plots/phase_offsets.png",
+               "plots/latent_rollout.png", "videos/walker2d_to_pendulum.mp4"):
+    assert (workdir / name).stat().st_size > 0, name
+  evaluation = json.loads((workdir / "eval.json").read_text())
+  assert set(evaluation["paths"]) >= {"walker2d>pendulum", "pendulum>walker2d>pendulum"}
+  first = capsys.readouterr().out
+  assert "MSNN" in first and "phase consistency" in first
+  assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "smoke"]) == 0
+  second = capsys.readouterr().out
+  assert "reusing" in second and "collecting" not in second
+
+
+def test_pipeline_refuses_an_unknown_experiment(tmp_path, capsys):
+  assert pipeline.main(["nope", "--workdir", str(tmp_path / "x")]) == 2
+  err = capsys.readouterr().err
+  assert "unknown experiment 'nope'" in err and err.count("\n") == 1
+
+
+def test_phase_consistency_by_hand():
+  assert analysis.phase_consistency([3, 3, 3])["R"] == 1.0
+  assert abs(analysis.phase_consistency([3, 3, 3])["mean_offset"] - 3) < 1e-9
+  # Offsets spread evenly round the cycle carry no timing at all.
+  assert analysis.phase_consistency(np.arange(20))["R"] < 1e-9
+  # Two offsets half a cycle apart cancel.
+  assert analysis.phase_consistency([0, 10])["R"] < 1e-9
+
+
+def test_nearest_index_matches_a_loop():
+  rng = np.random.default_rng(0)
+  a, b = rng.normal(size=(37, 5)), rng.normal(size=(53, 5))
+  loop = [int(np.argmin([np.linalg.norm(x - y) for y in b])) for x in a]
+  np.testing.assert_array_equal(analysis.nearest_index(a, b, block=8), loop)
+
+
+def test_ablation_table_layout():
+  groups = {g: {key: {"mean": 1.0, "std": 0.1} for _, key in tables.COLUMNS} for g, _, _ in tables.ROWS}
+  phase = {key: {f"{g}/s0": {"R": 0.5, "group": g} for g, _, _ in tables.ROWS}
+           for key in ("walker2d>ostrich2d", "ostrich2d>walker2d")}
+  text = tables.ablation_markdown({"groups": groups}, {"phase": phase}, note="note")
+  rows = [line for line in text.splitlines() if line.startswith("| with")]
+  assert len(rows) == 12  # ours and the paper's, 6 each
+  assert rows[0].count("1.00 ± 0.10") == 6 and "0.50 ± 0.00" in rows[0]
