@@ -31,7 +31,7 @@ def test_pipeline_refuses_an_unknown_experiment(tmp_path, capsys):
 
 
 def test_phase_consistency_by_hand():
-  assert analysis.phase_consistency([3, 3, 3])["R"] == 1.0
+  assert abs(analysis.phase_consistency([3, 3, 3])["R"] - 1.0) < 1e-12
   assert abs(analysis.phase_consistency([3, 3, 3])["mean_offset"] - 3) < 1e-9
   # Offsets spread evenly round the cycle carry no timing at all.
   assert analysis.phase_consistency(np.arange(20))["R"] < 1e-9
