@@ -14,6 +14,7 @@ import numpy as np
 from scipy import stats
 
 from l2cds_jax.correspond import correspond
+from l2cds_jax.losses import nearest_index
 from l2cds_jax.systems.base import CYCLE_STEPS
 
 
@@ -42,19 +43,11 @@ def perturbation_regression(run, source, target, s_source, *, push_index_source,
   }
 
 
-def nearest_index(a, b, block=1024):
-  """For each row of a, the index of its nearest row of b (Euclidean), blockwise."""
-  a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-  b_sq = np.sum(b ** 2, axis=1)
-  return np.concatenate([np.argmin(b_sq[None] - 2.0 * a[i:i + block] @ b.T, axis=1)
-                         for i in range(0, len(a), block)])
-
-
 def phase_offsets(run, source, target, s_source, phase_source, s_target, phase_target, member=0):
   """Δφ (mod CYCLE_STEPS) between each source state and the real target state nearest to its
   correspondence, in the target's raw state space."""
   mapped = correspond(run, source, target, np.asarray(s_source, np.float32), member=member)
-  nearest = nearest_index(mapped, s_target)
+  nearest = np.asarray(nearest_index(mapped, np.asarray(s_target, np.float32)))
   return (np.asarray(phase_target)[nearest] - np.asarray(phase_source)) % CYCLE_STEPS
 
 

@@ -39,13 +39,6 @@ def test_phase_consistency_by_hand():
   assert analysis.phase_consistency([0, 10])["R"] < 1e-9
 
 
-def test_nearest_index_matches_a_loop():
-  rng = np.random.default_rng(0)
-  a, b = rng.normal(size=(37, 5)), rng.normal(size=(53, 5))
-  loop = [int(np.argmin([np.linalg.norm(x - y) for y in b])) for x in a]
-  np.testing.assert_array_equal(analysis.nearest_index(a, b, block=8), loop)
-
-
 def test_ablation_table_layout():
   groups = {g: {key: {"mean": 1.0, "std": 0.1} for _, key in tables.COLUMNS} for g, _, _ in tables.ROWS}
   phase = {key: {f"{g}/s0": {"R": 0.5, "group": g} for g, _, _ in tables.ROWS}
