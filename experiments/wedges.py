@@ -9,10 +9,14 @@ def get_config():
   c.state_dims = {"wedges_a": 2, "wedges_b": 2}
   c.model.latent_dim = 2
   c.model.hidden = (64, 64)
-  # A first-order system: no pose/velocity split in its state, so no PV term.
-  c.loss.weights = dict(ae=1.0, nn=1.0, fd=10.0, pv=0.0, speed=0.0)
+  # A first-order system: no pose/velocity split in its state, so no PV term. FD weight 100:
+  # in a trial run (README) FD weight 10 settled on a wrong map (mirror error 0.23 vs 0.03).
+  c.loss.weights = dict(ae=1.0, nn=1.0, fd=100.0, pv=0.0, speed=0.0)
   c.loss.noise = 0.01
-  c.train.steps = 3000
+  # Three seeds of that model, and one with the original code's (mean |F| - 1)^2 term.
+  c.members = [dict(name=f"full/s{s}", group="full", seed=s) for s in range(3)]
+  c.members.append(dict(name="speed/s0", group="speed", seed=0, weights=dict(speed=1.0)))
+  c.train.steps = 4000
   c.train.batch_size = 1024
   c.train.log_every = 100
   c.train.checkpoint_every = 1000

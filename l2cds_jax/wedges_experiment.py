@@ -60,7 +60,7 @@ def draw(run, data_a, data_b, test_a, png, member=0, n_lines=150, seed=0):
       tr = data.s[data.episode == e]
       ax.plot(tr[:, 0], tr[:, 1], "-", c=color, lw=1.2)
       ax.plot(tr[0, 0], tr[0, 1], "o", c=color, ms=5, mec="k")
-  ax.set_title("systems: states (dots), three episodes each (lines, start ●)")
+  ax.set_title("the two systems (3 episodes each, ● start)")
   ax.set_aspect("equal")
   ax.legend(loc="lower left", fontsize=8, markerscale=4)
 
@@ -79,7 +79,7 @@ def draw(run, data_a, data_b, test_a, png, member=0, n_lines=150, seed=0):
   dz = np.asarray(jax.jit(lambda p, z: model_lib.dynamics(spec, p, z))(params, grid))
   ax.quiver(grid[:, 0], grid[:, 1], dz[:, 0], dz[:, 1], angles="xy", scale_units="xy", scale=1,
             color="k", width=0.003, alpha=0.7)
-  ax.set_title("latent: codes of both systems, F(s') as arrows (one step)")
+  ax.set_title("latent codes, F(s') as arrows")
   ax.set_aspect("equal")
   ax.legend(loc="lower left", fontsize=8, markerscale=4)
 
@@ -94,7 +94,7 @@ def draw(run, data_a, data_b, test_a, png, member=0, n_lines=150, seed=0):
   ax.scatter(dst[:, 0], dst[:, 1], s=6, c="red", label=f"learned C(s) in {B}")
   mir = src * MIRROR
   ax.scatter(mir[:, 0], mir[:, 1], s=14, facecolors="none", edgecolors="k", lw=0.5, label="true mirror(s)")
-  ax.set_title("correspondence A -> B (lines), against the true mirror")
+  ax.set_title("correspondence A -> B vs true mirror")
   ax.set_aspect("equal")
   ax.legend(loc="lower left", fontsize=8, markerscale=2)
 
