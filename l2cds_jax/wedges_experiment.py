@@ -42,7 +42,7 @@ def mirror_errors(run, test_a, test_b):
   return out
 
 
-def draw(run, data_a, data_b, test_a, png, member=0, n_lines=150, seed=0):
+def draw(run, data_a, data_b, test_a, png, member=0, n_lines=150, seed=0, caption=None):
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
@@ -98,6 +98,8 @@ def draw(run, data_a, data_b, test_a, png, member=0, n_lines=150, seed=0):
   ax.set_aspect("equal")
   ax.legend(loc="lower left", fontsize=8, markerscale=2)
 
+  if caption:
+    fig.suptitle(caption, fontsize=10)
   fig.tight_layout()
   with paths.atomic_path(png, force=True) as tmp:
     fig.savefig(tmp, dpi=90, format="png")
@@ -125,7 +127,11 @@ def main(argv=None):
     result = {"members": errors, "summary": summary, "drawn": run.members[best].name, "step": run.step}
     with paths.atomic_path(args.out, force=True) as tmp:
       tmp.write_text(json.dumps(result, indent=1))
-    draw(run, data_a, data_b, test_a, args.png, member=best)
+    e = errors[best]
+    how = "chosen by --member" if args.member else f"the lowest A->B error of {len(errors)} members"
+    caption = (f"member {e['member']} ({how}): mean |C(s) - mirror(s)| = {e['a>b']:.3f} A->B, "
+               f"{e['b>a']:.3f} B->A; mean |s| = {e['mean_norm_a']:.3f}")
+    draw(run, data_a, data_b, test_a, args.png, member=best, caption=caption)
   except UserError as e:
     sys.stderr.write(f"wedges_experiment: error: {e}\n")
     return 2
