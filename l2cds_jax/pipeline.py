@@ -24,7 +24,7 @@ from l2cds_jax.errors import UserError
 TEST_SEED = 1000  # test data: another seed, otherwise the same protocol
 TEST_EPISODES = 5  # x 200 steps = the paper's n = 1000 test states
 # A few steps of everything, for the pipeline's own test: not a result.
-SMOKE = dict(episodes=2, test_episodes=1, overrides=(
+SMOKE = dict(episodes=2, test_episodes=1, collect=("--horizon", "40", "--burn-in", "5"), overrides=(
     "--config.train.steps=2", "--config.train.batch_size=64", "--config.train.checkpoint_every=1",
     "--config.train.log_every=1", "--config.model.hidden=(32,32)"))
 
@@ -78,7 +78,7 @@ def stage_data(exp, workdir, scale):
         continue
       log(f"data: collecting {name} {split} ({episodes} episodes x 200 steps, seed {seed})")
       call(["collect", "--system", name, "--episodes", str(episodes), "--seed", str(seed),
-            "--out", str(out)])
+            "--out", str(out), *(SMOKE["collect"] if scale == "smoke" else ())])
   fell = {n: dataset.load(files[n, "train"]).meta.get("fallen_episodes", 0) for n in exp.systems}
   for n, f in fell.items():
     if f:
@@ -178,7 +178,7 @@ def stage_figures(exp, workdir, model_dir, files, result):
   viz.plot_phase_offsets({f"{s}>{d}": np.load(workdir / f"phase_offsets_{s}_{d}.npy")
                           for s, d in ((a, b), (b, a))}, plots / "phase_offsets.png")
   # Appendix A: the latent rollout decoded into both systems.
-  decoded = {n: viz.render_states(systems.get(n), lat[f"rollout_{n}"][:61]) for n in exp.systems}
+  decoded = {n: viz.render_states(systems.get(n), lat[f"rollout_{n}"][:60]) for n in exp.systems}
   render.save_filmstrip([decoded[n][::6][:10] for n in exp.systems], plots / "latent_rollout.png",
                         labels=[f"t={t}" for t in range(0, 60, 6)], row_labels=list(exp.systems))
   videos = workdir / "videos"
@@ -191,8 +191,8 @@ def stage_figures(exp, workdir, model_dir, files, result):
   frames = viz.side_by_side([viz.render_states(systems.get(a), s_src),
                              viz.render_states(systems.get(b), s_dst)])
   render.save_video(frames, videos / f"{a}_to_{b}.mp4")
-  render.save_filmstrip(frames[::10][:10], plots / f"{a}_to_{b}.png",
-                        labels=[f"t={t}" for t in range(0, 100, 10)])
+  shown = list(range(0, min(len(frames), 100), 10))
+  render.save_filmstrip(frames[shown], plots / f"{a}_to_{b}.png", labels=[f"t={t}" for t in shown])
   (plots / "DONE").write_text("")
 
 
@@ -216,6 +216,20 @@ def stage_table(exp, workdir, evaluation, result, scale):
       tmp.write_text(text)
     log(f"table: wrote {target}")
   print(text)
+
+
+def publish(name, workdir):
+  """Copies the small results (figures, JSON, summary) to experiments/results/NAME/, where they
+  are committed; datasets, checkpoints and videos stay in the workdir."""
+  from l2cds_jax import paths
+
+  target = paths.EXPERIMENTS_DIR / "results" / name
+  target.mkdir(parents=True, exist_ok=True)
+  for src in [workdir / "eval.json", workdir / "analysis.json", workdir / "summary.txt",
+              *sorted((workdir / "plots").glob("*.png"))]:
+    if src.exists():
+      shutil.copyfile(src, target / src.name)
+  log(f"published figures and results to {target}")
 
 
 def summary(exp, workdir, evaluation, result):
@@ -254,6 +268,8 @@ def run_experiment(name, workdir, scale="cpu", force=False):
   if exp.table:
     stage_table(exp, workdir, evaluation, result, scale)
   summary(exp, workdir, evaluation, result)
+  if scale != "smoke":
+    publish(name, workdir)
   log(f"done in {time.time() - start:.0f} s")
   return exp, evaluation, result
 

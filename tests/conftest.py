@@ -1,10 +1,9 @@
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import l2cds_jax  # noqa: F401  (first: sets MUJOCO_GL and quiets XLA's log before jax loads)
+import jax
 
-import jax  # noqa: E402
-
-from l2cds_jax import paths  # noqa: E402
+from l2cds_jax import paths
 
 # Compiles dominate the fast tests on a CPU: persist them across runs.
 jax.config.update("jax_compilation_cache_dir",

@@ -68,7 +68,7 @@ def test_gait_is_closed_and_mirrored(name):
 
 def test_reset_starts_near_the_reference_pose():
   walker = systems.get("walker2d")
-  state = walker.reset(jax.random.PRNGKey(0), phase=5)
+  state = jax.jit(walker.reset, static_argnums=1)(jax.random.PRNGKey(0), 5)
   ref = np.asarray(walker.ref_qpos[5])
   np.testing.assert_allclose(np.asarray(state.data.qpos)[1:], ref[1:], atol=0.021)
   assert int(state.phase) == 5
