@@ -11,10 +11,12 @@ Measures, in one run on this machine:
   3. the step's FLOPs (XLA cost analysis of the compiled step) against the FLOP/s of a large
      jitted float32 matmul, measured here: the fraction of the matmul rate the step reaches;
   4. 5 seeds in one vmapped program against 5 lone runs one after another.
-Every figure is the median of `--repeats` timed repeats after a warm-up; ratios are of medians.
+Every figure is the median of `--repeats` timed rounds after a warm-up, the runners interleaved
+round-robin so that load from other processes falls on all alike; ratios are of medians.
 """
 
 import argparse
+import functools
 import os
 import statistics
 import sys
@@ -35,14 +37,21 @@ NOISE = 5e-3
 N_DATA = 100_000
 
 
-def median_time(fn, repeats):
-  fn()  # warm-up (compiles)
-  times = []
+def warm(fn):
+  fn()  # compiles
+  return fn
+
+
+def round_robin(runners, repeats):
+  """Times every runner once per round, `repeats` rounds: load from other processes on the
+  machine drifts, and interleaving spreads it over all runners alike. Returns medians (s)."""
+  times = {k: [] for k in runners}
   for _ in range(repeats):
-    t = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - t)
-  return statistics.median(times)
+    for k, fn in runners.items():
+      t = time.perf_counter()
+      fn()
+      times[k].append(time.perf_counter() - t)
+  return {k: statistics.median(v) for k, v in times.items()}
 
 
 def synthetic_data(seed=0):
@@ -65,8 +74,8 @@ def jax_setup(batch, seeds):
   return train.init_state(spec, mems, opt), train.hyper(mems), kw
 
 
-def bench_jax(data, batch, steps, repeats, seeds=(0,)):
-  """Seconds per chunk of `steps` steps, and the chunk's compiled FLOPs."""
+def jax_runner(data, batch, steps, seeds):
+  """A callable running `steps` steps of the members `seeds` in one jitted, donating call."""
   state, hp, kw = jax_setup(batch, seeds)
   chunk = train.make_chunk(steps, **kw)
   box = [state]
@@ -75,27 +84,28 @@ def bench_jax(data, batch, steps, repeats, seeds=(0,)):
     box[0], m = chunk(box[0], data, hp)
     jax.block_until_ready(m)
 
-  t = median_time(go, repeats)
-  flops = None
-  try:
-    state2, _, _ = jax_setup(batch, seeds)
-    cost = chunk.lower(state2, data, hp).compile().cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    flops = float(cost.get("flops", 0.0)) or None
-  except Exception as e:  # cost analysis is best effort
-    print(f"  (no XLA cost analysis: {type(e).__name__}: {e})")
-  return t, flops
+  return warm(go)
 
 
-def bench_matmul(n, repeats):
+def step_flops(data, batch):
+  """FLOPs of one training step from XLA's cost analysis. Taken from a single step without
+  loops (nn_block = batch), since XLA counts a loop body once whatever its trip count."""
+  state, hp, kw = jax_setup(batch, (0,))
+  kw = dict(kw, nn_block=batch)
+  lowered = jax.jit(functools.partial(train.batched_step, **kw)).lower(state, data, hp)
+  cost = lowered.compile().cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  return float(cost.get("flops", 0.0)) or None
+
+
+def matmul_runner(n):
   a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
   b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.float32)
   f = jax.jit(lambda a, b: a @ b)
-  t = median_time(lambda: f(a, b).block_until_ready(), repeats)
-  return 2.0 * n ** 3 / t
+  return warm(lambda: f(a, b).block_until_ready())
 
 
-def bench_torch(data_np, batch, steps, repeats):
+def torch_runner(data_np, batch, steps):
   try:
     import torch
   except ImportError:
@@ -141,7 +151,7 @@ def bench_torch(data_np, batch, steps, repeats):
     for _ in range(steps):
       step()
 
-  return median_time(go, repeats)
+  return warm(go)
 
 
 def main(argv=None):
@@ -157,34 +167,37 @@ def main(argv=None):
         f"medians of {args.repeats} repeats of {args.steps} steps")
   data_np = synthetic_data()
   data = {n: (jnp.asarray(s), jnp.asarray(sn)) for n, (s, sn) in data_np.items()}
+  seeds = tuple(range(args.seeds))
+  runners = {"jax": jax_runner(data, args.batch, args.steps, (0,)),
+             "matmul": matmul_runner(args.matmul)}
+  # 5 lone runs, each its own state, one after another; and the same 5 in one vmapped program
+  lone = [jax_runner(data, args.batch, args.steps, (s,)) for s in seeds]
+  runners["sequential"] = lambda: [go() for go in lone]
+  runners["vmapped"] = jax_runner(data, args.batch, args.steps, seeds)
+  torch_go = torch_runner(data_np, args.batch, args.steps)
+  if torch_go is not None:
+    runners["torch"] = torch_go
+  t = round_robin(runners, args.repeats)
 
-  t_jax, flops = bench_jax(data, args.batch, args.steps, args.repeats)
-  jax_rate = args.steps / t_jax
-  print(f"JAX step (jit, scan of {args.steps}): {jax_rate:.2f} steps/s ({1e3 * t_jax / args.steps:.1f} ms/step)")
-
-  rate = bench_matmul(args.matmul, args.repeats)
+  jax_rate = args.steps / t["jax"]
+  print(f"JAX step (jit, scan of {args.steps}): {jax_rate:.2f} steps/s ({1e3 * t['jax'] / args.steps:.0f} ms/step)")
+  rate = 2.0 * args.matmul ** 3 / t["matmul"]
   print(f"matmul {args.matmul}x{args.matmul} f32 (jit): {rate / 1e9:.1f} GFLOP/s")
+  flops = step_flops(data, args.batch)
   if flops:
-    per_step = flops / args.steps
-    achieved = per_step * jax_rate
-    print(f"step FLOPs (XLA cost analysis): {per_step / 1e9:.2f} GFLOP/step -> {achieved / 1e9:.1f} GFLOP/s "
-          f"= {achieved / rate:.2f} of the matmul rate (bound: {rate / per_step:.1f} steps/s)")
-
-  t_torch = bench_torch(data_np, args.batch, args.steps, args.repeats)
-  if t_torch is None:
-    print("PyTorch: not installed, skipped (`make bench-train` installs torch==2.13.0)")
-  else:
+    achieved = flops * jax_rate
+    print(f"step FLOPs (XLA cost analysis): {flops / 1e9:.2f} GFLOP/step -> {achieved / 1e9:.1f} GFLOP/s "
+          f"= {achieved / rate:.2f} of the matmul rate (bound at that rate: {rate / flops:.1f} steps/s)")
+  if "torch" in t:
     import torch
-    torch_rate = args.steps / t_torch
+    torch_rate = args.steps / t["torch"]
     print(f"PyTorch {torch.__version__} eager ({torch.get_num_threads()} threads): {torch_rate:.2f} steps/s "
           f"-> JAX/PyTorch = {jax_rate / torch_rate:.2f}x")
-
-  seeds = tuple(range(args.seeds))
-  t_vmap, _ = bench_jax(data, args.batch, args.steps, args.repeats, seeds=seeds)
-  t_seq = args.seeds * t_jax  # the lone-run time measured above, once per seed
-  print(f"{args.seeds} seeds vmapped in one program: {t_vmap / args.steps * 1e3:.0f} ms/step "
-        f"vs {args.seeds} lone runs in sequence: {t_seq / args.steps * 1e3:.0f} ms/step "
-        f"-> {t_seq / t_vmap:.2f}x")
+  else:
+    print("PyTorch: not installed, skipped (`make bench-train` installs torch==2.13.0)")
+  print(f"{args.seeds} seeds vmapped in one program: {1e3 * t['vmapped'] / args.steps:.0f} ms/step; "
+        f"{args.seeds} lone runs in sequence: {1e3 * t['sequential'] / args.steps:.0f} ms/step "
+        f"-> vmapped/sequential speed-up {t['sequential'] / t['vmapped']:.2f}x")
   return 0
 
 
