@@ -76,7 +76,8 @@ def stage_data(exp, workdir, scale):
       if out.exists():
         log(f"data: reusing {out}")
         continue
-      log(f"data: collecting {name} {split} ({episodes} episodes x 200 steps, seed {seed})")
+      horizon = SMOKE["collect"][1] if scale == "smoke" else "200"
+      log(f"data: collecting {name} {split} ({episodes} episodes x {horizon} steps, seed {seed})")
       call(["collect", "--system", name, "--episodes", str(episodes), "--seed", str(seed),
             "--out", str(out), *(SMOKE["collect"] if scale == "smoke" else ())])
   fell = {n: dataset.load(files[n, "train"]).meta.get("fallen_episodes", 0) for n in exp.systems}
