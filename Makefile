@@ -63,3 +63,15 @@ train-walker-pendulum: $(STAMP)
 
 ablation: $(STAMP)
 	$(PY) -m l2cds_jax.pipeline ablation --workdir $(or $(WORKDIR),runs/ablation) $(SCALE)
+
+# Walking policies for the bipeds (brax PPO on MJX; each run <= 60 min on a 2-core CPU).
+# Writes experiments/policies/<system>/ (checkpoint, config, COMMAND.txt) and docs/ pictures.
+policies: $(STAMP)
+	.venv/bin/l2cds policy train --system walker2d --out experiments/policies/walker2d \
+	  --command "make policies (l2cds policy train --system walker2d --out experiments/policies/walker2d)"
+	.venv/bin/l2cds policy train --system ostrich2d --out experiments/policies/ostrich2d \
+	  --command "make policies (l2cds policy train --system ostrich2d --out experiments/policies/ostrich2d)"
+	for s in walker2d ostrich2d; do \
+	  .venv/bin/l2cds policy evaluate --system $$s --json experiments/policies/$$s/evaluation.json \
+	    --png docs/$${s}_walking.png --mp4 docs/$${s}_walking.mp4 || exit 1; \
+	done

@@ -4,7 +4,7 @@
      walker. Only the toes collide with the floor. -->
 <mujoco model="ostrich2d">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.005" integrator="implicitfast" solver="CG" iterations="4" ls_iterations="8"/>
+  <option timestep="0.01" integrator="implicitfast" solver="CG" iterations="4" ls_iterations="8"/>
   <default>
     <joint damping="0.1" armature="0.01" limited="true"/>
     <geom contype="0" conaffinity="0" friction="0.9 0.1 0.1" rgba="0.4 0.5 0.8 1"/>

@@ -4,7 +4,7 @@
      shin folding back (all hinges about -y). Only the feet collide with the floor (speed). -->
 <mujoco model="walker2d">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.005" integrator="implicitfast" solver="CG" iterations="4" ls_iterations="8"/>
+  <option timestep="0.01" integrator="implicitfast" solver="CG" iterations="4" ls_iterations="8"/>
   <default>
     <joint damping="0.1" armature="0.01" limited="true"/>
     <geom contype="0" conaffinity="0" friction="0.9 0.1 0.1" rgba="0.8 0.6 0.4 1"/>

@@ -1,0 +1,65 @@
+"""A policy directory on disk: `checkpoint/` (brax's orbax PPO checkpoint: normaliser, policy
+and value params, plus the network config), `config.json` (the training config). Writing goes
+to a temporary sibling that is renamed into place, so a reader never sees half a checkpoint."""
+
+import functools
+import json
+import pathlib
+import shutil
+
+import ml_collections
+from brax.training.acme import running_statistics
+from brax.training.agents.ppo import checkpoint as ppo_checkpoint
+from brax.training.agents.ppo import networks as ppo_networks
+
+from l2cds_jax.errors import UserError
+
+CKPT = "checkpoint"
+
+
+def network_factory(cfg):
+  """brax's PPO networks with our sizes: a Gaussian policy with a learned state-independent
+  log-std (DeepMimic-like exploration, starting at cfg.init_noise_std) and a separate critic."""
+  return functools.partial(
+      ppo_networks.make_ppo_networks,
+      policy_hidden_layer_sizes=tuple(cfg.policy_hidden),
+      value_hidden_layer_sizes=tuple(cfg.value_hidden),
+      distribution_type="normal",
+      noise_std_type="log",
+      init_noise_std=float(cfg.init_noise_std),
+  )
+
+
+def save(policy_dir, params, step, obs_size, action_size, cfg):
+  policy_dir = pathlib.Path(policy_dir).resolve()  # orbax wants absolute paths
+  policy_dir.mkdir(parents=True, exist_ok=True)
+  net_cfg = ppo_checkpoint.network_config(obs_size, action_size, cfg.normalize_observations,
+                                          network_factory(cfg))
+  tmp = policy_dir / f".{CKPT}.tmp"
+  shutil.rmtree(tmp, ignore_errors=True)
+  ppo_checkpoint.save(tmp, step, params, net_cfg)  # writes tmp/<step:012d>/
+  old = policy_dir / f".{CKPT}.old"
+  shutil.rmtree(old, ignore_errors=True)
+  if (policy_dir / CKPT).exists():
+    (policy_dir / CKPT).rename(old)
+  (tmp / f"{step:012d}").rename(policy_dir / CKPT)
+  shutil.rmtree(tmp, ignore_errors=True)
+  shutil.rmtree(old, ignore_errors=True)
+  (policy_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str) + "\n")
+
+
+def load(policy_dir):
+  """(params, ppo_networks, train config dict) of a saved policy; a UserError if absent."""
+  path = pathlib.Path(policy_dir).resolve() / CKPT
+  if not path.is_dir():
+    raise UserError(f"{policy_dir}: no policy checkpoint (expected {path})")
+  # The networks are rebuilt from our own config: brax 0.14.2's load_config fails on the
+  # None-valued kernel-init entries that its own save writes.
+  net_cfg = json.loads((path / "ppo_network_config.json").read_text())
+  train_cfg = json.loads((pathlib.Path(policy_dir) / "config.json").read_text())
+  params = ppo_checkpoint.load(path)
+  normalize = running_statistics.normalize if net_cfg["normalize_observations"] else (
+      lambda x, y: x)
+  nets = network_factory(ml_collections.ConfigDict(train_cfg))(
+      net_cfg["observation_size"], net_cfg["action_size"], preprocess_observations_fn=normalize)
+  return params, nets, train_cfg

@@ -1,0 +1,85 @@
+"""A brax training env for one biped, on MJX through our System.
+
+reset: reference state initialisation at a uniformly random phase (the system's own reset adds
+small noise). step: action -> PD targets around the reference (obs.pd_targets), optional
+training perturbations (Gaussian target noise, random root x-velocity pushes with the
+collection's distribution), one control step, the imitation reward, done on a fall.
+
+brax's training wrapper (vmap, episode length, auto-reset) goes on top; `pipeline_state` holds
+our System State, so the auto-reset `where` works on it as on any pytree.
+"""
+
+import jax
+import jax.numpy as jnp
+from brax.envs import base as brax_base
+
+from l2cds_jax import systems
+from l2cds_jax.policies import obs as obs_lib
+from l2cds_jax.policies import reward as reward_lib
+from l2cds_jax.systems.base import CYCLE_STEPS
+
+PUSH_PERIOD = 61  # control steps between pushes in the collection protocol
+
+
+def push_delta(rng, scale):
+  """A push on the root x-velocity: clip(N(-p, p), -p, p), as in the original collection."""
+  return jnp.clip(-scale + scale * jax.random.normal(rng), -scale, scale)
+
+
+class BipedEnv(brax_base.Env):
+
+  def __init__(self, system_name: str, action_scale: float = obs_lib.ACTION_SCALE,
+               action_noise: float = 0.0, push_scale: float = 0.0,
+               push_prob: float = 1.0 / PUSH_PERIOD, weights=None):
+    self.system = systems.get(system_name)
+    self.weights = weights or reward_lib.WEIGHTS[system_name]  # default: the original's
+    self.action_scale = action_scale
+    self.action_noise = action_noise  # std of Gaussian noise on the PD targets (rad)
+    self.push_scale = push_scale      # p of the push distribution; 0 = no pushes
+    self.push_prob = push_prob        # per-step chance of a push (1/61: the protocol's rate)
+
+  def reset(self, rng):
+    k_phase, k_sys, k_next = jax.random.split(rng, 3)
+    phase = jax.random.randint(k_phase, (), 0, CYCLE_STEPS)
+    ps = self.system.reset(k_sys, phase)
+    zero = jnp.zeros(())
+    metrics = {"r_pose": zero, "r_orient": zero, "r_vel": zero, "v_x": zero}
+    return brax_base.State(pipeline_state=ps, obs=obs_lib.observe(self.system, ps), reward=zero,
+                           done=zero, metrics=metrics, info={"rng": k_next})
+
+  def step(self, state, action):
+    ps = state.pipeline_state
+    rng, k_noise, k_push, k_when = jax.random.split(state.info["rng"], 4)
+    target = obs_lib.pd_targets(self.system, ps, action, self.action_scale)
+    if self.action_noise > 0:
+      target = target + self.action_noise * jax.random.normal(k_noise, target.shape)
+    if self.push_scale > 0:
+      hit = jax.random.uniform(k_when) < self.push_prob
+      ps = self.system.push(ps, jnp.where(hit, push_delta(k_push, self.push_scale), 0.0))
+    ps = self.system.step(ps, target)
+    qpos, qvel = ps.data.qpos, ps.data.qvel
+    r, terms = imitation_reward(qpos, qvel, self.system.ref_qpos[ps.phase], self.weights)
+    fallen = self.system.fallen(ps)
+    # Physics that blew up counts as a fall, so a NaN never reaches the learner.
+    bad = ~jnp.all(jnp.isfinite(ps.s))
+    done = (fallen | bad).astype(jnp.float32)
+    r = jnp.where(bad, 0.0, r)
+    metrics = dict(state.metrics, **terms, v_x=qvel[0])  # wrappers add their own keys
+    info = dict(state.info, rng=rng)
+    return state.replace(pipeline_state=ps, obs=obs_lib.observe(self.system, ps), reward=r,
+                         done=done, metrics=metrics, info=info)
+
+  @property
+  def observation_size(self):
+    return obs_lib.observation_size(self.system)
+
+  @property
+  def action_size(self):
+    return self.system.action_dim
+
+  @property
+  def backend(self):
+    return "mjx"
+
+
+imitation_reward = reward_lib.imitation_reward

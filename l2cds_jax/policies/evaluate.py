@@ -1,0 +1,131 @@
+"""Measures a walking policy under the collection protocol's perturbations.
+
+Each of `episodes` episodes starts from the reference at a random phase (RSI, as in training)
+and runs `steps` control steps with Gaussian noise (σ = system.action_noise) on the PD targets
+and, every PUSH_PERIOD steps, a push on the root x-velocity drawn clip(N(-p, p), -p, p).
+Reported: the fall rate (fraction of episodes that ever fall), the mean forward speed (root x
+travelled / time, over the episodes that never fall), and the gait period (the lag of the first
+major peak of the actuated joint angles' autocorrelation).
+"""
+
+import json
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from l2cds_jax import paths, systems
+from l2cds_jax.errors import UserError
+from l2cds_jax.policies.env import PUSH_PERIOD, push_delta
+from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
+
+BURN_IN = 40  # control steps dropped before the period and speed are measured
+
+
+def rollout(system, policy, rng, episodes, steps, action_noise=None, push_scale=None):
+  """Batched rollouts; returns host arrays qpos (E, T+1, nq), qvel (E, T+1, nv), fallen (E, T+1)."""
+  noise = system.action_noise if action_noise is None else action_noise
+  push = system.push_scale if push_scale is None else push_scale
+  k_reset, k_phase, k_run = jax.random.split(rng, 3)
+  phases = jax.random.randint(k_phase, (episodes,), 0, CYCLE_STEPS)
+
+  def one(key, phase):
+    k0, key = jax.random.split(key)
+    s0 = system.reset(k0, phase)
+
+    def body(carry, _):
+      s, fell, key = carry
+      key, k_n, k_p = jax.random.split(key, 3)
+      target = policy(s) + noise * jax.random.normal(k_n, (system.action_dim,))
+      target = jnp.clip(target, system.ctrl_low, system.ctrl_high)
+      due = (s.t + 1) % PUSH_PERIOD == 0
+      s = system.push(s, jnp.where(due & (push > 0), push_delta(k_p, push), 0.0))
+      s = system.step(s, target)
+      fell = fell | system.fallen(s) | ~jnp.all(jnp.isfinite(s.s))
+      return (s, fell, key), (s.data.qpos, s.data.qvel, fell)
+
+    init = (s0, system.fallen(s0), key)
+    _, (qp, qv, fl) = jax.lax.scan(body, init, None, steps)
+    qp = jnp.concatenate([s0.data.qpos[None], qp])
+    qv = jnp.concatenate([s0.data.qvel[None], qv])
+    fl = jnp.concatenate([init[1][None], fl])
+    return qp, qv, fl
+
+  keys = jax.random.split(k_run, episodes)
+  qp, qv, fl = jax.jit(jax.vmap(one))(keys, phases)
+  del k_reset
+  return np.asarray(qp), np.asarray(qv), np.asarray(fl)
+
+
+def gait_period(angles, max_lag=None):
+  """Period (control steps) of a (T, J) joint-angle series: the smallest lag whose summed
+  per-joint autocorrelation is a local maximum within 80% of the largest such maximum."""
+  x = angles - angles.mean(0)
+  n = x.shape[0]
+  max_lag = max_lag or min(n // 2, 5 * CYCLE_STEPS)
+  acf = np.array([np.sum(x[: n - k] * x[k:]) / (n - k) for k in range(max_lag + 1)])
+  if acf[0] <= 0:
+    return 0
+  acf = acf / acf[0]
+  peaks = [k for k in range(2, max_lag) if acf[k] >= acf[k - 1] and acf[k] >= acf[k + 1]]
+  if not peaks:
+    return 0
+  best = max(acf[k] for k in peaks)
+  return int(min(k for k in peaks if acf[k] >= 0.8 * best))
+
+
+def metrics(system, qpos, qvel, fallen):
+  ever = fallen.any(axis=1)
+  steps = qpos.shape[1] - 1
+  ok = ~ever
+  out = {"episodes": int(len(ever)), "steps": int(steps), "fall_rate": float(ever.mean())}
+  if ok.any():
+    dist = qpos[ok, -1, 0] - qpos[ok, BURN_IN, 0]
+    speeds = dist / ((steps - BURN_IN) * CONTROL_DT)
+    periods = [gait_period(qpos[i, BURN_IN:, 3:]) for i in np.flatnonzero(ok)]
+    vals, counts = np.unique(periods, return_counts=True)
+    out.update(
+        mean_speed=float(speeds.mean()), speed_std=float(speeds.std()),
+        gait_period=int(vals[np.argmax(counts)]),
+        period_fraction_20=float(np.mean(np.asarray(periods) == CYCLE_STEPS)),
+        mean_root_height=float(qpos[ok, BURN_IN:, 1].mean()))
+  else:
+    out.update(mean_speed=float("nan"), gait_period=0)
+  # The mean root x-velocity over all steps before a fall, for policies that fall.
+  alive = ~fallen[:, 1:]
+  out["mean_vx_alive"] = float((qvel[:, 1:, 0] * alive).sum() / max(alive.sum(), 1))
+  out["mean_steps_before_fall"] = float(alive.sum(1).mean())
+  return out
+
+
+def make_policy(system_name, policy_arg):
+  """The policy function for --policy: a directory, 'reference', or None (the shipped one)."""
+  system = systems.get(system_name)
+  if policy_arg == "reference":
+    return system.controller, "reference"
+  from l2cds_jax.policies import inference
+  d = pathlib.Path(policy_arg) if policy_arg else inference.default_policy_dir(system_name)
+  return inference.load(system_name, d), str(d)
+
+
+def evaluate_cli(args):
+  if args.episodes < 1 or args.steps <= 2 * BURN_IN:
+    raise UserError(f"need --episodes >= 1 and --steps > {2 * BURN_IN}")
+  system = systems.get(args.system)
+  policy, name = make_policy(args.system, args.policy)
+  qp, qv, fl = rollout(system, policy, jax.random.PRNGKey(args.seed), args.episodes, args.steps)
+  result = {"system": args.system, "policy": name, "seed": args.seed,
+            "action_noise": system.action_noise, "push_scale": system.push_scale,
+            "push_period": PUSH_PERIOD, **metrics(system, qp, qv, fl)}
+  if args.json:
+    pathlib.Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    pathlib.Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+  if args.png or args.mp4:
+    from l2cds_jax.policies import render
+    ep = int(np.argmin(fl.any(1)))  # first episode that never falls, else episode 0
+    if args.png:
+      render.filmstrip(system, qp[ep, BURN_IN:], args.png)
+    if args.mp4:
+      render.video(system, qp[ep, : min(len(qp[ep]), 301)], args.mp4)
+  return result

@@ -1,0 +1,141 @@
+"""PPO (brax) on a biped env: `train_and_save(cfg, out_dir)`.
+
+The config (experiments/policies/ppo_<system>.py) holds every hyperparameter; it is written
+beside the checkpoint. The latest parameters are saved at every evaluation, so a run stopped
+early still leaves a usable policy.
+"""
+
+import functools
+import importlib.util
+import json
+import pathlib
+import time
+
+import jax
+import ml_collections
+from brax.training.agents.ppo import train as ppo
+
+from l2cds_jax import paths
+from l2cds_jax.errors import UserError
+from l2cds_jax.policies import checkpoint
+from l2cds_jax.policies import reward as reward_lib
+from l2cds_jax.policies.env import BipedEnv
+
+BIPEDS = ("walker2d", "ostrich2d")
+
+
+def default_config_path(system: str) -> pathlib.Path:
+  return paths.EXPERIMENTS_DIR / "policies" / f"ppo_{system}.py"
+
+
+def load_config(path) -> ml_collections.ConfigDict:
+  path = pathlib.Path(path)
+  if not path.is_file():
+    raise UserError(f"{path}: config file not found")
+  spec = importlib.util.spec_from_file_location(f"_ppo_config_{path.stem}", path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  if not hasattr(module, "get_config"):
+    raise UserError(f"{path}: a config file must define get_config()")
+  return module.get_config()
+
+
+def apply_overrides(cfg, overrides):
+  """`key=value` strings; the value is parsed as the type of the existing entry."""
+  cfg = ml_collections.ConfigDict(cfg.to_dict())
+  for item in overrides:
+    key, sep, value = item.lstrip("-").partition("=")
+    if not sep or key not in cfg:
+      raise UserError(f"bad override {item!r}: expected key=value with key one of {sorted(cfg)}")
+    old = cfg[key]
+    try:
+      if isinstance(old, bool):
+        new = value.lower() in ("1", "true", "yes")
+      elif isinstance(old, (tuple, list)):
+        new = tuple(int(v) for v in value.split(",") if v)
+      else:
+        new = type(old)(value)
+    except ValueError:
+      raise UserError(f"bad override {item!r}: {value!r} is not a {type(old).__name__}") from None
+    cfg[key] = new
+  return cfg
+
+
+def reward_weights(cfg):
+  """The original's weights, with any of velocity/orientation/pose replaced by the config's."""
+  w = reward_lib.WEIGHTS[cfg.system]
+  return w.replace(**{k: float(cfg[f"reward_{k}"]) for k in ("velocity", "orientation", "pose")
+                      if f"reward_{k}" in cfg})
+
+
+def make_envs(cfg):
+  w = reward_weights(cfg)
+  kw = dict(action_scale=cfg.action_scale, action_noise=cfg.train_action_noise,
+            push_scale=cfg.train_push_scale, weights=w)
+  # Evaluation runs the collection protocol's perturbations, so its reward tracks the bar.
+  eval_kw = dict(action_scale=cfg.action_scale, action_noise=cfg.eval_action_noise,
+                 push_scale=cfg.eval_push_scale, weights=w)
+  return BipedEnv(cfg.system, **kw), BipedEnv(cfg.system, **eval_kw)
+
+
+def train_and_save(cfg, out_dir, log=print):
+  if cfg.system not in BIPEDS:
+    raise UserError(f"policy training is for the bipeds {BIPEDS}, not {cfg.system!r}")
+  out_dir = pathlib.Path(out_dir)
+  out_dir.mkdir(parents=True, exist_ok=True)
+  env, eval_env = make_envs(cfg)
+  progress_path = out_dir / "progress.jsonl"
+  progress_path.write_text("")
+  t0 = time.time()
+  last = {}
+
+  def progress(step, metrics):
+    row = {"step": int(step), "time_s": round(time.time() - t0, 1)}
+    row.update({k: float(v) for k, v in metrics.items()
+                if k.startswith("eval/") and "std" not in k and jax.numpy.ndim(v) == 0})
+    last.update(row)
+    with open(progress_path, "a") as f:
+      f.write(json.dumps(row) + "\n")
+    log(f"step {row['step']:>10,d}  t {row['time_s']:7.1f}s  "
+        f"reward {row.get('eval/episode_reward', float('nan')):8.2f}  "
+        f"len {row.get('eval/avg_episode_length', float('nan')):6.1f}  "
+        f"pose {row.get('eval/episode_r_pose', float('nan')):7.1f}  "
+        f"v_x/step {row.get('eval/episode_v_x', float('nan')) / max(row.get('eval/avg_episode_length', 1.0), 1.0):5.2f}",
+        flush=True)
+
+  def save_params(step, make_policy, params):
+    del make_policy
+    checkpoint.save(out_dir, params, int(step), env.observation_size, env.action_size, cfg)
+
+  make_policy, params, _ = ppo.train(
+      environment=env,
+      eval_env=eval_env,
+      num_timesteps=cfg.num_timesteps,
+      episode_length=cfg.episode_length,
+      num_envs=cfg.num_envs,
+      num_eval_envs=cfg.num_eval_envs,
+      num_evals=cfg.num_evals,
+      unroll_length=cfg.unroll_length,
+      batch_size=cfg.batch_size,
+      num_minibatches=cfg.num_minibatches,
+      num_updates_per_batch=cfg.num_updates_per_batch,
+      learning_rate=cfg.learning_rate,
+      entropy_cost=cfg.entropy_cost,
+      discounting=cfg.discounting,
+      gae_lambda=cfg.gae_lambda,
+      clipping_epsilon=cfg.clipping_epsilon,
+      max_grad_norm=cfg.max_grad_norm,
+      reward_scaling=cfg.reward_scaling,
+      normalize_observations=cfg.normalize_observations,
+      deterministic_eval=True,
+      network_factory=checkpoint.network_factory(cfg),
+      seed=cfg.seed,
+      progress_fn=progress,
+      policy_params_fn=save_params,
+  )
+  del make_policy
+  step = int(last.get("step", cfg.num_timesteps))
+  checkpoint.save(out_dir, params, step, env.observation_size, env.action_size, cfg)
+  summary = dict(last, wall_s=round(time.time() - t0, 1))
+  (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+  return summary

@@ -1,0 +1,156 @@
+"""Walking policies: the env, the reward, the inference round trip, and (slow) the shipped
+checkpoints' quality bar under the collection's noise and pushes."""
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import pytest
+
+from l2cds_jax import systems
+from l2cds_jax.errors import UserError
+from l2cds_jax.policies import checkpoint, inference, obs, reward
+from l2cds_jax.policies.env import BipedEnv, push_delta
+
+
+@pytest.fixture(scope="module")
+def walker_env():
+  return BipedEnv("walker2d", action_noise=0.05, push_scale=1.0, push_prob=0.5)
+
+
+def test_env_builds_jits_and_steps(walker_env):
+  env = walker_env
+  assert env.observation_size == 17 + 20 and env.action_size == 6
+  s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+  assert s.obs.shape == (env.observation_size,)
+  assert 0 <= int(s.pipeline_state.phase) < 20
+  step = jax.jit(env.step)
+  s1 = step(s, jnp.zeros(6))
+  s2 = step(s1, jnp.zeros(6))
+  assert int(s2.pipeline_state.phase) == (int(s.pipeline_state.phase) + 2) % 20
+  assert np.isfinite(float(s2.reward)) and 0.0 < float(s2.reward) <= 1.0
+  assert float(s2.done) in (0.0, 1.0)
+  # Deterministic for the same seed.
+  again = step(step(jax.jit(env.reset)(jax.random.PRNGKey(0)), jnp.zeros(6)), jnp.zeros(6))
+  np.testing.assert_array_equal(np.asarray(again.obs), np.asarray(s2.obs))
+
+
+def test_observation_is_state_then_phase_one_hot():
+  system = systems.get("walker2d")
+  st = system.reset(jax.random.PRNGKey(1), 7)
+  o = np.asarray(obs.observe(system, st))
+  np.testing.assert_array_equal(o[:17], np.asarray(st.s))
+  assert o[17:].argmax() == 7 and o[17:].sum() == 1.0
+
+
+def test_pd_targets_offset_scaled_and_clipped():
+  system = systems.get("walker2d")
+  st = system.reset(jax.random.PRNGKey(1), 3)
+  ref = np.asarray(system.reference_action(3))
+  np.testing.assert_allclose(np.asarray(obs.pd_targets(system, st, jnp.zeros(6))), ref, atol=1e-6)
+  a = jnp.full(6, 0.2)
+  want = np.clip(ref + 0.5 * 0.2, np.asarray(system.ctrl_low), np.asarray(system.ctrl_high))
+  np.testing.assert_allclose(np.asarray(obs.pd_targets(system, st, a, 0.5)), want, atol=1e-6)
+  big = np.asarray(obs.pd_targets(system, st, jnp.full(6, 50.0), 0.5))  # |a| clipped to 1
+  np.testing.assert_allclose(big, np.minimum(ref + 0.5, np.asarray(system.ctrl_high)), atol=1e-6)
+
+
+def test_reward_is_highest_at_the_reference_pose():
+  w = reward.WEIGHTS["walker2d"]
+  ref = jnp.array([0.0, -0.1, 0.0, 0.3, -0.2, 0.1, -0.3, -0.6, 0.0])
+  qvel = jnp.zeros(9).at[0].set(1.0)
+  r_ref, terms = reward.imitation_reward(ref, qvel, ref, w)
+  np.testing.assert_allclose(float(r_ref), 1.0, rtol=1e-6)  # 0.05 + 0.05 + 0.90
+  # Hand check: thigh_r off by 0.1 rad -> pose term exp(-10 * 0.3 * 0.01) (c normalised: sum 1).
+  r1, t1 = reward.imitation_reward(ref.at[3].add(0.1), qvel, ref, w)
+  np.testing.assert_allclose(float(t1["r_pose"]), np.exp(-0.03), rtol=1e-5)
+  np.testing.assert_allclose(float(r1), 0.1 + 0.9 * np.exp(-0.03), rtol=1e-5)
+  # Tilt and speed: exp(-0.5^2) orientation, exp(-(0 - 1)^2) velocity.
+  r2, _ = reward.imitation_reward(ref.at[2].set(0.5), jnp.zeros(9), ref, w)
+  np.testing.assert_allclose(float(r2), 0.05 * np.exp(-1) + 0.05 * np.exp(-0.25) + 0.9, rtol=1e-5)
+  # Random poses around the reference all score lower.
+  noise = jax.random.normal(jax.random.PRNGKey(0), (64, 9)) * 0.2
+  rs = jax.vmap(lambda q: reward.imitation_reward(q, qvel, ref, w)[0])(ref + noise)
+  assert float(rs.max()) < float(r_ref)
+
+
+def test_ostrich_joint_weights_are_normalised():
+  w = reward.WEIGHTS["ostrich2d"]
+  ref = jnp.zeros(11)
+  r, t = reward.imitation_reward(ref.at[6].add(1.0), jnp.zeros(11).at[0].set(1.0), ref, w)
+  np.testing.assert_allclose(float(t["r_pose"]), np.exp(-10 * 0.01 / 1.02), rtol=1e-5)
+
+
+def test_push_distribution_is_clipped_normal_with_mean_minus_p():
+  d = jax.vmap(lambda k: push_delta(k, 1.0))(jax.random.split(jax.random.PRNGKey(0), 20000))
+  d = np.asarray(d)
+  assert d.min() >= -1.0 and d.max() <= 1.0
+  assert np.mean(d == -1.0) == pytest.approx(0.5, abs=0.02)  # half the mass sits below -p
+
+
+def _tiny_cfg(system):
+  c = ml_collections.ConfigDict()
+  c.system, c.action_scale, c.normalize_observations = system, 0.5, True
+  c.policy_hidden, c.value_hidden, c.init_noise_std = (8,), (8,), 0.3
+  return c
+
+
+def test_inference_round_trip(tmp_path):
+  from brax.training.acme import running_statistics, specs
+
+  system = systems.get("walker2d")
+  cfg = _tiny_cfg("walker2d")
+  n_obs, n_act = obs.observation_size(system), system.action_dim
+  nets = checkpoint.network_factory(cfg)(n_obs, n_act,
+                                         preprocess_observations_fn=running_statistics.normalize)
+  k1, k2 = jax.random.split(jax.random.PRNGKey(0))
+  norm = running_statistics.init_state(specs.Array((n_obs,), jnp.float32))
+  params = (norm, nets.policy_network.init(k1), nets.value_network.init(k2))
+  checkpoint.save(tmp_path, params, 7, n_obs, n_act, cfg)
+  policy = inference.load("walker2d", tmp_path)
+  # The policy reads only s and phase: a State without physics data keeps this test fast.
+  states = systems.State(data=None, s=jax.random.normal(jax.random.PRNGKey(2), (3, 17)),
+                         phase=jnp.array([0, 9, 19], jnp.int32), t=jnp.zeros(3, jnp.int32))
+  got = jax.jit(jax.vmap(policy))(states)
+  # The same thing by hand from the in-memory params.
+  logits = nets.policy_network.apply(norm, params[1], jax.vmap(lambda s: obs.observe(system, s))(states))
+  mean = jnp.clip(nets.parametric_action_distribution.mode(logits), -1, 1)
+  want = jax.vmap(lambda s, a: obs.pd_targets(system, s, a, 0.5))(states, mean)
+  np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-6)
+  assert np.all(np.asarray(got) >= np.asarray(system.ctrl_low) - 1e-6)
+  assert np.all(np.asarray(got) <= np.asarray(system.ctrl_high) + 1e-6)
+  with pytest.raises(UserError, match="trained for"):
+    inference.load("ostrich2d", tmp_path)
+  with pytest.raises(UserError, match="no policy checkpoint"):
+    inference.load("walker2d", tmp_path / "missing")
+
+
+def test_gait_period_of_a_clean_cycle():
+  from l2cds_jax.policies.evaluate import gait_period
+
+  t = np.arange(400)
+  angles = np.stack([np.sin(2 * np.pi * t / 20), np.cos(2 * np.pi * t / 20 + 1.0)], 1)
+  assert gait_period(angles + 0.05 * np.random.default_rng(0).normal(size=angles.shape)) == 20
+
+
+def test_cli_rejects_bad_overrides(tmp_path):
+  from l2cds_jax import cli
+
+  assert cli.main(["policy", "train", "--system", "walker2d", "--out", str(tmp_path),
+                   "no_such_key=3"]) == 2
+  assert cli.main(["policy", "train", "--system", "walker2d", "--out", str(tmp_path),
+                   "--config", str(tmp_path / "none.py")]) == 2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["walker2d", "ostrich2d"])
+def test_shipped_policy_meets_the_quality_bar(name):
+  from l2cds_jax.policies import evaluate
+
+  system = systems.get(name)
+  policy = inference.load(name, inference.default_policy_dir(name))
+  qp, qv, fl = evaluate.rollout(system, policy, jax.random.PRNGKey(1), 64, 1000)
+  m = evaluate.metrics(system, qp, qv, fl)
+  assert 1.0 - m["fall_rate"] >= 0.95, m
+  assert abs(m["mean_speed"] - 1.0) <= 0.2, m
+  assert m["gait_period"] == 20, m
