@@ -41,7 +41,7 @@ def base_config() -> ml_collections.ConfigDict:
       # the decoder emits standard-scaled states, which leave (-1, 1) routinely, so linear.
       encoder_out="tanh", decoder_out="none", dynamics_out="tanh"))
   c.loss = ml_collections.ConfigDict(dict(
-      weights=dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0), noise=0.0, nn_block=1024))
+      weights=dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0), noise=0.0, nn_block=256))
   c.train = ml_collections.ConfigDict(dict(
       steps=10_000, batch_size=4096, lr=3e-4, log_every=100, checkpoint_every=1000))
   c.members = []

@@ -21,18 +21,22 @@ def ae_loss(s, s_hat):
   return loss, {"ae": loss}
 
 
-def nearest_index(x, y, *, block=1024):
+def nearest_index(x, y, *, block=256):
   """For each row of x, the index of its nearest row of y (squared Euclidean); no gradient.
 
   Rows of x are taken `block` at a time, so the largest temporary is a (block, len(y))
-  distance matrix: O(N·block) memory, not O(N²).
+  distance matrix: O(N·block) memory, not O(N²). Distances are formed as sums of squared
+  differences (exact; XLA fuses them with the reductions), and the index as the smallest j
+  attaining the row minimum: a plain min and an integer min, which XLA:CPU runs 2-3x faster
+  than its variadic argmin reduction (measured at N = 4096, latent 8).
   """
   x, y = jax.lax.stop_gradient(x), jax.lax.stop_gradient(y)
-  y_sq = jnp.sum(y ** 2, axis=-1)
 
   def one_block(xb):
-    d = jnp.sum(xb ** 2, axis=-1, keepdims=True) - 2.0 * xb @ y.T + y_sq[None]
-    return jnp.argmin(d, axis=1)
+    d = jnp.sum((xb[:, None, :] - y[None, :, :]) ** 2, axis=-1)
+    row_min = jnp.min(d, axis=1, keepdims=True)
+    j = jax.lax.broadcasted_iota(jnp.int32, d.shape, 1)
+    return jnp.min(jnp.where(d == row_min, j, d.shape[1]), axis=1)
 
   n = x.shape[0]
   if n <= block:
@@ -42,7 +46,7 @@ def nearest_index(x, y, *, block=1024):
   return jax.lax.map(one_block, xb).reshape(-1)[:n]
 
 
-def nn_loss(z_a, z_b, *, block=1024):
+def nn_loss(z_a, z_b, *, block=256):
   """Symmetric nearest neighbour between two latent batches:
   E_a min_b ‖z_a − z_b‖² + E_b min_a ‖z_a − z_b‖².
 
@@ -78,7 +82,7 @@ def speed_loss(dz):
   return loss, {"speed": loss}
 
 
-def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=1024):
+def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256):
   """The weighted total over all systems: λ_AE·AE + λ_NN·NN + λ_FD·FD + λ_PV·PV + λ_s·speed.
 
   batch: {system: (s, s_next)} in scaled space. weights: {term: scalar}; weights and noise

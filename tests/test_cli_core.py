@@ -9,7 +9,8 @@ import core_helpers
 from l2cds_jax import cli, dataset
 
 TINY = ["--config.model.hidden=(16,16)", "--config.train.steps=10", "--config.train.batch_size=32",
-        "--config.train.log_every=5", "--config.train.checkpoint_every=5", "--config.loss.nn_block=16"]
+        "--config.train.log_every=5", "--config.train.checkpoint_every=5", "--config.loss.nn_block=16",
+        "--config.members=[]"]
 
 
 def _run(capsys, argv):

@@ -87,7 +87,7 @@ def test_nn_gradient_matches_dense_min():
 
 
 def _nn_16384():
-  n, k, block = 16384, 8, 1024
+  n, k, block = 16384, 8, 256
   rng = np.random.default_rng(2)
   a = jnp.asarray(rng.normal(size=(n, k)), jnp.float32)
   b = jnp.asarray(rng.normal(size=(n, k)), jnp.float32)
@@ -97,12 +97,13 @@ def _nn_16384():
 
 def test_nn_at_batch_16384_stays_blockwise():
   """At N = 16384 the dense (N, N) float32 distance matrix would be 1 GiB. Blockwise with
-  block 1024 the largest temporary is one (1024, 16384) float32 block = 64 MiB; XLA's buffer
-  plan for loss + gradient measured 67.4 MB of temporaries here. Assert under two blocks."""
+  block 256 a block's distances are (256, 16384) float32 = 16 MiB; XLA's buffer plan for the
+  loss and its gradient measured 32.1 MiB of temporaries here (the distances and the masked
+  index of one block). Assert at most two blocks and a little slack."""
   n, block, _, _, compiled = _nn_16384()
   temp = compiled.memory_analysis().temp_size_in_bytes
-  assert temp < 2 * block * n * 4, temp
-  assert temp < n * n * 4 // 8
+  assert temp <= 2 * block * n * 4 + (1 << 20), temp
+  assert temp < n * n * 4 // 16
 
 
 @pytest.mark.slow
