@@ -132,3 +132,28 @@ def test_refuses_non_empty_workdir(trained, files, capsys):
           "--data", f"wedges_a={files['wedges_a'][0]}", "--data", f"wedges_b={files['wedges_b'][0]}", *TINY]
   _refused(capsys, argv, "not empty", "--force", "--resume")
   _refused(capsys, ["evaluate", "--workdir", trained / "nope", "--out", trained / "x.json"], "no trained run")
+
+
+def test_resume_via_cli_extends_a_run(trained, files, tmp_path, capsys):
+  import shutil
+  workdir = tmp_path / "copy"
+  shutil.copytree(trained, workdir)
+  data = ["--data", f"wedges_a={files['wedges_a'][0]}", "--data", f"wedges_b={files['wedges_b'][0]}"]
+  rc, out, err = _run(capsys, ["train", "--workdir", workdir, "--resume", "--no-progress", *data,
+                               "--config.train.steps=15"])
+  assert rc == 0, err
+  assert "to step 15" in out
+  lines = (workdir / "metrics.jsonl").read_text().splitlines()
+  assert [json.loads(l)["step"] for l in lines] == [5, 10, 15]
+  _refused(capsys, ["train", "--workdir", workdir, "--resume", "--force", *data], "exclude")
+
+
+def test_evaluate_refuses_wrong_test_data(trained, files, tmp_path, capsys):
+  wide = core_helpers.synthetic_dataset("wedges_a", 3, n=20)
+  dataset.save(tmp_path / "wide.npz", wide)
+  _refused(capsys, ["evaluate", "--workdir", trained, "--test", f"wedges_a={tmp_path / 'wide.npz'}",
+                    "--test", f"wedges_b={files['wedges_b'][1]}", "--out", tmp_path / "e.json"],
+           "wide.npz", "state size 3, expected 2")
+  _refused(capsys, ["evaluate", "--workdir", trained, "--test", f"wedges_b={files['wedges_b'][1]}",
+                    "--out", tmp_path / "e.json"], "no test data", "wedges_a")
+  assert not (tmp_path / "e.json").exists()
