@@ -206,6 +206,13 @@ def _prepare_workdir(workdir, force, resume):
   return workdir
 
 
+@jax.jit
+def _params_finite(params):
+  """Per member: are all parameters finite? (A step can turn them non-finite after a finite loss.)"""
+  leaves = [jnp.all(jnp.isfinite(x.reshape(x.shape[0], -1)), axis=1) for x in jax.tree_util.tree_leaves(params)]
+  return jnp.all(jnp.stack(leaves), axis=0)
+
+
 def _on_chunk(step):
   """Called after every chunk; tests replace it to simulate a killed run."""
 
@@ -279,7 +286,8 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
       state, metrics = chunks[n](state, data, hp)
       metrics = jax.device_get(metrics)
       done += n
-      bad = [m.name for i, m in enumerate(mems) if not np.isfinite(metrics["loss"][i])]
+      finite = np.asarray(_params_finite(state.params))
+      bad = [m.name for i, m in enumerate(mems) if not (np.isfinite(metrics["loss"][i]) and finite[i])]
       if bad:
         where = f"step {last_saved} in {workdir / CHECKPOINT_DIR}" if last_saved is not None else "none saved yet"
         raise UserError(f"loss became non-finite by step {done} (member(s) {', '.join(bad)}); "

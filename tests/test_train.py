@@ -116,6 +116,7 @@ def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(wedges, tmp_path):
   assert "last good checkpoint" in str(e.value) and "\n" not in str(e.value)
   run = train.load_run(tmp_path / "run")
   assert 1 <= run.step < 50
+  assert all(np.isfinite(x).all() for x in _leaves(run.params))  # the kept checkpoint is good
 
 
 def test_workdir_refusals(wedges, tmp_path):
