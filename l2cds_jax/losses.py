@@ -46,15 +46,46 @@ def nearest_index(x, y, *, block=256):
   return jax.lax.map(one_block, xb).reshape(-1)[:n]
 
 
+def nearest_indices(x, y, *, block=256):
+  """Both directions at once: (nearest row of y for each row of x, nearest row of x for each
+  row of y). One pass over (block, len(y)) distance blocks: the row side as in nearest_index,
+  the column side as a running minimum carried across blocks (earlier blocks win ties, which
+  is argmin's first-index rule). Half the distance work of two nearest_index calls."""
+  x, y = jax.lax.stop_gradient(x), jax.lax.stop_gradient(y)
+  n, m = x.shape[0], y.shape[0]
+  block = min(block, n)
+  pad = (-n) % block
+  xb = jnp.pad(x, ((0, pad), (0, 0)), constant_values=jnp.inf).reshape(-1, block, x.shape[1])
+  offsets = jnp.arange(xb.shape[0], dtype=jnp.int32) * block
+
+  def body(carry, inp):
+    col_min, col_idx = carry
+    xblk, offset = inp
+    d = jnp.sum((xblk[:, None, :] - y[None, :, :]) ** 2, axis=-1)  # padded rows: inf
+    row_min = jnp.min(d, axis=1, keepdims=True)
+    j = jax.lax.broadcasted_iota(jnp.int32, d.shape, 1)
+    row_idx = jnp.min(jnp.where(d == row_min, j, m), axis=1)
+    blk_min = jnp.min(d, axis=0)
+    i = jax.lax.broadcasted_iota(jnp.int32, d.shape, 0)
+    blk_idx = jnp.min(jnp.where(d == blk_min[None], i, block), axis=0) + offset
+    better = blk_min < col_min
+    return (jnp.where(better, blk_min, col_min), jnp.where(better, blk_idx, col_idx)), row_idx
+
+  init = (jnp.full((m,), jnp.inf, x.dtype), jnp.zeros((m,), jnp.int32))
+  (_, col_idx), row_idx = jax.lax.scan(body, init, (xb, offsets))
+  return row_idx.reshape(-1)[:n], col_idx
+
+
 def nn_loss(z_a, z_b, *, block=256):
   """Symmetric nearest neighbour between two latent batches:
   E_a min_b ‖z_a − z_b‖² + E_b min_a ‖z_a − z_b‖².
 
-  The argmin is found without gradient (blockwise); the loss is then the distance to the chosen
-  neighbour, whose gradient equals that of the min almost everywhere.
+  The argmins are found without gradient (blockwise, both directions in one pass); the loss is
+  then the distance to the chosen neighbour, whose gradient equals that of the min almost
+  everywhere.
   """
-  to_b = z_b[nearest_index(z_a, z_b, block=block)]
-  to_a = z_a[nearest_index(z_b, z_a, block=block)]
+  a_to_b, b_to_a = nearest_indices(z_a, z_b, block=block)
+  to_b, to_a = z_b[a_to_b], z_a[b_to_a]
   loss = (jnp.mean(jnp.sum((z_a - to_b) ** 2, axis=-1))
           + jnp.mean(jnp.sum((z_b - to_a) ** 2, axis=-1)))
   return loss, {"nn": loss}

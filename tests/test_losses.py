@@ -98,7 +98,7 @@ def _nn_16384():
 def test_nn_at_batch_16384_stays_blockwise():
   """At N = 16384 the dense (N, N) float32 distance matrix would be 1 GiB. Blockwise with
   block 256 a block's distances are (256, 16384) float32 = 16 MiB; XLA's buffer plan for the
-  loss and its gradient measured 32.1 MiB of temporaries here (the distances and the masked
+  loss and its gradient measured 32.3 MiB of temporaries here (the distances and the masked
   index of one block). Assert at most two blocks and a little slack."""
   n, block, _, _, compiled = _nn_16384()
   temp = compiled.memory_analysis().temp_size_in_bytes
@@ -164,3 +164,17 @@ def test_noise_only_on_decoder_and_dynamics_inputs():
     assert float(noisy[k]) == float(clean[k])
   for k in ("ae", "fd", "speed"):  # decoders and F see noisy codes
     assert float(noisy[k]) != float(clean[k])
+
+
+@pytest.mark.parametrize("n,m,block", [(50, 37, 7), (37, 50, 64), (256, 100, 256)])
+def test_one_pass_indices_match_two_single_direction_searches(n, m, block):
+  rng = np.random.default_rng(n)
+  x = jnp.asarray(rng.normal(size=(n, 3)), jnp.float32)
+  y = jnp.asarray(rng.normal(size=(m, 3)), jnp.float32)
+  x_to_y, y_to_x = losses.nearest_indices(x, y, block=block)
+  np.testing.assert_array_equal(x_to_y, losses.nearest_index(x, y, block=block))
+  np.testing.assert_array_equal(y_to_x, losses.nearest_index(y, x, block=block))
+  # ties go to the first index, as argmin's do
+  dup = jnp.concatenate([y[:1], y[:1]])
+  assert int(losses.nearest_indices(x[:1], dup, block=block)[0][0]) == 0
+  assert int(losses.nearest_indices(dup, x, block=block)[1][0]) == 0
