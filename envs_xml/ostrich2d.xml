@@ -10,9 +10,14 @@
     <geom contype="0" conaffinity="0" friction="0.9 0.1 0.1" rgba="0.4 0.5 0.8 1"/>
     <position kp="75" kv="7.5" forcerange="-300 300"/>
   </default>
+  <asset>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.55 0.7 0.9" rgb2="0.95 0.97 1" width="32" height="32"/>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.85 0.85 0.85" rgb2="0.72 0.72 0.72" width="64" height="64"/>
+    <material name="grid" texture="grid" texrepeat="1 1" texuniform="true"/>
+  </asset>
   <worldbody>
     <light pos="0 0 3" dir="0 0 -1" directional="true"/>
-    <geom name="floor" type="plane" size="0 0 0.05" contype="1" conaffinity="1" rgba="0.85 0.85 0.85 1"/>
+    <geom name="floor" type="plane" size="0 0 0.05" contype="1" conaffinity="1" material="grid" rgba="1 1 1 1"/>
     <body name="pelvis" pos="0 0 1.405">
       <camera name="track" mode="trackcom" pos="0 -3.2 -0.3" xyaxes="1 0 0 0 0 1"/>
       <joint name="root_x" type="slide" axis="1 0 0" limited="false" damping="0" armature="0"/>
