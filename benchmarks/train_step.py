@@ -6,8 +6,9 @@ Measures, in one run on this machine:
   1. JAX: steps/s of the training step (train.make_chunk: `--steps` steps in one lax.scan, one
      jitted, buffer-donating call), walker2d (17) + ostrich2d (21), latent 8, MLPs [256, 256],
      AE/NN/FD/PV = 1/1/1e3/1e3, σ 5e-3, RAdam;
-  2. PyTorch eager: the same step (same networks, losses, noise, RAdam, sampling) if torch is
-     installed (`make bench-train` installs it), else skipped with a message;
+  2. PyTorch eager: the same step (same networks, losses, noise, RAdam, sampling, the same
+     nearest-index-then-distance NN) at 1 thread and at all cores, the faster as the peer, if
+     torch is installed (`make bench-train` installs it), else skipped with a message;
   3. the step's FLOPs (XLA cost analysis of the compiled step) against the FLOP/s of a large
      jitted float32 matmul, measured here: the fraction of the matmul rate the step reaches;
   4. 5 seeds in one vmapped program against 5 lone runs one after another.
@@ -105,13 +106,12 @@ def matmul_runner(n):
   return warm(lambda: f(a, b).block_until_ready())
 
 
-def torch_runner(data_np, batch, steps):
+def torch_runner(data_np, batch, steps, threads):
   try:
     import torch
   except ImportError:
     return None
   torch.manual_seed(0)
-  torch.set_num_threads(os.cpu_count() or 1)
 
   def mlp(i, o, tanh):
     layers = [torch.nn.Linear(i, HIDDEN[0]), torch.nn.ReLU(), torch.nn.Linear(HIDDEN[0], HIDDEN[1]),
@@ -140,14 +140,20 @@ def torch_runner(data_np, batch, steps):
       pv = ((z[:, :k] + z[:, k:] - zn[:, :k]) ** 2).sum(-1).mean()
       total = total + WEIGHTS["ae"] * ae + WEIGHTS["fd"] * fd + WEIGHTS["pv"] * pv
       codes.append(z)
-    d2 = torch.cdist(codes[0], codes[1]) ** 2  # the original's dense pairwise distances
-    total = total + WEIGHTS["nn"] * (d2.min(1).values.mean() + d2.min(0).values.mean())
+    za, zb = codes
+    with torch.no_grad():  # the same algorithm as ours: nearest index without gradient, ...
+      d2 = (za * za).sum(1)[:, None] + (zb * zb).sum(1)[None] - 2 * za @ zb.T
+      i, j = d2.argmin(1), d2.argmin(0)
+    # ... then the distance to it (faster in torch than cdist + min: measured 355 vs 627 ms)
+    nn = ((za - zb[i]) ** 2).sum(1).mean() + ((zb - za[j]) ** 2).sum(1).mean()
+    total = total + WEIGHTS["nn"] * nn
     opt.zero_grad(set_to_none=True)
     total.backward()
     opt.step()
     return total
 
   def go():
+    torch.set_num_threads(threads)
     for _ in range(steps):
       step()
 
@@ -174,9 +180,12 @@ def main(argv=None):
   lone = [jax_runner(data, args.batch, args.steps, (s,)) for s in seeds]
   runners["sequential"] = lambda: [go() for go in lone]
   runners["vmapped"] = jax_runner(data, args.batch, args.steps, seeds)
-  torch_go = torch_runner(data_np, args.batch, args.steps)
-  if torch_go is not None:
-    runners["torch"] = torch_go
+  # PyTorch at 1 thread and at all cores: OpenMP threads on cores shared with other jobs can
+  # be slower than one; the faster of the two is the peer.
+  for threads in sorted({1, os.cpu_count() or 1}):
+    torch_go = torch_runner(data_np, args.batch, args.steps, threads)
+    if torch_go is not None:
+      runners[f"torch{threads}"] = torch_go
   t = round_robin(runners, args.repeats)
 
   jax_rate = args.steps / t["jax"]
@@ -188,11 +197,13 @@ def main(argv=None):
     achieved = flops * jax_rate
     print(f"step FLOPs (XLA cost analysis): {flops / 1e9:.2f} GFLOP/step -> {achieved / 1e9:.1f} GFLOP/s "
           f"= {achieved / rate:.2f} of the matmul rate (bound at that rate: {rate / flops:.1f} steps/s)")
-  if "torch" in t:
+  torch_times = {k: v for k, v in t.items() if k.startswith("torch")}
+  if torch_times:
     import torch
-    torch_rate = args.steps / t["torch"]
-    print(f"PyTorch {torch.__version__} eager ({torch.get_num_threads()} threads): {torch_rate:.2f} steps/s "
-          f"-> JAX/PyTorch = {jax_rate / torch_rate:.2f}x")
+    for k, v in sorted(torch_times.items()):
+      print(f"PyTorch {torch.__version__} eager, {k[5:]} thread(s): {args.steps / v:.2f} steps/s")
+    best = min(torch_times.values())
+    print(f"-> JAX / PyTorch (its faster setting) = {best / t['jax']:.2f}x")
   else:
     print("PyTorch: not installed, skipped (`make bench-train` installs torch==2.13.0)")
   print(f"{args.seeds} seeds vmapped in one program: {1e3 * t['vmapped'] / args.steps:.0f} ms/step; "
