@@ -7,14 +7,16 @@ def get_config():
   c = ml_collections.ConfigDict()
   c.system = "ostrich2d"
   c.seed = 0
+  c.restore_from = ""  # a policy directory to warm-start from ("": fresh networks)
   # Env: PD-target offsets of up to action_scale rad around the reference of the next phase.
   c.action_scale = 0.5
   # Reward weights (velocity, orientation, pose). The original's (0.05, 0.15, 0.8)
   # gave a policy that stepped in place (v_x ~ 0 after 4M steps): the speed term was too weak
-  # to pay for progress, so velocity gets 0.25 here, taken from the pose term, which stays dominant.
-  c.reward_velocity = 0.25
+  # to pay for progress, so velocity gets 0.35 here (the walker's 0.25 still gave v_x ~ 0 after
+  # 3M steps), taken from the pose term, which stays the largest.
+  c.reward_velocity = 0.35
   c.reward_orientation = 0.15
-  c.reward_pose = 0.6
+  c.reward_pose = 0.5
   # Training perturbations: the collection's pushes (p = 1 m/s at a 1/61 rate) and a little
   # target noise, so the policy learns to recover from what collection will do to it.
   c.train_action_noise = 0.05
@@ -22,7 +24,7 @@ def get_config():
   c.eval_action_noise = 0.05
   c.eval_push_scale = 1.0
   # PPO: 41k env steps per iteration, 64 minibatch updates of 2,560 samples each.
-  c.num_timesteps = 8_000_000
+  c.num_timesteps = 7_000_000
   c.episode_length = 1000
   c.num_envs = 512
   c.unroll_length = 20
@@ -37,7 +39,7 @@ def get_config():
   c.max_grad_norm = 1.0
   c.reward_scaling = 1.0
   c.normalize_observations = True
-  c.num_evals = 9
+  c.num_evals = 8
   c.num_eval_envs = 64
   # Networks
   c.policy_hidden = (128, 128)

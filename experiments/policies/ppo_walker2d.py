@@ -7,6 +7,7 @@ def get_config():
   c = ml_collections.ConfigDict()
   c.system = "walker2d"
   c.seed = 0
+  c.restore_from = ""  # a policy directory to warm-start from ("": fresh networks)
   # Env: PD-target offsets of up to action_scale rad around the reference of the next phase.
   c.action_scale = 0.5
   # Reward weights (velocity, orientation, pose). The original's (0.05, 0.05, 0.9)

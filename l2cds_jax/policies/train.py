@@ -107,7 +107,14 @@ def train_and_save(cfg, out_dir, log=print):
     del make_policy
     checkpoint.save(out_dir, params, int(step), env.observation_size, env.action_size, cfg)
 
+  restore = None
+  if cfg.get("restore_from"):
+    # Warm start (a second stage with other reward weights): normaliser, policy and value.
+    restore = jax.tree.map(jax.numpy.asarray, checkpoint.load(cfg.restore_from)[0])
+    log(f"warm start from {cfg.restore_from}", flush=True)
+
   make_policy, params, _ = ppo.train(
+      restore_params=restore,
       environment=env,
       eval_env=eval_env,
       num_timesteps=cfg.num_timesteps,
