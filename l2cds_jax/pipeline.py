@@ -65,7 +65,7 @@ def call(argv):
     raise UserError(f"stage `l2cds {' '.join(argv[:1])}` failed (exit code {rc}); see above")
 
 
-def stage_data(exp, workdir, scale):
+def stage_data(exp, workdir, scale, policies):
   files = {}
   train_episodes = {"full": 500, "cpu": exp.cpu_episodes, "smoke": SMOKE["episodes"]}[scale]
   test_episodes = SMOKE["test_episodes"] if scale == "smoke" else TEST_EPISODES
@@ -79,7 +79,8 @@ def stage_data(exp, workdir, scale):
       horizon = SMOKE["collect"][1] if scale == "smoke" else "200"
       log(f"data: collecting {name} {split} ({episodes} episodes x {horizon} steps, seed {seed})")
       call(["collect", "--system", name, "--episodes", str(episodes), "--seed", str(seed),
-            "--out", str(out), *(SMOKE["collect"] if scale == "smoke" else ())])
+            "--out", str(out), *(SMOKE["collect"] if scale == "smoke" else ()),
+            *(("--policy", policies[name]) if name in policies else ())])
   fell = {n: dataset.load(files[n, "train"]).meta.get("fallen_episodes", 0) for n in exp.systems}
   for n, f in fell.items():
     if f:
@@ -235,6 +236,10 @@ def publish(name, workdir):
 
 def summary(exp, workdir, evaluation, result):
   lines = [f"== {exp.config}: results in {workdir} =="]
+  for n in exp.systems:
+    meta = dataset.load(workdir / "data" / f"{n}_train.npz").meta
+    lines.append(f"data {n}: {meta['episodes']} episodes x {meta['horizon']} steps, policy "
+                 f"{meta['policy']}, {meta.get('fallen_episodes', 0)} episodes fell")
   lines.append(f"MSNN (raw state space, n={evaluation.get('n')}), mean ± std over members:")
   for key, v in evaluation["paths"].items():
     lines.append(f"  {key:<32} {v['mean']:8.3f} ± {v['std']:.3f}")
@@ -250,7 +255,7 @@ def summary(exp, workdir, evaluation, result):
   print(text)
 
 
-def run_experiment(name, workdir, scale="cpu", force=False):
+def run_experiment(name, workdir, scale="cpu", force=False, policies=None):
   if name not in EXPERIMENTS:
     raise UserError(f"unknown experiment {name!r}; known: {', '.join(EXPERIMENTS)}")
   exp = EXPERIMENTS[name]
@@ -259,7 +264,7 @@ def run_experiment(name, workdir, scale="cpu", force=False):
     shutil.rmtree(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
   start = time.time()
-  files = stage_data(exp, workdir, scale)
+  files = stage_data(exp, workdir, scale, policies or {})
   model_dir = stage_train(exp, workdir, files, scale)
   evaluation = stage_evaluate(exp, workdir, model_dir, files)
   result = stage_analysis(exp, workdir, model_dir, files)
@@ -283,10 +288,16 @@ def main(argv=None):
                       help="cpu: ~30 min on 2 cores (default); full: the paper's scale (hours on "
                            "a CPU); smoke: a few steps of every stage, to test the pipeline")
   parser.add_argument("--force", action="store_true", help="start the workdir over")
+  parser.add_argument("--policy", action="append", default=[], metavar="SYSTEM=DIR",
+                      help="collect SYSTEM with the policy in DIR (default: the shipped one)")
   args = parser.parse_args(argv)
+  policies = dict(item.split("=", 1) for item in args.policy if "=" in item)
+  if len(policies) != len(args.policy):
+    parser.error("--policy takes SYSTEM=DIR")
   cli.enable_compilation_cache()
   try:
-    run_experiment(args.experiment, args.workdir, scale=args.scale, force=args.force)
+    run_experiment(args.experiment, args.workdir, scale=args.scale, force=args.force,
+                   policies=policies)
   except UserError as e:
     sys.stderr.write(f"pipeline {args.experiment}: error: {e}\n")
     return 2
