@@ -1,5 +1,7 @@
-"""Stage 2 of the walker2d policy: warm-started from stage 1 (ppo_walker2d.py, which learned to
-stay up but walked at ~0.15 m/s), with more weight on the speed term so the gait moves at 1 m/s."""
+"""A second stage tried for walker2d, NOT the shipped policy: warm-started from the shipped
+stage-1 policy (ppo_walker2d.py: stays up, but walks at ~0.15 m/s) with more weight on the speed
+term. In the 1M steps it ran (stopped to give the CPU to the ostrich) the eval speed went only
+from 0.17 to 0.19 m/s, so it was not continued."""
 
 import importlib.util
 import pathlib
@@ -11,7 +13,7 @@ def get_config():
   base = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(base)
   c = base.get_config()
-  c.restore_from = "experiments/policies/walker2d_stage1"
+  c.restore_from = "experiments/policies/walker2d"
   c.reward_velocity = 0.4
   c.reward_orientation = 0.05
   c.reward_pose = 0.55
