@@ -35,9 +35,15 @@ def test_env_builds_jits_and_steps(walker_env):
   np.testing.assert_array_equal(np.asarray(again.obs), np.asarray(s2.obs))
 
 
+def _state(phase, dim=17):
+  """A State without physics data: observation and targets read only s and phase."""
+  return systems.State(data=None, s=jax.random.normal(jax.random.PRNGKey(phase), (dim,)),
+                       phase=jnp.asarray(phase, jnp.int32), t=jnp.asarray(0, jnp.int32))
+
+
 def test_observation_is_state_then_phase_one_hot():
   system = systems.get("walker2d")
-  st = system.reset(jax.random.PRNGKey(1), 7)
+  st = _state(7)
   o = np.asarray(obs.observe(system, st))
   np.testing.assert_array_equal(o[:17], np.asarray(st.s))
   assert o[17:].argmax() == 7 and o[17:].sum() == 1.0
@@ -45,7 +51,7 @@ def test_observation_is_state_then_phase_one_hot():
 
 def test_pd_targets_offset_scaled_and_clipped():
   system = systems.get("walker2d")
-  st = system.reset(jax.random.PRNGKey(1), 3)
+  st = _state(3)
   ref = np.asarray(system.reference_action(3))
   np.testing.assert_allclose(np.asarray(obs.pd_targets(system, st, jnp.zeros(6))), ref, atol=1e-6)
   a = jnp.full(6, 0.2)
