@@ -11,8 +11,11 @@ SCALE := $(if $(FULL),--scale full,)
 
 setup: $(STAMP)
 
+PYTHON ?= python3
+
 $(STAMP): pyproject.toml
-	python3 -m venv .venv
+	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "l2cds-jax needs Python 3.11 (jax 0.9.2 + brax 0.14.2); set PYTHON=python3.11")'
+	$(PYTHON) -m venv .venv
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
@@ -37,7 +40,7 @@ WEDGES_DIR ?= runs/wedges
 # Wedge particles contract by 0.9 per step: no burn-in, no pushes, 15 recorded steps.
 WEDGES_COLLECT := --burn-in 0 --push-every 0 --horizon 15
 
-.PHONY: wedges bench-train
+.PHONY: bench-train
 
 wedges: $(STAMP)
 	$(PY) -m l2cds_jax.cli collect --system wedges_a --episodes 400 $(WEDGES_COLLECT) --seed 0 --out $(WEDGES_DIR)/wedges_a.npz --force

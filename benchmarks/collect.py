@@ -1,6 +1,7 @@
 """Collector throughput: MJX (jax.vmap over R episodes of one lax.scan) against native MuJoCo
-(`mujoco.rollout`, one MjData per thread) stepping the same walker2d model under the same PD
-servos, the same reference targets plus the same action noise, for the same number of steps.
+(`mujoco.rollout`, one MjData per thread) stepping the same walker2d model from the same start
+states, under the same PD servos, reference targets and action noise, for the same number of
+steps.
 
   .venv/bin/python benchmarks/collect.py [--episodes 64 256 1024] [--steps 100] [--repeats 3]
 
@@ -40,16 +41,22 @@ def time_mjx(system, episodes, steps, repeats):
   return statistics.median(times), compile_s
 
 
+def reset_states(system, episodes):
+  """qpos, qvel of the collector's own start states (the keys `collect` gives episodes)."""
+  keys = jax.vmap(lambda e: jax.random.fold_in(jax.random.PRNGKey(0), e))(jnp.arange(episodes))
+  states = jax.jit(jax.vmap(lambda k: system.reset(jax.random.split(k)[0])))(keys)
+  return np.asarray(states.data.qpos), np.asarray(states.data.qvel)
+
+
 def time_native(system, episodes, steps, repeats, nthread):
   model = system.mj_model
   data = mujoco.MjData(model)
-  data.qpos[:] = np.asarray(system.ref_qpos[0])
-  data.qvel[:] = np.asarray(system.ref_qvel[0])
-  mujoco.mj_forward(model, data)
   spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-  state0 = np.empty(mujoco.mj_stateSize(model, spec))
-  mujoco.mj_getState(model, data, state0, spec)
-  initial = np.tile(state0, (episodes, 1))
+  initial = np.empty((episodes, mujoco.mj_stateSize(model, spec)))
+  for e, (qpos, qvel) in enumerate(zip(*reset_states(system, episodes))):
+    data.qpos[:], data.qvel[:] = qpos, qvel
+    mujoco.mj_forward(model, data)
+    mujoco.mj_getState(model, data, initial[e], spec)
   # The same open-loop controller: reference targets of the next phase, plus noise, held for
   # `substeps` physics steps.
   phases = (np.arange(steps) + 1) % 20

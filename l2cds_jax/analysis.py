@@ -20,10 +20,16 @@ from l2cds_jax.systems.base import CYCLE_STEPS
 
 def perturbation_regression(run, source, target, s_source, *, push_index_source,
                             push_index_target, width=1.0, draws=10, seed=0, member=0):
-  """Slopes and p-values of target root x-velocity ~ source root x-velocity (appendix B).
+  """Target root x-velocity ~ source root x-velocity under perturbation (appendix B).
 
-  Each state gets `draws` copies with U(-width, width) added to its root x-velocity."""
+  Each state gets `draws` copies with U(-width, width) added to its root x-velocity. Reports the
+  paper's two fits (through the origin, and with an intercept) and a third that answers the
+  question more directly: the within-state slope, how the corresponded velocity responds to the
+  perturbation of one state (x and y centred per state), with its p-value from a t-test over the
+  per-state slopes — the draws of one state are not independent, so the pooled fits' p-values
+  (n = states x draws) overstate significance."""
   rng = np.random.default_rng(seed)
+  n_states = len(s_source)
   s = np.repeat(np.asarray(s_source, np.float32), draws, axis=0)
   s[:, push_index_source] += rng.uniform(-width, width, len(s)).astype(np.float32)
   x = s[:, push_index_source].astype(np.float64)
@@ -33,12 +39,18 @@ def perturbation_regression(run, source, target, s_source, *, push_index_source,
   beta = float(np.dot(x, y) / np.dot(x, x))
   resid = y - beta * x
   se = float(np.sqrt(resid @ resid / (len(x) - 1) / np.dot(x, x)))
-  p_origin = float(2 * stats.t.sf(abs(beta / se), len(x) - 1)) if se > 0 else 0.0
+  p_origin = float(2 * stats.t.sf(abs(beta / se), len(x) - 1)) if se > 0 else float("nan")
+  xs, ys = x.reshape(n_states, draws), y.reshape(n_states, draws)
+  xc, yc = xs - xs.mean(axis=1, keepdims=True), ys - ys.mean(axis=1, keepdims=True)
+  per_state = np.sum(xc * yc, axis=1) / np.sum(xc * xc, axis=1)
+  within = {"beta": float(np.sum(xc * yc) / np.sum(xc * xc)), "n_states": int(n_states),
+            "p": float(stats.ttest_1samp(per_state, 0.0).pvalue)}
   return {
       "n": int(len(x)),
       "no_intercept": {"beta": beta, "se": se, "p": p_origin},
       "intercept": {"beta0": float(fit.intercept), "beta1": float(fit.slope),
                     "se1": float(fit.stderr), "p": float(fit.pvalue), "r": float(fit.rvalue)},
+      "within_state": within,
       "x": x, "y": y,
   }
 

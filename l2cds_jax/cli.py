@@ -34,7 +34,9 @@ def build_parser():
     try:
       module = importlib.import_module(name)
     except ModuleNotFoundError as e:
-      if e.name != name:
+      # Skip only the verb's own module (or its package) being absent, not a broken import
+      # inside it.
+      if not (name == e.name or name.startswith(f"{e.name}.")) or not e.name.startswith("l2cds_jax."):
         raise
       continue  # a verb whose module has not landed yet
     module.add_cli(sub)

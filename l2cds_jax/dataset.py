@@ -2,7 +2,8 @@
 
 An npz file with
   s        (N, d) float32   state at t
-  s_next   (N, d) float32   state at t + 1 (never across a reset)
+  s_next   (N, d) float32   state at t + 1 (never across a reset; where a push comes between
+                            two steps, s_next is the state before it and the next row's s after)
   phase    (N,)   int32     phase clock of `s`, in [0, CYCLE_STEPS)
   episode  (N,)   int32     episode index of the pair
   state_names (d,) str
@@ -17,6 +18,7 @@ import numpy as np
 
 from l2cds_jax import paths
 from l2cds_jax.errors import UserError
+from l2cds_jax.systems.base import CYCLE_STEPS
 
 KEYS = ("s", "s_next", "phase", "episode", "state_names", "meta")
 
@@ -81,6 +83,11 @@ def load(path, expect_dim=None, require_finite=True) -> Dataset:
   for k in ("phase", "episode"):
     if arrays[k].shape != (n,):
       raise UserError(f"{path}: key '{k}' must have shape ({n},), got {arrays[k].shape}")
+  phase = arrays["phase"]
+  if not np.issubdtype(phase.dtype, np.integer):
+    raise UserError(f"{path}: key 'phase' must hold integers, got {phase.dtype}")
+  if n and (phase.min() < 0 or phase.max() >= CYCLE_STEPS):
+    raise UserError(f"{path}: key 'phase' must lie in [0, {CYCLE_STEPS}), got [{phase.min()}, {phase.max()}]")
   names = tuple(str(x) for x in arrays["state_names"])
   if len(names) != d:
     raise UserError(f"{path}: key 'state_names' has {len(names)} names for state size {d}")

@@ -76,7 +76,8 @@ def load(system: str) -> Gait:
   prv[0, 0] -= advance
   qvel = (nxt - prv) / (2 * CONTROL_DT)
   if advance == 0.0:
-    # The walker's keyframes carry no forward travel; start it at the speed it is asked for.
+    # The ostrich's keyframes carry no forward travel (the walker's advance 1 m per cycle);
+    # start it at the speed the walking reward asks for.
     qvel[:, 0] = TARGET_SPEED
   return Gait(joint_names=names, qpos=qpos.astype(np.float32), qvel=qvel.astype(np.float32),
               advance=float(advance))

@@ -24,7 +24,7 @@ from l2cds_jax.errors import UserError
 TEST_SEED = 1000  # test data: another seed, otherwise the same protocol
 TEST_EPISODES = 5  # x 200 steps = the paper's n = 1000 test states
 # A few steps of everything, for the pipeline's own test: not a result.
-SMOKE = dict(episodes=2, test_episodes=1, collect=("--horizon", "40", "--burn-in", "5"), overrides=(
+SMOKE = dict(episodes=2, test_episodes=1, horizon=40, burn_in=5, overrides=(
     "--config.train.steps=2", "--config.train.batch_size=64", "--config.train.checkpoint_every=1",
     "--config.train.log_every=1", "--config.model.hidden=(32,32)"))
 
@@ -65,6 +65,28 @@ def call(argv):
     raise UserError(f"stage `l2cds {' '.join(argv[:1])}` failed (exit code {rc}); see above")
 
 
+def write_text(path, text):
+  """Atomic: a run killed mid-write leaves the old file or none, never half of one."""
+  from l2cds_jax import paths
+
+  with paths.atomic_path(path, force=True) as tmp:
+    tmp.write_text(text)
+
+
+def check_provenance(name, workdir, scale, policies):
+  """Records what a workdir is made of; refuses to reuse one made with other settings, since
+  every stage reuses the outputs it finds."""
+  wanted = {"experiment": name, "scale": scale, "policies": dict(sorted(policies.items()))}
+  record = workdir / "pipeline.json"
+  if record.exists():
+    had = json.loads(record.read_text())
+    if had != wanted:
+      raise UserError(f"{workdir} was made with {json.dumps(had)}, not {json.dumps(wanted)}; "
+                      "pass --force to start it over, or choose another --workdir")
+  else:
+    write_text(record, json.dumps(wanted, indent=1) + "\n")
+
+
 def stage_data(exp, workdir, scale, policies):
   files = {}
   train_episodes = {"full": 500, "cpu": exp.cpu_episodes, "smoke": SMOKE["episodes"]}[scale]
@@ -76,10 +98,12 @@ def stage_data(exp, workdir, scale, policies):
       if out.exists():
         log(f"data: reusing {out}")
         continue
-      horizon = SMOKE["collect"][1] if scale == "smoke" else "200"
+      horizon = SMOKE["horizon"] if scale == "smoke" else 200
       log(f"data: collecting {name} {split} ({episodes} episodes x {horizon} steps, seed {seed})")
       call(["collect", "--system", name, "--episodes", str(episodes), "--seed", str(seed),
-            "--out", str(out), *(SMOKE["collect"] if scale == "smoke" else ()),
+            "--out", str(out),
+            *(("--horizon", str(SMOKE["horizon"]), "--burn-in", str(SMOKE["burn_in"]))
+              if scale == "smoke" else ()),
             *(("--policy", policies[name]) if name in policies else ())])
   fell = {n: dataset.load(files[n, "train"]).meta.get("fallen_episodes", 0) for n in exp.systems}
   for n, f in fell.items():
@@ -96,12 +120,15 @@ def stage_train(exp, workdir, files, scale):
     return model_dir
   argv = ["train", "--config", exp.config, "--workdir", str(model_dir)]
   argv += [f"--data={n}={files[n, 'train']}" for n in exp.systems]
-  if (model_dir / "model.json").exists():
-    argv.append("--resume")
+  checkpoints = model_dir / "checkpoints"
+  if checkpoints.is_dir() and any(p.name.isdigit() for p in checkpoints.iterdir()):
+    argv.append("--resume")  # continue an interrupted run from its last checkpoint
+  elif model_dir.exists():
+    argv.append("--force")   # killed before its first checkpoint: nothing to keep
   argv += {"full": [], "cpu": list(exp.cpu_overrides), "smoke": list(SMOKE["overrides"])}[scale]
   log(f"train: {' '.join(argv[1:])}")
   call(argv)
-  (model_dir / "DONE").write_text("")
+  write_text(model_dir / "DONE", "")
   return model_dir
 
 
@@ -150,7 +177,7 @@ def stage_analysis(exp, workdir, model_dir, files):
         push_index_target=systems.get(dst).push_index, width=systems.get(src).push_scale or 1.0)
     np.savez(workdir / f"perturbation_{src}_{dst}.npz", x=reg.pop("x"), y=reg.pop("y"))
     result["perturbation"][key] = reg
-  out.write_text(json.dumps(result, indent=1))
+  write_text(out, json.dumps(result, indent=1))
   return result
 
 
@@ -195,7 +222,7 @@ def stage_figures(exp, workdir, model_dir, files, result):
   render.save_video(frames, videos / f"{a}_to_{b}.mp4")
   shown = list(range(0, min(len(frames), 100), 10))
   render.save_filmstrip(frames[shown], plots / f"{a}_to_{b}.png", labels=[f"t={t}" for t in shown])
-  (plots / "DONE").write_text("")
+  write_text(plots / "DONE", "")
 
 
 def stage_table(exp, workdir, evaluation, result, scale):
@@ -211,11 +238,10 @@ def stage_table(exp, workdir, evaluation, result, scale):
           f"{evaluation['n']} test states (seed {TEST_SEED}), mean ± std over seeds; R is the "
           "phase consistency of each cross projection (1 = constant timing).")
   text = tables.ablation_markdown(evaluation, result, note)
-  (workdir / "ablation.md").write_text(text)
+  write_text(workdir / "ablation.md", text)
   if scale != "smoke":
     target = paths.EXPERIMENTS_DIR / exp.table
-    with paths.atomic_path(target, force=True) as tmp:
-      tmp.write_text(text)
+    write_text(target, text)
     log(f"table: wrote {target}")
   print(text)
 
@@ -234,8 +260,8 @@ def publish(name, workdir):
   log(f"published figures and results to {target}")
 
 
-def summary(exp, workdir, evaluation, result):
-  lines = [f"== {exp.config}: results in {workdir} =="]
+def summary(exp, workdir, evaluation, result, scale):
+  lines = [f"== {exp.config} (scale {scale}, {evaluation['step']} training steps): results in {workdir} =="]
   for n in exp.systems:
     meta = dataset.load(workdir / "data" / f"{n}_train.npz").meta
     lines.append(f"data {n}: {meta['episodes']} episodes x {meta['horizon']} steps, policy "
@@ -247,11 +273,13 @@ def summary(exp, workdir, evaluation, result):
     rs = [m["R"] for m in members.values()]
     lines.append(f"phase consistency {key}: R = {np.mean(rs):.3f} (1 = constant timing)")
   for key, r in result["perturbation"].items():
+    w = r["within_state"]
     lines.append(f"perturbation {key}: beta = {r['no_intercept']['beta']:.3f} "
                  f"(p = {r['no_intercept']['p']:.1e}); beta1 = {r['intercept']['beta1']:.3f} "
-                 f"(p = {r['intercept']['p']:.1e})")
+                 f"(p = {r['intercept']['p']:.1e}); within-state slope {w['beta']:.3f} "
+                 f"(p = {w['p']:.1e}, {w['n_states']} states)")
   text = "\n".join(lines)
-  (workdir / "summary.txt").write_text(text + "\n")
+  write_text(workdir / "summary.txt", text + "\n")
   print(text)
 
 
@@ -263,6 +291,7 @@ def run_experiment(name, workdir, scale="cpu", force=False, policies=None):
   if force and workdir.exists():
     shutil.rmtree(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
+  check_provenance(name, workdir, scale, policies or {})
   start = time.time()
   files = stage_data(exp, workdir, scale, policies or {})
   model_dir = stage_train(exp, workdir, files, scale)
@@ -273,7 +302,7 @@ def run_experiment(name, workdir, scale="cpu", force=False, policies=None):
     stage_figures(exp, workdir, model_dir, files, result)
   if exp.table:
     stage_table(exp, workdir, evaluation, result, scale)
-  summary(exp, workdir, evaluation, result)
+  summary(exp, workdir, evaluation, result, scale)
   if scale != "smoke":
     publish(name, workdir)
   log(f"done in {time.time() - start:.0f} s")
@@ -291,9 +320,17 @@ def main(argv=None):
   parser.add_argument("--policy", action="append", default=[], metavar="SYSTEM=DIR",
                       help="collect SYSTEM with the policy in DIR (default: the shipped one)")
   args = parser.parse_args(argv)
-  policies = dict(item.split("=", 1) for item in args.policy if "=" in item)
-  if len(policies) != len(args.policy):
-    parser.error("--policy takes SYSTEM=DIR")
+  policies = {}
+  for item in args.policy:
+    system, _, directory = item.partition("=")
+    if not directory:
+      parser.error(f"--policy {item}: expected SYSTEM=DIR")
+    if args.experiment in EXPERIMENTS and system not in EXPERIMENTS[args.experiment].systems:
+      parser.error(f"--policy {item}: {system!r} is not a system of {args.experiment} "
+                   f"({', '.join(EXPERIMENTS[args.experiment].systems)})")
+    if system in policies:
+      parser.error(f"--policy {item}: {system} given twice")
+    policies[system] = directory
   cli.enable_compilation_cache()
   try:
     run_experiment(args.experiment, args.workdir, scale=args.scale, force=args.force,

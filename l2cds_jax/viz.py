@@ -8,7 +8,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from l2cds_jax import paths, render  # noqa: E402
-from l2cds_jax.systems.base import CONTROL_DT  # noqa: E402
+from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS  # noqa: E402
 
 COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 
@@ -71,6 +71,9 @@ def plot_perturbation(results, path):
     c = r["intercept"]
     ax.plot(xs, c["beta0"] + c["beta1"] * xs, color="tab:orange",
             label=f"y = β0+β1x: β1={c['beta1']:.3f}, p={c['p']:.1e}")
+    if "within_state" in r:
+      w = r["within_state"]
+      ax.plot([], [], " ", label=f"within-state slope {w['beta']:.3f}, p={w['p']:.1e}")
     src, dst = key.split(">")
     ax.set_xlabel(f"{src} root x-velocity (perturbed)")
     ax.set_ylabel(f"corresponded {dst} root x-velocity")
@@ -80,13 +83,14 @@ def plot_perturbation(results, path):
   _save(fig, path)
 
 
-def plot_phase_offsets(offsets, path, cycle=20):
-  """offsets: {label: Δφ array}; a histogram per label."""
+def plot_phase_offsets(offsets, path):
+  """offsets: {label: Δφ array}; a histogram per label, titled with its consistency R."""
+  from l2cds_jax.analysis import phase_consistency
+
   fig, axes = plt.subplots(1, len(offsets), figsize=(4 * len(offsets), 3), squeeze=False)
   for ax, (label, off) in zip(axes[0], offsets.items()):
-    z = np.exp(2j * np.pi * np.asarray(off) / cycle).mean()
-    ax.hist(off, bins=np.arange(cycle + 1) - 0.5, color="tab:green")
-    ax.set_title(f"{label}: R = {abs(z):.2f}", fontsize=9)
+    ax.hist(off, bins=np.arange(CYCLE_STEPS + 1) - 0.5, color="tab:green")
+    ax.set_title(f"{label}: R = {phase_consistency(off)['R']:.2f}", fontsize=9)
     ax.set_xlabel("phase offset Δφ (control steps)")
   fig.tight_layout()
   _save(fig, path)

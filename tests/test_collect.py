@@ -54,19 +54,27 @@ def test_no_pair_spans_a_reset_and_layout():
   np.testing.assert_array_equal(data.phase[1:][same], (data.phase[:-1][same] + 1) % 20)
 
 
-def test_vmapped_rollout_equals_each_episode_alone():
-  system = systems.get("pendulum")
-  protocol = collect.Protocol(seed=9, **SMALL).resolved(system)
+@pytest.mark.parametrize("name, small, atol", [
+    ("pendulum", SMALL, 1e-5),
+    # A walker with contacts, noise and a push at t = 1. Batched and lone programs are fused
+    # differently by XLA, so they agree to float precision (~1e-6), and a biped's contact and
+    # joint-limit events amplify that chaotically within a few steps (measured: up to 2e-4 after two
+    # steps, 0.5 after three, both programs physically valid): compare two steps only.
+    ("walker2d", dict(episodes=2, horizon=2, burn_in=0, push_every=1), 1e-3),
+])
+def test_vmapped_rollout_equals_each_episode_alone(name, small, atol):
+  system = systems.get(name)
+  protocol = collect.Protocol(seed=9, **small).resolved(system)
   data = collect.collect(system, system.controller, protocol, chunk=2, progress=False)
   steps = protocol.burn_in + protocol.horizon
-  for e in (0, 3, 4):
+  for e in sorted({0, protocol.episodes // 2, protocol.episodes - 1}):
     key = jax.random.fold_in(jax.random.PRNGKey(protocol.seed), e)
     s, s_next, _, _ = jax.jit(lambda k: collect.rollout(
         system, system.controller, k, steps=steps, action_noise=protocol.action_noise,
         push_every=protocol.push_every, push_scale=protocol.push_scale))(key)
     rows = data.episode == e
-    np.testing.assert_allclose(data.s[rows], np.asarray(s)[protocol.burn_in:], rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(data.s_next[rows], np.asarray(s_next)[protocol.burn_in:], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(data.s[rows], np.asarray(s)[protocol.burn_in:], rtol=1e-5, atol=atol)
+    np.testing.assert_allclose(data.s_next[rows], np.asarray(s_next)[protocol.burn_in:], rtol=1e-5, atol=atol)
 
 
 def test_pushes_change_the_pushed_velocity():
@@ -110,6 +118,15 @@ def test_cli_refuses_bad_input(tmp_path, capsys, args, message):
   assert rc == 2
   assert message in err and err.count("\n") == 1
   assert list(tmp_path.iterdir()) == []
+
+
+def test_load_refuses_a_phase_out_of_range(tmp_path):
+  data = small_dataset()
+  bad = dataset.Dataset(s=data.s, s_next=data.s_next, phase=data.phase + 20,
+                        episode=data.episode, state_names=data.state_names, meta=data.meta)
+  dataset.save(tmp_path / "bad.npz", bad)
+  with pytest.raises(Exception, match=r"key 'phase' must lie in \[0, 20\)"):
+    dataset.load(tmp_path / "bad.npz")
 
 
 def test_cli_refuses_to_overwrite(tmp_path, capsys):

@@ -22,6 +22,10 @@ def test_pipeline_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
   assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "smoke"]) == 0
   second = capsys.readouterr().out
   assert "reusing" in second and "collecting" not in second
+  # A workdir made at one scale is not silently reused at another.
+  assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "cpu"]) == 2
+  err = capsys.readouterr().err
+  assert "was made with" in err and "--force" in err and err.count("\n") == 1
 
 
 def test_pipeline_refuses_an_unknown_experiment(tmp_path, capsys):

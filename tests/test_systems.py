@@ -61,9 +61,14 @@ def test_gait_is_closed_and_mirrored(name):
     if n.endswith("_r"):
       j = names.index(n[:-2] + "_l")
       np.testing.assert_allclose(gait.qpos[half:, i], gait.qpos[:half, j])
-  # Central differences of a linear segment recover its slope between keyframes.
+  # Root x: the walker's keyframes advance 1 m per cycle, so its central differences are 1 m/s
+  # everywhere (wrap included); the ostrich's do not advance and get the commanded 1 m/s.
   np.testing.assert_allclose(gait.qvel[:, 0], 1.0, atol=1e-5)
   assert gait.qpos.shape == (CYCLE_STEPS, len(names))
+  # Closed cycle: the velocity at the wrap is the central difference across it.
+  dt = 0.05
+  wrap = (gait.qpos[0, 3:] - gait.qpos[-2, 3:]) / (2 * dt)
+  np.testing.assert_allclose(gait.qvel[-1, 3:], wrap, rtol=1e-4, atol=1e-4)
 
 
 def test_reset_starts_near_the_reference_pose():

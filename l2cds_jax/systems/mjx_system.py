@@ -53,6 +53,8 @@ class MjxSystem(System):
     self.nq, self.nv = self.mj_model.nq, self.mj_model.nv
     pos_names = self.joint_names[1:] if self.nq > 1 else self.joint_names
     self.state_names = tuple(f"q_{n}" for n in pos_names) + tuple(f"v_{n}" for n in self.joint_names)
+    # A push changes qvel[0]: the root x-velocity of a biped, θ̇ of the pendulum.
+    self.push_index = len(pos_names)
 
   def state_vector(self, data) -> jax.Array:
     qpos = data.qpos[1:] if self.nq > 1 else data.qpos
@@ -72,13 +74,5 @@ class MjxSystem(System):
     return self._state(data, next_phase(state.phase), state.t + 1)
 
   def push(self, state, delta):
-    data = state.data.replace(qvel=state.data.qvel.at[self.push_qvel_index].add(delta))
+    data = state.data.replace(qvel=state.data.qvel.at[0].add(delta))
     return state.replace(data=data, s=self.state_vector(data))
-
-  @property
-  def push_qvel_index(self) -> int:
-    return 0  # root x-velocity for a biped, θ̇ for the pendulum
-
-  @property
-  def push_index(self) -> int:
-    return (self.nq - 1 if self.nq > 1 else self.nq) + self.push_qvel_index
