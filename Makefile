@@ -72,8 +72,11 @@ ablation: $(STAMP)
 policies: $(STAMP)
 	.venv/bin/l2cds policy train --system walker2d --out experiments/policies/walker2d \
 	  --command "make policies (l2cds policy train --system walker2d --out experiments/policies/walker2d)"
+	.venv/bin/l2cds policy train --system ostrich2d --out experiments/policies/ostrich2d_stage1 \
+	  --command "make policies (l2cds policy train --system ostrich2d --out experiments/policies/ostrich2d_stage1)"
 	.venv/bin/l2cds policy train --system ostrich2d --out experiments/policies/ostrich2d \
-	  --command "make policies (l2cds policy train --system ostrich2d --out experiments/policies/ostrich2d)"
+	  --command "make policies (stage 2, warm start from ostrich2d_stage1)" \
+	  restore_from=experiments/policies/ostrich2d_stage1 num_timesteps=5000000 num_evals=6 seed=1
 	for s in walker2d ostrich2d; do \
 	  .venv/bin/l2cds policy evaluate --system $$s --json experiments/policies/$$s/evaluation.json \
 	    --png docs/$${s}_walking.png --mp4 docs/$${s}_walking.mp4 || exit 1; \
