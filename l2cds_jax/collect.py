@@ -91,7 +91,7 @@ def collect(system, policy, protocol: Protocol, chunk=256, policy_name="controll
   steps = p.burn_in + p.horizon
   chunk = min(chunk, p.episodes)
   base = jax.random.PRNGKey(p.seed)
-  parts, fell = [], 0
+  parts, fell, diverged = [], 0, []
   n_chunks = -(-p.episodes // chunk)
   bar = _progress(n_chunks, f"collect {system.name}", enabled=progress and n_chunks > 1)
   for c in range(n_chunks):
@@ -102,18 +102,29 @@ def collect(system, policy, protocol: Protocol, chunk=256, policy_name="controll
         policy=policy, steps=steps, push_every=p.push_every))
     keep = ids < p.episodes  # the last chunk is padded to the compiled size
     fell += int(fallen[keep].any(axis=1).sum())
+    # A biped that fell through the floor (only its feet collide) can drive the solver to
+    # infinity; such an episode is dropped whole, so the data stay finite and pair-consistent.
+    finite = np.isfinite(s).all(axis=(1, 2)) & np.isfinite(s_next).all(axis=(1, 2))
+    diverged.extend(int(e) for e in ids[keep & ~finite])
+    keep &= finite
     sl = slice(p.burn_in, None)
     parts.append((s[keep, sl], s_next[keep, sl], phase[keep, sl], ids[keep]))
     bar(c + 1)
   s, s_next, phase, ids = (np.concatenate(x) for x in zip(*parts))
   d = system.state_dim
   episode = np.repeat(ids, p.horizon)
+  if not len(ids):
+    raise UserError(f"every episode of {system.name} diverged (non-finite states); nothing to write")
   meta = {
       "system": system.name, "dt": CONTROL_DT, "cycle_steps": CYCLE_STEPS, "seed": p.seed,
       "episodes": p.episodes, "horizon": p.horizon, "burn_in": p.burn_in,
       "action_noise": p.action_noise, "push_every": p.push_every, "push_scale": p.push_scale,
-      "policy": policy_name, "fallen_episodes": fell, "version": __version__,
+      "policy": policy_name, "fallen_episodes": fell, "dropped_episodes": diverged,
+      "version": __version__,
   }
+  if diverged:
+    sys.stderr.write(f"collect {system.name}: dropped {len(diverged)} episode(s) whose simulation "
+                     f"diverged (non-finite states): {diverged[:10]}\n")
   return dataset.Dataset(
       s=s.reshape(-1, d), s_next=s_next.reshape(-1, d), phase=phase.reshape(-1),
       episode=episode, state_names=system.state_names, meta=meta)

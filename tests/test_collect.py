@@ -163,3 +163,19 @@ def test_cli_refuses_missing_or_malformed_xml(tmp_path, xml, message):
   lines = proc.stderr.strip().splitlines()
   assert len(lines) == 1 and message in lines[0]
   assert not out.exists()
+
+
+def test_diverged_episodes_are_dropped_whole(capsys):
+  system = systems.get("wedges_a")
+  protocol = collect.Protocol(episodes=12, horizon=5, burn_in=0, push_every=0, seed=3)
+  clean = collect.collect(system, system.controller, protocol, chunk=4, progress=False)
+  start_x = clean.s.reshape(12, 5, 2)[:, 0, 0]
+  # A policy that blows up every episode starting right of x = 0.8.
+  nan_right = lambda state: jax.numpy.where(state.s[0] > 0.8, jax.numpy.nan, 0.0) * jax.numpy.ones(2)
+  data = collect.collect(system, nan_right, protocol, chunk=4, progress=False)
+  expected = [int(e) for e in np.flatnonzero(start_x > 0.8)]
+  assert 0 < len(expected) < 12
+  assert data.meta["dropped_episodes"] == expected
+  assert np.isfinite(data.s).all() and np.isfinite(data.s_next).all()
+  assert sorted(set(data.episode)) == sorted(set(range(12)) - set(expected))
+  assert "dropped" in capsys.readouterr().err
