@@ -48,8 +48,8 @@ EXPERIMENTS = {
         ("--config.train.steps=3000", "--config.train.checkpoint_every=500")),
     "ablation": Experiment(
         "ablation", ("walker2d", "ostrich2d"),
-        ("--config.train.steps=1000", "--config.train.batch_size=1024",
-         "--config.train.checkpoint_every=250"), figures=False,
+        ("--config.train.steps=500", "--config.train.batch_size=1024",
+         "--config.train.checkpoint_every=100"), figures=False,
         table="results/ablation_walker_ostrich.md"),
 }
 
@@ -108,8 +108,8 @@ def stage_data(exp, workdir, scale, policies):
   fell = {n: dataset.load(files[n, "train"]).meta.get("fallen_episodes", 0) for n in exp.systems}
   for n, f in fell.items():
     if f:
-      log(f"data: WARNING {f} {n} training episodes fell (no shipped walking policy?): "
-          "the correspondence is learned on falling motions")
+      log(f"data: WARNING {f} of the {n} training episodes fell (a policy that falls under "
+          "the protocol's noise and pushes, or none): falls are part of the data")
   return files
 
 
