@@ -10,6 +10,7 @@ medians over repeats, each measured in this run. Pushes are off in both (rollout
 them without splitting the call); compile time is excluded and reported separately.
 """
 
+import l2cds_jax  # noqa: F401  (first: quiets XLA's C++ log before jax loads)
 import argparse
 import os
 import statistics

@@ -16,6 +16,7 @@ Every figure is the median of `--repeats` timed rounds after a warm-up, the runn
 round-robin so that load from other processes falls on all alike; ratios are of medians.
 """
 
+import l2cds_jax  # noqa: F401  (first: quiets XLA's C++ log before jax loads)
 import argparse
 import functools
 import os
