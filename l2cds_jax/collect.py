@@ -20,6 +20,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tqdm
 
 from l2cds_jax import __version__, dataset, systems
 from l2cds_jax.errors import UserError
@@ -93,7 +94,8 @@ def collect(system, policy, protocol: Protocol, chunk=256, policy_name="controll
   base = jax.random.PRNGKey(p.seed)
   parts, fell, diverged = [], 0, []
   n_chunks = -(-p.episodes // chunk)
-  bar = _progress(n_chunks, f"collect {system.name}", enabled=progress and n_chunks > 1)
+  bar = tqdm.tqdm(total=n_chunks, desc=f"collect {system.name}", unit="chunk",
+                  disable=not (progress and n_chunks > 1))
   for c in range(n_chunks):
     ids = np.arange(c * chunk, (c + 1) * chunk)
     keys = jax.vmap(lambda e: jax.random.fold_in(base, e))(jnp.asarray(ids))
@@ -109,7 +111,8 @@ def collect(system, policy, protocol: Protocol, chunk=256, policy_name="controll
     keep &= finite
     sl = slice(p.burn_in, None)
     parts.append((s[keep, sl], s_next[keep, sl], phase[keep, sl], ids[keep]))
-    bar(c + 1)
+    bar.update()
+  bar.close()
   s, s_next, phase, ids = (np.concatenate(x) for x in zip(*parts))
   d = system.state_dim
   episode = np.repeat(ids, p.horizon)
@@ -128,18 +131,6 @@ def collect(system, policy, protocol: Protocol, chunk=256, policy_name="controll
   return dataset.Dataset(
       s=s.reshape(-1, d), s_next=s_next.reshape(-1, d), phase=phase.reshape(-1),
       episode=episode, state_names=system.state_names, meta=meta)
-
-
-def _progress(total, label, enabled):
-  """A minimal progress line on stderr (no-op when disabled)."""
-  start = time.time()
-
-  def update(done):
-    if enabled:
-      end = "\n" if done == total else "\r"
-      sys.stderr.write(f"{label}: {done}/{total} chunks, {time.time() - start:.0f} s{end}")
-      sys.stderr.flush()
-  return update
 
 
 def resolve_policy(system, policy_arg):

@@ -1,15 +1,17 @@
-"""PPO hyperparameters for the ostrich2d walking policy (brax ppo.train on MJX, 2-core CPU)."""
+"""PPO hyperparameters for the ostrich2d walking policy (brax ppo.train on MJX, 2-core CPU):
+the walker's (ppo_walker2d.py), except for the system, its reward weights and the budget."""
 
-import ml_collections
+import importlib.util
+import pathlib
 
 
 def get_config():
-  c = ml_collections.ConfigDict()
+  spec = importlib.util.spec_from_file_location(
+      "_ppo_walker2d_base", pathlib.Path(__file__).with_name("ppo_walker2d.py"))
+  base = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(base)
+  c = base.get_config()
   c.system = "ostrich2d"
-  c.seed = 0
-  c.restore_from = ""  # a policy directory to warm-start from ("": fresh networks)
-  # Env: PD-target offsets of up to action_scale rad around the reference of the next phase.
-  c.action_scale = 0.5
   # Reward weights (velocity, orientation, pose). The original's (0.05, 0.15, 0.8)
   # gave a policy that stepped in place (v_x ~ 0 after 4M steps): the speed term was too weak
   # to pay for progress, so velocity gets 0.35 here (the walker's 0.25 still gave v_x ~ 0 after
@@ -17,32 +19,6 @@ def get_config():
   c.reward_velocity = 0.35
   c.reward_orientation = 0.15
   c.reward_pose = 0.5
-  # Training perturbations: the collection's pushes (p = 1 m/s at a 1/61 rate) and a little
-  # target noise, so the policy learns to recover from what collection will do to it.
-  c.train_action_noise = 0.05
-  c.train_push_scale = 1.0
-  c.eval_action_noise = 0.05
-  c.eval_push_scale = 1.0
-  # PPO: 41k env steps per iteration, 64 minibatch updates of 2,560 samples each.
   c.num_timesteps = 7_000_000
-  c.episode_length = 1000
-  c.num_envs = 512
-  c.unroll_length = 20
-  c.batch_size = 128
-  c.num_minibatches = 16
-  c.num_updates_per_batch = 4
-  c.learning_rate = 5e-4
-  c.entropy_cost = 1e-3
-  c.discounting = 0.97
-  c.gae_lambda = 0.95
-  c.clipping_epsilon = 0.2
-  c.max_grad_norm = 1.0
-  c.reward_scaling = 1.0
-  c.normalize_observations = True
   c.num_evals = 8
-  c.num_eval_envs = 64
-  # Networks
-  c.policy_hidden = (128, 128)
-  c.value_hidden = (256, 256)
-  c.init_noise_std = 0.3
   return c
