@@ -148,6 +148,14 @@ def test_cli_rejects_bad_overrides(tmp_path):
                    "--config", str(tmp_path / "none.py")]) == 2
 
 
+def test_cli_refuses_to_train_over_a_policy(tmp_path, capsys):
+  from l2cds_jax import cli
+
+  (tmp_path / "checkpoint").mkdir()
+  assert cli.main(["policy", "train", "--system", "walker2d", "--out", str(tmp_path)]) == 2
+  assert "--force" in capsys.readouterr().err
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["walker2d", "ostrich2d"])
 def test_shipped_policy_meets_the_quality_bar(name):
@@ -160,3 +168,32 @@ def test_shipped_policy_meets_the_quality_bar(name):
   assert 1.0 - m["fall_rate"] >= 0.95, m
   assert abs(m["mean_speed"] - 1.0) <= 0.2, m
   assert m["gait_period"] == 20, m
+
+
+def test_lag_grows_standing_still_stays_zero_at_speed_and_restarts():
+  from l2cds_jax.policies.env import LAG_LEAK, update_lag
+  step = 0.05  # TARGET_SPEED * CONTROL_DT: the distance the moving point covers per step
+  lag = jnp.zeros(())
+  for t in range(2, 12):  # standing still: lag_n = step (1 - leak^n) / (1 - leak)
+    lag = update_lag(lag, 0.0, t)
+  np.testing.assert_allclose(float(lag), step * (1 - LAG_LEAK ** 10) / (1 - LAG_LEAK), rtol=1e-5)
+  assert float(update_lag(lag, 0.0, 1)) == pytest.approx(step)  # t = 1: a new episode
+  assert float(update_lag(jnp.zeros(()), step, 5)) == 0.0       # keeping pace: no lag
+  assert float(update_lag(jnp.zeros(()), 3 * step, 5)) == 0.0   # running ahead banks nothing
+  # A walker at 0.5 m/s settles at (1 - 0.5) step / (1 - leak) = 1.25 m: past a 0.5 m limit.
+  lag = jnp.zeros(())
+  for t in range(2, 400):
+    lag = update_lag(lag, 0.5 * step, t)
+  assert float(lag) == pytest.approx(0.5 * step / (1 - LAG_LEAK), rel=1e-3)
+
+
+def test_env_ends_an_episode_that_lags_behind():
+  env = BipedEnv("walker2d", lag_limit=1e-3)
+  s = jax.jit(env.reset)(jax.random.PRNGKey(3))
+  mid = s.pipeline_state.replace(t=jnp.asarray(5, jnp.int32))  # mid-episode, far behind
+  s = s.replace(pipeline_state=mid, info=dict(s.info, lag=jnp.asarray(10.0)))
+  s1 = jax.jit(env.step)(s, jnp.zeros(6))
+  assert float(s1.done) == 1.0 and float(s1.info["lag"]) > 1.0
+  # Same state without the limit: the episode goes on (the walker has not fallen).
+  s2 = jax.jit(BipedEnv("walker2d").step)(s, jnp.zeros(6))
+  assert float(s2.done) == 0.0

@@ -17,6 +17,8 @@ def _train(args, extra):
   if cfg.system != args.system:
     raise UserError(f"{config_path} is a config for {cfg.system!r}, not {args.system!r}")
   out = pathlib.Path(args.out)
+  if (out / "checkpoint").exists() and not args.force:
+    raise UserError(f"{out} already holds a policy; pass --force to train over it")
   print(f"training {args.system} -> {out} with {config_path}", flush=True)
   print(cfg, flush=True)
   t0 = time.time()
@@ -50,6 +52,7 @@ def add_cli(subparsers):
   t.add_argument("--out", required=True, help="policy directory to write")
   t.add_argument("--config", help="config file with get_config() "
                                   "(default experiments/policies/ppo_<system>.py)")
+  t.add_argument("--force", action="store_true", help="train over a policy already in --out")
   t.add_argument("--command", help=argparse_suppress(), default=None)
   t.set_defaults(func=_train, accepts_overrides=True)
 

@@ -3,7 +3,13 @@
 reset: reference state initialisation at a uniformly random phase (the system's own reset adds
 small noise). step: action -> PD targets around the reference (obs.pd_targets), optional
 training perturbations (Gaussian target noise, random root x-velocity pushes with the
-collection's distribution), one control step, the imitation reward, done on a fall.
+collection's distribution), one control step, the imitation reward, done on a fall, and
+(optionally) done once the biped lags too far behind a point moving at the target speed.
+
+The lag is the distance the root fell short of TARGET_SPEED, leaky so that a push's setback is
+forgiven over a few seconds: lag <- max(0, leak * lag + (TARGET_SPEED * dt - dx)). At a steady
+speed v it settles at (1 - v) dt / (1 - leak), so a limit L ends every episode slower than
+1 - L (1 - leak) / dt m/s (0.8 m/s at the defaults): stepping in place no longer pays.
 
 brax's training wrapper (vmap, episode length, auto-reset) goes on top; `pipeline_state` holds
 our System State, so the auto-reset `where` works on it as on any pytree.
@@ -16,9 +22,17 @@ from brax.envs import base as brax_base
 from l2cds_jax import systems
 from l2cds_jax.policies import obs as obs_lib
 from l2cds_jax.policies import reward as reward_lib
-from l2cds_jax.systems.base import CYCLE_STEPS
+from l2cds_jax.gaits import TARGET_SPEED
+from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 
 PUSH_PERIOD = 61  # control steps between pushes in the collection protocol
+LAG_LEAK = 0.98   # per control step: a setback is forgiven with a time constant of 2.5 s
+
+
+def update_lag(lag, dx, t):
+  """The leaky lag after a control step that moved the root by dx and left the clock at t."""
+  lag = jnp.where(t == 1, 0.0, lag)  # brax's auto-reset restores pipeline_state, not info
+  return jnp.maximum(0.0, LAG_LEAK * lag + TARGET_SPEED * CONTROL_DT - dx)
 
 
 def push_delta(rng, scale):
@@ -30,13 +44,14 @@ class BipedEnv(brax_base.Env):
 
   def __init__(self, system_name: str, action_scale: float = obs_lib.ACTION_SCALE,
                action_noise: float = 0.0, push_scale: float = 0.0,
-               push_prob: float = 1.0 / PUSH_PERIOD, weights=None):
+               push_prob: float = 1.0 / PUSH_PERIOD, lag_limit: float = 0.0, weights=None):
     self.system = systems.get(system_name)
     self.weights = weights or reward_lib.WEIGHTS[system_name]  # default: the original's
     self.action_scale = action_scale
     self.action_noise = action_noise  # std of Gaussian noise on the PD targets (rad)
     self.push_scale = push_scale      # p of the push distribution; 0 = no pushes
     self.push_prob = push_prob        # per-step chance of a push (1/61: the protocol's rate)
+    self.lag_limit = lag_limit        # metres of leaky lag that end an episode; 0 = never
 
   def reset(self, rng):
     k_phase, k_sys, k_next = jax.random.split(rng, 3)
@@ -45,7 +60,7 @@ class BipedEnv(brax_base.Env):
     zero = jnp.zeros(())
     metrics = {"r_pose": zero, "r_orient": zero, "r_vel": zero, "v_x": zero}
     return brax_base.State(pipeline_state=ps, obs=obs_lib.observe(self.system, ps), reward=zero,
-                           done=zero, metrics=metrics, info={"rng": k_next})
+                           done=zero, metrics=metrics, info={"rng": k_next, "lag": zero})
 
   def step(self, state, action):
     ps = state.pipeline_state
@@ -56,16 +71,19 @@ class BipedEnv(brax_base.Env):
     if self.push_scale > 0:
       hit = jax.random.uniform(k_when) < self.push_prob
       ps = self.system.push(ps, jnp.where(hit, push_delta(k_push, self.push_scale), 0.0))
+    x_before = ps.data.qpos[0]
     ps = self.system.step(ps, target)
     qpos, qvel = ps.data.qpos, ps.data.qvel
+    lag = update_lag(state.info["lag"], qpos[0] - x_before, ps.t)
     r, terms = imitation_reward(qpos, qvel, self.system.ref_qpos[ps.phase], self.weights)
     fallen = self.system.fallen(ps)
     # Physics that blew up counts as a fall, so a NaN never reaches the learner.
     bad = ~jnp.all(jnp.isfinite(ps.s))
-    done = (fallen | bad).astype(jnp.float32)
+    behind = (self.lag_limit > 0) & (lag > self.lag_limit)
+    done = (fallen | bad | behind).astype(jnp.float32)
     r = jnp.where(bad, 0.0, r)
     metrics = dict(state.metrics, **terms, v_x=qvel[0])  # wrappers add their own keys
-    info = dict(state.info, rng=rng)
+    info = dict(state.info, rng=rng, lag=jnp.where(bad, 0.0, lag))
     return state.replace(pipeline_state=ps, obs=obs_lib.observe(self.system, ps), reward=r,
                          done=done, metrics=metrics, info=info)
 

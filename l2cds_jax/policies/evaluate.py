@@ -120,12 +120,15 @@ def evaluate_cli(args):
             "push_period": PUSH_PERIOD, **metrics(system, qp, qv, fl)}
   if args.json:
     pathlib.Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    pathlib.Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    with paths.atomic_path(args.json, force=True) as tmp:
+      pathlib.Path(tmp).write_text(json.dumps(result, indent=2) + "\n")
   if args.png or args.mp4:
-    from l2cds_jax.policies import render
+    from l2cds_jax import render
     ep = int(np.argmin(fl.any(1)))  # first episode that never falls, else episode 0
-    if args.png:
-      render.filmstrip(system, qp[ep, BURN_IN:], args.png)
-    if args.mp4:
-      render.video(system, qp[ep, : min(len(qp[ep]), 301)], args.mp4)
+    if args.png:  # 10 snapshots 2 control steps apart (one cycle), after the burn-in
+      shown = BURN_IN + 2 * np.arange(10)
+      render.save_filmstrip(render.render_qpos(system, qp[ep, shown], 240, 320), args.png,
+                            labels=[f"t={t}" for t in shown])
+    if args.mp4:  # 15 s in real time (20 control steps per second)
+      render.save_video(render.render_qpos(system, qp[ep, : min(len(qp[ep]), 301)]), args.mp4)
   return result

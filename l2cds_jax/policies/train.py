@@ -70,11 +70,12 @@ def reward_weights(cfg):
 
 def make_envs(cfg):
   w = reward_weights(cfg)
+  lag = float(cfg.get("lag_limit", 0.0))
   kw = dict(action_scale=cfg.action_scale, action_noise=cfg.train_action_noise,
-            push_scale=cfg.train_push_scale, weights=w)
+            push_scale=cfg.train_push_scale, lag_limit=lag, weights=w)
   # Evaluation runs the collection protocol's perturbations, so its reward tracks the bar.
   eval_kw = dict(action_scale=cfg.action_scale, action_noise=cfg.eval_action_noise,
-                 push_scale=cfg.eval_push_scale, weights=w)
+                 push_scale=cfg.eval_push_scale, lag_limit=lag, weights=w)
   return BipedEnv(cfg.system, **kw), BipedEnv(cfg.system, **eval_kw)
 
 
