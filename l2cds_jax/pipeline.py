@@ -39,17 +39,22 @@ class Experiment:
   table: str | None = None         # results file for the ablation table, under experiments/
 
 
+# The CPU defaults trade batch size for steps: RAdam's step size does not grow with the batch,
+# and the FD/PV terms (weighted 1e3) take a couple of thousand steps to give way to AE and NN
+# (measured: 3,000 steps at batch 4096 was still in that phase until step ~2,400).
 EXPERIMENTS = {
     "walker_ostrich": Experiment(
         "walker_ostrich", ("walker2d", "ostrich2d"),
-        ("--config.train.steps=3000", "--config.train.checkpoint_every=500")),
+        ("--config.train.steps=8000", "--config.train.batch_size=2048",
+         "--config.train.checkpoint_every=1000")),
     "walker_pendulum": Experiment(
         "walker_pendulum", ("walker2d", "pendulum"),
-        ("--config.train.steps=3000", "--config.train.checkpoint_every=500")),
+        ("--config.train.steps=6000", "--config.train.batch_size=2048",
+         "--config.train.checkpoint_every=1000")),
     "ablation": Experiment(
         "ablation", ("walker2d", "ostrich2d"),
-        ("--config.train.steps=500", "--config.train.batch_size=1024",
-         "--config.train.checkpoint_every=100"), figures=False,
+        ("--config.train.steps=2000", "--config.train.batch_size=256",
+         "--config.train.checkpoint_every=500"), figures=False,
         table="results/ablation_walker_ostrich.md"),
 }
 

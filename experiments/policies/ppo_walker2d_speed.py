@@ -3,16 +3,13 @@ stage-1 policy (ppo_walker2d.py: stays up, but walks at ~0.15 m/s) with more wei
 term. In the 1M steps it ran (stopped to give the CPU to the ostrich) the eval speed went only
 from 0.17 to 0.19 m/s, so it was not continued."""
 
-import importlib.util
 import pathlib
+
+from l2cds_jax import config
 
 
 def get_config():
-  spec = importlib.util.spec_from_file_location(
-      "_ppo_walker2d_base", pathlib.Path(__file__).with_name("ppo_walker2d.py"))
-  base = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(base)
-  c = base.get_config()
+  c = config.load(str(pathlib.Path(__file__).with_name("ppo_walker2d.py")))
   c.restore_from = "experiments/policies/walker2d"
   c.reward_velocity = 0.4
   c.reward_orientation = 0.05

@@ -6,7 +6,6 @@ early still leaves a usable policy.
 """
 
 import functools
-import importlib.util
 import json
 import pathlib
 import time
@@ -15,6 +14,7 @@ import jax
 import ml_collections
 from brax.training.agents.ppo import train as ppo
 
+from l2cds_jax import config as config_lib
 from l2cds_jax import paths
 from l2cds_jax.errors import UserError
 from l2cds_jax.policies import checkpoint
@@ -29,15 +29,7 @@ def default_config_path(system: str) -> pathlib.Path:
 
 
 def load_config(path) -> ml_collections.ConfigDict:
-  path = pathlib.Path(path)
-  if not path.is_file():
-    raise UserError(f"{path}: config file not found")
-  spec = importlib.util.spec_from_file_location(f"_ppo_config_{path.stem}", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  if not hasattr(module, "get_config"):
-    raise UserError(f"{path}: a config file must define get_config()")
-  return module.get_config()
+  return config_lib.load(str(path))
 
 
 def apply_overrides(cfg, overrides):
