@@ -41,7 +41,8 @@ class Experiment:
 
 # The CPU defaults trade batch size for steps: RAdam's step size does not grow with the batch,
 # and the FD/PV terms (weighted 1e3) take a couple of thousand steps to give way to AE and NN
-# (measured: 3,000 steps at batch 4096 was still in that phase until step ~2,400).
+# (measured: about 3,000 steps at batch 4096 and at batch 2048 alike, the loss then falling 60x
+# in 200 steps).
 EXPERIMENTS = {
     "walker_ostrich": Experiment(
         "walker_ostrich", ("walker2d", "ostrich2d"),
@@ -53,7 +54,7 @@ EXPERIMENTS = {
          "--config.train.checkpoint_every=1000")),
     "ablation": Experiment(
         "ablation", ("walker2d", "ostrich2d"),
-        ("--config.train.steps=2000", "--config.train.batch_size=256",
+        ("--config.train.steps=4500", "--config.train.batch_size=256",
          "--config.train.checkpoint_every=500"), figures=False,
         table="results/ablation_walker_ostrich.md"),
 }
