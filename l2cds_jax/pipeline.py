@@ -46,8 +46,8 @@ class Experiment:
 EXPERIMENTS = {
     "walker_ostrich": Experiment(
         "walker_ostrich", ("walker2d", "ostrich2d"),
-        ("--config.train.steps=8000", "--config.train.batch_size=2048",
-         "--config.train.checkpoint_every=1000")),
+        ("--config.train.steps=16000", "--config.train.batch_size=2048",
+         "--config.train.checkpoint_every=2000")),
     "walker_pendulum": Experiment(
         "walker_pendulum", ("walker2d", "pendulum"),
         ("--config.train.steps=6000", "--config.train.batch_size=2048",
