@@ -58,6 +58,14 @@ def plot_latent(codes, rollout_z, dynamics_fn, path, grid=15):
   _save(fig, path)
 
 
+def _pushed_name(system_name):
+  """The state entry a push changes: v_root_x for a biped, v_theta for the pendulum."""
+  from l2cds_jax import systems
+
+  system = systems.get(system_name)
+  return system.state_names[system.push_index]
+
+
 def plot_perturbation(results, path):
   """results: {"a>b": perturbation_regression(...)}; one panel per direction."""
   fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 4), squeeze=False)
@@ -75,8 +83,8 @@ def plot_perturbation(results, path):
       w = r["within_state"]
       ax.plot([], [], " ", label=f"within-state slope {w['beta']:.3f}, p={w['p']:.1e}")
     src, dst = key.split(">")
-    ax.set_xlabel(f"{src} root x-velocity (perturbed)")
-    ax.set_ylabel(f"corresponded {dst} root x-velocity")
+    ax.set_xlabel(f"{src} {_pushed_name(src)} (perturbed)")
+    ax.set_ylabel(f"corresponded {dst} {_pushed_name(dst)}")
     ax.set_title(key)
     ax.legend(fontsize=7)
   fig.tight_layout()
