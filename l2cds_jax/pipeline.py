@@ -40,9 +40,9 @@ class Experiment:
 
 
 # The CPU defaults trade batch size for steps: RAdam's step size does not grow with the batch,
-# and the FD/PV terms (weighted 1e3) take a couple of thousand steps to give way to AE and NN
-# (measured: about 3,000 steps at batch 4096 and at batch 2048 alike, the loss then falling 60x
-# in 200 steps).
+# and with FD/PV weighted 1e3 the loss sits on a plateau (PV stuck near 3) for a seed-dependent
+# number of steps before AE and NN can work (seed 0: ~3,000 steps at batch 4096 and 2048 alike;
+# in the ablation 1,400 to over 4,500; see the README's results).
 EXPERIMENTS = {
     "walker_ostrich": Experiment(
         "walker_ostrich", ("walker2d", "ostrich2d"),
