@@ -12,16 +12,3 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 __version__ = "0.1.0"
 
-
-def _import_mjx_quietly():
-  """mujoco.mjx prints "Failed to import warp" on import when the optional GPU backend (warp)
-  is absent, which is the normal case here and reads like an error; import it once with that
-  print swallowed. Real import errors still raise."""
-  import contextlib
-  import io
-
-  with contextlib.redirect_stdout(io.StringIO()):
-    import mujoco.mjx  # noqa: F401
-
-
-_import_mjx_quietly()

@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from l2cds_jax import cli, dataset, systems
+from l2cds_jax import cli, dataset, paths, systems
 from l2cds_jax.errors import UserError
 
 TEST_SEED = 1000  # test data: another seed, otherwise the same protocol
@@ -73,8 +73,6 @@ def call(argv):
 
 def write_text(path, text):
   """Atomic: a run killed mid-write leaves the old file or none, never half of one."""
-  from l2cds_jax import paths
-
   with paths.atomic_path(path, force=True) as tmp:
     tmp.write_text(text)
 
@@ -233,7 +231,7 @@ def stage_figures(exp, workdir, model_dir, files, result):
 
 def stage_table(exp, workdir, evaluation, result, scale):
   """Writes the ablation table into the workdir and, for a real run, into experiments/."""
-  from l2cds_jax import paths, tables, train
+  from l2cds_jax import tables, train
 
   run = train.load_run(workdir / "model")
   config = json.loads((workdir / "model" / "config.json").read_text())
@@ -255,8 +253,6 @@ def stage_table(exp, workdir, evaluation, result, scale):
 def publish(name, workdir):
   """Copies the small results (figures, JSON, summary) to experiments/results/NAME/, where they
   are committed; datasets, checkpoints and videos stay in the workdir."""
-  from l2cds_jax import paths
-
   target = paths.EXPERIMENTS_DIR / "results" / name
   target.mkdir(parents=True, exist_ok=True)
   for src in [workdir / "eval.json", workdir / "analysis.json", workdir / "summary.txt",

@@ -10,10 +10,11 @@ from l2cds_jax.errors import UserError
 
 
 def _train(args, extra):
+  from l2cds_jax import config as config_lib
   from l2cds_jax.policies import train
 
   config_path = pathlib.Path(args.config) if args.config else train.default_config_path(args.system)
-  cfg = train.apply_overrides(train.load_config(config_path), extra)
+  cfg = train.apply_overrides(config_lib.load(str(config_path)), extra)
   if cfg.system != args.system:
     raise UserError(f"{config_path} is a config for {cfg.system!r}, not {args.system!r}")
   out = pathlib.Path(args.out)

@@ -14,7 +14,6 @@ import jax
 import ml_collections
 from brax.training.agents.ppo import train as ppo
 
-from l2cds_jax import config as config_lib
 from l2cds_jax import paths
 from l2cds_jax.errors import UserError
 from l2cds_jax.policies import checkpoint
@@ -26,10 +25,6 @@ BIPEDS = ("walker2d", "ostrich2d")
 
 def default_config_path(system: str) -> pathlib.Path:
   return paths.EXPERIMENTS_DIR / "policies" / f"ppo_{system}.py"
-
-
-def load_config(path) -> ml_collections.ConfigDict:
-  return config_lib.load(str(path))
 
 
 def apply_overrides(cfg, overrides):
