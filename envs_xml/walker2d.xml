@@ -4,7 +4,10 @@
      shin folding back (all hinges about -y). Only the feet collide with the floor (speed). -->
 <mujoco model="walker2d">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.01" integrator="implicitfast" solver="CG" iterations="4" ls_iterations="8"/>
+  <!-- Newton, not CG: at 4 iterations CG left the friction cone unconverged and feet on the
+       floor slid at ~0.2 m/s (tests/test_systems.py::test_feet_grip_the_floor); Newton at 4
+       grips like 50 do, for 12-20% fewer MJX env steps/s than CG. -->
+  <option timestep="0.01" integrator="implicitfast" solver="Newton" iterations="4" ls_iterations="8"/>
   <default>
     <joint damping="0.1" armature="0.01" limited="true"/>
     <geom contype="0" conaffinity="0" friction="0.9 0.1 0.1" rgba="0.8 0.6 0.4 1"/>

@@ -87,3 +87,43 @@ def test_wedges_are_mirror_images():
   na, nb = a.step(sa, jnp.zeros(2)), b.step(sb, jnp.zeros(2))
   np.testing.assert_allclose(np.asarray(b.mirror(na.s)), np.asarray(nb.s), atol=1e-6)
   assert np.linalg.norm(na.s) < np.linalg.norm(sa.s)  # drifting to the common point
+
+
+def _contact_slip_speeds(model, ref_qpos, ref_qvel, starts=range(0, CYCLE_STEPS, 2), steps=10):
+  """|x-velocity| of the foot at every floor contact point while open-loop PD tracking the
+  reference from several phases (native MuJoCo on the MJCF's own solver options)."""
+  import mujoco
+  data = mujoco.MjData(model)
+  substeps = int(round(0.05 / model.opt.timestep))
+  floor = model.geom("floor").id
+  vel6 = np.zeros(6)
+  speeds = []
+  for start in starts:
+    data.qpos[:] = ref_qpos[start]
+    data.qpos[0] = 0.0
+    data.qvel[:] = ref_qvel[start]
+    mujoco.mj_forward(model, data)
+    for t in range(steps):
+      data.ctrl[:] = ref_qpos[(start + t + 1) % CYCLE_STEPS, 3:]
+      for _ in range(substeps):
+        mujoco.mj_step(model, data)
+        for c in data.contact[: data.ncon]:
+          if floor not in (c.geom1, c.geom2):
+            continue
+          g = c.geom2 if c.geom1 == floor else c.geom1
+          mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_GEOM, g, vel6, 0)
+          point_vel = vel6[3:] + np.cross(vel6[:3], c.pos - data.geom_xpos[g])
+          speeds.append(abs(point_vel[0]))
+  return np.asarray(speeds)
+
+
+@pytest.mark.parametrize("name", ["walker2d", "ostrich2d"])
+def test_feet_grip_the_floor(name):
+  # With CG at 4 iterations the friction cone did not converge and feet on the floor slid at a
+  # median 0.18 (walker) / 0.19 (ostrich) m/s, so pushing off moved the feet, not the body.
+  # Newton at 4 iterations: 0.018 / 0.051 m/s.
+  system = systems.get(name)
+  speeds = _contact_slip_speeds(system.mj_model, np.asarray(system.ref_qpos),
+                                np.asarray(system.ref_qvel))
+  assert speeds.size > 100, "the open-loop rollouts should touch the floor"
+  assert np.median(speeds) < 0.1, f"{name}: median contact slip {np.median(speeds):.3f} m/s"

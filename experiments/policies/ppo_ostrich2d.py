@@ -16,6 +16,6 @@ def get_config():
   c.reward_velocity = 0.35
   c.reward_orientation = 0.15
   c.reward_pose = 0.5
-  c.num_timesteps = 7_000_000
-  c.num_evals = 8
+  c.num_timesteps = 10_000_000
+  c.num_evals = 11
   return c

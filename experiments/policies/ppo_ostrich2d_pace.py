@@ -6,7 +6,11 @@ What it measured (train-time eval, 64 episodes with noise and pushes; runs/polic
 - lag_limit 0.5: in 7.2M steps the speed rose from 0.47 to 0.82 m/s, episodes ~38 steps.
 - lag_limit 1.0 (this file): in 4.1M steps 0.29 -> 0.61 m/s, episodes 36 -> 47 steps (the
   shipped policy's train-time eval episodes: 227 steps).
-Stopped with the walker's runs, for the same reason."""
+Stopped with the walker's runs, for the same reason.
+
+Measured with the earlier CG solver settings, under which the feet slid (see
+envs_xml/walker2d.xml), and warm-started from the policy shipped then; not rerun since.
+"""
 
 import pathlib
 

@@ -23,7 +23,7 @@ def get_config():
   c.eval_action_noise = 0.05
   c.eval_push_scale = 1.0
   # PPO: 41k env steps per iteration, 64 minibatch updates of 2,560 samples each.
-  c.num_timesteps = 8_000_000
+  c.num_timesteps = 12_000_000
   c.episode_length = 1000
   c.num_envs = 512
   c.unroll_length = 20
@@ -38,7 +38,7 @@ def get_config():
   c.max_grad_norm = 1.0
   c.reward_scaling = 1.0
   c.normalize_observations = True
-  c.num_evals = 9
+  c.num_evals = 13
   c.num_eval_envs = 64
   # Networks
   c.policy_hidden = (128, 128)

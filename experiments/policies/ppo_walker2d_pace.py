@@ -11,7 +11,11 @@ What it measured (train-time eval, 64 episodes with noise and pushes; runs/polic
 - lag_limit 1.0 (this file): in 5.1M steps 0.33 -> 0.52 m/s, episodes 39 -> 52 steps; without
   noise or pushes, 13 of 16 episodes of its 4.1M-step checkpoint fell within 100 steps (the
   shipped policy: 72% never fall in 1000 steps without perturbations, 25% with them).
-Faster but falling is worse data for L2CDS than slow and standing, so the shipped policy stays."""
+Faster but falling is worse data for L2CDS than slow and standing, so the shipped policy stays.
+
+Measured with the earlier CG solver settings, under which the feet slid (see
+envs_xml/walker2d.xml), and warm-started from the policy shipped then; not rerun since.
+"""
 
 import pathlib
 

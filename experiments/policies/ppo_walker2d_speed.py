@@ -1,7 +1,11 @@
 """A second stage tried for walker2d, NOT the shipped policy: warm-started from the shipped
 stage-1 policy (ppo_walker2d.py: stays up, but walks at ~0.15 m/s) with more weight on the speed
 term. In the 1M steps it ran (stopped to give the CPU to the ostrich) the eval speed went only
-from 0.17 to 0.19 m/s, so it was not continued."""
+from 0.17 to 0.19 m/s, so it was not continued.
+
+Measured with the earlier CG solver settings, under which the feet slid (see
+envs_xml/walker2d.xml), and warm-started from the policy shipped then; not rerun since.
+"""
 
 import pathlib
 
