@@ -41,8 +41,8 @@ class Experiment:
 
 # The CPU defaults trade batch size for steps: RAdam's step size does not grow with the batch,
 # and with FD/PV weighted 1e3 the loss sits on a plateau (PV stuck near 3) for a seed-dependent
-# number of steps before AE and NN can work (seed 0: ~3,000 steps at batch 4096 and 2048 alike;
-# in the ablation 1,400 to over 4,500; see the README's results).
+# number of steps before AE and NN can work (seed 0: 2,000-3,000 steps at batch 4096 and 2048
+# alike; in the ablation at batch 256, 2,400 to over 4,500; see the README's results).
 EXPERIMENTS = {
     "walker_ostrich": Experiment(
         "walker_ostrich", ("walker2d", "ostrich2d"),
