@@ -6,7 +6,7 @@
   <compiler angle="radian" autolimits="true"/>
   <!-- Newton, not CG: at 4 iterations CG left the friction cone unconverged and feet on the
        floor slid at ~0.2 m/s (tests/test_systems.py::test_feet_grip_the_floor); Newton at 4
-       grips like 50 do, for 12-20% fewer MJX env steps/s than CG. -->
+       grips like 50 do, for 12-20% fewer env steps/s in the MJX PPO env (README). -->
   <option timestep="0.01" integrator="implicitfast" solver="Newton" iterations="4" ls_iterations="8"/>
   <default>
     <joint damping="0.1" armature="0.01" limited="true"/>

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from l2cds_jax import gaits, systems
-from l2cds_jax.systems.base import CYCLE_STEPS
+from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 
 STATE_DIMS = {"walker2d": 17, "ostrich2d": 21, "pendulum": 2, "wedges_a": 2, "wedges_b": 2}
 
@@ -94,7 +94,7 @@ def _contact_slip_speeds(model, ref_qpos, ref_qvel, starts=range(0, CYCLE_STEPS,
   reference from several phases (native MuJoCo on the MJCF's own solver options)."""
   import mujoco
   data = mujoco.MjData(model)
-  substeps = int(round(0.05 / model.opt.timestep))
+  substeps = int(round(CONTROL_DT / model.opt.timestep))
   floor = model.geom("floor").id
   vel6 = np.zeros(6)
   speeds = []
