@@ -3,11 +3,12 @@ the reference gaits are periodic and mirrored."""
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
 from l2cds_jax import gaits, systems
-from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
+from l2cds_jax.systems.base import CYCLE_STEPS
 
 STATE_DIMS = {"walker2d": 17, "ostrich2d": 21, "pendulum": 2, "wedges_a": 2, "wedges_b": 2}
 
@@ -89,23 +90,24 @@ def test_wedges_are_mirror_images():
   assert np.linalg.norm(na.s) < np.linalg.norm(sa.s)  # drifting to the common point
 
 
-def _contact_slip_speeds(model, ref_qpos, ref_qvel, starts=range(0, CYCLE_STEPS, 2), steps=10):
+def _contact_slip_speeds(system, steps=10):
   """|x-velocity| of the foot at every floor contact point while open-loop PD tracking the
-  reference from several phases (native MuJoCo on the MJCF's own solver options)."""
-  import mujoco
+  reference for `steps` control steps from every other phase (native MuJoCo on the system's
+  own model, so on the MJCF's solver options)."""
+  model = system.mj_model
+  ref_qpos, ref_qvel = np.asarray(system.ref_qpos), np.asarray(system.ref_qvel)
   data = mujoco.MjData(model)
-  substeps = int(round(CONTROL_DT / model.opt.timestep))
   floor = model.geom("floor").id
   vel6 = np.zeros(6)
   speeds = []
-  for start in starts:
+  for start in range(0, CYCLE_STEPS, 2):
     data.qpos[:] = ref_qpos[start]
     data.qpos[0] = 0.0
     data.qvel[:] = ref_qvel[start]
     mujoco.mj_forward(model, data)
     for t in range(steps):
       data.ctrl[:] = ref_qpos[(start + t + 1) % CYCLE_STEPS, 3:]
-      for _ in range(substeps):
+      for _ in range(system.substeps):
         mujoco.mj_step(model, data)
         for c in data.contact[: data.ncon]:
           if floor not in (c.geom1, c.geom2):
@@ -122,8 +124,6 @@ def test_feet_grip_the_floor(name):
   # With CG at 4 iterations the friction cone did not converge and feet on the floor slid at a
   # median 0.18 (walker) / 0.19 (ostrich) m/s, so pushing off moved the feet, not the body.
   # Newton at 4 iterations: 0.018 / 0.051 m/s.
-  system = systems.get(name)
-  speeds = _contact_slip_speeds(system.mj_model, np.asarray(system.ref_qpos),
-                                np.asarray(system.ref_qvel))
+  speeds = _contact_slip_speeds(systems.get(name))
   assert speeds.size > 100, "the open-loop rollouts should touch the floor"
   assert np.median(speeds) < 0.1, f"{name}: median contact slip {np.median(speeds):.3f} m/s"
