@@ -35,27 +35,12 @@ bench: $(STAMP)
 clean-venv:
 	rm -rf .venv
 
-# ---- L2CDS core (issue 3): the wedges experiment and the training-step benchmark ----
-WEDGES_DIR ?= runs/wedges
-# Wedge particles contract by 0.9 per step: no burn-in, no pushes, 15 recorded steps.
-WEDGES_COLLECT := --burn-in 0 --push-every 0 --horizon 15
+.PHONY: bench-train train-walker-ostrich-pendulum
 
-.PHONY: bench-train
-
+# The wedges experiment (paper appendix C): writes runs/wedges/ and docs/wedges.png.
 wedges: $(STAMP)
-	$(PY) -m l2cds_jax.cli collect --system wedges_a --episodes 400 $(WEDGES_COLLECT) --seed 0 --out $(WEDGES_DIR)/wedges_a.npz --force
-	$(PY) -m l2cds_jax.cli collect --system wedges_b --episodes 400 $(WEDGES_COLLECT) --seed 1 --out $(WEDGES_DIR)/wedges_b.npz --force
-	$(PY) -m l2cds_jax.cli collect --system wedges_a --episodes 100 $(WEDGES_COLLECT) --seed 100 --out $(WEDGES_DIR)/wedges_a_test.npz --force
-	$(PY) -m l2cds_jax.cli collect --system wedges_b --episodes 100 $(WEDGES_COLLECT) --seed 101 --out $(WEDGES_DIR)/wedges_b_test.npz --force
-	$(PY) -m l2cds_jax.cli train --config wedges --workdir $(WEDGES_DIR)/train --force --no-progress \
-	  --data wedges_a=$(WEDGES_DIR)/wedges_a.npz --data wedges_b=$(WEDGES_DIR)/wedges_b.npz
-	$(PY) -m l2cds_jax.cli evaluate --workdir $(WEDGES_DIR)/train --force --out $(WEDGES_DIR)/eval.json \
-	  --test wedges_a=$(WEDGES_DIR)/wedges_a_test.npz --test wedges_b=$(WEDGES_DIR)/wedges_b_test.npz
-	$(PY) -m l2cds_jax.wedges_experiment --workdir $(WEDGES_DIR)/train \
-	  --data-a $(WEDGES_DIR)/wedges_a.npz --data-b $(WEDGES_DIR)/wedges_b.npz \
-	  --test-a $(WEDGES_DIR)/wedges_a_test.npz --test-b $(WEDGES_DIR)/wedges_b_test.npz \
-	  --png $(WEDGES_DIR)/wedges.png --out $(WEDGES_DIR)/mirror.json
-	cp $(WEDGES_DIR)/wedges.png docs/wedges.png
+	$(PY) -m l2cds_jax.pipeline wedges --workdir $(or $(WORKDIR),runs/wedges) $(SCALE)
+	cp $(or $(WORKDIR),runs/wedges)/plots/wedges.png docs/wedges.png
 
 bench-train: $(STAMP)
 	.venv/bin/pip install --quiet torch==2.13.0
@@ -63,6 +48,9 @@ bench-train: $(STAMP)
 
 train-walker-pendulum: $(STAMP)
 	$(PY) -m l2cds_jax.pipeline walker_pendulum --workdir $(or $(WORKDIR),runs/walker_pendulum) $(SCALE)
+
+train-walker-ostrich-pendulum: $(STAMP)
+	$(PY) -m l2cds_jax.pipeline walker_ostrich_pendulum --workdir $(or $(WORKDIR),runs/walker_ostrich_pendulum) $(SCALE)
 
 ablation: $(STAMP)
 	$(PY) -m l2cds_jax.pipeline ablation --workdir $(or $(WORKDIR),runs/ablation) $(SCALE)

@@ -23,7 +23,7 @@ import numpy as np
 from mujoco import rollout as mj_rollout
 
 from l2cds_jax import collect, systems
-from l2cds_jax.cli import enable_compilation_cache
+from l2cds_jax import cache
 
 
 def time_mjx(system, episodes, steps, repeats):
@@ -82,7 +82,7 @@ def main():
   parser.add_argument("--repeats", type=int, default=3)
   parser.add_argument("--threads", type=int, default=os.cpu_count())
   args = parser.parse_args()
-  enable_compilation_cache()
+  cache.enable()
   system = systems.get("walker2d")
   print(f"walker2d, {args.steps} control steps x {system.substeps} physics steps of "
         f"{system.mj_model.opt.timestep} s, native with {args.threads} threads, "

@@ -2,16 +2,16 @@
 with and without decoder/dynamics noise, 5 seeds each: 30 members trained together in one
 vmapped program (`make ablation`)."""
 
-import importlib.util
-import pathlib
+from l2cds_jax import config as config_lib
 
-_spec = importlib.util.spec_from_file_location(
-    "_l2cds_walker_ostrich", pathlib.Path(__file__).with_name("walker_ostrich.py"))
-walker_ostrich = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(walker_ostrich)
+CPU = {"train.steps": 4500, "train.batch_size": 256, "train.checkpoint_every": 500,
+       "train.eval_every": 500}
 
 
-def get_config():
-  c = walker_ostrich.get_config()
+def get_config(scale="full"):
+  walker_ostrich = config_lib.load_module("walker_ostrich")
+  c = walker_ostrich.get_config()  # the full-scale model and objective of the main job
   c.members = walker_ostrich.ablation_members(seeds=(0, 1, 2, 3, 4))
-  return c
+  c.outputs.figures = False
+  c.outputs.ablation_table = True
+  return config_lib.at_scale(c, scale, CPU)

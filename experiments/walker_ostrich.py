@@ -1,13 +1,15 @@
 """walker2d <-> ostrich2d (paper Sec. 4.3): latent 8, AE/NN/FD/PV = 1/1/1e3/1e3, σ 5e-3.
 
-`members` holds the paper's Table 1 ablations over 5 seeds; train them all at once with
---config.members=... or pick a subset (see README). By default one full-model run.
+`ablation_members()` gives the paper's Table 1 ablations over 5 seeds (experiments/ablation.py
+trains them all at once). By default one full-model run.
 """
 
 from l2cds_jax import config as config_lib
 
 FULL = dict(ae=1.0, nn=1.0, fd=1e3, pv=1e3, speed=0.0)
 NOISE = 5e-3
+# The CPU default: sized to end to end in about 20 minutes on a 2-core CPU.
+CPU = {"train.steps": 16000, "train.batch_size": 2048, "train.checkpoint_every": 2000}
 
 
 def ablation_members(seeds=(0, 1, 2, 3, 4)):
@@ -23,7 +25,7 @@ def ablation_members(seeds=(0, 1, 2, 3, 4)):
   return [dict(name=f"{v}/s{s}", group=v, seed=s, **cfg) for v, cfg in variants.items() for s in seeds]
 
 
-def get_config():
+def get_config(scale="full"):
   c = config_lib.base_config()
   c.systems = ("walker2d", "ostrich2d")
   c.state_dims = {"walker2d": 17, "ostrich2d": 21}
@@ -34,4 +36,5 @@ def get_config():
   c.train.batch_size = 4096
   c.train.log_every = 100
   c.train.checkpoint_every = 2000
-  return c
+  c.train.eval_every = 1000
+  return config_lib.at_scale(c, scale, CPU)

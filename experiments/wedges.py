@@ -3,14 +3,15 @@
 from l2cds_jax import config as config_lib
 
 
-def get_config():
+def get_config(scale="full"):
   c = config_lib.base_config()
   c.systems = ("wedges_a", "wedges_b")
   c.state_dims = {"wedges_a": 2, "wedges_b": 2}
   c.model.latent_dim = 2
   c.model.hidden = (64, 64)
   # A first-order system: no pose/velocity split in its state, so no PV term. FD weight 100:
-  # in a trial run (README) FD weight 10 settled on a wrong map (mirror error 0.23 vs 0.03).
+  # in a trial run (docs/results.md) FD weight 10 settled on a wrong map (mirror error 0.23
+  # vs 0.03).
   c.loss.weights = dict(ae=1.0, nn=1.0, fd=100.0, pv=0.0, speed=0.0)
   c.loss.noise = 0.01
   # Three seeds of that model, and one with the original code's (mean |F| - 1)^2 term.
@@ -20,4 +21,11 @@ def get_config():
   c.train.batch_size = 1024
   c.train.log_every = 100
   c.train.checkpoint_every = 1000
-  return c
+  # Particles contract by 0.9 per step: no burn-in, no pushes, 15 recorded steps; the two
+  # mirror systems collect with different seeds, so their starts are not mirror images.
+  c.data.train_episodes, c.data.test_episodes = 400, 100
+  c.data.horizon, c.data.burn_in, c.data.push_every = 15, 0, 0
+  c.data.test_seed, c.data.seed_stride = 100, 1
+  c.outputs.figures = False
+  c.outputs.mirror = True
+  return config_lib.at_scale(c, scale, {})

@@ -10,12 +10,19 @@
   near 0 for none. It turns "qualitatively poor timing" into a number.
 """
 
+import itertools
+
 import numpy as np
 from scipy import stats
 
 from l2cds_jax.correspond import correspond
 from l2cds_jax.losses import nearest_index
 from l2cds_jax.systems.base import CYCLE_STEPS
+
+
+def ordered_pairs(systems):
+  """Every (source, target) pair of distinct systems, in a fixed order."""
+  return list(itertools.permutations(systems, 2))
 
 
 def perturbation_regression(run, source, target, s_source, *, push_index_source,
@@ -67,3 +74,35 @@ def phase_consistency(offsets):
   """Mean resultant length R and circular mean offset (in steps) of phase offsets."""
   z = np.exp(2j * np.pi * np.asarray(offsets) / CYCLE_STEPS).mean()
   return {"R": float(np.abs(z)), "mean_offset": float(np.angle(z) * CYCLE_STEPS / (2 * np.pi) % CYCLE_STEPS)}
+
+
+def dominant_period(x):
+  """The period (in steps) of the strongest non-constant Fourier component of x (T, k),
+  summed over its columns; inf for a constant signal."""
+  x = np.asarray(x, np.float64)
+  power = np.sum(np.abs(np.fft.rfft(x - x.mean(axis=0), axis=0)) ** 2, axis=1)
+  if power[1:].max() <= 1e-12:
+    return float("inf")
+  return float(len(x) / (1 + np.argmax(power[1:])))
+
+
+def rollout_gait(states, state_names, data_states, skip=40):
+  """Does a decoded latent rollout (T, d raw states) move like the system's data?
+
+  After `skip` settling steps (and whole cycles of what is left): the dominant period of the joint angles (q_* except the root's),
+  their peak-to-peak amplitude as a fraction of the data's (5th-95th percentile range; near 0
+  for a rollout that sank into a fixed point), the mean forward velocity (v_root_x, when the
+  system has one) and the lowest root height (q_root_z, the offset from standing)."""
+  names = list(state_names)
+  x = np.asarray(states, np.float64)[skip:]
+  x = x[len(x) % CYCLE_STEPS:]  # whole cycles, so a 20-step period falls on a Fourier bin
+  joints = [i for i, n in enumerate(names) if n.startswith("q_") and not n.startswith("q_root")]
+  joints = joints or [i for i, n in enumerate(names) if n.startswith("q_")]
+  lo, hi = np.percentile(np.asarray(data_states)[:, joints], [5, 95], axis=0)
+  out = {"steps": int(len(x)), "period": dominant_period(x[:, joints]),
+         "amplitude": float(np.mean((x[:, joints].max(0) - x[:, joints].min(0)) / np.maximum(hi - lo, 1e-9)))}
+  if "v_root_x" in names:
+    out["mean_vx"] = float(x[:, names.index("v_root_x")].mean())
+  if "q_root_z" in names:
+    out["min_height"] = float(x[:, names.index("q_root_z")].min())
+  return out

@@ -6,6 +6,7 @@ import argparse
 import importlib
 import sys
 
+from l2cds_jax import cache
 from l2cds_jax.errors import UserError
 
 # Modules that define verbs, in the order `l2cds --help` lists them.
@@ -43,22 +44,9 @@ def build_parser():
   return parser
 
 
-def enable_compilation_cache():
-  """Persist XLA compilations across runs (compiles dominate short runs on a CPU)."""
-  import os
-
-  import jax
-
-  from l2cds_jax import paths
-
-  cache = os.environ.get("JAX_COMPILATION_CACHE_DIR", str(paths.REPO_DIR / ".jax_cache"))
-  jax.config.update("jax_compilation_cache_dir", cache)
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-
-
 def main(argv=None):
   parser = build_parser()
-  enable_compilation_cache()
+  cache.enable()
   args, extra = parser.parse_known_args(argv)
   if extra and not getattr(args, "accepts_overrides", False):
     parser.error(f"unrecognized arguments: {' '.join(extra)}")

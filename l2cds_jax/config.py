@@ -5,8 +5,14 @@ A config file defines `get_config()` returning an ml_collections ConfigDict with
   systems      tuple of system names, in the order the model lists them (>= 2)
   state_dims   {name: state size}; every dataset for `name` must have this many columns
   model        latent_dim, hidden, activation, encoder_out, decoder_out, dynamics_out
-  loss         weights {ae, nn, fd, pv, speed}, noise (σ), nn_block
-  train        steps, batch_size, lr, log_every, checkpoint_every
+  loss         weights {ae, nn, fd, pv, speed}, noise (σ), nn_block, reduction ("paper":
+               sums over coordinates; "original": AE/FD/PV means, as the paper's code),
+               dynamics_start / dynamics_ramp (FD and PV weigh 0 before step dynamics_start,
+               then ramp linearly to their weights over dynamics_ramp steps)
+  train        steps, batch_size, lr, lr_schedule ("constant" | "cosine"), lr_final (the
+               cosine's final fraction of lr), log_every, checkpoint_every, holdout_episodes
+               (the last episodes of each dataset, not trained on), eval_every (how often the
+               held-out latent overlap is logged)
   seed         the seed of a lone run
   members      [] for one run; or a list of {name, seed, group?, weights?, noise?} trained
                together in one vmapped program (weights/noise default to `loss`)
@@ -26,6 +32,8 @@ from l2cds_jax.errors import UserError
 LOSS_TERMS = ("ae", "nn", "fd", "pv", "speed")
 ACTIVATIONS = ("relu", "leaky_relu", "tanh", "elu", "gelu", "silu")
 SQUASHES = ("tanh", "none")
+LR_SCHEDULES = ("constant", "cosine")
+REDUCTIONS = ("paper", "original")  # how losses reduce over coordinates (losses.py)
 KNOWN_SYSTEMS = ("walker2d", "ostrich2d", "pendulum", "wedges_a", "wedges_b")
 
 
@@ -41,15 +49,58 @@ def base_config() -> ml_collections.ConfigDict:
       # the decoder emits standard-scaled states, which leave (-1, 1) routinely, so linear.
       encoder_out="tanh", decoder_out="none", dynamics_out="tanh"))
   c.loss = ml_collections.ConfigDict(dict(
-      weights=dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0), noise=0.0, nn_block=256))
+      weights=dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0), noise=0.0, nn_block=256,
+      reduction="paper", dynamics_start=0, dynamics_ramp=0))
   c.train = ml_collections.ConfigDict(dict(
-      steps=10_000, batch_size=4096, lr=3e-4, log_every=100, checkpoint_every=1000))
+      steps=10_000, batch_size=4096, lr=3e-4, lr_schedule="constant", lr_final=0.1,
+      log_every=100, checkpoint_every=1000, holdout_episodes=5, eval_every=500))
   c.members = []
+  # What the experiment pipeline collects (l2cds_jax/pipeline.py; `l2cds train` ignores it):
+  # the protocol of collect.py; system i collects with seed + i * seed_stride.
+  c.data = ml_collections.ConfigDict(dict(
+      train_episodes=500, horizon=200, burn_in=40, push_every=61, test_episodes=5,
+      train_seed=0, test_seed=1000, seed_stride=0))
+  # What the pipeline reports beyond MSNN: figures and videos, the ablation table, the
+  # wedges' mirror score.
+  c.outputs = ml_collections.ConfigDict(dict(figures=True, ablation_table=False, mirror=False))
+  c.scale = "full"
   return c
 
 
-def load(spec: str) -> ml_collections.ConfigDict:
-  """A config from a file path, or from the name of a file in experiments/ ("wedges")."""
+SCALES = ("full", "cpu", "smoke")
+# A few steps of everything, for the pipeline's own test: not a result.
+SMOKE = {"train.steps": 2, "train.batch_size": 64, "train.checkpoint_every": 1,
+         "train.log_every": 1, "train.eval_every": 1, "train.holdout_episodes": 0,
+         "model.hidden": (32, 32), "data.train_episodes": 2, "data.test_episodes": 1,
+         "data.horizon": 40, "data.burn_in": 5}
+
+
+def set_path(config, key, value):
+  """config["a"]["b"] = value for key "a.b"; an unknown key is a UserError."""
+  *parents, leaf = key.split(".")
+  node = config
+  for part in parents:
+    if not isinstance(node, (ml_collections.ConfigDict, dict)) or part not in node:
+      raise UserError(f"config key {key!r}: no such key")
+    node = node[part]
+  if not isinstance(node, (ml_collections.ConfigDict, dict)) or leaf not in node:
+    raise UserError(f"config key {key!r}: no such key")
+  node[leaf] = value
+
+
+def at_scale(config, scale, cpu):
+  """The config at `scale`: "full" as it is (the paper's), "cpu" with the experiment's `cpu`
+  settings ({dotted key: value}, sized for a 2-core CPU), "smoke" shrunk to test size."""
+  if scale not in SCALES:
+    raise UserError(f"scale {scale!r}: not one of {', '.join(SCALES)}")
+  for key, value in {"full": {}, "cpu": cpu, "smoke": {**cpu, **SMOKE}}[scale].items():
+    set_path(config, key, value)
+  config.scale = scale
+  return config
+
+
+def load_module(spec: str):
+  """The config module of a file path, or of the name of a file in experiments/ ("wedges")."""
   path = pathlib.Path(spec)
   if not path.is_file():
     named = paths.EXPERIMENTS_DIR / f"{spec}.py"
@@ -60,10 +111,26 @@ def load(spec: str) -> ml_collections.ConfigDict:
   module = importlib.util.module_from_spec(module_spec)
   try:
     module_spec.loader.exec_module(module)
+  except UserError:
+    raise
   except Exception as e:
     raise UserError(f"config {path}: failed to load ({type(e).__name__}: {e})") from None
   if not hasattr(module, "get_config"):
     raise UserError(f"config {path}: defines no get_config()")
+  module.path = path
+  return module
+
+
+def load(spec: str, scale: str = "full") -> ml_collections.ConfigDict:
+  """A config from a file path, or from the name of a file in experiments/ ("wedges"), at
+  `scale` (a config file's get_config(scale); one without the argument has only "full")."""
+  import inspect
+
+  module = load_module(spec)
+  if "scale" in inspect.signature(module.get_config).parameters:
+    return module.get_config(scale=scale)
+  if scale != "full":
+    raise UserError(f"config {module.path}: get_config() takes no scale, so only scale 'full' exists")
   return module.get_config()
 
 
@@ -179,11 +246,23 @@ def validate(config):
   for k in ("steps", "batch_size", "log_every", "checkpoint_every"):
     if int(t[k]) < 1:
       raise UserError(f"config train.{k}: must be >= 1, got {t[k]}")
-  if t.checkpoint_every % t.log_every:
-    raise UserError(f"config train.checkpoint_every ({t.checkpoint_every}) must be a multiple of "
-                    f"train.log_every ({t.log_every})")
+  if int(t.holdout_episodes) < 0:
+    raise UserError(f"config train.holdout_episodes: must be >= 0, got {t.holdout_episodes}")
+  for k in ("checkpoint_every", "eval_every"):
+    if int(t[k]) < 1 or t[k] % t.log_every:
+      raise UserError(f"config train.{k} ({t[k]}) must be a positive multiple of "
+                      f"train.log_every ({t.log_every})")
   if not t.lr > 0:
     raise UserError(f"config train.lr: must be > 0, got {t.lr}")
+  if t.lr_schedule not in LR_SCHEDULES:
+    raise UserError(f"config train.lr_schedule: {t.lr_schedule!r} is not one of {', '.join(LR_SCHEDULES)}")
+  if not 0 <= t.lr_final <= 1:
+    raise UserError(f"config train.lr_final: must lie in [0, 1], got {t.lr_final}")
+  if config.loss.reduction not in REDUCTIONS:
+    raise UserError(f"config loss.reduction: {config.loss.reduction!r} is not one of {', '.join(REDUCTIONS)}")
+  for k in ("dynamics_start", "dynamics_ramp"):
+    if int(config.loss[k]) < 0:
+      raise UserError(f"config loss.{k}: must be >= 0, got {config.loss[k]}")
   if config.loss.nn_block < 1:
     raise UserError(f"config loss.nn_block: must be >= 1, got {config.loss.nn_block}")
   for mem in members(config):

@@ -9,9 +9,8 @@ import json
 import jax
 import numpy as np
 
-from l2cds_jax import dataset, paths
+from l2cds_jax import dataset, paths, rundir
 from l2cds_jax import model as model_lib
-from l2cds_jax import train as train_lib
 from l2cds_jax.errors import UserError
 
 
@@ -40,7 +39,7 @@ def read_states(path, dim):
 
 
 def correspond(run, source, target, s, member=0):
-  params = train_lib.member_params(run, member)
+  params = rundir.member_params(run, member)
   fn = jax.jit(lambda p, x: model_lib.correspond(run.spec, p, run.scalers, (source, target), x))
   return np.asarray(fn(params, s))
 
@@ -63,11 +62,11 @@ def add_cli(subparsers):
 def run(args):
   if not str(args.out).endswith(".npz"):
     raise UserError(f"--out {args.out}: must end in .npz")
-  trained = train_lib.load_run(args.workdir)
+  trained = rundir.load_run(args.workdir)
   for flag, name in (("--source", args.source), ("--target", args.target)):
     if name not in trained.spec.systems:
       raise UserError(f"{flag} {name!r}: not in this run ({', '.join(trained.spec.systems)})")
-  index = train_lib.member_index(trained, args.member)
+  index = rundir.member_index(trained, args.member)
   s = read_states(args.inp, trained.spec.dim(args.source))
   with paths.atomic_path(args.out, force=args.force) as tmp:
     out = correspond(trained, args.source, args.target, s, member=index)

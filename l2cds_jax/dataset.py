@@ -107,3 +107,36 @@ def load(path, expect_dim=None, require_finite=True) -> Dataset:
       s=s.astype(np.float32), s_next=s_next.astype(np.float32),
       phase=arrays["phase"].astype(np.int32), episode=arrays["episode"].astype(np.int32),
       state_names=names, meta=meta)
+
+
+def parse_named_files(items, flag):
+  """["name=file", ...] -> {name: path}; a malformed or repeated name is a UserError."""
+  out = {}
+  for item in items or []:
+    if "=" not in item or not item.split("=", 1)[1]:
+      raise UserError(f"{flag} {item!r}: expected NAME=PATH")
+    name, path = item.split("=", 1)
+    if name in out:
+      raise UserError(f"{flag}: system {name!r} given twice")
+    out[name] = pathlib.Path(path)
+  return out
+
+
+def load_datasets(files, systems, state_dims, flag="--data"):
+  """Loads one dataset per system, checking names, state sizes and the file's own system."""
+  unknown = sorted(set(files) - set(systems))
+  if unknown:
+    raise UserError(f"{flag}: system {unknown[0]!r} is not in this model's systems ({', '.join(systems)})")
+  missing = [s for s in systems if s not in files]
+  if missing:
+    raise UserError(f"{flag}: no dataset for system(s) {', '.join(missing)}")
+  out = {}
+  for name in systems:
+    data = load(files[name], expect_dim=int(state_dims[name]))
+    declared = data.meta.get("system")
+    if declared is not None and declared != name:
+      raise UserError(f"{files[name]}: holds system {declared!r}, given as {name!r}")
+    if len(data) < 1:
+      raise UserError(f"{files[name]}: holds no transitions")
+    out[name] = data
+  return out

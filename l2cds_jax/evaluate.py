@@ -1,9 +1,12 @@
-"""MSNN (paper Eq. 9) for every projection path of a trained run, over its members.
+"""MSNN (paper Eq. 9) for every projection path of a trained run, over its members, beside the
+sampling floor of each target system, and how well the systems' codes can be told apart.
 
-E_MSNN = ½·[mean over real states of the distance to the nearest reconstructed state
-           + mean over reconstructed states of the distance to the nearest real state],
-Euclidean, in the raw (unscaled) state space of the path's last system. Paths: each system to
-itself ("a>a", the paper's WLW), to every other ("a>b", WLO), and round trips ("a>b>a", WLOLW).
+MSNN is measured in the raw (unscaled) state space of the path's last system (metrics.py).
+Paths: each system to itself ("a>a", the paper's WLW), to every other ("a>b", WLO), and round
+trips ("a>b>a", WLOLW). A cross path is read against the target's floor, the MSNN between its
+test states and an independent same-size sample of the same system (`references`, e.g. its
+training data): `ratio` = MSNN / floor, about 1 for a perfect cross map. Self paths and round
+trips pair each state with its own reconstruction and have no such floor.
 """
 
 import itertools
@@ -12,27 +15,10 @@ import json
 import jax
 import numpy as np
 
-from l2cds_jax import dataset, paths
+from l2cds_jax import dataset, paths, rundir
 from l2cds_jax import model as model_lib
-from l2cds_jax import train as train_lib
+from l2cds_jax.metrics import knn_accuracy, msnn, subsample
 from l2cds_jax.errors import UserError
-
-
-def _min_dists(a, b, block=1024):
-  """For each row of a, the Euclidean distance to its nearest row of b (float64, blockwise)."""
-  a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-  b_sq = np.sum(b ** 2, axis=1)
-  out = np.empty(len(a))
-  for i in range(0, len(a), block):
-    ab = a[i:i + block]
-    d2 = np.sum(ab ** 2, axis=1, keepdims=True) - 2.0 * ab @ b.T + b_sq[None]
-    out[i:i + block] = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
-  return out
-
-
-def msnn(real, recon):
-  """Mean symmetric nearest-neighbour distance between two sets of states (paper Eq. 9)."""
-  return 0.5 * (_min_dists(real, recon).mean() + _min_dists(recon, real).mean())
 
 
 def all_paths(systems):
@@ -47,51 +33,66 @@ def path_key(path):
   return ">".join(path)
 
 
-def subsample(s, n, seed=0):
-  """Up to n rows of s: all if there are fewer, else a fixed random subset (seeded)."""
-  if len(s) <= n:
-    return s
-  idx = np.sort(np.random.default_rng(seed).choice(len(s), n, replace=False))
-  return s[idx]
-
-
 def _stats(values):
   v = np.asarray(values, np.float64)
   return {"mean": float(v.mean()), "std": float(v.std()), "n": int(v.size)}
 
 
-def evaluate(run, tests, n=1000):
-  """MSNN per path and member. tests: {system: raw states (N, d)}. Returns a JSON-able dict:
-  paths[key] = {mean, std (population, over members), n, members: {name: value}}, and the same
-  statistics per member group (e.g. one ablation's seeds) under groups[group][key]."""
+KNN_K = 5  # neighbours of the latent classifier (metrics.knn_accuracy)
+
+
+def evaluate(run, tests, n=1000, references=None):
+  """MSNN per path and member. tests: {system: raw states (N, d)}; references: optional
+  {system: raw states of other data} for the sampling floors. Returns a JSON-able dict:
+  paths[key] = {mean, std (population, over members), n, members: {name: value}} (cross paths
+  with a floor also floor and ratio), the same statistics per member group (e.g. one
+  ablation's seeds) under groups[group][key], floors[system], and latent_overlap (the k-NN
+  accuracy of telling the systems' test codes apart, per member; chance = 1/len(systems))."""
   spec = run.spec
   tests = {k: subsample(np.asarray(v, np.float32), n) for k, v in tests.items()}
+  floors = {}
+  for name, ref in (references or {}).items():
+    floors[name] = msnn(tests[name], subsample(np.asarray(ref, np.float32), len(tests[name]), seed=1))
   fn = jax.jit(lambda params, s, path: model_lib.correspond(spec, params, run.scalers, path, s),
                static_argnums=2)
-  per_member = {}
-  for path in all_paths(spec.systems):
-    vals = {}
-    for i, m in enumerate(run.members):
-      recon = np.asarray(fn(train_lib.member_params(run, i), tests[path[0]], path))
-      vals[m.name] = msnn(tests[path[-1]], recon)
-    per_member[path_key(path)] = vals
-  out = {"step": run.step, "n": {k: int(len(v)) for k, v in tests.items()}, "paths": {}, "groups": {}}
+  enc = jax.jit(lambda params, s, name: model_lib.encode(spec, params, name, run.scalers[name].scale(s)),
+                static_argnums=2)
+  per_member, overlap = {}, {}
+  for i, m in enumerate(run.members):
+    params = rundir.member_params(run, i)
+    for path in all_paths(spec.systems):
+      recon = np.asarray(fn(params, tests[path[0]], path))
+      per_member.setdefault(path_key(path), {})[m.name] = msnn(tests[path[-1]], recon)
+    overlap[m.name] = knn_accuracy([np.asarray(enc(params, tests[s], s)) for s in spec.systems], k=KNN_K)
+
+  def with_floor(key, st):
+    path = key.split(">")
+    if len(path) == 2 and path[0] != path[1] and path[1] in floors:
+      st = {**st, "floor": floors[path[1]], "ratio": st["mean"] / floors[path[1]]}
+    return st
+
+  out = {"step": run.step, "n": {k: int(len(v)) for k, v in tests.items()}, "floors": floors,
+         "paths": {}, "groups": {},
+         "latent_overlap": {**_stats(list(overlap.values())), "members": overlap, "k": KNN_K,
+                            "chance": 1.0 / len(spec.systems)}}
   for key, vals in per_member.items():
-    out["paths"][key] = {**_stats(list(vals.values())), "members": vals}
+    out["paths"][key] = with_floor(key, {**_stats(list(vals.values())), "members": vals})
   for group in dict.fromkeys(m.group for m in run.members):
     names = [m.name for m in run.members if m.group == group]
-    out["groups"][group] = {key: _stats([vals[nm] for nm in names]) for key, vals in per_member.items()}
+    out["groups"][group] = {key: with_floor(key, _stats([vals[nm] for nm in names]))
+                            for key, vals in per_member.items()}
+    out["groups"][group]["latent_overlap"] = _stats([overlap[nm] for nm in names])
   return out
 
 
-def load_tests(files, run, flag="--test"):
+def load_tests(files, run, flag="--test", require_all=True):
   """{system: raw states}, each file checked against the run's systems and state sizes."""
   spec = run.spec
   for name in files:
     if name not in spec.systems:
       raise UserError(f"{flag}: system {name!r} is not in this run ({', '.join(spec.systems)})")
   missing = [s for s in spec.systems if s not in files]
-  if missing:
+  if missing and require_all:
     raise UserError(f"{flag}: no test data for system(s) {', '.join(missing)}")
   out = {}
   for name, path in files.items():
@@ -104,10 +105,15 @@ def load_tests(files, run, flag="--test"):
 
 
 def format_table(result):
-  """A plain-text table: one row per path, mean ± std over members."""
-  lines = [f"{'path':40s} {'MSNN':>18s}"]
+  """A plain-text table: one row per path, mean ± std over members, cross paths beside their
+  floor; then the latent classifier's accuracy."""
+  lines = [f"{'path':40s} {'MSNN':>18s}   {'floor':>6s} {'ratio':>6s}"]
   for key, st in result["paths"].items():
-    lines.append(f"{key:40s} {st['mean']:9.4f} ± {st['std']:.4f}")
+    tail = f"   {st['floor']:6.3f} {st['ratio']:6.2f}" if "ratio" in st else ""
+    lines.append(f"{key:40s} {st['mean']:9.4f} ± {st['std']:.4f}{tail}")
+  lo = result["latent_overlap"]
+  lines.append(f"latent {lo['k']}-NN accuracy (chance {lo['chance']:.2f} = fused, 1 = disjoint): "
+               f"{lo['mean']:.3f} ± {lo['std']:.3f}")
   return "\n".join(lines)
 
 
@@ -119,6 +125,9 @@ def add_cli(subparsers):
   p.add_argument("--workdir", required=True, help="a trained run directory")
   p.add_argument("--test", action="append", default=[], metavar="NAME=FILE.npz",
                  help="test data of one system; once per system")
+  p.add_argument("--reference", action="append", default=[], metavar="NAME=FILE.npz",
+                 help="other data of one system (e.g. its training set) for the sampling floor "
+                      "of the cross paths into it; once per system")
   p.add_argument("--n", type=int, default=1000, help="test states per system (default 1000)")
   p.add_argument("--out", required=True, help="JSON file to write")
   p.add_argument("--force", action="store_true", help="overwrite --out")
@@ -130,10 +139,12 @@ def run(args):
     raise UserError(f"--n must be >= 1, got {args.n}")
   if not str(args.out).endswith(".json"):
     raise UserError(f"--out {args.out}: must end in .json")
-  trained = train_lib.load_run(args.workdir)
-  tests = load_tests(train_lib.parse_named_files(args.test, "--test"), trained)
+  trained = rundir.load_run(args.workdir)
+  tests = load_tests(dataset.parse_named_files(args.test, "--test"), trained)
+  refs = dataset.parse_named_files(args.reference, "--reference")
+  references = load_tests(refs, trained, flag="--reference", require_all=False) if refs else None
   with paths.atomic_path(args.out, force=args.force) as tmp:
-    result = evaluate(trained, tests, n=args.n)
+    result = evaluate(trained, tests, n=args.n, references=references)
     tmp.write_text(json.dumps(result, indent=1))
   print(format_table(result))
   return 0

@@ -13,15 +13,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from l2cds_jax import dataset, paths, rundir
 from l2cds_jax import model as model_lib
-from l2cds_jax import paths
-from l2cds_jax import train as train_lib
 from l2cds_jax.errors import UserError
 
 
 def export(run, states, steps, start_system, start_index=0, member=0):
   """{key: array} as described in the module docstring. states: {system: raw (N, d)}."""
-  spec, params = run.spec, train_lib.member_params(run, member)
+  spec, params = run.spec, rundir.member_params(run, member)
   out = {}
   for name, s in states.items():
     out[f"z_{name}"] = np.asarray(model_lib.encode(spec, params, name, run.scalers[name].scale(jnp.asarray(s))))
@@ -55,8 +54,8 @@ def run(args):
     raise UserError(f"--steps must be >= 0, got {args.steps}")
   if not str(args.out).endswith(".npz"):
     raise UserError(f"--out {args.out}: must end in .npz")
-  trained = train_lib.load_run(args.workdir)
-  files = train_lib.parse_named_files(args.data, "--data")
+  trained = rundir.load_run(args.workdir)
+  files = dataset.parse_named_files(args.data, "--data")
   if not files:
     raise UserError("--data: give at least one NAME=FILE.npz")
   from l2cds_jax.correspond import read_states
@@ -76,7 +75,7 @@ def run(args):
     raise UserError(f"--start {start!r}: no --data given for that system")
   if not 0 <= index < len(states[start]):
     raise UserError(f"--start {args.start!r}: index out of range (0..{len(states[start]) - 1})")
-  member = train_lib.member_index(trained, args.member)
+  member = rundir.member_index(trained, args.member)
   with paths.atomic_path(args.out, force=args.force) as tmp:
     out = export(trained, states, args.steps, start, index, member=member)
     meta = {"member": trained.members[member].name, "step": trained.step, "start": start,

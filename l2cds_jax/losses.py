@@ -2,9 +2,14 @@
 
 Names follow the paper: FD is the latent forward-dynamics consistency
 ‖(s'_t + F(s'_t)) − s'_{t+1}‖², PV the pose–velocity relation ‖(θ'_t + θ̇'_t) − θ'_{t+1}‖².
-(The original code swapped the two names.) Every expectation is a batch mean of a squared
-Euclidean norm summed over the state/latent coordinates; terms over systems are summed, as in
-the paper's two-system equations.
+(The original code swapped the two names.) Every expectation is a batch mean; terms over
+systems are summed, as in the paper's two-system equations.
+
+Reductions over coordinates (`reduction`): the paper writes every term as a squared norm, a sum
+over coordinates ("paper"). The code that produced the paper's Table 1 took AE, FD and PV as a
+mean over coordinates (PyTorch's MSELoss) and NN as a sum ("original"). The two differ in how
+the terms weigh against NN: with sums, AE counts 17-21x and FD/PV 4-8x more than in the original
+for walker2d/ostrich2d at latent 8.
 """
 
 import itertools
@@ -13,11 +18,25 @@ import jax
 import jax.numpy as jnp
 
 from l2cds_jax import model as model_lib
+from l2cds_jax.config import REDUCTIONS
 
 
-def ae_loss(s, s_hat):
+def squared_error(diff, over="sum"):
+  """Batch mean of the squared error, summed ("sum") or averaged ("mean") over coordinates."""
+  per_row = jnp.sum(diff ** 2, axis=-1) if over == "sum" else jnp.mean(diff ** 2, axis=-1)
+  return jnp.mean(per_row)
+
+
+def coordinate_reduction(reduction, term):
+  """How `term` reduces over coordinates under a `reduction` preset (see the module doc)."""
+  if reduction not in REDUCTIONS:
+    raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
+  return "mean" if reduction == "original" and term in ("ae", "fd", "pv") else "sum"
+
+
+def ae_loss(s, s_hat, *, over="sum"):
   """Autoencoder: E‖ŝ − s‖² for one system (scaled states)."""
-  loss = jnp.mean(jnp.sum((s_hat - s) ** 2, axis=-1))
+  loss = squared_error(s_hat - s, over)
   return loss, {"ae": loss}
 
 
@@ -91,37 +110,40 @@ def nn_loss(z_a, z_b, *, block=256):
   return loss, {"nn": loss}
 
 
-def fd_loss(z, dz, z_next):
+def fd_loss(z, dz, z_next, *, over="sum"):
   """Latent forward dynamics: E‖(s'_t + F(s'_t)) − s'_{t+1}‖², with dz = F(s'_t)."""
-  loss = jnp.mean(jnp.sum((z + dz - z_next) ** 2, axis=-1))
+  loss = squared_error(z + dz - z_next, over)
   return loss, {"fd": loss}
 
 
-def pv_loss(z, z_next):
+def pv_loss(z, z_next, *, over="sum"):
   """Pose–velocity: the latent's first half is pose θ', the second its velocity θ̇';
   E‖(θ'_t + θ̇'_t) − θ'_{t+1}‖². Needs an even latent size (config.validate checks)."""
   k = z.shape[-1] // 2
   if 2 * k != z.shape[-1]:
     raise ValueError(f"pv_loss needs an even latent size, got {z.shape[-1]}")
-  loss = jnp.mean(jnp.sum((z[..., :k] + z[..., k:] - z_next[..., :k]) ** 2, axis=-1))
+  loss = squared_error(z[..., :k] + z[..., k:] - z_next[..., :k], over)
   return loss, {"pv": loss}
 
 
 def speed_loss(dz):
-  """The original code's extra term (mean ‖F(z)‖ − 1)²; off by default (weight 0)."""
+  """The original code's extra term for one system, (mean ‖F(z)‖ − 1)²: it keeps the latent
+  steps from shrinking towards a fixed point (which FD and PV alone would reward)."""
   loss = (jnp.mean(jnp.linalg.norm(dz, axis=-1)) - 1.0) ** 2
   return loss, {"speed": loss}
 
 
-def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256):
+def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduction="paper"):
   """The weighted total over all systems: λ_AE·AE + λ_NN·NN + λ_FD·FD + λ_PV·PV + λ_s·speed.
 
   batch: {system: (s, s_next)} in scaled space. weights: {term: scalar}; weights and noise
   may be traced (one value per vmapped member). Gaussian noise σ goes on the inputs of the
-  decoders and of F only; the encoders and the NN/PV terms see clean codes.
+  decoders and of F only; the encoders and the NN/PV terms see clean codes. Every term is
+  summed over systems (the speed term too: one (mean‖F‖ − 1)² per system, as the original).
   """
-  terms = {"ae": 0.0, "nn": 0.0, "fd": 0.0, "pv": 0.0}
-  codes, steps = {}, []
+  over = {k: coordinate_reduction(reduction, k) for k in ("ae", "fd", "pv")}
+  terms = {"ae": 0.0, "nn": 0.0, "fd": 0.0, "pv": 0.0, "speed": 0.0}
+  codes = {}
   for i, name in enumerate(spec.systems):
     s, s_next = batch[name]
     k_dec, k_dyn = jax.random.split(jax.random.fold_in(key, i))
@@ -131,13 +153,12 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256):
     codes[name] = z
     s_hat = model_lib.decode(spec, params, name, z + noise * jax.random.normal(k_dec, z.shape))
     dz = model_lib.dynamics(spec, params, z + noise * jax.random.normal(k_dyn, z.shape))
-    steps.append(dz)
-    terms["ae"] += ae_loss(s, s_hat)[0]
-    terms["fd"] += fd_loss(z, dz, z_next)[0]
-    terms["pv"] += pv_loss(z, z_next)[0] if spec.latent_dim % 2 == 0 else 0.0
+    terms["ae"] += ae_loss(s, s_hat, over=over["ae"])[0]
+    terms["fd"] += fd_loss(z, dz, z_next, over=over["fd"])[0]
+    terms["pv"] += pv_loss(z, z_next, over=over["pv"])[0] if spec.latent_dim % 2 == 0 else 0.0
+    terms["speed"] += speed_loss(dz)[0]
   for a, b in itertools.combinations(spec.systems, 2):
     terms["nn"] += nn_loss(codes[a], codes[b], block=nn_block)[0]
-  terms["speed"] = speed_loss(jnp.concatenate(steps, axis=0))[0]
   total = sum(weights[k] * terms[k] for k in terms)
   metrics = {"loss": total, **{k: jnp.asarray(v) for k, v in terms.items()}}
   return total, metrics

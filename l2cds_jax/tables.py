@@ -21,18 +21,23 @@ COLUMNS = (("WLW", f"{W}>{W}"), ("OLO", f"{O}>{O}"), ("WLOLW", f"{W}>{O}>{W}"),
 
 
 def ablation_markdown(evaluation, analysis, note=""):
-  """evaluation: `l2cds evaluate` JSON of the batched run; analysis: the pipeline's
-  analysis.json (phase consistency per member)."""
-  head = "| noise | model | " + " | ".join(c for c, _ in COLUMNS) + " | R W→O | R O→W |"
-  lines = [head, "|" + "---|" * (len(COLUMNS) + 4)]
+  """evaluation: the batched run's evaluation (evaluate.evaluate, with floors); analysis: the
+  pipeline's analysis.json (phase consistency per member)."""
+  head = ("| noise | model | " + " | ".join(c for c, _ in COLUMNS)
+          + " | WLO / floor | OLW / floor | R W→O | R O→W | 5-NN |")
+  lines = [head, "|" + "---|" * (len(COLUMNS) + 7)]
   for group, noise, label in ROWS:
     if group not in evaluation["groups"]:
       continue
     g = evaluation["groups"][group]
     cells = [f"{g[key]['mean']:.2f} ± {g[key]['std']:.2f}" for _, key in COLUMNS]
     for key in (f"{W}>{O}", f"{O}>{W}"):
+      cells.append(f"{g[key]['ratio']:.2f}" if "ratio" in g[key] else "")
+    for key in (f"{W}>{O}", f"{O}>{W}"):
       rs = [m["R"] for m in analysis["phase"][key].values() if m["group"] == group]
       cells.append(f"{np.mean(rs):.2f} ± {np.std(rs):.2f}")
+    lo = g.get("latent_overlap")
+    cells.append(f"{lo['mean']:.2f} ± {lo['std']:.2f}" if lo else "")
     lines.append(f"| {noise} | {label} | " + " | ".join(cells) + " |")
   lines += ["", "The paper's Table 1 (DART states, 5 seeds):", "",
             "| noise | model | " + " | ".join(c for c, _ in COLUMNS) + " |",

@@ -7,14 +7,11 @@ step's batch and noise depend only on the seed and the step number: a resumed ru
 same steps as an unbroken one, and a member batched with others sees what it sees alone.
 """
 
-import argparse
 import dataclasses
 import functools
 import hashlib
 import json
-import math
 import pathlib
-import shutil
 import time
 
 import jax
@@ -24,12 +21,10 @@ import optax
 from flax import serialization, struct
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import dataset, losses, paths
+from l2cds_jax import dataset, losses, rundir
+from l2cds_jax import metrics as metrics_lib
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
-
-CHECKPOINT_DIR = "checkpoints"
-OUR_FILES = ("config.json", "model.json", "metrics.jsonl", CHECKPOINT_DIR)
 
 
 @struct.dataclass
@@ -47,8 +42,36 @@ class Hyper:
   noise: jax.Array     # (M,)
 
 
+def learning_rate(config):
+  """The step size: constant (the paper's), or a cosine decay from lr to lr·lr_final over
+  train.steps (a resumed run that changes train.steps changes the schedule)."""
+  t = config.train
+  if t.lr_schedule == "cosine":
+    return optax.cosine_decay_schedule(float(t.lr), int(t.steps), alpha=float(t.lr_final))
+  return float(t.lr)
+
+
 def optimizer(config):
-  return optax.radam(config.train.lr)
+  return optax.radam(learning_rate(config))
+
+
+def step_kwargs(config, opt=None, batch_size=None):
+  """The static arguments of member_step for a validated config (one place builds them)."""
+  loss = config.loss
+  return dict(spec=model_lib.Spec.from_config(config), opt=opt or optimizer(config),
+              batch_size=int(batch_size or config.train.batch_size), nn_block=int(loss.nn_block),
+              reduction=str(loss.reduction), dynamics_start=int(loss.dynamics_start),
+              dynamics_ramp=int(loss.dynamics_ramp))
+
+
+def dynamics_factor(step, start, ramp):
+  """The FD/PV weight multiplier at `step`: 0 before `start`, then linear to 1 over `ramp`
+  steps (a hard switch when ramp is 0). Codes that are fused first and given dynamics second
+  avoid the plateau in which heavily weighted FD/PV terms hold the systems' codes apart."""
+  step = jnp.asarray(step, jnp.float32)
+  if ramp <= 0:
+    return (step >= start).astype(jnp.float32)
+  return jnp.clip((step - start + 1) / ramp, 0.0, 1.0)
 
 
 def member_keys(seed):
@@ -85,12 +108,15 @@ def sample_batch(data, key, batch_size, systems):
   return batch
 
 
-def member_step(state, data, hp, *, spec, opt, batch_size, nn_block):
+def member_step(state, data, hp, *, spec, opt, batch_size, nn_block, reduction="paper",
+                dynamics_start=0, dynamics_ramp=0):
   """One optimiser step of one member (unbatched). Returns (state, metrics)."""
   k_sample, k_noise = jax.random.split(jax.random.fold_in(state.key, state.step))
   batch = sample_batch(data, k_sample, batch_size, spec.systems)
-  loss_fn = functools.partial(losses.l2cds_loss, spec=spec, weights=hp.weights,
-                              noise=hp.noise, nn_block=nn_block)
+  factor = dynamics_factor(state.step, dynamics_start, dynamics_ramp)
+  weights = dict(hp.weights, fd=hp.weights["fd"] * factor, pv=hp.weights["pv"] * factor)
+  loss_fn = functools.partial(losses.l2cds_loss, spec=spec, weights=weights, noise=hp.noise,
+                              nn_block=nn_block, reduction=reduction)
   (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, k_noise)
   updates, opt_state = opt.update(grads, state.opt_state, state.params)
   params = optax.apply_updates(state.params, updates)
@@ -117,93 +143,11 @@ def make_chunk(n_steps, **kw):
 # Data and the run directory
 
 
-def parse_named_files(items, flag):
-  """["name=file", ...] -> {name: path}; a malformed or repeated name is a UserError."""
-  out = {}
-  for item in items or []:
-    if "=" not in item:
-      raise UserError(f"{flag} {item!r}: expected NAME=FILE.npz")
-    name, path = item.split("=", 1)
-    if name in out:
-      raise UserError(f"{flag}: system {name!r} given twice")
-    out[name] = pathlib.Path(path)
-  return out
-
-
-def load_datasets(files, systems, state_dims, flag="--data"):
-  """Loads one dataset per system, checking names, state sizes and the file's own system."""
-  unknown = sorted(set(files) - set(systems))
-  if unknown:
-    raise UserError(f"{flag}: system {unknown[0]!r} is not in this model's systems ({', '.join(systems)})")
-  missing = [s for s in systems if s not in files]
-  if missing:
-    raise UserError(f"{flag}: no dataset for system(s) {', '.join(missing)}")
-  out = {}
-  for name in systems:
-    data = dataset.load(files[name], expect_dim=int(state_dims[name]))
-    declared = data.meta.get("system")
-    if declared is not None and declared != name:
-      raise UserError(f"{files[name]}: holds system {declared!r}, given as {name!r}")
-    if len(data) < 1:
-      raise UserError(f"{files[name]}: holds no transitions")
-    out[name] = data
-  return out
-
-
 def _fingerprint(data):
   h = hashlib.sha1()
   h.update(np.ascontiguousarray(data.s).tobytes())
   h.update(np.ascontiguousarray(data.s_next).tobytes())
   return h.hexdigest()
-
-
-def _checkpointer(workdir):
-  import orbax.checkpoint as ocp
-  return ocp.CheckpointManager(
-      (pathlib.Path(workdir) / CHECKPOINT_DIR).absolute(),
-      options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True, enable_async_checkpointing=False))
-
-
-def _save(mngr, state):
-  import orbax.checkpoint as ocp
-  step = int(np.asarray(state.step)[0])
-  mngr.save(step, args=ocp.args.StandardSave(serialization.to_state_dict(state)), force=True)
-  mngr.wait_until_finished()
-
-
-def _restore(mngr, target, step=None):
-  import orbax.checkpoint as ocp
-  step = mngr.latest_step() if step is None else step
-  abstract = jax.tree_util.tree_map(
-      lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), serialization.to_state_dict(target))
-  restored = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
-  return serialization.from_state_dict(target, restored)
-
-
-def _write_text(path, text):
-  with paths.atomic_path(path, force=True) as tmp:
-    tmp.write_text(text)
-
-
-def _prepare_workdir(workdir, force, resume):
-  workdir = pathlib.Path(workdir)
-  if resume:
-    if not (workdir / "model.json").is_file() or not (workdir / CHECKPOINT_DIR).is_dir():
-      raise UserError(f"{workdir}: no run to resume (needs model.json and {CHECKPOINT_DIR}/)")
-    return workdir
-  if workdir.exists() and not workdir.is_dir():
-    raise UserError(f"{workdir}: exists and is not a directory")
-  if workdir.is_dir() and any(workdir.iterdir()):
-    if not force:
-      raise UserError(f"{workdir}: not empty; pass --force to start over or --resume to continue")
-    for name in OUR_FILES:  # only what a run writes; anything else the user put there stays
-      p = workdir / name
-      if p.is_dir():
-        shutil.rmtree(p)
-      elif p.exists():
-        p.unlink()
-  workdir.mkdir(parents=True, exist_ok=True)
-  return workdir
 
 
 @jax.jit
@@ -213,68 +157,118 @@ def _params_finite(params):
   return jnp.all(jnp.stack(leaves), axis=0)
 
 
+def split_holdout(data, episodes):
+  """(training part, held-out part) of a dataset: its last `episodes` whole episodes are held
+  out (whole episodes, so no held-out state has a neighbour in time among the training ones).
+  Data with no more than 4x that many episodes are not split (held-out part None)."""
+  ids = np.unique(data.episode)
+  if episodes <= 0 or len(ids) <= 4 * episodes:
+    return data, None
+  held = np.isin(data.episode, ids[-episodes:])
+
+  def part(mask):
+    return dataset.Dataset(s=data.s[mask], s_next=data.s_next[mask], phase=data.phase[mask],
+                           episode=data.episode[mask], state_names=data.state_names, meta=data.meta)
+  return part(~held), part(held)
+
+
+def _holdout_monitor(spec, scalers, held):
+  """A function of the stacked params giving, per member, the k-NN accuracy of telling the
+  systems apart from the codes of their held-out states (None when any system has none)."""
+  if any(h is None for h in held.values()):
+    return None
+  x = {n: jnp.asarray(scalers[n].scale(held[n].s)) for n in spec.systems}
+  encode_all = jax.jit(jax.vmap(
+      lambda p: [model_lib.encode(spec, p, n, x[n]) for n in spec.systems]))
+
+  def monitor(params):
+    codes = [np.asarray(c) for c in encode_all(params)]
+    return [metrics_lib.knn_accuracy([c[i] for c in codes]) for i in range(codes[0].shape[0])]
+  return monitor
+
+
 def _on_chunk(step):
   """Called after every chunk; tests replace it to simulate a killed run."""
+
+
+def _check_resume(workdir, config, spec, prints):
+  """The scalers of the run to resume, after checking it is the same run on the same data."""
+  stored = config_lib.from_json(json.dumps(rundir.read_json(workdir / "config.json", "the run's config")))
+  a, b = dict(stored.to_dict()), dict(config.to_dict())
+  a.pop("train"), b.pop("train")
+  if json.dumps(a, sort_keys=True, default=list) != json.dumps(b, sort_keys=True, default=list):
+    raise UserError(f"{workdir}: config differs from the run's config.json outside train.*; "
+                    "resume with the same config")
+  saved_spec, _, scalers, saved = rundir.read_model_json(workdir)
+  if saved_spec != spec:
+    raise UserError(f"{workdir}: model.json describes another model than config.json")
+  for name in spec.systems:
+    if saved.get("data", {}).get(name) != prints[name]:
+      raise UserError(f"{workdir}: dataset for {name!r} differs from the one this run trained on")
+  return scalers
+
+
+def _model_json(spec, mems, scalers, datasets, prints, held):
+  return json.dumps({
+      "spec": dataclasses.asdict(spec),
+      "members": [dataclasses.asdict(m) for m in mems],
+      "scalers": {n: scalers[n].to_dict() for n in spec.systems},
+      "state_names": {n: list(datasets[n].state_names) for n in spec.systems},
+      "data": prints,
+      "holdout_states": {n: 0 if held[n] is None else len(held[n]) for n in spec.systems}}, indent=1)
 
 
 def train(config, workdir, datasets, *, force=False, resume=False, progress=True):
   """Trains every member of `config` on `datasets` ({system: Dataset}) into `workdir`.
 
-  Returns the final stacked TrainState. Writes config.json, model.json (spec, scalers,
-  members, data fingerprints), metrics.jsonl (one line per chunk) and orbax checkpoints.
+  Returns the final stacked TrainState. Writes the run directory (rundir.py): config.json,
+  model.json, metrics.jsonl and TensorBoard events (one point per chunk of train.log_every
+  steps), orbax checkpoints. The last train.holdout_episodes episodes of each dataset are not
+  trained on: every train.eval_every steps the log gets `holdout_knn`, the k-NN accuracy of
+  telling the systems apart from their held-out codes (1/len(systems) = fused, 1 = disjoint).
   """
   config_lib.validate(config)
-  workdir = _prepare_workdir(workdir, force, resume)
+  workdir = rundir.prepare(workdir, force, resume)
   spec = model_lib.Spec.from_config(config)
   mems = config_lib.members(config)
   prints = {name: _fingerprint(datasets[name]) for name in spec.systems}
-
-  if resume:
-    saved = json.loads((workdir / "model.json").read_text())
-    stored = config_lib.from_json((workdir / "config.json").read_text())
-    a, b = dict(stored.to_dict()), dict(config.to_dict())
-    a.pop("train"), b.pop("train")
-    if json.dumps(a, sort_keys=True, default=list) != json.dumps(b, sort_keys=True, default=list):
-      raise UserError(f"{workdir}: config differs from the run's config.json outside train.*; "
-                      "resume with the same config")
-    for name in spec.systems:
-      if saved["data"][name] != prints[name]:
-        raise UserError(f"{workdir}: dataset for {name!r} differs from the one this run trained on")
-    scalers = {n: model_lib.Scaler.from_dict(saved["scalers"][n]) for n in spec.systems}
-  else:
-    scalers = {n: model_lib.Scaler.fit(datasets[n].s) for n in spec.systems}
-    _write_text(workdir / "model.json", json.dumps({
-        "spec": dataclasses.asdict(spec),
-        "members": [dataclasses.asdict(m) for m in mems],
-        "scalers": {n: scalers[n].to_dict() for n in spec.systems},
-        "state_names": {n: list(datasets[n].state_names) for n in spec.systems},
-        "data": prints}, indent=1))
-  _write_text(workdir / "config.json", config_lib.to_json(config))
-
-  data = {n: (jnp.asarray(scalers[n].scale(datasets[n].s)), jnp.asarray(scalers[n].scale(datasets[n].s_next)))
-          for n in spec.systems}
-  opt = optimizer(config)
+  split = {n: split_holdout(datasets[n], int(config.train.holdout_episodes)) for n in spec.systems}
+  held = {n: split[n][1] for n in spec.systems}
+  datasets = {n: split[n][0] for n in spec.systems}
+  kw = step_kwargs(config)
   hp = hyper(mems)
-  state = init_state(spec, mems, opt)
-  mngr = _checkpointer(workdir)
-  metrics_path = workdir / "metrics.jsonl"
-  if resume:
-    if mngr.latest_step() is None:
-      raise UserError(f"{workdir}: no checkpoint to resume from")
-    state = _restore(mngr, state)
-    done = int(np.asarray(state.step)[0])
-    # Drop metric lines past the checkpoint, so the file ends as an unbroken run's does.
-    if metrics_path.exists():
-      kept = [l for l in metrics_path.read_text().splitlines() if l and json.loads(l)["step"] <= done]
-      _write_text(metrics_path, "".join(l + "\n" for l in kept))
-  else:
-    done = 0
-    metrics_path.write_text("")
+  state = init_state(spec, mems, kw["opt"])
+  mngr = rundir.checkpointer(workdir)
+  try:
+    if resume:
+      scalers = _check_resume(workdir, config, spec, prints)
+      restored, done = rundir.restore_intact(
+          mngr, rundir.abstract_of(serialization.to_state_dict(state)), workdir=workdir)
+      state = serialization.from_state_dict(state, restored)
+      rundir.truncate_metrics(workdir, done)
+    else:
+      scalers = {n: model_lib.Scaler.fit(datasets[n].s) for n in spec.systems}
+      rundir.write_text(workdir / "model.json", _model_json(spec, mems, scalers, datasets, prints, held))
+      rundir.write_text(workdir / rundir.METRICS, "")
+      done = 0
+    rundir.write_text(workdir / "config.json", config_lib.to_json(config))
+    data = {n: (jnp.asarray(scalers[n].scale(datasets[n].s)), jnp.asarray(scalers[n].scale(datasets[n].s_next)))
+            for n in spec.systems}
+    state = _loop(config, workdir, state, data, hp, kw, mems, mngr, done,
+                  _holdout_monitor(spec, scalers, held), progress)
+  finally:
+    mngr.close()
+  return state
+
+
+def _loop(config, workdir, state, data, hp, kw, mems, mngr, done, monitor, progress):
+  """Runs chunks of train.log_every steps to train.steps, logging and checkpointing; returns
+  the final state."""
+  from tqdm import tqdm
 
   t = config.train
-  kw = dict(spec=spec, opt=opt, batch_size=int(t.batch_size), nn_block=int(config.loss.nn_block))
   chunks = {}
-  from tqdm import tqdm
+  curves = rundir.Curves(workdir)
   bar = tqdm(total=int(t.steps), initial=done, disable=not progress, unit="step", dynamic_ncols=True)
   start = time.time()
   last_saved = mngr.latest_step()
@@ -289,78 +283,27 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
       finite = np.asarray(_params_finite(state.params))
       bad = [m.name for i, m in enumerate(mems) if not (np.isfinite(metrics["loss"][i]) and finite[i])]
       if bad:
-        where = f"step {last_saved} in {workdir / CHECKPOINT_DIR}" if last_saved is not None else "none saved yet"
+        where = (f"step {last_saved} in {workdir / rundir.CHECKPOINT_DIR}" if last_saved is not None
+                 else "none saved yet")
         raise UserError(f"loss became non-finite by step {done} (member(s) {', '.join(bad)}); "
                         f"stopped; last good checkpoint: {where}")
       line = {"step": done, "wall_s": round(time.time() - start, 3), "members": {
           m.name: {k: float(v[i]) for k, v in metrics.items()} for i, m in enumerate(mems)}}
-      with open(metrics_path, "a") as f:
-        f.write(json.dumps(line) + "\n")
+      if monitor is not None and (done % int(t.eval_every) == 0 or done == t.steps):
+        for m, acc in zip(mems, monitor(state.params)):
+          line["members"][m.name]["holdout_knn"] = acc
+      rundir.append_metrics(workdir, line)
+      curves.write(done, line["members"])
       bar.update(n)
       bar.set_postfix(loss=f"{float(np.mean(metrics['loss'])):.4g}")
       if done % int(t.checkpoint_every) == 0 or done == t.steps:
-        _save(mngr, state)
+        rundir.save(mngr, state)
         last_saved = done
       _on_chunk(done)
   finally:
     bar.close()
-    mngr.close()
+    curves.close()
   return state
-
-
-# ---------------------------------------------------------------------------------------------
-# Reading a trained run back
-
-
-@dataclasses.dataclass(frozen=True)
-class Run:
-  spec: model_lib.Spec
-  scalers: dict
-  members: list
-  params: dict          # stacked over members
-  step: int
-  state_names: dict
-
-
-def load_run(workdir) -> Run:
-  """The spec, scalers and latest parameters of a trained run in `workdir`."""
-  workdir = pathlib.Path(workdir)
-  if not (workdir / "model.json").is_file():
-    raise UserError(f"{workdir}: no trained run here (model.json missing)")
-  saved = json.loads((workdir / "model.json").read_text())
-  sd = saved["spec"]
-  spec = model_lib.Spec(**{**sd, "systems": tuple(sd["systems"]), "state_dims": tuple(sd["state_dims"]),
-                           "hidden": tuple(sd["hidden"])})
-  mems = [config_lib.Member(**m) for m in saved["members"]]
-  mngr = _checkpointer(workdir)
-  try:
-    if mngr.latest_step() is None:
-      raise UserError(f"{workdir}: no checkpoint yet")
-    target_params = jax.tree_util.tree_map(
-        lambda *xs: np.stack(xs), *[model_lib.init(spec, jax.random.PRNGKey(0)) for _ in mems])
-    import orbax.checkpoint as ocp
-    restored = mngr.restore(mngr.latest_step(), args=ocp.args.StandardRestore())
-    params = serialization.from_state_dict(target_params, restored["params"])
-    step = int(np.asarray(restored["step"])[0])
-  finally:
-    mngr.close()
-  return Run(spec=spec, scalers={n: model_lib.Scaler.from_dict(saved["scalers"][n]) for n in spec.systems},
-             members=mems, params=jax.tree_util.tree_map(jnp.asarray, params), step=step,
-             state_names=saved.get("state_names", {}))
-
-
-def member_params(run, index):
-  return jax.tree_util.tree_map(lambda x: x[index], run.params)
-
-
-def member_index(run, name):
-  """Index of the member called `name` (None: the first)."""
-  if name is None:
-    return 0
-  names = [m.name for m in run.members]
-  if name not in names:
-    raise UserError(f"--member {name!r}: not in this run (members: {', '.join(names)})")
-  return names.index(name)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -396,8 +339,8 @@ def run(args, extra):
   else:
     raise UserError("--config is required (unless --resume)")
   config = config_lib.validate(config_lib.apply_overrides(config, extra))
-  files = parse_named_files(args.data, "--data")
-  datasets = load_datasets(files, tuple(config.systems), config.state_dims)
+  files = dataset.parse_named_files(args.data, "--data")
+  datasets = dataset.load_datasets(files, tuple(config.systems), config.state_dims)
   state = train(config, args.workdir, datasets, force=args.force, resume=args.resume,
                 progress=not args.no_progress)
   print(f"trained {len(config_lib.members(config))} member(s) to step "

@@ -26,11 +26,12 @@ def pca(x):
   return mean, vt
 
 
-def plot_latent(codes, rollout_z, dynamics_fn, path, grid=15):
+def plot_latent(codes, rollout_z, dynamics_fn, path, grid=15, knn_accuracy=None):
   """codes: {system: (N, latent)}; rollout_z: (T, latent); dynamics_fn: (M, latent) -> F.
 
   Plotted in the plane of the first two principal components of all codes; the field is F at
-  grid points lifted back into the latent with the other components at their mean."""
+  grid points lifted back into the latent with the other components at their mean. The title
+  gives the latent classifier's accuracy when known (chance = fused, 1 = disjoint)."""
   everything = np.concatenate(list(codes.values()))
   mean, comps = pca(everything)
   k = min(2, comps.shape[0])
@@ -52,7 +53,11 @@ def plot_latent(codes, rollout_z, dynamics_fn, path, grid=15):
   ax.plot(r[0, 0], r[0, -1], "o", color="tab:purple")
   ax.set_xlabel("PC 1")
   ax.set_ylabel("PC 2")
-  ax.set_title("shared latent (PCA) and latent dynamics F")
+  title = "shared latent (PCA) and latent dynamics F"
+  if knn_accuracy is not None:
+    title += (f"\n5-NN accuracy telling the systems apart: {knn_accuracy:.2f} "
+              f"(chance {1 / len(codes):.2f} = fused, 1 = disjoint)")
+  ax.set_title(title, fontsize=9)
   ax.legend(loc="upper right", fontsize=7, markerscale=3)
   fig.tight_layout()
   _save(fig, path)

@@ -1,24 +1,16 @@
 """The wedges experiment (paper appendix C): score a trained run against the true mirror map
-and draw the paper's three panels.
-
-  python -m l2cds_jax.wedges_experiment --workdir RUN --data-a A.npz --data-b B.npz \
-      --test-a A_test.npz --test-b B_test.npz --png docs/wedges.png --out runs/wedges/mirror.json
+and draw the paper's three panels. The pipeline runs it (`make wedges`).
 
 The true correspondence A -> B is (x, y) -> (-x, y) (systems/wedges.py). We report the mean
 Euclidean error of the learned map against it on test states, both directions, next to the
 mean state norm (the error of mapping everything to the origin) for scale.
 """
 
-import argparse
-import json
-import sys
-
 import jax
 import numpy as np
 
-from l2cds_jax import dataset, paths, systems
+from l2cds_jax import dataset, paths, rundir, systems
 from l2cds_jax import model as model_lib
-from l2cds_jax import train as train_lib
 from l2cds_jax.correspond import correspond
 from l2cds_jax.errors import UserError
 
@@ -47,7 +39,7 @@ def draw(run, data_a, data_b, test_a, png, member=0, n_lines=150, seed=0, captio
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
-  spec, params = run.spec, train_lib.member_params(run, member)
+  spec, params = run.spec, rundir.member_params(run, member)
   rng = np.random.default_rng(seed)
   fig, axes = plt.subplots(1, 3, figsize=(15, 5))
   blue, orange = "tab:blue", "tab:orange"
@@ -56,7 +48,8 @@ def draw(run, data_a, data_b, test_a, png, member=0, n_lines=150, seed=0, captio
   ax.scatter(data_a.s[:, 0], data_a.s[:, 1], s=2, c=blue, alpha=0.4, label=f"{A} (turns ccw)")
   ax.scatter(data_b.s[:, 0], data_b.s[:, 1], s=2, c=orange, alpha=0.4, label=f"{B} (turns cw)")
   for data, color in ((data_a, blue), (data_b, orange)):
-    for e in rng.choice(np.unique(data.episode), 3, replace=False):
+    episodes = np.unique(data.episode)
+    for e in rng.choice(episodes, min(3, len(episodes)), replace=False):
       tr = data.s[data.episode == e]
       ax.plot(tr[:, 0], tr[:, 1], "-", c=color, lw=1.2)
       ax.plot(tr[0, 0], tr[0, 1], "o", c=color, ms=5, mec="k")
@@ -106,41 +99,22 @@ def draw(run, data_a, data_b, test_a, png, member=0, n_lines=150, seed=0, captio
   plt.close(fig)
 
 
-def main(argv=None):
-  p = argparse.ArgumentParser(prog="python -m l2cds_jax.wedges_experiment", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-  for k in ("workdir", "data-a", "data-b", "test-a", "test-b", "png", "out"):
-    p.add_argument(f"--{k}", required=True)
-  p.add_argument("--member", help="member to draw (default: the one with the lowest A->B error)")
-  args = p.parse_args(argv)
-  try:
-    run = train_lib.load_run(args.workdir)
-    if tuple(run.spec.systems) != (A, B):
-      raise UserError(f"{args.workdir}: not a wedges run (systems {run.spec.systems})")
-    data_a, data_b = dataset.load(args.data_a, expect_dim=2), dataset.load(args.data_b, expect_dim=2)
-    test_a, test_b = (dataset.load(args.test_a, expect_dim=2).s, dataset.load(args.test_b, expect_dim=2).s)
-    errors = mirror_errors(run, test_a, test_b)
-    best = (train_lib.member_index(run, args.member) if args.member
-            else int(np.argmin([e["a>b"] for e in errors])))
-    summary = {k: {"mean": float(np.mean([e[k] for e in errors])), "std": float(np.std([e[k] for e in errors]))}
-               for k in ("a>b", "b>a", "mean_norm_a", "mean_norm_b")}
-    result = {"members": errors, "summary": summary, "drawn": run.members[best].name, "step": run.step}
-    with paths.atomic_path(args.out, force=True) as tmp:
-      tmp.write_text(json.dumps(result, indent=1))
-    e = errors[best]
-    how = "chosen by --member" if args.member else f"the lowest A->B error of {len(errors)} members"
-    caption = (f"member {e['member']} ({how}): mean |C(s) - mirror(s)| = {e['a>b']:.3f} A->B, "
-               f"{e['b>a']:.3f} B->A; mean |s| = {e['mean_norm_a']:.3f}")
-    draw(run, data_a, data_b, test_a, args.png, member=best, caption=caption)
-  except UserError as e:
-    sys.stderr.write(f"wedges_experiment: error: {e}\n")
-    return 2
+def score(run, data_a, data_b, test_a, test_b, png, member=None):
+  """Mirror errors of every member; draws `member` (default: the lowest A->B error) to `png`.
+  Returns {members, summary, drawn, step}."""
+  if tuple(run.spec.systems) != (A, B):
+    raise UserError(f"not a wedges run (systems {run.spec.systems})")
+  errors = mirror_errors(run, test_a, test_b)
+  best = (rundir.member_index(run, member) if member
+          else int(np.argmin([e["a>b"] for e in errors])))
+  summary = {k: {"mean": float(np.mean([e[k] for e in errors])), "std": float(np.std([e[k] for e in errors]))}
+             for k in ("a>b", "b>a", "mean_norm_a", "mean_norm_b")}
+  e = errors[best]
+  how = "chosen" if member else f"the lowest A->B error of {len(errors)} members"
+  caption = (f"member {e['member']} ({how}): mean |C(s) - mirror(s)| = {e['a>b']:.3f} A->B, "
+             f"{e['b>a']:.3f} B->A; mean |s| = {e['mean_norm_a']:.3f}")
+  draw(run, data_a, data_b, test_a, png, member=best, caption=caption)
   for e in errors:
     print(f"{e['member']:>12s}: mirror error A>B {e['a>b']:.4f}  B>A {e['b>a']:.4f}  "
           f"(mean |s| {e['mean_norm_a']:.4f})")
-  print(f"drew member {run.members[best].name} to {args.png}")
-  return 0
-
-
-if __name__ == "__main__":
-  sys.exit(main())
+  return {"members": errors, "summary": summary, "drawn": run.members[best].name, "step": run.step}

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import core_helpers
-from l2cds_jax import evaluate, train
+from l2cds_jax import evaluate, metrics, rundir, train
 
 
 def _msnn_loop(real, recon):
@@ -17,17 +17,17 @@ def test_msnn_hand_value():
   real = np.array([[0.0], [1.0]])
   recon = np.array([[0.0]])
   # real -> recon: 0, 1 (mean 0.5); recon -> real: 0
-  assert evaluate.msnn(real, recon) == pytest.approx(0.25)
-  assert evaluate.msnn(real, real) == pytest.approx(0.0, abs=1e-7)
+  assert metrics.msnn(real, recon) == pytest.approx(0.25)
+  assert metrics.msnn(real, real) == pytest.approx(0.0, abs=1e-7)
 
 
 def test_msnn_matches_plain_loop():
   rng = np.random.default_rng(0)
   real = rng.normal(size=(60, 5))
   recon = rng.normal(size=(45, 5)) + 0.3
-  assert evaluate.msnn(real, recon) == pytest.approx(_msnn_loop(real, recon), rel=1e-9)
+  assert metrics.msnn(real, recon) == pytest.approx(_msnn_loop(real, recon), rel=1e-9)
   # the blockwise path (more rows than one block) gives the same
-  assert evaluate._min_dists(real, recon, block=7) == pytest.approx(evaluate._min_dists(real, recon), rel=1e-12)
+  assert metrics.min_dists(real, recon, block=7) == pytest.approx(metrics.min_dists(real, recon), rel=1e-12)
 
 
 def test_paths_for_three_systems():
@@ -39,9 +39,9 @@ def test_paths_for_three_systems():
 
 def test_subsample_is_deterministic_and_bounded():
   s = np.arange(5000)[:, None].astype(np.float32)
-  a, b = evaluate.subsample(s, 1000), evaluate.subsample(s, 1000)
+  a, b = metrics.subsample(s, 1000), metrics.subsample(s, 1000)
   assert len(a) == 1000 and np.array_equal(a, b) and len(np.unique(a)) == 1000
-  assert len(evaluate.subsample(s[:10], 1000)) == 10
+  assert len(metrics.subsample(s[:10], 1000)) == 10
 
 
 def test_evaluate_run_over_members(tmp_path):
@@ -50,7 +50,7 @@ def test_evaluate_run_over_members(tmp_path):
   config.members = [dict(name="s0", group="full", seed=0), dict(name="s1", group="full", seed=1),
                     dict(name="nonn", seed=0, weights=dict(nn=0.0))]
   train.train(config, tmp_path / "run", data, progress=False)
-  run = train.load_run(tmp_path / "run")
+  run = rundir.load_run(tmp_path / "run")
   tests = {n: core_helpers.wedges_dataset(n, episodes=5, seed=50 + i).s for i, n in enumerate(run.spec.systems)}
   result = evaluate.evaluate(run, tests, n=30)
   assert result["n"] == {"wedges_a": 30, "wedges_b": 30}
@@ -62,3 +62,64 @@ def test_evaluate_run_over_members(tmp_path):
   full = result["groups"]["full"]["wedges_a>wedges_b"]
   assert full["n"] == 2 and full["mean"] == pytest.approx(vals[:2].mean())
   assert set(result["groups"]) == {"full", "nonn"}
+
+
+def _knn_loop(codes, k):
+  """Leave-one-out k-NN by plain loops (ties: the tied label with the closest voter)."""
+  n = min(len(c) for c in codes)
+  x = np.concatenate([metrics.subsample(np.asarray(c, np.float64), n) for c in codes])
+  labels = np.repeat(np.arange(len(codes)), n)
+  right = 0
+  for i in range(len(x)):
+    d = [(float(np.sum((x[i] - x[j]) ** 2)), j) for j in range(len(x)) if j != i]
+    near = [j for _, j in sorted(d)[:k]]
+    votes = {}
+    for j in near:
+      votes[labels[j]] = votes.get(labels[j], 0) + 1
+    top = max(votes.values())
+    winner = next(labels[j] for j in near if votes[labels[j]] == top)  # closest tied voter
+    right += winner == labels[i]
+  return right / len(x)
+
+
+def test_knn_accuracy_hand_values():
+  a = np.array([[0.0], [10.0], [20.0]])
+  # each code's nearest neighbour is its twin in the other system: never the same label
+  assert metrics.knn_accuracy([a, a + 0.1], k=1) == 0.0
+  # two far-apart clusters: every neighbourhood is one system
+  assert metrics.knn_accuracy([a, a + 1000.0], k=2) == 1.0
+  with pytest.raises(ValueError):
+    metrics.knn_accuracy([a])
+
+
+def test_knn_accuracy_matches_plain_loop_and_chance():
+  rng = np.random.default_rng(3)
+  codes = [rng.normal(size=(40, 3)), rng.normal(size=(50, 3)) + 0.5, rng.normal(size=(45, 3))]
+  for k in (1, 4, 5):
+    assert metrics.knn_accuracy(codes, k=k) == pytest.approx(_knn_loop(codes, k))
+  # three samples of one distribution: about chance (1/3); 600 codes give a std of about 0.02
+  same = [rng.normal(size=(200, 2)) for _ in range(3)]
+  assert abs(metrics.knn_accuracy(same) - 1 / 3) < 0.08
+
+
+def test_floors_and_ratios(tmp_path):
+  data = {n: core_helpers.wedges_dataset(n, seed=i) for i, n in enumerate(("wedges_a", "wedges_b"))}
+  train.train(core_helpers.tiny_config(steps=10), tmp_path / "run", data, progress=False)
+  run = rundir.load_run(tmp_path / "run")
+  tests = {n: core_helpers.wedges_dataset(n, episodes=5, seed=50 + i).s for i, n in enumerate(run.spec.systems)}
+  refs = {n: data[n].s for n in run.spec.systems}
+  result = evaluate.evaluate(run, tests, n=30, references=refs)
+  for n in run.spec.systems:
+    floor = metrics.msnn(metrics.subsample(tests[n], 30), metrics.subsample(refs[n], 30, seed=1))
+    assert result["floors"][n] == pytest.approx(floor)
+  cross = result["paths"]["wedges_a>wedges_b"]
+  assert cross["floor"] == result["floors"]["wedges_b"]
+  assert cross["ratio"] == pytest.approx(cross["mean"] / cross["floor"])
+  assert "ratio" not in result["paths"]["wedges_a>wedges_a"]
+  assert "ratio" not in result["paths"]["wedges_a>wedges_b>wedges_a"]
+  lo = result["latent_overlap"]
+  assert lo["chance"] == 0.5 and 0.0 <= lo["mean"] <= 1.0 and set(lo["members"]) == {"run"}
+  # without references there are no floors, and the table still prints
+  plain = evaluate.evaluate(run, tests, n=30)
+  assert plain["floors"] == {} and "ratio" not in plain["paths"]["wedges_a>wedges_b"]
+  assert "5-NN accuracy" in evaluate.format_table(result)

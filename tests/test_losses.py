@@ -178,3 +178,50 @@ def test_one_pass_indices_match_two_single_direction_searches(n, m, block):
   dup = jnp.concatenate([y[:1], y[:1]])
   assert int(losses.nearest_indices(x[:1], dup, block=block)[0][0]) == 0
   assert int(losses.nearest_indices(dup, x, block=block)[1][0]) == 0
+
+
+def test_reductions_over_coordinates():
+  s = jnp.array([[0.0, 0.0], [1.0, 1.0]])
+  s_hat = jnp.array([[1.0, 0.0], [1.0, 3.0]])
+  # per row: sums 1 and 4, means 0.5 and 2
+  assert float(losses.ae_loss(s, s_hat, over="mean")[0]) == pytest.approx((0.5 + 2.0) / 2)
+  z = jnp.array([[1.0, 0.0, 2.0, 1.0]])
+  z_next = jnp.array([[2.0, 1.0, 9.0, 9.0]])
+  assert float(losses.pv_loss(z, z_next, over="mean")[0]) == pytest.approx(0.5)
+  assert losses.coordinate_reduction("original", "ae") == "mean"
+  assert losses.coordinate_reduction("original", "nn") == "sum"
+  assert losses.coordinate_reduction("paper", "fd") == "sum"
+  with pytest.raises(ValueError, match="reduction"):
+    losses.coordinate_reduction("median", "ae")
+
+
+def test_original_reduction_divides_by_each_term_width():
+  """Under "original", AE is each system's paper-sum divided by its state size, FD by the latent
+  size and PV by half of it; NN and the speed term are unchanged."""
+  spec, params = _spec_params(latent=4, systems=("p", "q"), dims=(3, 2))
+  batch = _batch(spec)
+  w = dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=1.0)
+  f = lambda red: jax.jit(functools.partial(losses.l2cds_loss, spec=spec, weights=w, noise=0.0,
+                                            reduction=red))(params, batch, jax.random.PRNGKey(0))[1]
+  paper, original = f("paper"), f("original")
+  ae_paper = {}
+  for name, d in zip(spec.systems, spec.state_dims):
+    s = batch[name][0]
+    recon = model_lib.decode(spec, params, name, model_lib.encode(spec, params, name, s))
+    ae_paper[name] = float(losses.ae_loss(s, recon)[0])
+  assert float(paper["ae"]) == pytest.approx(sum(ae_paper.values()), rel=1e-5)
+  assert float(original["ae"]) == pytest.approx(ae_paper["p"] / 3 + ae_paper["q"] / 2, rel=1e-5)
+  assert float(original["fd"]) == pytest.approx(float(paper["fd"]) / 4, rel=1e-5)
+  assert float(original["pv"]) == pytest.approx(float(paper["pv"]) / 2, rel=1e-5)
+  for k in ("nn", "speed"):
+    assert float(original[k]) == pytest.approx(float(paper[k]), rel=1e-6)
+
+
+def test_speed_term_is_summed_over_systems():
+  spec, params = _spec_params(systems=("p", "q"), dims=(3, 2))
+  batch = _batch(spec)
+  w = dict(ae=0.0, nn=0.0, fd=0.0, pv=0.0, speed=1.0)
+  _, m = losses.l2cds_loss(params, batch, jax.random.PRNGKey(0), spec=spec, weights=w, noise=0.0)
+  per_system = [float(losses.speed_loss(model_lib.dynamics(
+      spec, params, model_lib.encode(spec, params, n, batch[n][0])))[0]) for n in spec.systems]
+  assert float(m["speed"]) == pytest.approx(sum(per_system), rel=1e-5)

@@ -51,3 +51,14 @@ def test_ablation_table_layout():
   rows = [line for line in text.splitlines() if line.startswith("| with")]
   assert len(rows) == 12  # ours and the paper's, 6 each
   assert rows[0].count("1.00 ± 0.10") == 6 and "0.50 ± 0.00" in rows[0]
+
+
+def test_wedges_pipeline_smoke_scores_the_mirror(tmp_path, capsys):
+  workdir = tmp_path / "wedges"
+  assert pipeline.main(["wedges", "--workdir", str(workdir), "--scale", "smoke"]) == 0
+  mirror = json.loads((workdir / "mirror.json").read_text())
+  assert len(mirror["members"]) == 4 and (workdir / "plots" / "wedges.png").stat().st_size > 0
+  evaluation = json.loads((workdir / "eval.json").read_text())
+  assert set(evaluation["floors"]) == {"wedges_a", "wedges_b"}
+  assert "ratio" in evaluation["paths"]["wedges_a>wedges_b"]
+  assert "latent 5-NN accuracy" in capsys.readouterr().out

@@ -10,7 +10,7 @@ import pytest
 import core_helpers
 from l2cds_jax import config as config_lib
 from l2cds_jax import model as model_lib
-from l2cds_jax import train
+from l2cds_jax import rundir, train
 from l2cds_jax.errors import UserError
 
 
@@ -26,7 +26,7 @@ def _setup(config, datasets):
   scalers = {n: model_lib.Scaler.fit(datasets[n].s) for n in spec.systems}
   data = {n: (jnp.asarray(scalers[n].scale(datasets[n].s)), jnp.asarray(scalers[n].scale(datasets[n].s_next)))
           for n in spec.systems}
-  kw = dict(spec=spec, opt=opt, batch_size=int(config.train.batch_size), nn_block=int(config.loss.nn_block))
+  kw = train.step_kwargs(config, opt)
   return train.init_state(spec, mems, opt), data, train.hyper(mems), kw
 
 
@@ -82,7 +82,7 @@ def test_resume_after_kill_equals_unbroken_run(wedges, tmp_path, monkeypatch):
     return [{k: v for k, v in json.loads(l).items() if k != "wall_s"} for l in path.read_text().splitlines()]
   assert strip(tmp_path / "killed" / "metrics.jsonl") == strip(tmp_path / "unbroken" / "metrics.jsonl")
   # the run reads back for evaluation at its last step
-  run = train.load_run(tmp_path / "killed")
+  run = rundir.load_run(tmp_path / "killed")
   assert run.step == 40
   for a, b in zip(_leaves(run.params), _leaves(unbroken.params)):
     np.testing.assert_array_equal(a, b)
@@ -114,7 +114,7 @@ def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(wedges, tmp_path):
   with pytest.raises(UserError, match="non-finite") as e:
     train.train(config, tmp_path / "run", wedges, progress=False)
   assert "last good checkpoint" in str(e.value) and "\n" not in str(e.value)
-  run = train.load_run(tmp_path / "run")
+  run = rundir.load_run(tmp_path / "run")
   assert 1 <= run.step < 50
   assert all(np.isfinite(x).all() for x in _leaves(run.params))  # the kept checkpoint is good
 
@@ -129,3 +129,53 @@ def test_workdir_refusals(wedges, tmp_path):
   other.model.latent_dim = 4
   with pytest.raises(UserError, match="config differs"):
     train.train(other, tmp_path / "run", wedges, resume=True, progress=False)
+
+
+def test_dynamics_schedule():
+  f = lambda step, start, ramp: float(train.dynamics_factor(step, start, ramp))
+  assert [f(s, 3, 0) for s in (0, 2, 3, 10)] == [0.0, 0.0, 1.0, 1.0]
+  assert [f(s, 2, 4) for s in (0, 1, 2, 3, 5, 9)] == pytest.approx([0.0, 0.0, 0.25, 0.5, 1.0, 1.0])
+  assert f(0, 0, 0) == 1.0  # no warm-up: the paper's objective from the first step
+
+
+def test_warmup_runs_without_dynamics_terms_first(wedges):
+  """Before loss.dynamics_start the FD/PV terms pull nothing: the step equals the step of the
+  same member with FD and PV weighted 0."""
+  config = core_helpers.tiny_config()
+  config.loss.dynamics_start = 5
+  state, data, hp, kw = _setup(config, wedges)
+  plain = core_helpers.tiny_config()
+  plain.members = [dict(name="run", seed=0, weights=dict(fd=0.0, pv=0.0))]
+  _, _, hp0, kw0 = _setup(plain, wedges)
+  warm = jax.jit(lambda st: train.batched_step(st, data, hp, **kw))(state)[0]
+  zero = jax.jit(lambda st: train.batched_step(st, data, hp0, **kw0))(state)[0]
+  for a, b in zip(_leaves(warm.params), _leaves(zero.params)):
+    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+  later = state.replace(step=state.step + 5)
+  warm = jax.jit(lambda st: train.batched_step(st, data, hp, **kw))(later)[0]
+  zero = jax.jit(lambda st: train.batched_step(st, data, hp0, **kw0))(later)[0]
+  assert not all(np.allclose(a, b) for a, b in zip(_leaves(warm.params), _leaves(zero.params)))
+
+
+def test_cosine_schedule_decays_to_its_final_fraction():
+  config = core_helpers.tiny_config(steps=100, lr_schedule="cosine", lr=1e-3, lr_final=0.1)
+  lr = train.learning_rate(config)
+  assert float(lr(0)) == pytest.approx(1e-3) and float(lr(100)) == pytest.approx(1e-4)
+  assert train.learning_rate(core_helpers.tiny_config(lr=2e-4)) == pytest.approx(2e-4)
+
+
+def test_holdout_episodes_are_not_trained_on_and_their_overlap_is_logged(wedges, tmp_path):
+  data = wedges["wedges_a"]
+  kept, held = train.split_holdout(data, 3)
+  assert set(np.unique(held.episode)) == set(np.unique(data.episode)[-3:])
+  assert len(kept) + len(held) == len(data) and not set(kept.episode) & set(held.episode)
+  assert train.split_holdout(data, 6)[1] is None  # 20 episodes: too few to hold out 6
+  config = core_helpers.tiny_config(steps=20, holdout_episodes=2, eval_every=20)
+  train.train(config, tmp_path / "run", wedges, progress=False)
+  saved = json.loads((tmp_path / "run" / "model.json").read_text())
+  assert saved["holdout_states"] == {"wedges_a": 20, "wedges_b": 20}
+  lines = [json.loads(l)["members"]["run"] for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+  assert "holdout_knn" not in lines[0] and 0.0 <= lines[1]["holdout_knn"] <= 1.0
+  # the scaler is fit on the training part only
+  mean = np.asarray(saved["scalers"]["wedges_a"]["mean"])
+  np.testing.assert_allclose(mean, train.split_holdout(data, 2)[0].s.mean(0), rtol=1e-5)

@@ -1,0 +1,143 @@
+"""The search for a walker2d <-> ostrich2d training recipe in which the full model works.
+
+Each variant is a set of config overrides of `experiments/walker_ostrich.py`, trained on the
+main job's training data and scored on *validation* data (other seeds than the test set the
+README reports), so choosing among variants never looks at the reported test set:
+
+  python experiments/recipe_search.py --data DIR VARIANT [VARIANT ...] [--out runs/recipe]
+
+DIR holds {walker2d,ostrich2d}_train.npz and the validation sets {system}_val.npz. Each
+variant's run goes to OUT/VARIANT/ and its scores to OUT/VARIANT/score.json; `--table` prints
+the Markdown table of every scored variant (experiments/results/recipe_search.md holds ours).
+"""
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from l2cds_jax import analysis, cache, config as config_lib, dataset, evaluate, export, rundir, systems, train
+
+SYSTEMS = ("walker2d", "ostrich2d")
+
+# The original code's balance, with the reductions written as weights on the paper's sums
+# (AE/FD/PV means over 17-21 / 8 / 4 coordinates), and its speed term (weight 1 per system).
+ORIGINAL_AS_WEIGHTS = {"ae": 1 / 19, "nn": 1.0, "fd": 125.0, "pv": 250.0, "speed": 1.0}
+
+VARIANTS = {
+    # The paper's objective as written (sums, 1/1/1e3/1e3), the CPU default of earlier rounds.
+    "paper": dict(),
+    # The original code's reductions and speed term, weights as in the paper.
+    "original": {"loss.reduction": "original", "loss.weights.speed": 1.0},
+    # ... with FD and PV off for the first half (the warm-up probe).
+    "original_warmup": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                        "loss.dynamics_start": 4000},
+    "original_warmup_cos": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                            "loss.dynamics_start": 4000, "train.lr_schedule": "cosine"},
+    "paper_warmup": {"loss.dynamics_start": 4000},
+    "original_warmup_ae5": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                            "loss.dynamics_start": 4000, "loss.weights.ae": 5.0},
+    "original_warmup_cos_lr1e-3": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                                   "loss.dynamics_start": 4000, "train.lr_schedule": "cosine",
+                                   "train.lr": 1e-3},
+}
+
+
+def set_override(config, key, value):
+  *parents, leaf = key.split(".")
+  node = config
+  for part in parents:
+    node = node[part]
+  if leaf not in node:
+    raise KeyError(f"no config key {key}")
+  node[leaf] = value
+
+
+def variant_config(name, steps, batch):
+  c = config_lib.load("walker_ostrich")
+  c.train.steps, c.train.batch_size, c.train.checkpoint_every = steps, batch, steps
+  c.train.eval_every = 1000 if steps % 1000 == 0 else steps
+  for key, value in VARIANTS[name].items():
+    if key == "steps":
+      continue
+    set_override(c, key, value)
+  return config_lib.validate(c)
+
+
+def score(run_dir, data_dir):
+  """Validation scores of a trained run: MSNN with floors, latent overlap, phase consistency,
+  within-state perturbation slopes, and whether the decoded latent rollout walks."""
+  run = rundir.load_run(run_dir)
+  val = {n: dataset.load(data_dir / f"{n}_val.npz") for n in SYSTEMS}
+  ref = {n: dataset.load(data_dir / f"{n}_train.npz").s for n in SYSTEMS}
+  ev = evaluate.evaluate(run, {n: val[n].s for n in SYSTEMS}, references=ref)
+  out = {"step": run.step, "paths": {k: v["mean"] for k, v in ev["paths"].items()},
+         "ratio": {k: v["ratio"] for k, v in ev["paths"].items() if "ratio" in v},
+         "floors": ev["floors"], "knn": ev["latent_overlap"]["mean"], "R": {}, "slope": {}}
+  for src, dst in (SYSTEMS, SYSTEMS[::-1]):
+    off = analysis.phase_offsets(run, src, dst, val[src].s, val[src].phase, val[dst].s, val[dst].phase)
+    out["R"][f"{src}>{dst}"] = analysis.phase_consistency(off)["R"]
+    reg = analysis.perturbation_regression(
+        run, src, dst, val[src].s, push_index_source=systems.get(src).push_index,
+        push_index_target=systems.get(dst).push_index)
+    out["slope"][f"{src}>{dst}"] = {k: reg["within_state"][k] for k in ("beta", "p")}
+  lat = export.export(run, {n: val[n].s for n in SYSTEMS}, 200, SYSTEMS[0])
+  out["rollout"] = {n: analysis.rollout_gait(lat[f"rollout_{n}"], val[n].state_names, val[n].s)
+                    for n in SYSTEMS}
+  return out
+
+
+def table(out_dir):
+  rows = ["| variant | steps | train min | WLW | OLO | WLOLW | OLWLO | WLO / floor | OLW / floor "
+          "| R W→O | R O→W | 5-NN | slope W→O | slope O→W | rollout period W / O |",
+          "|---|" + "---|" * 14]
+  for f in sorted(pathlib.Path(out_dir).glob("*/score.json")):
+    s = json.loads(f.read_text())
+    p, r = s["paths"], s["ratio"]
+    w, o = SYSTEMS
+    rows.append(
+        f"| {f.parent.name} | {s['step']} | {s.get('train_min', float('nan')):.1f} "
+        f"| {p[f'{w}>{w}']:.2f} | {p[f'{o}>{o}']:.2f} | {p[f'{w}>{o}>{w}']:.2f} | {p[f'{o}>{w}>{o}']:.2f} "
+        f"| {r[f'{w}>{o}']:.2f} | {r[f'{o}>{w}']:.2f} | {s['R'][f'{w}>{o}']:.2f} | {s['R'][f'{o}>{w}']:.2f} "
+        f"| {s['knn']:.2f} | {s['slope'][f'{w}>{o}']['beta']:.3f} | {s['slope'][f'{o}>{w}']['beta']:.3f} "
+        f"| {s['rollout'][w]['period']:.1f} / {s['rollout'][o]['period']:.1f} |")
+  return "\n".join(rows)
+
+
+def main(argv=None):
+  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  p.add_argument("variants", nargs="*", help=", ".join(VARIANTS))
+  p.add_argument("--data", type=pathlib.Path, required=True)
+  p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/recipe"))
+  p.add_argument("--steps", type=int, default=8000)
+  p.add_argument("--batch", type=int, default=2048)
+  p.add_argument("--table", action="store_true", help="print the table of scored variants")
+  args = p.parse_args(argv)
+  cache.enable()
+  datasets = {n: dataset.load(args.data / f"{n}_train.npz") for n in SYSTEMS}
+  for name in args.variants:
+    if name not in VARIANTS:
+      p.error(f"unknown variant {name!r}; known: {', '.join(VARIANTS)}")
+    run_dir = args.out / name
+    if (run_dir / "score.json").exists():
+      print(f"{name}: scored already", flush=True)
+      continue
+    steps = int(VARIANTS[name].get("steps", args.steps))
+    config = variant_config(name, steps, args.batch)
+    start = time.time()
+    train.train(config, run_dir, datasets, force=True, progress=False)
+    minutes = (time.time() - start) / 60
+    result = {"variant": name, "overrides": VARIANTS[name], "train_min": minutes,
+              **score(run_dir, args.data)}
+    (run_dir / "score.json").write_text(json.dumps(result, indent=1))
+    print(f"{name}: {json.dumps({k: result[k] for k in ('ratio', 'R', 'knn', 'train_min')})}", flush=True)
+  if args.table:
+    print(table(args.out))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

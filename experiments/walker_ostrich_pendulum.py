@@ -1,0 +1,15 @@
+"""walker2d, ostrich2d and pendulum in one model: one shared latent, one latent dynamics F,
+three encoder/decoder pairs; the NN loss runs over all three pairs. The method claims more
+than pairs of systems; this checks it, with all six cross paths."""
+
+from l2cds_jax import config as config_lib
+
+CPU = {"train.steps": 16000, "train.batch_size": 2048, "train.checkpoint_every": 2000}
+
+
+def get_config(scale="full"):
+  walker_ostrich = config_lib.load_module("walker_ostrich")
+  c = walker_ostrich.get_config()  # the walker-ostrich model and objective
+  c.systems = ("walker2d", "ostrich2d", "pendulum")
+  c.state_dims = {"walker2d": 17, "ostrich2d": 21, "pendulum": 2}
+  return config_lib.at_scale(c, scale, CPU)

@@ -1,0 +1,66 @@
+"""Measures of a correspondence on plain arrays (NumPy, float64): MSNN, its sampling floor, and
+how well the systems' latent codes can be told apart.
+
+* `msnn` (paper Eq. 9): ½·[mean over real states of the distance to the nearest reconstructed
+  state + mean over reconstructed states of the distance to the nearest real state], Euclidean.
+* The sampling floor: two independent samples of the *same* system are not 0 apart under MSNN
+  (1,000 walker2d states against 1,000 others: about 1.2), so a perfect cross map scores about
+  that floor. `evaluate` reports each cross path beside its target's floor.
+* `knn_accuracy`: leave-one-out k-nearest-neighbour classification of pooled codes by system.
+  1/len(systems) means the codes are fused (no neighbourhood tells the systems apart), 1.0 that
+  they are disjoint.
+"""
+
+import numpy as np
+
+
+def min_dists(a, b, block=1024):
+  """For each row of a, the Euclidean distance to its nearest row of b (float64, blockwise)."""
+  a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+  b_sq = np.sum(b ** 2, axis=1)
+  out = np.empty(len(a))
+  for i in range(0, len(a), block):
+    ab = a[i:i + block]
+    d2 = np.sum(ab ** 2, axis=1, keepdims=True) - 2.0 * ab @ b.T + b_sq[None]
+    out[i:i + block] = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
+  return out
+
+
+def msnn(real, recon):
+  """Mean symmetric nearest-neighbour distance between two sets of states (paper Eq. 9)."""
+  return 0.5 * (min_dists(real, recon).mean() + min_dists(recon, real).mean())
+
+
+def subsample(s, n, seed=0):
+  """Up to n rows of s: all if there are fewer, else a fixed random subset (seeded)."""
+  if len(s) <= n:
+    return s
+  idx = np.sort(np.random.default_rng(seed).choice(len(s), n, replace=False))
+  return s[idx]
+
+
+def knn_accuracy(codes, k=5):
+  """Leave-one-out k-NN accuracy of telling the systems apart from their codes.
+
+  codes: list of (n_i, latent) arrays, one per system. Each system is cut to the smallest n_i
+  (a fixed subset), so chance is exactly 1/len(codes). Each code votes with its k nearest other
+  codes (squared Euclidean); a tie goes to the tied label with the closest voter.
+  """
+  if len(codes) < 2:
+    raise ValueError("knn_accuracy needs codes of at least two systems")
+  n = min(len(c) for c in codes)
+  if n < 2 or k < 1:
+    raise ValueError(f"knn_accuracy needs >= 2 codes per system and k >= 1 (n={n}, k={k})")
+  k = min(k, len(codes) * n - 1)
+  x = np.concatenate([subsample(np.asarray(c, np.float64), n) for c in codes])
+  labels = np.repeat(np.arange(len(codes)), n)
+  sq = np.sum(x ** 2, axis=1)
+  d2 = sq[:, None] - 2.0 * x @ x.T + sq[None]
+  np.fill_diagonal(d2, np.inf)
+  nearest = np.argpartition(d2, k - 1, axis=1)[:, :k]
+  order = np.argsort(np.take_along_axis(d2, nearest, axis=1), axis=1)
+  nearest = np.take_along_axis(nearest, order, axis=1)           # (N, k), closest first
+  votes = np.zeros((len(x), len(codes)))
+  rank_bonus = 1e-3 * 0.5 ** np.arange(k)  # sums < 1 that order tied labels by closest voter
+  np.add.at(votes, (np.arange(len(x))[:, None], labels[nearest]), 1.0 + rank_bonus[None])
+  return float(np.mean(np.argmax(votes, axis=1) == labels))

@@ -1,0 +1,246 @@
+"""A run directory: what `l2cds train` writes, and how every reader gets a trained run back.
+
+  config.json      the config after overrides
+  model.json       the model's spec, members, per-system scalers, state names, data fingerprints
+  metrics.jsonl    one JSON line per train.log_every steps (a torn last line, left by a kill
+                   during the append, is skipped on reading and dropped on resume)
+  events.*         the same curves for TensorBoard (`tensorboard --logdir runs/`)
+  checkpoints/     orbax checkpoints (the newest two); readers fall back to the newest intact one
+
+The read side (evaluate, correspond, export, analysis, figures) needs only this module.
+"""
+
+import dataclasses
+import json
+import pathlib
+import shutil
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+from l2cds_jax import config as config_lib
+from l2cds_jax import model as model_lib
+from l2cds_jax import paths
+from l2cds_jax.errors import UserError
+
+CHECKPOINT_DIR = "checkpoints"
+METRICS = "metrics.jsonl"
+EVENTS_PREFIX = "events.out.tfevents."
+OUR_FILES = ("config.json", "model.json", METRICS, CHECKPOINT_DIR)
+
+
+def write_text(path, text):
+  """Atomic: a run killed mid-write leaves the old file or none, never half of one."""
+  with paths.atomic_path(path, force=True) as tmp:
+    tmp.write_text(text)
+
+
+def read_json(path, what):
+  """A JSON file of the run directory; a missing or damaged one is a UserError naming it."""
+  path = pathlib.Path(path)
+  if not path.is_file():
+    raise UserError(f"{path}: missing ({what})")
+  try:
+    return json.loads(path.read_text())
+  except (json.JSONDecodeError, UnicodeDecodeError, OSError) as e:
+    raise UserError(f"{path}: unreadable {what} ({type(e).__name__}: {e})") from None
+
+
+def prepare(workdir, force, resume):
+  """The run directory, checked: --resume needs a run there; a non-empty directory needs
+  --force, which removes only what a run writes (anything else the user put there stays)."""
+  workdir = pathlib.Path(workdir)
+  if resume:
+    if not (workdir / "model.json").is_file() or not (workdir / CHECKPOINT_DIR).is_dir():
+      raise UserError(f"{workdir}: no run to resume (needs model.json and {CHECKPOINT_DIR}/)")
+    return workdir
+  if workdir.exists() and not workdir.is_dir():
+    raise UserError(f"{workdir}: exists and is not a directory")
+  if workdir.is_dir() and any(workdir.iterdir()):
+    if not force:
+      raise UserError(f"{workdir}: not empty; pass --force to start over or --resume to continue")
+    for p in [workdir / n for n in OUR_FILES] + sorted(workdir.glob(EVENTS_PREFIX + "*")):
+      if p.is_dir():
+        shutil.rmtree(p)
+      elif p.exists():
+        p.unlink()
+  workdir.mkdir(parents=True, exist_ok=True)
+  return workdir
+
+
+# ---------------------------------------------------------------------------------------------
+# metrics.jsonl
+
+
+def read_metrics(workdir):
+  """The logged lines; a last line cut short by a kill is skipped (any other bad line is an
+  error: the file was edited or damaged otherwise)."""
+  path = pathlib.Path(workdir) / METRICS
+  if not path.exists():
+    return []
+  lines = path.read_text().splitlines()
+  out = []
+  for i, line in enumerate(lines):
+    if not line.strip():
+      continue
+    try:
+      out.append(json.loads(line))
+    except json.JSONDecodeError:
+      if i == len(lines) - 1:
+        break
+      raise UserError(f"{path}: line {i + 1} is not JSON") from None
+  return out
+
+
+def append_metrics(workdir, line):
+  with open(pathlib.Path(workdir) / METRICS, "a") as f:
+    f.write(json.dumps(line) + "\n")
+
+
+def truncate_metrics(workdir, step):
+  """Keeps the lines up to `step` (and drops a torn one), so a resumed log ends as an
+  unbroken run's does."""
+  kept = [l for l in read_metrics(workdir) if l["step"] <= step]
+  write_text(pathlib.Path(workdir) / METRICS, "".join(json.dumps(l) + "\n" for l in kept))
+
+
+class Curves:
+  """TensorBoard event files beside metrics.jsonl: one scalar per member and term, tagged
+  `<member>/<term>` (tensorboardX, a dependency of brax already)."""
+
+  def __init__(self, workdir):
+    from tensorboardX import SummaryWriter
+    self._writer = SummaryWriter(logdir=str(workdir), flush_secs=30)
+
+  def write(self, step, members):
+    for member, terms in members.items():
+      for term, value in terms.items():
+        self._writer.add_scalar(f"{member}/{term}", value, step)
+
+  def close(self):
+    self._writer.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoints
+
+
+def checkpointer(workdir):
+  import orbax.checkpoint as ocp
+  return ocp.CheckpointManager(
+      (pathlib.Path(workdir) / CHECKPOINT_DIR).absolute(),
+      options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True, enable_async_checkpointing=False))
+
+
+def save(mngr, state):
+  """Saves a stacked TrainState at its step (synchronously)."""
+  import orbax.checkpoint as ocp
+  step = int(np.asarray(state.step)[0])
+  mngr.save(step, args=ocp.args.StandardSave(serialization.to_state_dict(state)), force=True)
+  mngr.wait_until_finished()
+
+
+def restore_intact(mngr, abstract=None, workdir=""):
+  """(restored state dict, step) of the newest checkpoint that reads back whole. A damaged
+  newer one (a truncated or missing file) is skipped with a line on stderr naming both steps.
+  `abstract`: the pytree of ShapeDtypeStructs to restore into (None: as saved)."""
+  import orbax.checkpoint as ocp
+  steps = sorted(mngr.all_steps(), reverse=True)
+  if not steps:
+    raise UserError(f"{workdir}: no checkpoint yet")
+  args = ocp.args.StandardRestore(abstract) if abstract is not None else ocp.args.StandardRestore()
+  problems = []
+  for step in steps:
+    try:
+      restored = mngr.restore(step, args=args)
+      leaves = jax.tree_util.tree_leaves(restored)
+      if not all(np.isfinite(np.asarray(x)).all() for x in leaves if np.issubdtype(np.asarray(x).dtype, np.floating)):
+        raise ValueError("non-finite values")
+    except Exception as e:  # orbax raises many types for a damaged checkpoint
+      problems.append(f"step {step} ({type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''})")
+      continue
+    if problems:
+      sys.stderr.write(f"{workdir}: checkpoint {'; '.join(problems)} is damaged; using step {step}\n")
+    return restored, step
+  raise UserError(f"{workdir}: every checkpoint is damaged: {'; '.join(problems)}")
+
+
+def abstract_of(tree):
+  return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), tree)
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading a trained run back
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+  spec: model_lib.Spec
+  scalers: dict
+  members: list
+  params: dict          # stacked over members
+  step: int
+  state_names: dict
+
+
+def read_model_json(workdir):
+  """(spec, members, scalers, saved dict) from model.json, every key checked."""
+  workdir = pathlib.Path(workdir)
+  if not (workdir / "model.json").is_file():
+    raise UserError(f"{workdir}: no trained run here (model.json missing)")
+  saved = read_json(workdir / "model.json", "the run's model description")
+  try:
+    sd = saved["spec"]
+    spec = model_lib.Spec(**{**sd, "systems": tuple(sd["systems"]), "state_dims": tuple(sd["state_dims"]),
+                             "hidden": tuple(sd["hidden"])})
+    members = [config_lib.Member(**m) for m in saved["members"]]
+    scalers = {n: model_lib.Scaler.from_dict(saved["scalers"][n]) for n in spec.systems}
+    for n in spec.systems:
+      if scalers[n].mean.shape != (spec.dim(n),) or scalers[n].std.shape != (spec.dim(n),):
+        raise ValueError(f"scaler of {n} has the wrong size")
+  except (KeyError, TypeError, ValueError) as e:
+    raise UserError(f"{workdir / 'model.json'}: damaged or from another version "
+                    f"({type(e).__name__}: {e})") from None
+  if not members:
+    raise UserError(f"{workdir / 'model.json'}: lists no members")
+  return spec, members, scalers, saved
+
+
+def load_run(workdir) -> Run:
+  """The spec, scalers and parameters of the newest intact checkpoint of a run in `workdir`."""
+  workdir = pathlib.Path(workdir)
+  spec, members, scalers, saved = read_model_json(workdir)
+  target = jax.tree_util.tree_map(
+      lambda *xs: np.stack(xs), *[model_lib.init(spec, jax.random.PRNGKey(0)) for _ in members])
+  mngr = checkpointer(workdir)
+  try:
+    restored, step = restore_intact(mngr, workdir=workdir)
+  finally:
+    mngr.close()
+  try:
+    params = serialization.from_state_dict(target, restored["params"])
+    if jax.tree_util.tree_structure(params) != jax.tree_util.tree_structure(target) or any(
+        np.shape(a) != np.shape(b) for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(target))):
+      raise ValueError("parameter shapes differ from model.json's spec")
+  except (KeyError, TypeError, ValueError) as e:
+    raise UserError(f"{workdir}: checkpoint step {step} does not fit model.json ({e})") from None
+  return Run(spec=spec, scalers=scalers, members=members,
+             params=jax.tree_util.tree_map(jnp.asarray, params), step=step,
+             state_names=saved.get("state_names", {}))
+
+
+def member_params(run, index):
+  return jax.tree_util.tree_map(lambda x: x[index], run.params)
+
+
+def member_index(run, name):
+  """Index of the member called `name` (None: the first)."""
+  if name is None:
+    return 0
+  names = [m.name for m in run.members]
+  if name not in names:
+    raise UserError(f"--member {name!r}: not in this run (members: {', '.join(names)})")
+  return names.index(name)
