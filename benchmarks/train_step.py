@@ -29,7 +29,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import model as model_lib
 from l2cds_jax import train
 
 SIZES = {"walker2d": 17, "ostrich2d": 21}
@@ -69,11 +68,7 @@ def jax_setup(batch, seeds):
   config = config_lib.load("walker_ostrich")
   config.train.batch_size = batch
   config.members = [dict(name=f"s{s}", seed=s, weights=WEIGHTS, noise=NOISE) for s in seeds]
-  spec = model_lib.Spec.from_config(config)
-  mems = config_lib.members(config)
-  opt = train.optimizer(config)
-  kw = dict(spec=spec, opt=opt, batch_size=batch, nn_block=int(config.loss.nn_block))
-  return train.init_state(spec, mems, opt), train.hyper(mems), kw
+  return train.setup(config_lib.validate(config))
 
 
 def jax_runner(data, batch, steps, seeds):

@@ -17,7 +17,6 @@ import pathlib
 import sys
 import time
 
-import numpy as np
 
 from l2cds_jax import analysis, cache, config as config_lib, dataset, evaluate, export, rundir, systems, train
 
@@ -43,6 +42,32 @@ VARIANTS = {
     "original_warmup_cos_lr1e-3": {"loss.reduction": "original", "loss.weights.speed": 1.0,
                                    "loss.dynamics_start": 4000, "train.lr_schedule": "cosine",
                                    "train.lr": 1e-3},
+    # Round 2: the NN term is the smallest in the loss (0.01 of 1.3 at step 8000) and the
+    # codes stay separable (5-NN 0.90): weigh it more; ramp the dynamics in instead of a switch.
+    "original_warmup_nn10": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                             "loss.dynamics_start": 4000, "loss.weights.nn": 10.0},
+    "original_ramp": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                      "loss.dynamics_start": 2000, "loss.dynamics_ramp": 4000},
+    "original_warmup_speed0.25": {"loss.reduction": "original", "loss.weights.speed": 0.25,
+                                  "loss.dynamics_start": 4000},
+    # The self paths are far from the paper's (1.2 / 1.7 against 0.89 / 0.78): the state's
+    # unpredictable part (action noise) costs FD what it gains AE, so weigh FD/PV less or AE more.
+    "original_warmup_fdpv100": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                                "loss.dynamics_start": 4000, "loss.weights.fd": 100.0,
+                                "loss.weights.pv": 100.0},
+    "original_warmup_ae19": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                             "loss.dynamics_start": 4000, "loss.weights.ae": 19.0},
+    # Round 3: 99% of the self paths' raw error is joint velocity (feet, toes, shins): the
+    # action noise's part of the state, which F cannot predict. Kept at a small latent
+    # amplitude it would cost FD little, but the decoder's input noise (σ 5e-3) masks it.
+    "original_warmup_noise0": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                               "loss.dynamics_start": 4000, "loss.noise": 0.0},
+    "original_warmup_nn3_noise0": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                                   "loss.dynamics_start": 4000, "loss.noise": 0.0,
+                                   "loss.weights.nn": 3.0},
+    "original_warmup_b1024_16k": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                                  "loss.dynamics_start": 8000, "train.batch_size": 1024,
+                                  "steps": 16000},
 }
 
 

@@ -58,6 +58,16 @@ def main(argv=None):
   except KeyboardInterrupt:
     sys.stderr.write(f"l2cds {args.verb}: interrupted\n")
     return 130
+  except MemoryError:
+    sys.stderr.write(f"l2cds {args.verb}: error: out of memory; ask for less (fewer steps, "
+                     "episodes or states)\n")
+    return 2
+  except Exception:  # a bug, not bad input: show where, and ask for a report
+    import traceback
+    traceback.print_exc()
+    sys.stderr.write(f"l2cds {args.verb}: internal error (a bug in l2cds-jax, not in your input); "
+                     "please report it with the command line and the traceback above\n")
+    return 1
 
 
 if __name__ == "__main__":

@@ -1,11 +1,10 @@
 """Batched collection of transition datasets: `jax.vmap` over episodes of one `lax.scan`.
 
-Protocol (the original's, DESIGN.md): each episode starts from `reset`, runs `burn_in` steps
+Protocol (the original's, protocol.py): each episode starts from `reset`, runs `burn_in` steps
 that are not recorded, then records `horizon` transitions <s_t, s_t+1>. Gaussian noise σ is
-added to every action; every `push_every` steps (counted from the reset) the pushed velocity
-(root x-velocity, or θ̇) changes by clip(N(-p, p), -p, p) — the original's draw, written as it
-was: mean -p, std p, so most pushes are backward. A push is applied before s_t is recorded, so
-every recorded pair is a pure step of the dynamics and no pair spans a reset.
+added to every action; every `push_every` steps the pushed velocity changes by the protocol's
+push. A push is applied before s_t is recorded, so every recorded pair is a pure step of the
+dynamics and no pair spans a reset.
 
 Episodes are independent: episode e uses the key fold_in(seed, e), so a dataset does not
 depend on how the episodes are chunked; chunks of `chunk` episodes give a progress bar and
@@ -22,18 +21,18 @@ import jax.numpy as jnp
 import numpy as np
 import tqdm
 
-from l2cds_jax import __version__, dataset, systems
+from l2cds_jax import __version__, dataset, paths, protocol, resources, systems
 from l2cds_jax.errors import UserError
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 
 
 @dataclasses.dataclass(frozen=True)
 class Protocol:
-  episodes: int = 500
-  horizon: int = 200
-  burn_in: int = 40
+  episodes: int = protocol.EPISODES
+  horizon: int = protocol.HORIZON
+  burn_in: int = protocol.BURN_IN
   action_noise: float | None = None  # None: the system's default
-  push_every: int = 61               # 0: no pushes
+  push_every: int = protocol.PUSH_EVERY  # 0: no pushes
   push_scale: float | None = None    # None: the system's default
   seed: int = 0
 
@@ -49,15 +48,14 @@ class Protocol:
     for field in ("action_noise", "push_scale"):
       if not np.isfinite(getattr(p, field)) or getattr(p, field) < 0:
         raise UserError(f"--{field.replace('_', '-')} must be a finite number >= 0, got {getattr(p, field)}")
+    if not 0 <= p.seed <= 2 ** 32 - 1:
+      raise UserError(f"--seed must lie in [0, 2^32 - 1] (a PRNG key holds 32 bits), got {p.seed}")
+    if p.episodes * p.horizon > 2 ** 31 - 1:
+      raise UserError(f"--episodes x --horizon = {p.episodes * p.horizon} transitions: too many for one file")
     return p
 
 
-def push_delta(rng, scale):
-  """The original's push: clip(N(-scale, scale), -scale, scale)."""
-  return jnp.clip(-scale + scale * jax.random.normal(rng, ()), -scale, scale)
-
-
-def rollout(system, policy, rng, *, steps, action_noise, push_every, push_scale):
+def episode(system, policy, rng, *, steps, action_noise, push_every, push_scale):
   """One episode of `steps` control steps from reset: returns (s, s_next, phase, fallen),
   each with a leading time axis. Pure; vmap it over episode keys."""
   k_reset, k_run = jax.random.split(rng)
@@ -66,8 +64,8 @@ def rollout(system, policy, rng, *, steps, action_noise, push_every, push_scale)
   def body(state, t):
     k_noise, k_push = jax.random.split(jax.random.fold_in(k_run, t))
     if push_every > 0:
-      pushed = system.push(state, push_delta(k_push, push_scale))
-      do_push = (t > 0) & (t % push_every == 0)
+      pushed = system.push(state, protocol.push_delta(k_push, push_scale))
+      do_push = protocol.push_due(t, push_every)
       state = jax.tree.map(lambda a, b: jnp.where(do_push, a, b), pushed, state)
     action = policy(state)
     action = action + action_noise * jax.random.normal(k_noise, action.shape, action.dtype)
@@ -80,7 +78,7 @@ def rollout(system, policy, rng, *, steps, action_noise, push_every, push_scale)
 
 @functools.partial(jax.jit, static_argnames=("system", "policy", "steps", "push_every"))
 def _run_chunk(keys, action_noise, push_scale, *, system, policy, steps, push_every):
-  run = functools.partial(rollout, system, policy, steps=steps, action_noise=action_noise,
+  run = functools.partial(episode, system, policy, steps=steps, action_noise=action_noise,
                           push_every=push_every, push_scale=push_scale)
   return jax.vmap(run)(keys)
 
@@ -135,29 +133,25 @@ def collect(system, policy, protocol: Protocol, chunk=256, policy_name="controll
 
 def resolve_policy(system, policy_arg):
   """(policy function, name) for `--policy`: None = the shipped policy of a biped if there
-  is one, else the system's own controller; 'reference' = the controller; else a directory."""
+  is one, else the system's own controller; 'reference' = a biped's open-loop PD tracking of
+  its reference; else a policy directory. The name is repository-relative where it can be."""
   from l2cds_jax.systems.biped import Biped
 
-  if policy_arg == "reference" or (policy_arg is None and not isinstance(system, Biped)):
-    return system.controller, "reference" if isinstance(system, Biped) else "controller"
   if not isinstance(system, Biped):
-    raise UserError(f"--policy {policy_arg}: {system.name} has no learned policy (it uses its own controller)")
-  try:
-    from l2cds_jax.policies import inference
-  except ImportError:  # the policies package has not landed in this build
-    inference = None
+    if policy_arg is not None:
+      raise UserError(f"--policy {policy_arg}: {system.name} has no learned policy (it uses its own controller)")
+    return system.controller, "controller"
+  if policy_arg == "reference":
+    return system.controller, "reference"
+  from l2cds_jax.policies import inference
   if policy_arg is None:
     try:
-      policy_arg = str(inference.default_policy_dir(system.name)) if inference else None
+      policy_arg = inference.default_policy_dir(system.name)
     except UserError:  # no shipped checkpoint
-      policy_arg = None
-    if policy_arg is None:
       sys.stderr.write(f"l2cds collect: no shipped policy for {system.name}; tracking the reference "
                        "open loop with PD (the biped will fall)\n")
       return system.controller, "reference"
-  if inference is None:
-    raise UserError("learned policies are not available in this build (l2cds_jax.policies.inference missing)")
-  return inference.load(system.name, policy_arg), policy_arg
+  return inference.load(system.name, policy_arg), paths.display(policy_arg)
 
 
 def add_cli(subparsers):
@@ -190,14 +184,19 @@ def run(args):
   if args.chunk < 1:
     raise UserError(f"--chunk must be at least 1, got {args.chunk}")
   system = systems.get(args.system)
-  protocol = Protocol(episodes=args.episodes, horizon=args.horizon, burn_in=args.burn_in,
-                      action_noise=args.action_noise, push_every=args.push_every,
-                      push_scale=args.push_scale, seed=args.seed).resolved(system)
+  plan = Protocol(episodes=args.episodes, horizon=args.horizon, burn_in=args.burn_in,
+                  action_noise=args.action_noise, push_every=args.push_every,
+                  push_scale=args.push_scale, seed=args.seed).resolved(system)
+  steps, chunk = plan.burn_in + plan.horizon, min(args.chunk, plan.episodes)
+  floats = 2 * system.state_dim + 2
+  resources.check(4 * floats * (plan.episodes * plan.horizon * 2 + chunk * steps * 3),
+                  f"collect --episodes {plan.episodes} --horizon {plan.horizon}",
+                  "ask for fewer episodes or a shorter horizon (or a smaller --chunk)")
   policy, name = resolve_policy(system, args.policy)
   start = time.time()
-  data = collect(system, policy, protocol, chunk=args.chunk, policy_name=name)
+  data = collect(system, policy, plan, chunk=args.chunk, policy_name=name)
   dataset.save(out, data, force=args.force)
   fell = data.meta["fallen_episodes"]
   print(f"wrote {out}: {len(data)} transitions of {system.name} (state size {system.state_dim}), "
-        f"{protocol.episodes} episodes, {fell} fell, {time.time() - start:.1f} s")
+        f"{plan.episodes} episodes, {fell} fell, {time.time() - start:.1f} s")
   return 0

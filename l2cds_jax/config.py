@@ -22,11 +22,13 @@ import ast
 import dataclasses
 import importlib.util
 import json
+import math
 import pathlib
 
 import ml_collections
 
-from l2cds_jax import paths
+from l2cds_jax import paths, protocol
+from l2cds_jax import systems as systems_lib
 from l2cds_jax.errors import UserError
 
 LOSS_TERMS = ("ae", "nn", "fd", "pv", "speed")
@@ -34,7 +36,6 @@ ACTIVATIONS = ("relu", "leaky_relu", "tanh", "elu", "gelu", "silu")
 SQUASHES = ("tanh", "none")
 LR_SCHEDULES = ("constant", "cosine")
 REDUCTIONS = ("paper", "original")  # how losses reduce over coordinates (losses.py)
-KNOWN_SYSTEMS = ("walker2d", "ostrich2d", "pendulum", "wedges_a", "wedges_b")
 
 
 def base_config() -> ml_collections.ConfigDict:
@@ -58,7 +59,8 @@ def base_config() -> ml_collections.ConfigDict:
   # What the experiment pipeline collects (l2cds_jax/pipeline.py; `l2cds train` ignores it):
   # the protocol of collect.py; system i collects with seed + i * seed_stride.
   c.data = ml_collections.ConfigDict(dict(
-      train_episodes=500, horizon=200, burn_in=40, push_every=61, test_episodes=5,
+      train_episodes=protocol.EPISODES, horizon=protocol.HORIZON, burn_in=protocol.BURN_IN,
+      push_every=protocol.PUSH_EVERY, test_episodes=protocol.TEST_EPISODES,
       train_seed=0, test_seed=1000, seed_stride=0))
   # What the pipeline reports beyond MSNN: figures and videos, the ablation table, the
   # wedges' mirror score.
@@ -161,7 +163,7 @@ def _coerce(key, old, text):
   if isinstance(old, (list, tuple)) and isinstance(value, (list, tuple)):
     return type(old)(value)
   if isinstance(old, (dict, ml_collections.ConfigDict)) and isinstance(value, dict):
-    return value
+    return {**dict(old), **value}  # a dict override changes the keys it names
   raise UserError(f"--config.{key}: expected a value like {old!r}, got {text!r}")
 
 
@@ -194,83 +196,157 @@ class Member:
   noise: float
 
 
+SEED_RANGE = (0, 2 ** 32 - 1)  # jax.random.PRNGKey keeps 32 bits: 2^32 would act as 0
+
+
+def _number(key, value, *, integer=False, lo=None, hi=None):
+  """value as an int/float, checked: the right type, finite, within [lo, hi]."""
+  ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+  if integer:
+    ok = ok and float(value).is_integer()
+  if not ok or (isinstance(value, float) and not math.isfinite(value)):
+    raise UserError(f"config {key}: expected {'an integer' if integer else 'a finite number'}, got {value!r}")
+  value = int(value) if integer else float(value)
+  if (lo is not None and value < lo) or (hi is not None and value > hi):
+    bounds = f"[{lo}, {hi}]" if hi is not None else f">= {lo}"
+    raise UserError(f"config {key}: must be {bounds}, got {value}")
+  return value
+
+
+def _choice(key, value, choices):
+  if not isinstance(value, str) or value not in choices:
+    raise UserError(f"config {key}: {value!r} is not one of {', '.join(choices)}")
+  return value
+
+
+def _mapping(key, value):
+  if not isinstance(value, (dict, ml_collections.ConfigDict)):
+    raise UserError(f"config {key}: expected a dict, got {value!r}")
+  return dict(value)
+
+
+def _weights(key, value, base=None):
+  """A {term: weight >= 0} dict; with `base`, a partial dict over it."""
+  value = _mapping(key, value)
+  unknown = sorted(set(value) - set(LOSS_TERMS))
+  if unknown:
+    raise UserError(f"config {key}: unknown term {unknown[0]!r} (terms: {', '.join(LOSS_TERMS)})")
+  if base is None and set(value) != set(LOSS_TERMS):
+    raise UserError(f"config {key}: needs a weight for each of {', '.join(LOSS_TERMS)}")
+  out = dict(base or {})
+  for k, v in value.items():
+    out[k] = _number(f"{key}.{k}", v, lo=0.0)
+  return out
+
+
 def members(config) -> list[Member]:
   """The runs a config asks for; one named "run" when `config.members` is empty."""
-  base_w = {k: float(config.loss.weights[k]) for k in LOSS_TERMS}
-  raw = list(config.members) or [dict(name="run", seed=int(config.seed))]
+  base_w = _weights("loss.weights", config.loss.weights)
+  base_noise = _number("loss.noise", config.loss.noise, lo=0.0)
+  seed = _number("seed", config.seed, integer=True, lo=SEED_RANGE[0], hi=SEED_RANGE[1])
+  raw = config.members
+  if not isinstance(raw, (list, tuple)):
+    raise UserError(f"config members: expected a list of dicts, got {raw!r}")
+  raw = list(raw) or [dict(name="run", seed=seed)]
   out = []
   for i, m in enumerate(raw):
-    m = dict(m)
+    m = _mapping(f"members[{i}]", m)
     unknown = set(m) - {"name", "group", "seed", "weights", "noise"}
     if unknown:
       raise UserError(f"config members[{i}]: unknown key(s) {', '.join(sorted(unknown))}")
-    weights = dict(base_w)
-    for k, v in dict(m.get("weights", {})).items():
-      if k not in LOSS_TERMS:
-        raise UserError(f"config members[{i}].weights: unknown term {k!r} (terms: {', '.join(LOSS_TERMS)})")
-      weights[k] = float(v)
-    name = str(m.get("name", f"member{i}"))
-    out.append(Member(name=name, group=str(m.get("group", name)), seed=int(m.get("seed", config.seed)),
-                      weights=weights, noise=float(m.get("noise", config.loss.noise))))
+    for k in ("name", "group"):
+      if k in m and (not isinstance(m[k], str) or not m[k]):
+        raise UserError(f"config members[{i}].{k}: expected a non-empty string, got {m[k]!r}")
+    name = m.get("name", f"member{i}")
+    out.append(Member(
+        name=name, group=m.get("group", name),
+        seed=_number(f"members[{i}].seed", m.get("seed", seed), integer=True, lo=SEED_RANGE[0], hi=SEED_RANGE[1]),
+        weights=_weights(f"members[{i}].weights", m.get("weights", {}), base=base_w),
+        noise=_number(f"members[{i}].noise", m.get("noise", base_noise), lo=0.0)))
   names = [m.name for m in out]
   if len(set(names)) != len(names):
     raise UserError(f"config members: names must be unique, got {names}")
   return out
 
 
+FREE_KEYS = ("state_dims", "loss.weights")  # dicts whose keys are systems or loss terms
+
+
+def _missing(config, reference, prefix=""):
+  """The first key of `reference` (a ConfigDict) that `config` lacks, dotted; None if none."""
+  for key, value in reference.items():
+    if not isinstance(config, (dict, ml_collections.ConfigDict)) or key not in config:
+      return prefix + key
+    if isinstance(value, ml_collections.ConfigDict) and prefix + key not in FREE_KEYS:
+      found = _missing(config[key], value, f"{prefix}{key}.")
+      if found:
+        return found
+  return None
+
+
 def validate(config):
-  """Refuses a config that cannot train, with one line naming the key."""
-  systems = tuple(config.systems)
+  """Refuses a config that cannot train, with one line naming the key and the problem: every
+  value is checked for its type and range, nested overrides (members, dicts, tuples) too."""
+  if not isinstance(config, ml_collections.ConfigDict):
+    raise UserError(f"config: get_config() must return an ml_collections.ConfigDict, got {type(config).__name__}")
+  reference = base_config()
+  for section in ("data", "outputs", "scale"):  # the pipeline's keys: optional for training
+    del reference[section]
+  missing = _missing(config, reference)
+  if missing:
+    raise UserError(f"config {missing}: missing (start from l2cds_jax.config.base_config())")
+  systems = config.systems
+  if not isinstance(systems, (tuple, list)) or not all(isinstance(s, str) for s in systems):
+    raise UserError(f"config systems: expected a tuple of system names, got {systems!r}")
+  systems = tuple(systems)
   if len(systems) < 2:
     raise UserError(f"config systems: need at least 2 systems, got {list(systems)}")
   if len(set(systems)) != len(systems):
     raise UserError(f"config systems: repeated name in {list(systems)}")
+  state_dims = _mapping("state_dims", config.state_dims)
   for name in systems:
-    if name not in KNOWN_SYSTEMS:
-      raise UserError(f"config systems: unknown system {name!r}; known systems: {', '.join(KNOWN_SYSTEMS)}")
-    if name not in config.state_dims:
+    if name not in systems_lib.NAMES:
+      raise UserError(f"config systems: unknown system {name!r}; known systems: {', '.join(systems_lib.NAMES)}")
+    if name not in state_dims:
       raise UserError(f"config state_dims: no state size for system {name!r}")
-    if int(config.state_dims[name]) < 1:
-      raise UserError(f"config state_dims.{name}: must be >= 1")
+    _number(f"state_dims.{name}", state_dims[name], integer=True, lo=1, hi=10_000)
   m = config.model
-  if m.latent_dim < 1:
-    raise UserError(f"config model.latent_dim: must be >= 1, got {m.latent_dim}")
-  if m.activation not in ACTIVATIONS:
-    raise UserError(f"config model.activation: {m.activation!r} is not one of {', '.join(ACTIVATIONS)}")
+  _number("model.latent_dim", m.latent_dim, integer=True, lo=1, hi=4096)
+  _choice("model.activation", m.activation, ACTIVATIONS)
   for k in ("encoder_out", "decoder_out", "dynamics_out"):
-    if m[k] not in SQUASHES:
-      raise UserError(f"config model.{k}: {m[k]!r} is not one of {', '.join(SQUASHES)}")
-  if not m.hidden or any(int(h) < 1 for h in m.hidden):
-    raise UserError(f"config model.hidden: need positive layer widths, got {m.hidden}")
+    _choice(f"model.{k}", m[k], SQUASHES)
+  if not isinstance(m.hidden, (tuple, list)) or not m.hidden:
+    raise UserError(f"config model.hidden: expected a tuple of layer widths, got {m.hidden!r}")
+  for i, h in enumerate(m.hidden):
+    _number(f"model.hidden[{i}]", h, integer=True, lo=1, hi=65_536)
   t = config.train
-  for k in ("steps", "batch_size", "log_every", "checkpoint_every"):
-    if int(t[k]) < 1:
-      raise UserError(f"config train.{k}: must be >= 1, got {t[k]}")
-  if int(t.holdout_episodes) < 0:
-    raise UserError(f"config train.holdout_episodes: must be >= 0, got {t.holdout_episodes}")
+  _number("train.steps", t.steps, integer=True, lo=1, hi=10 ** 9)
+  _number("train.batch_size", t.batch_size, integer=True, lo=1, hi=2 ** 20)
+  _number("train.log_every", t.log_every, integer=True, lo=1, hi=10 ** 9)
+  _number("train.holdout_episodes", t.holdout_episodes, integer=True, lo=0, hi=10 ** 6)
   for k in ("checkpoint_every", "eval_every"):
-    if int(t[k]) < 1 or t[k] % t.log_every:
+    if _number(f"train.{k}", t[k], integer=True, lo=1, hi=10 ** 9) % t.log_every:
       raise UserError(f"config train.{k} ({t[k]}) must be a positive multiple of "
                       f"train.log_every ({t.log_every})")
-  if not t.lr > 0:
+  if not _number("train.lr", t.lr, lo=0.0) > 0:
     raise UserError(f"config train.lr: must be > 0, got {t.lr}")
-  if t.lr_schedule not in LR_SCHEDULES:
-    raise UserError(f"config train.lr_schedule: {t.lr_schedule!r} is not one of {', '.join(LR_SCHEDULES)}")
-  if not 0 <= t.lr_final <= 1:
-    raise UserError(f"config train.lr_final: must lie in [0, 1], got {t.lr_final}")
-  if config.loss.reduction not in REDUCTIONS:
-    raise UserError(f"config loss.reduction: {config.loss.reduction!r} is not one of {', '.join(REDUCTIONS)}")
+  _choice("train.lr_schedule", t.lr_schedule, LR_SCHEDULES)
+  _number("train.lr_final", t.lr_final, lo=0.0, hi=1.0)
+  loss = config.loss
+  _choice("loss.reduction", loss.reduction, REDUCTIONS)
   for k in ("dynamics_start", "dynamics_ramp"):
-    if int(config.loss[k]) < 0:
-      raise UserError(f"config loss.{k}: must be >= 0, got {config.loss[k]}")
-  if config.loss.nn_block < 1:
-    raise UserError(f"config loss.nn_block: must be >= 1, got {config.loss.nn_block}")
+    _number(f"loss.{k}", loss[k], integer=True, lo=0, hi=10 ** 9)
+  _number("loss.nn_block", loss.nn_block, integer=True, lo=1, hi=2 ** 20)
+  if "data" in config:
+    d = config.data
+    for k in ("train_episodes", "horizon", "test_episodes"):
+      _number(f"data.{k}", d[k], integer=True, lo=1, hi=10 ** 7)
+    for k in ("burn_in", "push_every", "seed_stride"):
+      _number(f"data.{k}", d[k], integer=True, lo=0, hi=10 ** 7)
+    for k in ("train_seed", "test_seed"):
+      _number(f"data.{k}", d[k], integer=True, lo=SEED_RANGE[0],
+              hi=SEED_RANGE[1] - d.seed_stride * len(systems))
   for mem in members(config):
-    for k, w in mem.weights.items():
-      if w < 0:
-        raise UserError(f"config member {mem.name!r}: weight {k} must be >= 0, got {w}")
-    if mem.noise < 0:
-      raise UserError(f"config member {mem.name!r}: noise must be >= 0, got {mem.noise}")
     if mem.weights["pv"] > 0 and m.latent_dim % 2:
       raise UserError(f"config model.latent_dim={m.latent_dim} is odd, but the PV loss (member "
                       f"{mem.name!r}, weight {mem.weights['pv']}) splits the latent into pose and "
@@ -282,9 +358,23 @@ def to_json(config) -> str:
   return json.dumps(config.to_dict(), indent=2, sort_keys=True, default=list)
 
 
+def _fill(config, defaults):
+  """Adds the keys of `defaults` that `config` lacks (recursively), in place."""
+  for key, value in defaults.items():
+    if key not in config:
+      config[key] = value
+    elif isinstance(value, ml_collections.ConfigDict) and isinstance(config[key], ml_collections.ConfigDict):
+      _fill(config[key], value)
+
+
 def from_json(text: str) -> ml_collections.ConfigDict:
-  d = json.loads(text)
-  c = ml_collections.ConfigDict(d)
-  c.systems = tuple(c.systems)
-  c.model.hidden = tuple(c.model.hidden)
+  """A config written by to_json. Keys added since the file was written take their defaults
+  (which keep the earlier behaviour: sums over coordinates, no FD/PV warm-up, constant lr)."""
+  try:
+    c = ml_collections.ConfigDict(json.loads(text))
+    _fill(c, base_config())
+    c.systems = tuple(c.systems)
+    c.model.hidden = tuple(c.model.hidden)
+  except (json.JSONDecodeError, TypeError, ValueError, AttributeError) as e:
+    raise UserError(f"config.json: not a config written by l2cds ({type(e).__name__}: {e})") from None
   return c

@@ -58,8 +58,11 @@ def save(path, data: Dataset, force=False):
       )
 
 
-def load(path, expect_dim=None, require_finite=True) -> Dataset:
-  """Reads and validates a dataset; every problem is a UserError naming file and key."""
+def load(path, expect_dim=None, require_finite=True, expect_system=None, min_rows=1) -> Dataset:
+  """Reads and validates a dataset; every problem is a UserError naming file and key.
+
+  expect_system: the system the file must say it holds (meta "system"); min_rows: the fewest
+  transitions that are of use to the caller (training needs two to fit a scaler)."""
   path = pathlib.Path(path)
   if not path.is_file():
     raise UserError(f"{path}: no such dataset file")
@@ -74,6 +77,14 @@ def load(path, expect_dim=None, require_finite=True) -> Dataset:
   except Exception as e:  # a truncated or foreign file
     raise UserError(f"{path}: not a readable npz file ({type(e).__name__}: {e})") from None
 
+  for k in ("s", "s_next"):
+    if arrays[k].dtype.kind not in "fiu":
+      raise UserError(f"{path}: key '{k}' must hold real numbers, got dtype {arrays[k].dtype}")
+  for k in ("phase", "episode"):
+    if arrays[k].dtype.kind not in "iu":
+      raise UserError(f"{path}: key '{k}' must hold integers, got dtype {arrays[k].dtype}")
+  if arrays["state_names"].dtype.kind not in "US" or arrays["meta"].dtype.kind not in "US" or arrays["meta"].ndim:
+    raise UserError(f"{path}: keys 'state_names' and 'meta' must hold strings (meta: one JSON string)")
   s, s_next = arrays["s"], arrays["s_next"]
   if s.ndim != 2:
     raise UserError(f"{path}: key 's' must have shape (N, d), got {s.shape}")
@@ -84,8 +95,8 @@ def load(path, expect_dim=None, require_finite=True) -> Dataset:
     if arrays[k].shape != (n,):
       raise UserError(f"{path}: key '{k}' must have shape ({n},), got {arrays[k].shape}")
   phase = arrays["phase"]
-  if not np.issubdtype(phase.dtype, np.integer):
-    raise UserError(f"{path}: key 'phase' must hold integers, got {phase.dtype}")
+  if n < min_rows:
+    raise UserError(f"{path}: holds {n} transition(s); at least {min_rows} needed")
   if n and (phase.min() < 0 or phase.max() >= CYCLE_STEPS):
     raise UserError(f"{path}: key 'phase' must lie in [0, {CYCLE_STEPS}), got [{phase.min()}, {phase.max()}]")
   names = tuple(str(x) for x in arrays["state_names"])
@@ -93,18 +104,30 @@ def load(path, expect_dim=None, require_finite=True) -> Dataset:
     raise UserError(f"{path}: key 'state_names' has {len(names)} names for state size {d}")
   if expect_dim is not None and d != expect_dim:
     raise UserError(f"{path}: state size {d}, expected {expect_dim}")
+  with np.errstate(over="ignore"):
+    s, s_next = s.astype(np.float32), s_next.astype(np.float32)
   if require_finite:
-    for k in ("s", "s_next"):
-      bad = ~np.isfinite(arrays[k])
+    for k, a in (("s", s), ("s_next", s_next)):
+      bad = ~np.isfinite(a)
       if bad.any():
         row = int(np.argwhere(bad)[0][0])
-        raise UserError(f"{path}: key '{k}' holds {int(bad.sum())} non-finite value(s), first in row {row}")
+        raise UserError(f"{path}: key '{k}' holds {int(bad.sum())} non-finite value(s) (in float32), "
+                        f"first in row {row}")
   try:
     meta = json.loads(str(arrays["meta"]))
   except json.JSONDecodeError as e:
     raise UserError(f"{path}: key 'meta' is not a JSON string ({e})") from None
+  if not isinstance(meta, dict):
+    raise UserError(f"{path}: key 'meta' must be a JSON object, got {type(meta).__name__}")
+  if expect_system is not None:
+    declared = meta.get("system")
+    if declared is None:
+      raise UserError(f"{path}: meta names no system; it cannot be checked to hold {expect_system!r} "
+                      "(datasets written by `l2cds collect` name theirs)")
+    if declared != expect_system:
+      raise UserError(f"{path}: holds system {declared!r}, given as {expect_system!r}")
   return Dataset(
-      s=s.astype(np.float32), s_next=s_next.astype(np.float32),
+      s=s, s_next=s_next,
       phase=arrays["phase"].astype(np.int32), episode=arrays["episode"].astype(np.int32),
       state_names=names, meta=meta)
 
@@ -122,7 +145,7 @@ def parse_named_files(items, flag):
   return out
 
 
-def load_datasets(files, systems, state_dims, flag="--data"):
+def load_datasets(files, systems, state_dims, flag="--data", min_rows=2):
   """Loads one dataset per system, checking names, state sizes and the file's own system."""
   unknown = sorted(set(files) - set(systems))
   if unknown:
@@ -130,13 +153,5 @@ def load_datasets(files, systems, state_dims, flag="--data"):
   missing = [s for s in systems if s not in files]
   if missing:
     raise UserError(f"{flag}: no dataset for system(s) {', '.join(missing)}")
-  out = {}
-  for name in systems:
-    data = load(files[name], expect_dim=int(state_dims[name]))
-    declared = data.meta.get("system")
-    if declared is not None and declared != name:
-      raise UserError(f"{files[name]}: holds system {declared!r}, given as {name!r}")
-    if len(data) < 1:
-      raise UserError(f"{files[name]}: holds no transitions")
-    out[name] = data
-  return out
+  return {name: load(files[name], expect_dim=int(state_dims[name]), expect_system=name,
+                     min_rows=min_rows) for name in systems}

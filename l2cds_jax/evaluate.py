@@ -94,14 +94,8 @@ def load_tests(files, run, flag="--test", require_all=True):
   missing = [s for s in spec.systems if s not in files]
   if missing and require_all:
     raise UserError(f"{flag}: no test data for system(s) {', '.join(missing)}")
-  out = {}
-  for name, path in files.items():
-    data = dataset.load(path, expect_dim=spec.dim(name))
-    declared = data.meta.get("system")
-    if declared is not None and declared != name:
-      raise UserError(f"{path}: holds system {declared!r}, given as {name!r}")
-    out[name] = data.s
-  return out
+  return {name: dataset.load(path, expect_dim=spec.dim(name), expect_system=name, min_rows=2).s
+          for name, path in files.items()}
 
 
 def format_table(result):
@@ -135,8 +129,8 @@ def add_cli(subparsers):
 
 
 def run(args):
-  if args.n < 1:
-    raise UserError(f"--n must be >= 1, got {args.n}")
+  if args.n < 2:
+    raise UserError(f"--n must be >= 2 (the latent classifier leaves one out), got {args.n}")
   if not str(args.out).endswith(".json"):
     raise UserError(f"--out {args.out}: must end in .json")
   trained = rundir.load_run(args.workdir)

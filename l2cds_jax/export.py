@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from l2cds_jax import dataset, paths, rundir
+from l2cds_jax import dataset, paths, resources, rundir
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
 
@@ -25,7 +25,7 @@ def export(run, states, steps, start_system, start_index=0, member=0):
   for name, s in states.items():
     out[f"z_{name}"] = np.asarray(model_lib.encode(spec, params, name, run.scalers[name].scale(jnp.asarray(s))))
   z0 = jnp.asarray(out[f"z_{start_system}"][start_index])
-  zs = jax.jit(lambda p, z: model_lib.rollout(spec, p, z, steps))(params, z0)
+  zs = jax.jit(lambda p, z: model_lib.latent_rollout(spec, p, z, steps))(params, z0)
   out["rollout_z"] = np.asarray(zs)
   for name in spec.systems:
     out[f"rollout_{name}"] = np.asarray(run.scalers[name].unscale(model_lib.decode(spec, params, name, zs)))
@@ -63,7 +63,7 @@ def run(args):
   for name, path in files.items():
     if name not in trained.spec.systems:
       raise UserError(f"--data: system {name!r} is not in this run ({', '.join(trained.spec.systems)})")
-    states[name] = read_states(path, trained.spec.dim(name))
+    states[name] = read_states(path, trained.spec.dim(name), name)
   start, index = (args.start or next(iter(files))), 0
   if ":" in start:
     start, idx = start.split(":", 1)
@@ -76,6 +76,10 @@ def run(args):
   if not 0 <= index < len(states[start]):
     raise UserError(f"--start {args.start!r}: index out of range (0..{len(states[start]) - 1})")
   member = rundir.member_index(trained, args.member)
+  spec = trained.spec
+  per_step = 4 * (spec.latent_dim + sum(spec.state_dims)) * 3  # rollout, decoded, and copies
+  resources.check((args.steps + 1) * per_step + sum(s.nbytes for s in states.values()),
+                  f"export --steps {args.steps}", "ask for fewer --steps")
   with paths.atomic_path(args.out, force=args.force) as tmp:
     out = export(trained, states, args.steps, start, index, member=member)
     meta = {"member": trained.members[member].name, "step": trained.step, "start": start,

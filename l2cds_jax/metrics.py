@@ -39,12 +39,13 @@ def subsample(s, n, seed=0):
   return s[idx]
 
 
-def knn_accuracy(codes, k=5):
+def knn_accuracy(codes, k=5, block=1024):
   """Leave-one-out k-NN accuracy of telling the systems apart from their codes.
 
   codes: list of (n_i, latent) arrays, one per system. Each system is cut to the smallest n_i
   (a fixed subset), so chance is exactly 1/len(codes). Each code votes with its k nearest other
-  codes (squared Euclidean); a tie goes to the tied label with the closest voter.
+  codes (squared Euclidean); a tie goes to the tied label with the closest voter. Distances are
+  formed `block` rows at a time (memory O(block * N)).
   """
   if len(codes) < 2:
     raise ValueError("knn_accuracy needs codes of at least two systems")
@@ -55,12 +56,16 @@ def knn_accuracy(codes, k=5):
   x = np.concatenate([subsample(np.asarray(c, np.float64), n) for c in codes])
   labels = np.repeat(np.arange(len(codes)), n)
   sq = np.sum(x ** 2, axis=1)
-  d2 = sq[:, None] - 2.0 * x @ x.T + sq[None]
-  np.fill_diagonal(d2, np.inf)
-  nearest = np.argpartition(d2, k - 1, axis=1)[:, :k]
-  order = np.argsort(np.take_along_axis(d2, nearest, axis=1), axis=1)
-  nearest = np.take_along_axis(nearest, order, axis=1)           # (N, k), closest first
-  votes = np.zeros((len(x), len(codes)))
   rank_bonus = 1e-3 * 0.5 ** np.arange(k)  # sums < 1 that order tied labels by closest voter
-  np.add.at(votes, (np.arange(len(x))[:, None], labels[nearest]), 1.0 + rank_bonus[None])
-  return float(np.mean(np.argmax(votes, axis=1) == labels))
+  right = 0
+  for i in range(0, len(x), block):
+    rows = np.arange(i, min(i + block, len(x)))
+    d2 = sq[rows, None] - 2.0 * x[rows] @ x.T + sq[None]
+    d2[np.arange(len(rows)), rows] = np.inf  # leave each code out of its own vote
+    nearest = np.argpartition(d2, k - 1, axis=1)[:, :k]
+    order = np.argsort(np.take_along_axis(d2, nearest, axis=1), axis=1)
+    nearest = np.take_along_axis(nearest, order, axis=1)  # (rows, k), closest first
+    votes = np.zeros((len(rows), len(codes)))
+    np.add.at(votes, (np.arange(len(rows))[:, None], labels[nearest]), 1.0 + rank_bonus[None])
+    right += int(np.sum(np.argmax(votes, axis=1) == labels[rows]))
+  return right / len(x)

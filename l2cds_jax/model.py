@@ -145,7 +145,7 @@ def correspond(spec, params, scalers, path, s):
   return scalers[path[-1]].unscale(x)
 
 
-def rollout(spec, params, z0, steps):
+def latent_rollout(spec, params, z0, steps):
   """Latent trajectory of `steps` steps from z0: (steps + 1, latent)."""
   def body(z, _):
     z_next = z + dynamics(spec, params, z)

@@ -11,10 +11,12 @@ The read side (evaluate, correspond, export, analysis, figures) needs only this 
 """
 
 import dataclasses
+import hashlib
 import json
 import pathlib
 import shutil
 import sys
+import time
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +29,7 @@ from l2cds_jax import paths
 from l2cds_jax.errors import UserError
 
 CHECKPOINT_DIR = "checkpoints"
+CHECKSUMS = "checksums"  # inside CHECKPOINT_DIR: one JSON of file hashes per step
 METRICS = "metrics.jsonl"
 EVENTS_PREFIX = "events.out.tfevents."
 OUR_FILES = ("config.json", "model.json", METRICS, CHECKPOINT_DIR)
@@ -135,37 +138,95 @@ def checkpointer(workdir):
       options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True, enable_async_checkpointing=False))
 
 
+def _digest(step_dir):
+  """{relative path: sha256} of every file of a checkpoint step directory."""
+  out = {}
+  for f in sorted(p for p in step_dir.rglob("*") if p.is_file()):
+    out[str(f.relative_to(step_dir))] = hashlib.sha256(f.read_bytes()).hexdigest()
+  return out
+
+
 def save(mngr, state):
-  """Saves a stacked TrainState at its step (synchronously)."""
+  """Saves a stacked TrainState at its step (synchronously), then the checksums of its files
+  (checkpoints/checksums/<step>.json), by which readers tell an intact checkpoint from a
+  damaged one without asking orbax to read a broken file."""
   import orbax.checkpoint as ocp
   step = int(np.asarray(state.step)[0])
-  mngr.save(step, args=ocp.args.StandardSave(serialization.to_state_dict(state)), force=True)
-  mngr.wait_until_finished()
+  try:
+    mngr.save(step, args=ocp.args.StandardSave(serialization.to_state_dict(state)), force=True)
+    mngr.wait_until_finished()
+    root = pathlib.Path(mngr.directory)
+    write_text(root / CHECKSUMS / f"{step}.json", json.dumps(_digest(root / str(step))))
+    for old in (root / CHECKSUMS).glob("*.json"):  # orbax keeps the newest two steps
+      if not (root / old.stem).is_dir():
+        old.unlink()
+  except OSError as e:
+    raise UserError(f"{mngr.directory}: cannot write checkpoint step {step} ({e.strerror or e})") from None
 
 
-def restore_intact(mngr, abstract=None, workdir=""):
+def checkpoint_steps(workdir):
+  """The steps with a checkpoint directory, newest first."""
+  root = pathlib.Path(workdir) / CHECKPOINT_DIR
+  if not root.is_dir():
+    return []
+  return sorted((int(p.name) for p in root.iterdir() if p.is_dir() and p.name.isdigit()), reverse=True)
+
+
+def _check_intact(root, step):
+  """None if checkpoint `step` matches its checksums (or predates them), else the problem."""
+  sums = root / CHECKSUMS / f"{step}.json"
+  if not sums.is_file():
+    return None
+  try:
+    want = json.loads(sums.read_text())
+  except (json.JSONDecodeError, OSError):
+    return "its checksum file is damaged"
+  have = _digest(root / str(step))
+  missing = sorted(set(want) - set(have))
+  if missing:
+    return f"{missing[0]} is missing"
+  changed = sorted(k for k in want if have[k] != want[k])
+  if changed:
+    return f"{changed[0]} is damaged"
+  return None
+
+
+def restore_intact(workdir, abstract=None):
   """(restored state dict, step) of the newest checkpoint that reads back whole. A damaged
   newer one (a truncated or missing file) is skipped with a line on stderr naming both steps.
   `abstract`: the pytree of ShapeDtypeStructs to restore into (None: as saved)."""
   import orbax.checkpoint as ocp
-  steps = sorted(mngr.all_steps(), reverse=True)
+  root = (pathlib.Path(workdir) / CHECKPOINT_DIR).absolute()
+  steps = checkpoint_steps(workdir)
   if not steps:
     raise UserError(f"{workdir}: no checkpoint yet")
-  args = ocp.args.StandardRestore(abstract) if abstract is not None else ocp.args.StandardRestore()
   problems = []
   for step in steps:
-    try:
-      restored = mngr.restore(step, args=args)
-      leaves = jax.tree_util.tree_leaves(restored)
-      if not all(np.isfinite(np.asarray(x)).all() for x in leaves if np.issubdtype(np.asarray(x).dtype, np.floating)):
-        raise ValueError("non-finite values")
-    except Exception as e:  # orbax raises many types for a damaged checkpoint
-      problems.append(f"step {step} ({type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''})")
+    problem = _check_intact(root, step)
+    if problem is None:
+      try:
+        restored = ocp.StandardCheckpointer().restore(root / str(step) / "default", abstract)
+      except Exception as e:  # orbax raises many types for a damaged checkpoint
+        problem = f"unreadable ({type(e).__name__}: {str(e).splitlines()[0][:100] if str(e) else ''})"
+    if problem is not None:
+      problems.append(f"step {step}: {problem}")
       continue
     if problems:
-      sys.stderr.write(f"{workdir}: checkpoint {'; '.join(problems)} is damaged; using step {step}\n")
+      sys.stderr.write(f"{workdir}: checkpoint {'; '.join(problems)}; using step {step}\n")
     return restored, step
-  raise UserError(f"{workdir}: every checkpoint is damaged: {'; '.join(problems)}")
+  raise UserError(f"{workdir}: every checkpoint is damaged ({'; '.join(problems)})")
+
+
+def set_aside_newer(workdir, step):
+  """Moves checkpoints newer than `step` (damaged ones a resume skipped) to
+  damaged_checkpoints/, so the resumed run can write its own and nothing is deleted."""
+  root = pathlib.Path(workdir) / CHECKPOINT_DIR
+  for newer in [s for s in checkpoint_steps(workdir) if s > step]:
+    target = pathlib.Path(workdir) / "damaged_checkpoints" / f"{newer}-{int(time.time())}"
+    target.parent.mkdir(exist_ok=True)
+    shutil.move(str(root / str(newer)), str(target))
+    (root / CHECKSUMS / f"{newer}.json").unlink(missing_ok=True)
+    sys.stderr.write(f"{workdir}: moved the damaged checkpoint step {newer} to {target}\n")
 
 
 def abstract_of(tree):
@@ -215,11 +276,7 @@ def load_run(workdir) -> Run:
   spec, members, scalers, saved = read_model_json(workdir)
   target = jax.tree_util.tree_map(
       lambda *xs: np.stack(xs), *[model_lib.init(spec, jax.random.PRNGKey(0)) for _ in members])
-  mngr = checkpointer(workdir)
-  try:
-    restored, step = restore_intact(mngr, workdir=workdir)
-  finally:
-    mngr.close()
+  restored, step = restore_intact(workdir)
   try:
     params = serialization.from_state_dict(target, restored["params"])
     if jax.tree_util.tree_structure(params) != jax.tree_util.tree_structure(target) or any(

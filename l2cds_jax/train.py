@@ -21,7 +21,7 @@ import optax
 from flax import serialization, struct
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import dataset, losses, rundir
+from l2cds_jax import dataset, losses, resources, rundir
 from l2cds_jax import metrics as metrics_lib
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
@@ -96,6 +96,20 @@ def hyper(members) -> Hyper:
       weights={k: jnp.asarray([m.weights[k] for m in members], jnp.float32)
                for k in config_lib.LOSS_TERMS},
       noise=jnp.asarray([m.noise for m in members], jnp.float32))
+
+
+def setup(config):
+  """What a training step needs besides data, for a validated config: (the initial stacked
+  TrainState, the per-member Hyper, the step's static keyword arguments)."""
+  mems = config_lib.members(config)
+  kw = step_kwargs(config)
+  return init_state(kw["spec"], mems, kw["opt"]), hyper(mems), kw
+
+
+def scale_data(datasets, scalers):
+  """{system: (scaled s, scaled s_next)} on the device, as the step samples from them."""
+  return {n: (jnp.asarray(scalers[n].scale(d.s)), jnp.asarray(scalers[n].scale(d.s_next)))
+          for n, d in datasets.items()}
 
 
 def sample_batch(data, key, batch_size, systems):
@@ -191,6 +205,20 @@ def _on_chunk(step):
   """Called after every chunk; tests replace it to simulate a killed run."""
 
 
+def _check_memory(config, spec, n_members, datasets):
+  """Refuses a batch size (or a member count) this machine cannot hold, before any work. The
+  figure is rough: activations of every network for the batch, kept for the backward pass, and
+  the NN search's distance blocks."""
+  batch = int(config.train.batch_size)
+  widths = sum(spec.hidden) + spec.latent_dim
+  per_system = 2 * batch * (max(spec.state_dims) + widths) * 3 * 3  # E on s and s', D, F; fwd + bwd
+  nn = min(int(config.loss.nn_block), batch) * batch * 3
+  data = sum(2 * d.s.nbytes for d in datasets.values())
+  resources.check(4 * n_members * (len(spec.systems) * per_system + nn) + data,
+                  f"training {n_members} member(s) at batch {batch}",
+                  "ask for a smaller train.batch_size or fewer members")
+
+
 def _check_resume(workdir, config, spec, prints):
   """The scalers of the run to resume, after checking it is the same run on the same data."""
   stored = config_lib.from_json(json.dumps(rundir.read_json(workdir / "config.json", "the run's config")))
@@ -228,32 +256,30 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
   telling the systems apart from their held-out codes (1/len(systems) = fused, 1 = disjoint).
   """
   config_lib.validate(config)
-  workdir = rundir.prepare(workdir, force, resume)
   spec = model_lib.Spec.from_config(config)
   mems = config_lib.members(config)
+  _check_memory(config, spec, len(mems), datasets)
+  workdir = rundir.prepare(workdir, force, resume)
   prints = {name: _fingerprint(datasets[name]) for name in spec.systems}
   split = {n: split_holdout(datasets[n], int(config.train.holdout_episodes)) for n in spec.systems}
   held = {n: split[n][1] for n in spec.systems}
   datasets = {n: split[n][0] for n in spec.systems}
-  kw = step_kwargs(config)
-  hp = hyper(mems)
-  state = init_state(spec, mems, kw["opt"])
+  state, hp, kw = setup(config)
+  if resume:  # every check before anything of the run is changed
+    scalers = _check_resume(workdir, config, spec, prints)
+    restored, done = rundir.restore_intact(workdir, rundir.abstract_of(serialization.to_state_dict(state)))
+    state = serialization.from_state_dict(state, restored)
+    rundir.set_aside_newer(workdir, done)
+    rundir.truncate_metrics(workdir, done)
+  else:
+    scalers = {n: model_lib.Scaler.fit(datasets[n].s) for n in spec.systems}
+    rundir.write_text(workdir / "model.json", _model_json(spec, mems, scalers, datasets, prints, held))
+    rundir.write_text(workdir / rundir.METRICS, "")
+    done = 0
+  rundir.write_text(workdir / "config.json", config_lib.to_json(config))
+  data = scale_data(datasets, scalers)
   mngr = rundir.checkpointer(workdir)
   try:
-    if resume:
-      scalers = _check_resume(workdir, config, spec, prints)
-      restored, done = rundir.restore_intact(
-          mngr, rundir.abstract_of(serialization.to_state_dict(state)), workdir=workdir)
-      state = serialization.from_state_dict(state, restored)
-      rundir.truncate_metrics(workdir, done)
-    else:
-      scalers = {n: model_lib.Scaler.fit(datasets[n].s) for n in spec.systems}
-      rundir.write_text(workdir / "model.json", _model_json(spec, mems, scalers, datasets, prints, held))
-      rundir.write_text(workdir / rundir.METRICS, "")
-      done = 0
-    rundir.write_text(workdir / "config.json", config_lib.to_json(config))
-    data = {n: (jnp.asarray(scalers[n].scale(datasets[n].s)), jnp.asarray(scalers[n].scale(datasets[n].s_next)))
-            for n in spec.systems}
     state = _loop(config, workdir, state, data, hp, kw, mems, mngr, done,
                   _holdout_monitor(spec, scalers, held), progress)
   finally:
@@ -271,7 +297,7 @@ def _loop(config, workdir, state, data, hp, kw, mems, mngr, done, monitor, progr
   curves = rundir.Curves(workdir)
   bar = tqdm(total=int(t.steps), initial=done, disable=not progress, unit="step", dynamic_ncols=True)
   start = time.time()
-  last_saved = mngr.latest_step()
+  last_saved = done or None  # the checkpoint a resume started from
   try:
     while done < t.steps:
       n = min(int(t.log_every) - done % int(t.log_every), int(t.steps) - done)
@@ -332,10 +358,8 @@ def run(args, extra):
   if args.config:
     config = config_lib.load(args.config)
   elif args.resume:
-    cfg_path = pathlib.Path(args.workdir) / "config.json"
-    if not cfg_path.is_file():
-      raise UserError(f"{args.workdir}: no config.json to resume with")
-    config = config_lib.from_json(cfg_path.read_text())
+    stored = rundir.read_json(pathlib.Path(args.workdir) / "config.json", "the run's config to resume with")
+    config = config_lib.from_json(json.dumps(stored))
   else:
     raise UserError("--config is required (unless --resume)")
   config = config_lib.validate(config_lib.apply_overrides(config, extra))

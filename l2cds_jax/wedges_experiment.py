@@ -9,7 +9,7 @@ mean state norm (the error of mapping everything to the origin) for scale.
 import jax
 import numpy as np
 
-from l2cds_jax import dataset, paths, rundir, systems
+from l2cds_jax import paths, rundir
 from l2cds_jax import model as model_lib
 from l2cds_jax.correspond import correspond
 from l2cds_jax.errors import UserError

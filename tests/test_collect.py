@@ -3,7 +3,6 @@ and bad input refused with one clear line and exit code 2."""
 
 import json
 import os
-import pathlib
 import subprocess
 import sys
 
@@ -62,14 +61,14 @@ def test_no_pair_spans_a_reset_and_layout():
     # steps, 0.5 after three, both programs physically valid): compare two steps only.
     ("walker2d", dict(episodes=2, horizon=2, burn_in=0, push_every=1), 1e-3),
 ])
-def test_vmapped_rollout_equals_each_episode_alone(name, small, atol):
+def test_vmapped_episodes_equal_each_episode_alone(name, small, atol):
   system = systems.get(name)
   protocol = collect.Protocol(seed=9, **small).resolved(system)
   data = collect.collect(system, system.controller, protocol, chunk=2, progress=False)
   steps = protocol.burn_in + protocol.horizon
   for e in sorted({0, protocol.episodes // 2, protocol.episodes - 1}):
     key = jax.random.fold_in(jax.random.PRNGKey(protocol.seed), e)
-    s, s_next, _, _ = jax.jit(lambda k: collect.rollout(
+    s, s_next, _, _ = jax.jit(lambda k: collect.episode(
         system, system.controller, k, steps=steps, action_noise=protocol.action_noise,
         push_every=protocol.push_every, push_scale=protocol.push_scale))(key)
     rows = data.episode == e

@@ -1,4 +1,4 @@
-"""The scaler, the networks' shapes and squashing, rollouts and correspondence paths."""
+"""The scaler, the networks' shapes and squashing, latent rollouts and correspondence paths."""
 
 import jax
 import jax.numpy as jnp
@@ -36,11 +36,11 @@ def test_three_systems_shapes_and_squashing():
   assert float(jnp.max(jnp.abs(bounded))) <= 1.0
 
 
-def test_rollout_matches_loop():
+def test_latent_rollout_matches_loop():
   spec = model_lib.Spec(systems=("a", "b"), state_dims=(2, 2), latent_dim=2, hidden=(8,))
   params = model_lib.init(spec, jax.random.PRNGKey(1))
   z = jnp.array([0.3, -0.2])
-  zs = model_lib.rollout(spec, params, z, 5)
+  zs = model_lib.latent_rollout(spec, params, z, 5)
   assert zs.shape == (6, 2)
   for t in range(5):
     z = z + model_lib.dynamics(spec, params, z)

@@ -10,7 +10,8 @@ import pytest
 from l2cds_jax import systems
 from l2cds_jax.errors import UserError
 from l2cds_jax.policies import checkpoint, inference, obs, reward
-from l2cds_jax.policies.env import BipedEnv, push_delta
+from l2cds_jax.policies.env import BipedEnv
+from l2cds_jax.protocol import push_delta
 
 
 @pytest.fixture(scope="module")
@@ -143,7 +144,9 @@ def test_cli_rejects_bad_overrides(tmp_path):
   from l2cds_jax import cli
 
   assert cli.main(["policy", "train", "--system", "walker2d", "--out", str(tmp_path),
-                   "no_such_key=3"]) == 2
+                   "--config.no_such_key=3"]) == 2
+  assert cli.main(["policy", "train", "--system", "walker2d", "--out", str(tmp_path),
+                   "num_timesteps=3"]) == 2  # not an override: one syntax for every command
   assert cli.main(["policy", "train", "--system", "walker2d", "--out", str(tmp_path),
                    "--config", str(tmp_path / "none.py")]) == 2
 
@@ -163,7 +166,7 @@ def test_shipped_policy_meets_the_quality_bar(name):
 
   system = systems.get(name)
   policy = inference.load(name, inference.default_policy_dir(name))
-  qp, qv, fl = evaluate.rollout(system, policy, jax.random.PRNGKey(1), 64, 1000)
+  qp, qv, fl = evaluate.run_episodes(system, policy, jax.random.PRNGKey(1), 64, 1000)
   m = evaluate.metrics(system, qp, qv, fl)
   assert 1.0 - m["fall_rate"] >= 0.95, m
   assert abs(m["mean_speed"] - 1.0) <= 0.2, m

@@ -7,7 +7,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from l2cds_jax import gaits, systems
+from l2cds_jax import systems
+from l2cds_jax.systems import gaits
 from l2cds_jax.systems.base import CYCLE_STEPS
 
 STATE_DIMS = {"walker2d": 17, "ostrich2d": 21, "pendulum": 2, "wedges_a": 2, "wedges_b": 2}

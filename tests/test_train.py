@@ -3,7 +3,6 @@
 import json
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -20,14 +19,9 @@ def wedges():
 
 
 def _setup(config, datasets):
-  spec = model_lib.Spec.from_config(config)
-  mems = config_lib.members(config)
-  opt = train.optimizer(config)
-  scalers = {n: model_lib.Scaler.fit(datasets[n].s) for n in spec.systems}
-  data = {n: (jnp.asarray(scalers[n].scale(datasets[n].s)), jnp.asarray(scalers[n].scale(datasets[n].s_next)))
-          for n in spec.systems}
-  kw = train.step_kwargs(config, opt)
-  return train.init_state(spec, mems, opt), data, train.hyper(mems), kw
+  state, hp, kw = train.setup(config)
+  scalers = {n: model_lib.Scaler.fit(d.s) for n, d in datasets.items()}
+  return state, train.scale_data(datasets, scalers), hp, kw
 
 
 def _leaves(tree):

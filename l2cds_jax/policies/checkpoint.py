@@ -55,11 +55,15 @@ def load(policy_dir):
     raise UserError(f"{policy_dir}: no policy checkpoint (expected {path})")
   # The networks are rebuilt from our own config: brax 0.14.2's load_config fails on the
   # None-valued kernel-init entries that its own save writes.
-  net_cfg = json.loads((path / "ppo_network_config.json").read_text())
-  train_cfg = json.loads((pathlib.Path(policy_dir) / "config.json").read_text())
-  params = ppo_checkpoint.load(path)
-  normalize = running_statistics.normalize if net_cfg["normalize_observations"] else (
-      lambda x, y: x)
-  nets = network_factory(ml_collections.ConfigDict(train_cfg))(
-      net_cfg["observation_size"], net_cfg["action_size"], preprocess_observations_fn=normalize)
+  try:
+    net_cfg = json.loads((path / "ppo_network_config.json").read_text())
+    train_cfg = json.loads((pathlib.Path(policy_dir) / "config.json").read_text())
+    params = ppo_checkpoint.load(path)
+    normalize = running_statistics.normalize if net_cfg["normalize_observations"] else (
+        lambda x, y: x)
+    nets = network_factory(ml_collections.ConfigDict(train_cfg))(
+        net_cfg["observation_size"], net_cfg["action_size"], preprocess_observations_fn=normalize)
+  except Exception as e:  # a missing file, torn JSON, a truncated array: orbax raises many types
+    raise UserError(f"{policy_dir}: damaged or incomplete policy ({type(e).__name__}: "
+                    f"{str(e).splitlines()[0][:160] if str(e) else ''}); retrain it or pick another") from None
   return params, nets, train_cfg

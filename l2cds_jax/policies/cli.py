@@ -14,7 +14,7 @@ def _train(args, extra):
   from l2cds_jax.policies import train
 
   config_path = pathlib.Path(args.config) if args.config else train.default_config_path(args.system)
-  cfg = train.apply_overrides(config_lib.load(str(config_path)), extra)
+  cfg = config_lib.apply_overrides(config_lib.load(str(config_path)), extra)
   if cfg.system != args.system:
     raise UserError(f"{config_path} is a config for {cfg.system!r}, not {args.system!r}")
   out = pathlib.Path(args.out)
@@ -47,8 +47,8 @@ def add_cli(subparsers):
   p = subparsers.add_parser("policy", help="train or evaluate a biped's walking policy (PPO)")
   sub = p.add_subparsers(dest="policy_verb", required=True, parser_class=type(p))
 
-  t = sub.add_parser("train", help="train a walking policy with brax PPO on MJX; "
-                                   "trailing key=value pairs override the config")
+  t = sub.add_parser("train", help="train a walking policy with brax PPO; --config.KEY=VALUE "
+                                   "overrides a config value (e.g. --config.num_timesteps=1000000)")
   t.add_argument("--system", required=True, choices=("walker2d", "ostrich2d"))
   t.add_argument("--out", required=True, help="policy directory to write")
   t.add_argument("--config", help="config file with get_config() "

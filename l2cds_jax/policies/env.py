@@ -19,13 +19,12 @@ import jax
 import jax.numpy as jnp
 from brax.envs import base as brax_base
 
-from l2cds_jax import systems
+from l2cds_jax import protocol, systems
 from l2cds_jax.policies import obs as obs_lib
 from l2cds_jax.policies import reward as reward_lib
-from l2cds_jax.gaits import TARGET_SPEED
+from l2cds_jax.systems.gaits import TARGET_SPEED
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 
-PUSH_PERIOD = 61  # control steps between pushes in the collection protocol
 LAG_LEAK = 0.98   # per control step: a setback is forgiven with a time constant of 2.5 s
 
 
@@ -35,16 +34,11 @@ def update_lag(lag, dx, t):
   return jnp.maximum(0.0, LAG_LEAK * lag + TARGET_SPEED * CONTROL_DT - dx)
 
 
-def push_delta(rng, scale):
-  """A push on the root x-velocity: clip(N(-p, p), -p, p), as in the original collection."""
-  return jnp.clip(-scale + scale * jax.random.normal(rng), -scale, scale)
-
-
 class BipedEnv(brax_base.Env):
 
   def __init__(self, system_name: str, action_scale: float = obs_lib.ACTION_SCALE,
                action_noise: float = 0.0, push_scale: float = 0.0,
-               push_prob: float = 1.0 / PUSH_PERIOD, lag_limit: float = 0.0, weights=None):
+               push_prob: float = 1.0 / protocol.PUSH_EVERY, lag_limit: float = 0.0, weights=None):
     self.system = systems.get(system_name)
     self.weights = weights or reward_lib.WEIGHTS[system_name]  # default: the original's
     self.action_scale = action_scale
@@ -70,7 +64,7 @@ class BipedEnv(brax_base.Env):
       target = target + self.action_noise * jax.random.normal(k_noise, target.shape)
     if self.push_scale > 0:
       hit = jax.random.uniform(k_when) < self.push_prob
-      ps = self.system.push(ps, jnp.where(hit, push_delta(k_push, self.push_scale), 0.0))
+      ps = self.system.push(ps, jnp.where(hit, protocol.push_delta(k_push, self.push_scale), 0.0))
     x_before = ps.data.qpos[0]
     ps = self.system.step(ps, target)
     qpos, qvel = ps.data.qpos, ps.data.qvel

@@ -2,7 +2,7 @@
 
 Each of `episodes` episodes starts from the reference at a random phase (RSI, as in training)
 and runs `steps` control steps with Gaussian noise (σ = system.action_noise) on the PD targets
-and, every PUSH_PERIOD steps, a push on the root x-velocity drawn clip(N(-p, p), -p, p).
+and, every protocol.PUSH_EVERY steps, the protocol's push on the root x-velocity.
 Reported: the fall rate (fraction of episodes that ever fall), the mean forward speed (root x
 travelled / time, over the episodes that never fall), and the gait period (the lag of the first
 major peak of the actuated joint angles' autocorrelation).
@@ -15,15 +15,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from l2cds_jax import paths, systems
+from l2cds_jax import paths, protocol, systems
 from l2cds_jax.errors import UserError
-from l2cds_jax.policies.env import PUSH_PERIOD, push_delta
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 
-BURN_IN = 40  # control steps dropped before the period and speed are measured
+BURN_IN = protocol.BURN_IN  # control steps dropped before the period and speed are measured
 
 
-def rollout(system, policy, rng, episodes, steps, action_noise=None, push_scale=None):
+def run_episodes(system, policy, rng, episodes, steps, action_noise=None, push_scale=None):
   """Batched rollouts; returns host arrays qpos (E, T+1, nq), qvel (E, T+1, nv), fallen (E, T+1)."""
   noise = system.action_noise if action_noise is None else action_noise
   push = system.push_scale if push_scale is None else push_scale
@@ -39,8 +38,8 @@ def rollout(system, policy, rng, episodes, steps, action_noise=None, push_scale=
       key, k_n, k_p = jax.random.split(key, 3)
       target = policy(s) + noise * jax.random.normal(k_n, (system.action_dim,))
       target = jnp.clip(target, system.ctrl_low, system.ctrl_high)
-      due = (s.t + 1) % PUSH_PERIOD == 0
-      s = system.push(s, jnp.where(due & (push > 0), push_delta(k_p, push), 0.0))
+      due = protocol.push_due(s.t)
+      s = system.push(s, jnp.where(due & (push > 0), protocol.push_delta(k_p, push), 0.0))
       s = system.step(s, target)
       fell = fell | system.fallen(s) | ~jnp.all(jnp.isfinite(s.s))
       return (s, fell, key), (s.data.qpos, s.data.qvel, fell)
@@ -99,25 +98,16 @@ def metrics(system, qpos, qvel, fallen):
   return out
 
 
-def make_policy(system_name, policy_arg):
-  """The policy function for --policy: a directory, 'reference', or None (the shipped one)."""
-  system = systems.get(system_name)
-  if policy_arg == "reference":
-    return system.controller, "reference"
-  from l2cds_jax.policies import inference
-  d = pathlib.Path(policy_arg) if policy_arg else inference.default_policy_dir(system_name)
-  return inference.load(system_name, d), str(d)
-
-
 def evaluate_cli(args):
   if args.episodes < 1 or args.steps <= 2 * BURN_IN:
     raise UserError(f"need --episodes >= 1 and --steps > {2 * BURN_IN}")
   system = systems.get(args.system)
-  policy, name = make_policy(args.system, args.policy)
-  qp, qv, fl = rollout(system, policy, jax.random.PRNGKey(args.seed), args.episodes, args.steps)
+  from l2cds_jax.collect import resolve_policy
+  policy, name = resolve_policy(system, args.policy)
+  qp, qv, fl = run_episodes(system, policy, jax.random.PRNGKey(args.seed), args.episodes, args.steps)
   result = {"system": args.system, "policy": name, "seed": args.seed,
             "action_noise": system.action_noise, "push_scale": system.push_scale,
-            "push_period": PUSH_PERIOD, **metrics(system, qp, qv, fl)}
+            "push_period": protocol.PUSH_EVERY, **metrics(system, qp, qv, fl)}
   if args.json:
     pathlib.Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     with paths.atomic_path(args.json, force=True) as tmp:

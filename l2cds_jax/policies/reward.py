@@ -1,4 +1,4 @@
-"""The DeepMimic-style walking reward of the original (DESIGN.md), as a pure function.
+"""The DeepMimic-style walking reward of the original implementation, as a pure function.
 
 r = w_v exp(-(v_x - 1)^2) + w_o exp(-theta_root^2) + w_p exp(-10 sum_j c_j (q_ref_j - q_j)^2)
 
@@ -9,7 +9,7 @@ w_v + w_o + w_p = 1.
 import jax.numpy as jnp
 from flax import struct
 
-from l2cds_jax.gaits import TARGET_SPEED
+from l2cds_jax.systems.gaits import TARGET_SPEED
 
 
 @struct.dataclass

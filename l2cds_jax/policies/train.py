@@ -5,13 +5,11 @@ beside the checkpoint. The latest parameters are saved at every evaluation, so a
 early still leaves a usable policy.
 """
 
-import functools
 import json
 import pathlib
 import time
 
 import jax
-import ml_collections
 from brax.training.agents.ppo import train as ppo
 
 from l2cds_jax import paths
@@ -25,27 +23,6 @@ BIPEDS = ("walker2d", "ostrich2d")
 
 def default_config_path(system: str) -> pathlib.Path:
   return paths.EXPERIMENTS_DIR / "policies" / f"ppo_{system}.py"
-
-
-def apply_overrides(cfg, overrides):
-  """`key=value` strings; the value is parsed as the type of the existing entry."""
-  cfg = ml_collections.ConfigDict(cfg.to_dict())
-  for item in overrides:
-    key, sep, value = item.lstrip("-").partition("=")
-    if not sep or key not in cfg:
-      raise UserError(f"bad override {item!r}: expected key=value with key one of {sorted(cfg)}")
-    old = cfg[key]
-    try:
-      if isinstance(old, bool):
-        new = value.lower() in ("1", "true", "yes")
-      elif isinstance(old, (tuple, list)):
-        new = tuple(int(v) for v in value.split(",") if v)
-      else:
-        new = type(old)(value)
-    except ValueError:
-      raise UserError(f"bad override {item!r}: {value!r} is not a {type(old).__name__}") from None
-    cfg[key] = new
-  return cfg
 
 
 def reward_weights(cfg):

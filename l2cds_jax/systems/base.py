@@ -30,7 +30,7 @@ class System(abc.ABC):
   name: str
   state_names: tuple[str, ...]
   action_dim: int
-  # Collection defaults (DESIGN.md's protocol), in the units of this system's action.
+  # Collection defaults (the original's protocol, protocol.py), in the units of this system's action.
   action_noise: float = 0.0
   push_scale: float = 0.0
   # Index into `s` of the velocity that a push changes (root x-velocity, or θ̇).

@@ -6,7 +6,7 @@ tracking: it falls after a few steps; a trained policy adds offsets to these tar
 import jax
 import jax.numpy as jnp
 
-from l2cds_jax import gaits
+from l2cds_jax.systems import gaits
 from l2cds_jax.systems.base import State, next_phase
 from l2cds_jax.systems.mjx_system import MjxSystem
 

@@ -1,0 +1,320 @@
+"""Bad input and damaged run directories end in one line and exit code 2, never a traceback;
+a run survives a damaged checkpoint; and a fuzz test feeds random damage to every verb."""
+
+import json
+import os
+import pathlib
+import shutil
+
+import numpy as np
+import pytest
+
+import core_helpers
+from l2cds_jax import cli, dataset, paths
+
+TINY = ["--config.model.hidden=(16,16)", "--config.train.steps=10", "--config.train.batch_size=32",
+        "--config.train.log_every=5", "--config.train.checkpoint_every=5", "--config.train.eval_every=5",
+        "--config.loss.nn_block=16", "--config.members=[]"]
+
+
+def _run(capsys, argv):
+  capsys.readouterr()
+  rc = cli.main([str(a) for a in argv])
+  out, err = capsys.readouterr()
+  assert "Traceback" not in err, err
+  return rc, out, err
+
+
+def _refused(capsys, argv, *needles):
+  rc, _, err = _run(capsys, argv)
+  assert rc == 2, err
+  lines = err.strip().splitlines()
+  assert len(lines) == 1, err
+  for n in needles:
+    assert n in lines[0], lines[0]
+  return lines[0]
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+  return core_helpers.write_wedges(tmp_path_factory.mktemp("data"))
+
+
+def _data_args(files, split=0):
+  return ["--data", f"wedges_a={files['wedges_a'][split]}", "--data", f"wedges_b={files['wedges_b'][split]}"]
+
+
+def _test_args(files):
+  return ["--test", f"wedges_a={files['wedges_a'][1]}", "--test", f"wedges_b={files['wedges_b'][1]}"]
+
+
+@pytest.fixture(scope="module")
+def trained(files, tmp_path_factory):
+  workdir = tmp_path_factory.mktemp("run") / "w"
+  assert cli.main([str(a) for a in ["train", "--config", "wedges", "--workdir", workdir, "--no-progress",
+                                    *_data_args(files), *TINY]]) == 0
+  return workdir
+
+
+def _copy(trained, tmp_path, name="copy"):
+  target = tmp_path / name
+  shutil.copytree(trained, target)
+  return target
+
+
+def _variant(path, out, **change):
+  """A copy of the npz at `path` with some arrays replaced."""
+  with np.load(path) as z:
+    arrays = {k: z[k] for k in z.files}
+  arrays.update(change)
+  np.savez(out, **arrays)
+  return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Values of the wrong type or out of range
+
+
+@pytest.mark.parametrize("override,needle", [
+    ("--config.members=[{'name':'a','seed':'x'}]", "members[0].seed"),
+    ("--config.members=[{'name':'a','weights':{'nn':-1}}]", "members[0].weights.nn"),
+    ("--config.members={'name':'a'}", "members"),
+    ("--config.members=[3]", "members[0]"),
+    ("--config.loss.weights={'ae':'x'}", "loss.weights.ae"),
+    ("--config.loss.weights={'typo':1.0}", "typo"),
+    ("--config.model.hidden=(0,)", "model.hidden[0]"),
+    ("--config.model.hidden=(16.5,)", "model.hidden[0]"),
+    ("--config.seed=4294967296", "seed"),
+    ("--config.seed=-1", "seed"),
+    ("--config.train.batch_size=100000000", "train.batch_size"),
+    ("--config.systems=['wedges_a',3]", "systems"),
+    ("--config.state_dims={'wedges_a':'two'}", "state_dims.wedges_a"),
+    ("--config.loss.noise=nan", "loss.noise"),
+    ("--config.train.lr=1e999", "train.lr"),
+    ("--config.train.lr_schedule=linear", "lr_schedule"),
+    ("--config.loss.reduction=median", "reduction"),
+])
+def test_bad_values_anywhere_in_the_config(files, tmp_path, capsys, override, needle):
+  _refused(capsys, ["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress",
+                    *_data_args(files), *TINY, override], needle)
+  assert not (tmp_path / "w").exists()
+
+
+def test_seeds_that_would_wrap_are_refused(tmp_path, capsys):
+  _refused(capsys, ["collect", "--system", "wedges_a", "--episodes", 2, "--seed", 2 ** 32,
+                    "--out", tmp_path / "a.npz"], "--seed", "2^32")
+  _refused(capsys, ["collect", "--system", "wedges_a", "--episodes", 2, "--seed", -1,
+                    "--out", tmp_path / "a.npz"], "--seed")
+
+
+def test_data_files_of_the_wrong_kind(files, trained, tmp_path, capsys):
+  test_a = files["wedges_a"][1]
+  with np.load(test_a) as z:
+    s, meta = z["s"], json.loads(str(z["meta"]))
+  cases = {
+      "complex": (dict(s=s.astype(np.complex64)), "real numbers"),
+      "phase_float": (dict(phase=np.zeros(len(s), np.float32)), "'phase' must hold integers"),
+      "one_row": (dict(s=s[:1], s_next=s[:1], phase=np.zeros(1, np.int32), episode=np.zeros(1, np.int32)),
+                  "at least 2"),
+      "no_system": (dict(meta=np.asarray(json.dumps({k: v for k, v in meta.items() if k != "system"}))),
+                    "names no system"),
+      "overflow": (dict(s=s.astype(np.float64) * 1e300), "non-finite"),
+      "meta_number": (dict(meta=np.asarray(5)), "strings"),
+      "names_int": (dict(state_names=np.arange(2)), "strings"),
+  }
+  for name, (change, needle) in cases.items():
+    bad = _variant(test_a, tmp_path / f"{name}.npz", **change)
+    _refused(capsys, ["evaluate", "--workdir", trained, "--test", f"wedges_a={bad}",
+                      "--test", f"wedges_b={files['wedges_b'][1]}", "--out", tmp_path / "e.json"], needle)
+  one_row = tmp_path / "one_row.npz"
+  _refused(capsys, ["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress",
+                    "--data", f"wedges_a={one_row}", "--data", f"wedges_b={files['wedges_b'][0]}", *TINY],
+           "at least 2")
+  assert not (tmp_path / "e.json").exists() and not (tmp_path / "w").exists()
+
+
+def test_correspond_and_export_check_the_system_a_file_holds(files, trained, tmp_path, capsys):
+  other = files["wedges_b"][1]
+  _refused(capsys, ["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b",
+                    "--in", other, "--out", tmp_path / "c.npz"], "holds system 'wedges_b'")
+  _refused(capsys, ["export", "--workdir", trained, "--data", f"wedges_a={other}", "--steps", 3,
+                    "--out", tmp_path / "x.npz"], "holds system 'wedges_b'")
+  np.savez(tmp_path / "strings.npz", s=np.array([["a", "b"]]))
+  _refused(capsys, ["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b",
+                    "--in", tmp_path / "strings.npz", "--out", tmp_path / "c.npz"], "real numbers")
+
+
+def test_collect_refuses_a_policy_for_a_system_without_one(tmp_path, capsys):
+  _refused(capsys, ["collect", "--system", "pendulum", "--episodes", 2, "--policy", "reference",
+                    "--out", tmp_path / "p.npz"], "pendulum has no learned policy")
+
+
+# ---------------------------------------------------------------------------------------------
+# Outputs that cannot be written; requests too large for the machine
+
+
+def test_unwritable_outputs_name_the_path(files, trained, tmp_path, capsys, monkeypatch):
+  blocker = tmp_path / "a_file"
+  blocker.write_text("")
+  _refused(capsys, ["evaluate", "--workdir", trained, *_test_args(files), "--out", blocker / "e.json"],
+           str(blocker), "not a directory")
+
+  def full_disk(*_):
+    raise OSError(28, "No space left on device")
+  monkeypatch.setattr(os, "replace", full_disk)
+  _refused(capsys, ["evaluate", "--workdir", trained, *_test_args(files), "--out", tmp_path / "e.json"],
+           "e.json", "No space left")
+  monkeypatch.undo()
+  assert not list(tmp_path.glob(".e.json*"))  # no temporary left behind
+
+
+def test_requests_too_large_are_refused_with_the_figure(files, trained, tmp_path, capsys):
+  _refused(capsys, ["export", "--workdir", trained, "--data", f"wedges_a={files['wedges_a'][1]}",
+                    "--steps", 10 ** 11, "--out", tmp_path / "x.npz"], "GiB", "--steps")
+  _refused(capsys, ["collect", "--system", "wedges_a", "--episodes", 10 ** 5, "--horizon", 10 ** 4,
+                    "--out", tmp_path / "a.npz"], "GiB")
+  _refused(capsys, ["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress",
+                    *_data_args(files), *TINY, "--config.train.batch_size=1000000",
+                    "--config.model.hidden=(4096,4096)"], "GiB", "batch_size")
+  assert not (tmp_path / "x.npz").exists() and not (tmp_path / "w").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# Damaged run directories
+
+
+def _damage_newest_checkpoint(workdir):
+  newest = max(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
+  for f in (workdir / "checkpoints" / str(newest)).rglob("*"):
+    if f.is_file() and f.stat().st_size > 200:
+      with open(f, "r+b") as handle:
+        handle.truncate(100)
+  return newest
+
+
+def test_a_damaged_newest_checkpoint_falls_back_for_every_reader(files, trained, tmp_path, capsys):
+  run = _copy(trained, tmp_path)
+  assert _damage_newest_checkpoint(run) == 10
+  rc, out, err = _run(capsys, ["evaluate", "--workdir", run, *_test_args(files), "--out", tmp_path / "e.json"])
+  assert rc == 0 and "step 10" in err and "using step 5" in err
+  assert json.loads((tmp_path / "e.json").read_text())["step"] == 5
+  rc, _, err = _run(capsys, ["export", "--workdir", run, "--data", f"wedges_a={files['wedges_a'][1]}",
+                             "--steps", 3, "--out", tmp_path / "x.npz"])
+  assert rc == 0 and "using step 5" in err
+  rc, out, err = _run(capsys, ["train", "--workdir", run, "--resume", "--no-progress", *_data_args(files)])
+  assert rc == 0 and "using step 5" in err and "to step 10" in out
+  assert (run / "damaged_checkpoints").is_dir()  # set aside, not deleted
+  rc, _, err = _run(capsys, ["evaluate", "--workdir", run, *_test_args(files), "--out", tmp_path / "e2.json"])
+  assert rc == 0 and err == "" and json.loads((tmp_path / "e2.json").read_text())["step"] == 10
+
+
+def test_resume_equals_unbroken_after_a_torn_metrics_line(files, trained, tmp_path, capsys):
+  run = _copy(trained, tmp_path)
+  shutil.rmtree(run / "checkpoints" / "10")
+  lines = (run / "metrics.jsonl").read_text().splitlines()
+  (run / "metrics.jsonl").write_text(lines[0] + "\n" + lines[1][:17])  # a kill mid-append
+  rc, out, err = _run(capsys, ["train", "--workdir", run, "--resume", "--no-progress", *_data_args(files)])
+  assert rc == 0, err
+  resumed = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+  unbroken = [json.loads(l) for l in (trained / "metrics.jsonl").read_text().splitlines()]
+  assert [l["step"] for l in resumed] == [5, 10]
+  assert resumed[1]["members"] == unbroken[1]["members"]
+
+
+@pytest.mark.parametrize("damage,needle", [
+    (lambda d: (d / "model.json").unlink(), "model.json"),
+    (lambda d: (d / "model.json").write_text("{not json"), "model.json"),
+    (lambda d: (d / "model.json").write_text('{"spec": 3}'), "model.json"),
+    (lambda d: shutil.rmtree(d / "checkpoints"), "no checkpoint"),
+])
+def test_damaged_run_files_are_one_line(files, trained, tmp_path, capsys, damage, needle):
+  run = _copy(trained, tmp_path)
+  damage(run)
+  _refused(capsys, ["evaluate", "--workdir", run, *_test_args(files), "--out", tmp_path / "e.json"], needle)
+
+
+def test_a_refused_resume_leaves_config_json_alone(files, trained, tmp_path, capsys):
+  run = _copy(trained, tmp_path)
+  before = (run / "config.json").read_text()
+  _refused(capsys, ["train", "--workdir", run, "--resume", "--no-progress", *_data_args(files, split=1)],
+           "differs")
+  assert (run / "config.json").read_text() == before
+  (run / "config.json").write_text("[1, 2")
+  _refused(capsys, ["train", "--workdir", run, "--resume", "--no-progress", *_data_args(files)], "config.json")
+
+
+def test_a_damaged_policy_directory_is_one_line(tmp_path, capsys):
+  (tmp_path / "checkpoint").mkdir()  # what an interrupted `policy train` can leave
+  _refused(capsys, ["policy", "evaluate", "--system", "walker2d", "--policy", tmp_path,
+                    "--episodes", 1, "--steps", 100], "damaged or incomplete policy")
+
+
+# ---------------------------------------------------------------------------------------------
+# Fuzz: random damage to data files, run directories and overrides, fed to every verb
+
+
+NASTY = ["", "-1", "0", "1e999", "nan", "'x'", "[]", "{}", "None", "(1,", "True", "2**40", "1.5",
+         "[{'name': 3}]", "{'ae': 'x'}", "(0, -3)", "'a' * 3", "[[[]]]", "1" * 30]
+KEYS = ["seed", "train.steps", "train.batch_size", "train.lr", "train.log_every", "model.hidden",
+        "model.latent_dim", "model.activation", "loss.weights", "loss.noise", "members", "systems",
+        "state_dims", "train.holdout_episodes", "loss.dynamics_start", "train.lr_final", "nosuch.key"]
+
+
+def _corrupt_npz(rng, src, out):
+  raw = bytearray(pathlib.Path(src).read_bytes())
+  kind = rng.integers(4)
+  if kind == 0:  # flip bytes
+    for i in rng.integers(0, len(raw), size=20):
+      raw[i] ^= 0xFF
+    pathlib.Path(out).write_bytes(bytes(raw))
+  elif kind == 1:  # truncate
+    pathlib.Path(out).write_bytes(bytes(raw[: int(rng.integers(0, len(raw)))]))
+  else:  # drop a key or change an array's dtype or shape
+    with np.load(src) as z:
+      arrays = {k: z[k] for k in z.files}
+    key = list(arrays)[int(rng.integers(len(arrays)))]
+    if kind == 2:
+      arrays.pop(key)
+    else:
+      a = arrays[key]
+      arrays[key] = [a.astype(np.complex64) if a.dtype.kind in "fiu" else a, a.reshape(-1)[:3],
+                     np.asarray(["x"] * max(a.size, 1))][int(rng.integers(3))]
+    np.savez(out, **arrays)
+
+
+def test_fuzz_every_verb_ends_in_0_or_2(files, trained, tmp_path, capsys):
+  rng = np.random.default_rng(0)
+  test_a, test_b = files["wedges_a"][1], files["wedges_b"][1]
+  for i in range(12):
+    bad = tmp_path / f"bad{i}.npz"
+    _corrupt_npz(rng, test_a, bad)
+    for argv in (["evaluate", "--workdir", trained, "--test", f"wedges_a={bad}", "--test", f"wedges_b={test_b}",
+                  "--out", tmp_path / f"e{i}.json"],
+                 ["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b",
+                  "--in", bad, "--out", tmp_path / f"c{i}.npz"],
+                 ["export", "--workdir", trained, "--data", f"wedges_a={bad}", "--steps", 2,
+                  "--out", tmp_path / f"x{i}.npz"],
+                 ["train", "--config", "wedges", "--workdir", tmp_path / f"t{i}", "--no-progress",
+                  "--data", f"wedges_a={bad}", "--data", f"wedges_b={files['wedges_b'][0]}", *TINY]):
+      rc, _, err = _run(capsys, argv)
+      assert rc in (0, 2), (argv, err)
+  for i in range(8):  # damaged run directories
+    run = _copy(trained, tmp_path, f"run{i}")
+    victims = [p for p in run.rglob("*") if p.is_file()]
+    for victim in rng.choice(victims, size=3, replace=False):
+      if rng.integers(2):
+        victim.unlink()
+      else:
+        victim.write_bytes(victim.read_bytes()[: int(rng.integers(0, max(victim.stat().st_size, 1)))])
+    for argv in (["evaluate", "--workdir", run, *_test_args(files), "--out", tmp_path / f"re{i}.json"],
+                 ["export", "--workdir", run, "--data", f"wedges_a={test_a}", "--steps", 2,
+                  "--out", tmp_path / f"rx{i}.npz"],
+                 ["train", "--workdir", run, "--resume", "--no-progress", *_data_args(files)]):
+      rc, _, err = _run(capsys, argv)
+      assert rc in (0, 2), (argv, err)
+  for i in range(25):  # overrides
+    key, value = KEYS[int(rng.integers(len(KEYS)))], NASTY[int(rng.integers(len(NASTY)))]
+    rc, _, err = _run(capsys, ["train", "--config", "wedges", "--workdir", tmp_path / f"o{i}", "--no-progress",
+                               *_data_args(files), *TINY, f"--config.{key}={value}"])
+    assert rc in (0, 2), (key, value, err)
+  assert paths.REPO_DIR.is_dir()
