@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import core_helpers
-from l2cds_jax import cli, dataset, paths
+from l2cds_jax import cli, paths
 
 TINY = ["--config.model.hidden=(16,16)", "--config.train.steps=10", "--config.train.batch_size=32",
         "--config.train.log_every=5", "--config.train.checkpoint_every=5", "--config.train.eval_every=5",
