@@ -55,20 +55,14 @@ train-walker-ostrich-pendulum: $(STAMP)
 ablation: $(STAMP)
 	$(PY) -m l2cds_jax.pipeline ablation --workdir $(or $(WORKDIR),runs/ablation) $(SCALE)
 
-# Walking policies for the bipeds (brax PPO on MJX; each run <= 60 min on a 2-core CPU).
-# Writes experiments/policies/<system>/ (checkpoint, config, COMMAND.txt) and docs/ pictures.
+# Walking policies for the bipeds (brax PPO on native MuJoCo; each run <= 60 min on a 2-core
+# CPU), from scratch, then their evaluation on MJX. Writes experiments/policies/<system>/
+# (checkpoint, config, COMMAND.txt, evaluation.json) and docs/<system>_walking.{png,mp4}.
+# The hyperparameters are in experiments/policies/ppo_<system>.py.
 policies: $(STAMP)
 	for s in walker2d ostrich2d; do \
-	  .venv/bin/l2cds policy train --force --system $$s --out experiments/policies/$${s}_stage1 \
-	    --command "make policies (l2cds policy train --system $$s --out experiments/policies/$${s}_stage1)" || exit 1; \
-	done
-	.venv/bin/l2cds policy train --force --system walker2d --out experiments/policies/walker2d \
-	  --command "make policies (stage 2, warm start from walker2d_stage1)" \
-	  restore_from=experiments/policies/walker2d_stage1 num_timesteps=4500000 num_evals=5 seed=1
-	.venv/bin/l2cds policy train --force --system ostrich2d --out experiments/policies/ostrich2d \
-	  --command "make policies (stage 2, warm start from ostrich2d_stage1)" \
-	  restore_from=experiments/policies/ostrich2d_stage1 num_timesteps=3500000 num_evals=4 seed=1
-	for s in walker2d ostrich2d; do \
+	  .venv/bin/l2cds policy train --force --system $$s --out experiments/policies/$$s \
+	    --command "make policies (l2cds policy train --system $$s --out experiments/policies/$$s)" || exit 1; \
 	  .venv/bin/l2cds policy evaluate --system $$s --json experiments/policies/$$s/evaluation.json \
 	    --png docs/$${s}_walking.png --mp4 docs/$${s}_walking.mp4 || exit 1; \
 	done

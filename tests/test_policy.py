@@ -36,6 +36,23 @@ def test_env_builds_jits_and_steps(walker_env):
   np.testing.assert_array_equal(np.asarray(again.obs), np.asarray(s2.obs))
 
 
+def test_native_env_trains_inside_brax_wrappers():
+  """The native-physics env runs vmapped and jitted under brax's training wrappers (its step
+  is a pure_callback), and its episodes end on a fall as the MJX env's do."""
+  from brax.envs import training as brax_training
+
+  env = brax_training.wrap(BipedEnv("walker2d", action_noise=0.05, push_scale=1.0, backend="native"),
+                           episode_length=50)
+  state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(0), 8))
+  step = jax.jit(env.step)
+  for _ in range(30):
+    state = step(state, jnp.zeros((8, env.action_size)))
+  assert state.obs.shape == (8, 17 + 20) and np.isfinite(np.asarray(state.obs)).all()
+  assert np.asarray(state.info["steps"]).max() <= 50
+  with pytest.raises(ValueError, match="backend"):
+    BipedEnv("walker2d", backend="warp")
+
+
 def _state(phase, dim=17):
   """A State without physics data: observation and targets read only s and phase."""
   return systems.State(data=None, s=jax.random.normal(jax.random.PRNGKey(phase), (dim,)),

@@ -128,3 +128,27 @@ def test_feet_grip_the_floor(name):
   speeds = _contact_slip_speeds(systems.get(name))
   assert speeds.size > 100, "the open-loop rollouts should touch the floor"
   assert np.median(speeds) < 0.1, f"{name}: median contact slip {np.median(speeds):.3f} m/s"
+
+
+@pytest.mark.parametrize("name", ["walker2d", "ostrich2d"])
+def test_native_physics_matches_mjx(name):
+  """The native-MuJoCo twin the policies train on steps the same MJCF with the same solver:
+  from the same states under the same targets the two agree to float precision for three
+  control steps (contact events then amplify the last-bit differences chaotically)."""
+  from l2cds_jax.systems import native
+
+  mjx_sys, nat = systems.get(name), native.get(name)
+  keys = jax.random.split(jax.random.PRNGKey(0), 16)
+  phases = jnp.arange(16) % CYCLE_STEPS
+  s_mjx, s_nat = jax.vmap(mjx_sys.reset)(keys, phases), jax.vmap(nat.reset)(keys, phases)
+  np.testing.assert_array_equal(np.asarray(s_mjx.s), np.asarray(s_nat.s))
+  step_mjx = jax.jit(jax.vmap(lambda s: mjx_sys.step(s, mjx_sys.controller(s))))
+  step_nat = jax.jit(jax.vmap(lambda s: nat.step(s, nat.controller(s))))
+  for _ in range(3):
+    s_mjx, s_nat = step_mjx(s_mjx), step_nat(s_nat)
+    diff = np.abs(np.asarray(s_mjx.s) - np.asarray(s_nat.s))
+    assert np.median(diff) < 1e-5 and diff.max() < 5e-3, (np.median(diff), diff.max())
+  np.testing.assert_array_equal(np.asarray(s_mjx.phase), np.asarray(s_nat.phase))
+  # pushes and falls read the same fields
+  pushed = jax.vmap(lambda s: nat.push(s, 0.5))(s_nat)
+  np.testing.assert_allclose(np.asarray(pushed.s[:, nat.push_index] - s_nat.s[:, nat.push_index]), 0.5, rtol=1e-6)

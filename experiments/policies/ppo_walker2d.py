@@ -1,4 +1,6 @@
-"""PPO hyperparameters for the walker2d walking policy (brax ppo.train on MJX, 2-core CPU)."""
+"""PPO hyperparameters for the walker2d walking policy (brax ppo.train; one run from scratch,
+sized to train in under an hour on a 2-core CPU). docs/policies.md tells what earlier rounds
+tried and measured."""
 
 import ml_collections
 
@@ -8,12 +10,17 @@ def get_config():
   c.system = "walker2d"
   c.seed = 0
   c.restore_from = ""  # a policy directory to warm-start from ("": fresh networks)
+  # Physics of training: "native" MuJoCo (systems/native.py: the same MJCF and solver, 2.3x the
+  # PPO env steps/s of MJX on this CPU, updates included) or "mjx". Evaluation runs on MJX.
+  c.backend = "native"
   # Env: PD-target offsets of up to action_scale rad around the reference of the next phase.
   c.action_scale = 0.5
-  # Reward weights (velocity, orientation, pose). The original's (0.05, 0.05, 0.9)
-  # gave a policy that stepped in place (v_x ~ 0 after 4M steps): the speed term was too weak
-  # to pay for progress, so velocity gets 0.25 here, taken from the pose term, which stays dominant.
+  # Reward weights (velocity, orientation, pose). The original's (0.05, 0.05, 0.9) gave a
+  # policy that stepped in place: the speed term was too weak to pay for progress, so velocity
+  # gets 0.25, taken from the pose term, which stays dominant; its width is 0.5 m/s (the
+  # original's 1 m/s is nearly flat between 0.5 and 1.5 m/s: earlier policies settled at 0.5).
   c.reward_velocity = 0.25
+  c.reward_velocity_width = 0.5
   c.reward_orientation = 0.05
   c.reward_pose = 0.7
   # Training perturbations: the collection's pushes (p = 1 m/s at a 1/61 rate) and a little
@@ -23,7 +30,7 @@ def get_config():
   c.eval_action_noise = 0.05
   c.eval_push_scale = 1.0
   # PPO: 41k env steps per iteration, 64 minibatch updates of 2,560 samples each.
-  c.num_timesteps = 12_000_000
+  c.num_timesteps = 36_000_000
   c.episode_length = 1000
   c.num_envs = 512
   c.unroll_length = 20
@@ -38,7 +45,7 @@ def get_config():
   c.max_grad_norm = 1.0
   c.reward_scaling = 1.0
   c.normalize_observations = True
-  c.num_evals = 13
+  c.num_evals = 19
   c.num_eval_envs = 64
   # Networks
   c.policy_hidden = (128, 128)

@@ -23,8 +23,10 @@ from l2cds_jax import protocol, systems
 from l2cds_jax.policies import obs as obs_lib
 from l2cds_jax.policies import reward as reward_lib
 from l2cds_jax.systems.gaits import TARGET_SPEED
+from l2cds_jax.systems import native
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 
+BACKENDS = ("mjx", "native")  # physics of training: MJX, or native MuJoCo (systems/native.py)
 LAG_LEAK = 0.98   # per control step: a setback is forgiven with a time constant of 2.5 s
 
 
@@ -38,8 +40,12 @@ class BipedEnv(brax_base.Env):
 
   def __init__(self, system_name: str, action_scale: float = obs_lib.ACTION_SCALE,
                action_noise: float = 0.0, push_scale: float = 0.0,
-               push_prob: float = 1.0 / protocol.PUSH_EVERY, lag_limit: float = 0.0, weights=None):
-    self.system = systems.get(system_name)
+               push_prob: float = 1.0 / protocol.PUSH_EVERY, lag_limit: float = 0.0, weights=None,
+               backend: str = "mjx"):
+    if backend not in BACKENDS:
+      raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    self._backend = backend
+    self.system = systems.get(system_name) if backend == "mjx" else native.get(system_name)
     self.weights = weights or reward_lib.WEIGHTS[system_name]  # default: the original's
     self.action_scale = action_scale
     self.action_noise = action_noise  # std of Gaussian noise on the PD targets (rad)
@@ -91,7 +97,7 @@ class BipedEnv(brax_base.Env):
 
   @property
   def backend(self):
-    return "mjx"
+    return self._backend
 
 
 imitation_reward = reward_lib.imitation_reward

@@ -1,9 +1,10 @@
 """The DeepMimic-style walking reward of the original implementation, as a pure function.
 
-r = w_v exp(-(v_x - 1)^2) + w_o exp(-theta_root^2) + w_p exp(-10 sum_j c_j (q_ref_j - q_j)^2)
+r = w_v exp(-((v_x - 1) / width)^2) + w_o exp(-theta_root^2) + w_p exp(-10 sum_j c_j (q_ref_j - q_j)^2)
 
-with c normalised to sum 1. The maximum, at the reference pose moving at 1 m/s upright, is
-w_v + w_o + w_p = 1.
+with c normalised to sum 1 and width 1 in the original. The maximum, at the reference pose
+moving at 1 m/s upright, is w_v + w_o + w_p = 1. A narrower velocity width makes the term pay
+for speed between 0.5 and 1 m/s, where the original's is nearly flat (0.78 at 0.5 m/s).
 """
 
 import jax.numpy as jnp
@@ -18,6 +19,7 @@ class RewardWeights:
   orientation: float
   pose: float
   joint: tuple  # c_j per actuated joint, right leg then left leg, before normalisation
+  velocity_width: float = 1.0  # m/s
 
 
 # (w_o, w_p) and c from the original; w_v = 0.05 for both.
@@ -35,6 +37,6 @@ def imitation_reward(qpos, qvel, ref_qpos, w: RewardWeights):
   c = c / jnp.sum(c)
   pose = jnp.exp(-10.0 * jnp.sum(c * (ref_qpos[3:] - qpos[3:]) ** 2))
   orient = jnp.exp(-qpos[2] ** 2)
-  vel = jnp.exp(-(qvel[0] - TARGET_SPEED) ** 2)
+  vel = jnp.exp(-((qvel[0] - TARGET_SPEED) / w.velocity_width) ** 2)
   r = w.velocity * vel + w.orientation * orient + w.pose * pose
   return r, {"r_pose": pose, "r_orient": orient, "r_vel": vel}

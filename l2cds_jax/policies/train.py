@@ -12,7 +12,7 @@ import time
 import jax
 from brax.training.agents.ppo import train as ppo
 
-from l2cds_jax import paths
+from l2cds_jax import paths, rundir
 from l2cds_jax.errors import UserError
 from l2cds_jax.policies import checkpoint
 from l2cds_jax.policies import reward as reward_lib
@@ -28,18 +28,19 @@ def default_config_path(system: str) -> pathlib.Path:
 def reward_weights(cfg):
   """The original's weights, with any of velocity/orientation/pose replaced by the config's."""
   w = reward_lib.WEIGHTS[cfg.system]
-  return w.replace(**{k: float(cfg[f"reward_{k}"]) for k in ("velocity", "orientation", "pose")
+  return w.replace(**{k: float(cfg[f"reward_{k}"]) for k in ("velocity", "orientation", "pose", "velocity_width")
                       if f"reward_{k}" in cfg})
 
 
 def make_envs(cfg):
   w = reward_weights(cfg)
   lag = float(cfg.get("lag_limit", 0.0))
+  backend = cfg.get("backend", "mjx")
   kw = dict(action_scale=cfg.action_scale, action_noise=cfg.train_action_noise,
-            push_scale=cfg.train_push_scale, lag_limit=lag, weights=w)
+            push_scale=cfg.train_push_scale, lag_limit=lag, weights=w, backend=backend)
   # Evaluation runs the collection protocol's perturbations, so its reward tracks the bar.
   eval_kw = dict(action_scale=cfg.action_scale, action_noise=cfg.eval_action_noise,
-                 push_scale=cfg.eval_push_scale, lag_limit=lag, weights=w)
+                 push_scale=cfg.eval_push_scale, lag_limit=lag, weights=w, backend=backend)
   return BipedEnv(cfg.system, **kw), BipedEnv(cfg.system, **eval_kw)
 
 
@@ -51,6 +52,7 @@ def train_and_save(cfg, out_dir, log=print):
   env, eval_env = make_envs(cfg)
   progress_path = out_dir / "progress.jsonl"
   progress_path.write_text("")
+  curves = rundir.Curves(out_dir)  # TensorBoard events beside progress.jsonl
   t0 = time.time()
   last = {}
 
@@ -61,6 +63,7 @@ def train_and_save(cfg, out_dir, log=print):
     last.update(row)
     with open(progress_path, "a") as f:
       f.write(json.dumps(row) + "\n")
+    curves.write(row["step"], {"ppo": {k: v for k, v in row.items() if k != "step"}})
     log(f"step {row['step']:>10,d}  t {row['time_s']:7.1f}s  "
         f"reward {row.get('eval/episode_reward', float('nan')):8.2f}  "
         f"len {row.get('eval/avg_episode_length', float('nan')):6.1f}  "
@@ -106,6 +109,7 @@ def train_and_save(cfg, out_dir, log=print):
       policy_params_fn=save_params,
   )
   del make_policy
+  curves.close()
   step = int(last.get("step", cfg.num_timesteps))
   checkpoint.save(out_dir, params, step, env.observation_size, env.action_size, cfg)
   summary = dict(last, wall_s=round(time.time() - t0, 1))
