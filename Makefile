@@ -35,7 +35,7 @@ bench: $(STAMP)
 clean-venv:
 	rm -rf .venv
 
-.PHONY: bench-train train-walker-ostrich-pendulum
+.PHONY: bench-train bench-scaling train-walker-ostrich-pendulum
 
 # The wedges experiment (paper appendix C): writes runs/wedges/ and docs/wedges.png.
 wedges: $(STAMP)
@@ -45,6 +45,10 @@ wedges: $(STAMP)
 bench-train: $(STAMP)
 	.venv/bin/pip install --quiet torch==2.13.0
 	$(PY) benchmarks/train_step.py
+
+# 1 vs 2 forced host devices: the ablation's members and a lone run's batch (docs/scaling.md).
+bench-scaling: $(STAMP)
+	$(PY) benchmarks/scaling.py
 
 train-walker-pendulum: $(STAMP)
 	$(PY) -m l2cds_jax.pipeline walker_pendulum --workdir $(or $(WORKDIR),runs/walker_pendulum) $(SCALE)

@@ -68,6 +68,13 @@ VARIANTS = {
     "original_warmup_b1024_16k": {"loss.reduction": "original", "loss.weights.speed": 1.0,
                                   "loss.dynamics_start": 8000, "train.batch_size": 1024,
                                   "steps": 16000},
+    # The speed term fuses (weight 0.25: 5-NN 0.97; 1: 0.90): it keeps the latent steps, and
+    # so the codes' spread, large, which weighs NN (and FD) more against AE.
+    "original_warmup_speed3": {"loss.reduction": "original", "loss.weights.speed": 3.0,
+                               "loss.dynamics_start": 4000},
+    "original_warmup_nn10_noise0": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                                    "loss.dynamics_start": 4000, "loss.weights.nn": 10.0,
+                                    "loss.noise": 0.0},
 }
 
 

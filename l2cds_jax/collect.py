@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import tqdm
 
-from l2cds_jax import __version__, dataset, paths, protocol, resources, systems
+from l2cds_jax import __version__, dataset, paths, protocol, resources, sharding, systems
 from l2cds_jax.errors import UserError
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 
@@ -89,6 +89,9 @@ def collect(system, policy, protocol: Protocol, chunk=256, policy_name="controll
   p = protocol.resolved(system)
   steps = p.burn_in + p.horizon
   chunk = min(chunk, p.episodes)
+  n_dev = jax.device_count()
+  chunk = -(-chunk // n_dev) * n_dev  # episodes split evenly over every device (sharding.py)
+  placement = sharding.episode_sharding(chunk)
   base = jax.random.PRNGKey(p.seed)
   parts, fell, diverged = [], 0, []
   n_chunks = -(-p.episodes // chunk)
@@ -97,7 +100,9 @@ def collect(system, policy, protocol: Protocol, chunk=256, policy_name="controll
   for c in range(n_chunks):
     ids = np.arange(c * chunk, (c + 1) * chunk)
     keys = jax.vmap(lambda e: jax.random.fold_in(base, e))(jnp.asarray(ids))
-    s, s_next, phase, fallen = jax.device_get(_run_chunk(
+    if placement is not None:
+      keys = sharding.put(np.asarray(keys), placement)
+    s, s_next, phase, fallen = sharding.to_host(_run_chunk(
         keys, jnp.float32(p.action_noise), jnp.float32(p.push_scale), system=system,
         policy=policy, steps=steps, push_every=p.push_every))
     keep = ids < p.episodes  # the last chunk is padded to the compiled size
@@ -170,6 +175,7 @@ def add_cli(subparsers):
   p.add_argument("--burn-in", type=int, default=Protocol.burn_in, help="unrecorded steps after each reset")
   p.add_argument("--chunk", type=int, default=256, help="episodes per compiled batch")
   p.add_argument("--force", action="store_true", help="overwrite an existing --out")
+  sharding.add_cli_flags(p)
   p.set_defaults(func=run)
 
 
@@ -183,6 +189,7 @@ def run(args):
     raise UserError(f"{out} exists; pass --force to overwrite it")
   if args.chunk < 1:
     raise UserError(f"--chunk must be at least 1, got {args.chunk}")
+  sharding.initialize_from(args)
   system = systems.get(args.system)
   plan = Protocol(episodes=args.episodes, horizon=args.horizon, burn_in=args.burn_in,
                   action_noise=args.action_noise, push_every=args.push_every,
@@ -195,6 +202,8 @@ def run(args):
   policy, name = resolve_policy(system, args.policy)
   start = time.time()
   data = collect(system, policy, plan, chunk=args.chunk, policy_name=name)
+  if not sharding.is_writer():  # every process collected its share; process 0 writes
+    return 0
   dataset.save(out, data, force=args.force)
   fell = data.meta["fallen_episodes"]
   print(f"wrote {out}: {len(data)} transitions of {system.name} (state size {system.state_dim}), "

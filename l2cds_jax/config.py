@@ -10,7 +10,8 @@ A config file defines `get_config()` returning an ml_collections ConfigDict with
                dynamics_start / dynamics_ramp (FD and PV weigh 0 before step dynamics_start,
                then ramp linearly to their weights over dynamics_ramp steps)
   train        steps, batch_size, lr, lr_schedule ("constant" | "cosine"), lr_final (the
-               cosine's final fraction of lr), log_every, checkpoint_every, holdout_episodes
+               cosine's final fraction of lr), decoder_lr_scale (the decoders' step size
+               relative to lr), log_every, checkpoint_every, holdout_episodes
                (the last episodes of each dataset, not trained on), eval_every (how often the
                held-out latent overlap is logged)
   seed         the seed of a lone run
@@ -53,7 +54,7 @@ def base_config() -> ml_collections.ConfigDict:
       weights=dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0), noise=0.0, nn_block=256,
       reduction="paper", dynamics_start=0, dynamics_ramp=0))
   c.train = ml_collections.ConfigDict(dict(
-      steps=10_000, batch_size=4096, lr=3e-4, lr_schedule="constant", lr_final=0.1,
+      steps=10_000, batch_size=4096, lr=3e-4, lr_schedule="constant", lr_final=0.1, decoder_lr_scale=1.0,
       log_every=100, checkpoint_every=1000, holdout_episodes=5, eval_every=500))
   c.members = []
   # What the experiment pipeline collects (l2cds_jax/pipeline.py; `l2cds train` ignores it):
@@ -332,6 +333,7 @@ def validate(config):
     raise UserError(f"config train.lr: must be > 0, got {t.lr}")
   _choice("train.lr_schedule", t.lr_schedule, LR_SCHEDULES)
   _number("train.lr_final", t.lr_final, lo=0.0, hi=1.0)
+  _number("train.decoder_lr_scale", t.decoder_lr_scale, lo=1e-6, hi=1e3)
   loss = config.loss
   _choice("loss.reduction", loss.reduction, REDUCTIONS)
   for k in ("dynamics_start", "dynamics_ramp"):
@@ -354,8 +356,13 @@ def validate(config):
   return config
 
 
-def to_json(config) -> str:
-  return json.dumps(config.to_dict(), indent=2, sort_keys=True, default=list)
+def to_json(config, runtime=None) -> str:
+  """The config as JSON; `runtime` (where the run ran: devices, processes, mesh) is recorded
+  beside it under "runtime", which from_json sets aside."""
+  d = config.to_dict()
+  if runtime is not None:
+    d["runtime"] = runtime
+  return json.dumps(d, indent=2, sort_keys=True, default=list)
 
 
 def _fill(config, defaults):
@@ -371,7 +378,9 @@ def from_json(text: str) -> ml_collections.ConfigDict:
   """A config written by to_json. Keys added since the file was written take their defaults
   (which keep the earlier behaviour: sums over coordinates, no FD/PV warm-up, constant lr)."""
   try:
-    c = ml_collections.ConfigDict(json.loads(text))
+    d = json.loads(text)
+    d.pop("runtime", None)
+    c = ml_collections.ConfigDict(d)
     _fill(c, base_config())
     c.systems = tuple(c.systems)
     c.model.hidden = tuple(c.model.hidden)

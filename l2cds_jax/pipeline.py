@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from l2cds_jax import collect, dataset, paths, rundir, systems
+from l2cds_jax import collect, dataset, paths, rundir, sharding, systems
 from l2cds_jax import config as config_lib
 from l2cds_jax.errors import UserError
 
@@ -67,7 +67,10 @@ def stage_data(config, workdir, policies):
         log(f"data: collecting {name} {split} ({episodes} episodes x {d.horizon} steps, seed {seed})")
         protocol = collect.Protocol(episodes=int(episodes), horizon=int(d.horizon), burn_in=int(d.burn_in),
                                     push_every=int(d.push_every), seed=seed).resolved(system)
-        dataset.save(path, collect.collect(system, policy, protocol, policy_name=policy_name))
+        collected = collect.collect(system, policy, protocol, policy_name=policy_name)
+        if sharding.is_writer():
+          dataset.save(path, collected)
+        sharding.barrier(f"data {path}")  # a multi-host run shares its workdir
       out[name, split] = dataset.load(path, expect_dim=system.state_dim)
   for name in config.systems:
     fell = out[name, "train"].meta.get("fallen_episodes", 0)
@@ -94,7 +97,8 @@ def stage_train(config, workdir, data):
   train.train(config, model_dir, {n: data[n, "train"] for n in config.systems},
               resume=resume, force=not resume)
   log(f"train: {time.time() - start:.0f} s")
-  write_text(model_dir / "DONE", "")
+  if sharding.is_writer():
+    write_text(model_dir / "DONE", "")
   return model_dir
 
 
@@ -294,13 +298,17 @@ def run_experiment(name, workdir, scale="cpu", force=False, policies=None):
       raise UserError(f"--policy {system}=...: {system!r} is not a system of {name} "
                       f"({', '.join(config.systems)})")
   workdir = pathlib.Path(workdir)
-  if force and workdir.exists():
-    shutil.rmtree(workdir)
-  workdir.mkdir(parents=True, exist_ok=True)
-  check_provenance(name, workdir, config, policies)
+  if sharding.is_writer():
+    if force and workdir.exists():
+      shutil.rmtree(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    check_provenance(name, workdir, config, policies)
+  sharding.barrier("workdir")
   start = time.time()
   data = stage_data(config, workdir, policies)
   model_dir = stage_train(config, workdir, data)
+  if not sharding.is_writer():  # the other processes' share ends with training
+    return None, None
   run = rundir.load_run(model_dir)
   evaluation = stage_evaluate(config, workdir, run, data)
   result = {}
@@ -336,10 +344,12 @@ def main(argv=None):
   parser.add_argument("--force", action="store_true", help="start the workdir over")
   parser.add_argument("--policy", action="append", default=[], metavar="SYSTEM=DIR",
                       help="collect SYSTEM with the policy in DIR (default: the shipped one)")
+  sharding.add_cli_flags(parser)
   args = parser.parse_args(argv)
   from l2cds_jax import cache
   cache.enable()
   try:
+    sharding.initialize_from(args)
     policies = {}
     for system, path in dataset.parse_named_files(args.policy, "--policy").items():
       policies[system] = str(path)

@@ -146,15 +146,16 @@ def _digest(step_dir):
   return out
 
 
-def save(mngr, state):
+def save(mngr, state, step):
   """Saves a stacked TrainState at its step (synchronously), then the checksums of its files
   (checkpoints/checksums/<step>.json), by which readers tell an intact checkpoint from a
   damaged one without asking orbax to read a broken file."""
   import orbax.checkpoint as ocp
-  step = int(np.asarray(state.step)[0])
   try:
     mngr.save(step, args=ocp.args.StandardSave(serialization.to_state_dict(state)), force=True)
     mngr.wait_until_finished()
+    if jax.process_index() != 0:  # every process saves its shards; process 0 the checksums
+      return
     root = pathlib.Path(mngr.directory)
     write_text(root / CHECKSUMS / f"{step}.json", json.dumps(_digest(root / str(step))))
     for old in (root / CHECKSUMS).glob("*.json"):  # orbax keeps the newest two steps
@@ -205,7 +206,7 @@ def restore_intact(workdir, abstract=None):
     problem = _check_intact(root, step)
     if problem is None:
       try:
-        restored = ocp.StandardCheckpointer().restore(root / str(step) / "default", abstract)
+        restored = _restore(ocp.StandardCheckpointer(), root / str(step) / "default", abstract)
       except Exception as e:  # orbax raises many types for a damaged checkpoint
         problem = f"unreadable ({type(e).__name__}: {str(e).splitlines()[0][:100] if str(e) else ''})"
     if problem is not None:
@@ -215,6 +216,17 @@ def restore_intact(workdir, abstract=None):
       sys.stderr.write(f"{workdir}: checkpoint {'; '.join(problems)}; using step {step}\n")
     return restored, step
   raise UserError(f"{workdir}: every checkpoint is damaged ({'; '.join(problems)})")
+
+
+def _restore(checkpointer, path, abstract):
+  if abstract is None:
+    # As saved, but onto this process's first device: a checkpoint written by a sharded or
+    # multi-process run is read back on any topology.
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    abstract = jax.tree_util.tree_map(
+        lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device),
+        checkpointer.metadata(path).item_metadata.tree)
+  return checkpointer.restore(path, abstract)
 
 
 def set_aside_newer(workdir, step):

@@ -21,7 +21,7 @@ import optax
 from flax import serialization, struct
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import dataset, losses, resources, rundir
+from l2cds_jax import dataset, losses, resources, rundir, sharding
 from l2cds_jax import metrics as metrics_lib
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
@@ -52,16 +52,27 @@ def learning_rate(config):
 
 
 def optimizer(config):
-  return optax.radam(learning_rate(config))
+  """RAdam (the paper's). train.decoder_lr_scale scales the decoders' step size alone: the
+  reconstruction is what a short run leaves least trained."""
+  scale = float(config.train.decoder_lr_scale)
+  if scale == 1.0:
+    return optax.radam(learning_rate(config))
+  lr = learning_rate(config)
+  decoder_lr = (lambda step: scale * lr(step)) if callable(lr) else scale * lr
+  labels = lambda params: {k: jax.tree_util.tree_map(lambda _: "decoders" if k == "decoders" else "rest", v)
+                           for k, v in params.items()}
+  return optax.multi_transform({"decoders": optax.radam(decoder_lr), "rest": optax.radam(lr)}, labels)
 
 
-def step_kwargs(config, opt=None, batch_size=None):
-  """The static arguments of member_step for a validated config (one place builds them)."""
+def step_kwargs(config, opt=None, batch_size=None, mesh=None):
+  """The static arguments of member_step for a validated config (one place builds them);
+  with a device mesh (sharding.py), each member's batch is split over its "data" axis."""
   loss = config.loss
   return dict(spec=model_lib.Spec.from_config(config), opt=opt or optimizer(config),
               batch_size=int(batch_size or config.train.batch_size), nn_block=int(loss.nn_block),
               reduction=str(loss.reduction), dynamics_start=int(loss.dynamics_start),
-              dynamics_ramp=int(loss.dynamics_ramp))
+              dynamics_ramp=int(loss.dynamics_ramp),
+              batch_sharding=None if mesh is None else sharding.batch_sharding(mesh))
 
 
 def dynamics_factor(step, start, ramp):
@@ -98,35 +109,50 @@ def hyper(members) -> Hyper:
       noise=jnp.asarray([m.noise for m in members], jnp.float32))
 
 
-def setup(config):
+def setup(config, mesh=None):
   """What a training step needs besides data, for a validated config: (the initial stacked
-  TrainState, the per-member Hyper, the step's static keyword arguments)."""
+  TrainState, the per-member Hyper, the step's static keyword arguments), placed on `mesh`
+  (sharding.py: members over its "members" axis) when given."""
   mems = config_lib.members(config)
-  kw = step_kwargs(config)
-  return init_state(kw["spec"], mems, kw["opt"]), hyper(mems), kw
+  kw = step_kwargs(config, mesh=mesh)
+  state, hp = init_state(kw["spec"], mems, kw["opt"]), hyper(mems)
+  if mesh is not None:
+    state, hp = place_members(state, mesh), place_members(hp, mesh)
+  return state, hp, kw
 
 
-def scale_data(datasets, scalers):
-  """{system: (scaled s, scaled s_next)} on the device, as the step samples from them."""
-  return {n: (jnp.asarray(scalers[n].scale(d.s)), jnp.asarray(scalers[n].scale(d.s_next)))
+def place_members(tree, mesh):
+  return sharding.put(tree, sharding.member_sharding(mesh))
+
+
+def scale_data(datasets, scalers, mesh=None):
+  """{system: (scaled s, scaled s_next)} on the device (on every device of `mesh`), as the
+  step samples from them."""
+  data = {n: (np.asarray(scalers[n].scale(d.s), np.float32), np.asarray(scalers[n].scale(d.s_next), np.float32))
           for n, d in datasets.items()}
+  if mesh is None:
+    return jax.tree_util.tree_map(jnp.asarray, data)
+  return sharding.put(data, sharding.replicated(mesh))
 
 
-def sample_batch(data, key, batch_size, systems):
-  """Each system's batch drawn independently, uniformly with replacement."""
+def sample_batch(data, key, batch_size, systems, batch_sharding=None):
+  """Each system's batch drawn independently, uniformly with replacement (its rows split over
+  the devices of `batch_sharding`, when given)."""
   batch = {}
   for i, name in enumerate(systems):
     s, s_next = data[name]
     idx = jax.random.randint(jax.random.fold_in(key, i), (batch_size,), 0, s.shape[0])
+    if batch_sharding is not None:
+      idx = jax.lax.with_sharding_constraint(idx, batch_sharding)
     batch[name] = (s[idx], s_next[idx])
   return batch
 
 
 def member_step(state, data, hp, *, spec, opt, batch_size, nn_block, reduction="paper",
-                dynamics_start=0, dynamics_ramp=0):
+                dynamics_start=0, dynamics_ramp=0, batch_sharding=None):
   """One optimiser step of one member (unbatched). Returns (state, metrics)."""
   k_sample, k_noise = jax.random.split(jax.random.fold_in(state.key, state.step))
-  batch = sample_batch(data, k_sample, batch_size, spec.systems)
+  batch = sample_batch(data, k_sample, batch_size, spec.systems, batch_sharding)
   factor = dynamics_factor(state.step, dynamics_start, dynamics_ramp)
   weights = dict(hp.weights, fd=hp.weights["fd"] * factor, pv=hp.weights["pv"] * factor)
   loss_fn = functools.partial(losses.l2cds_loss, spec=spec, weights=weights, noise=hp.noise,
@@ -138,8 +164,11 @@ def member_step(state, data, hp, *, spec, opt, batch_size, nn_block, reduction="
 
 
 def batched_step(state, data, hp, **kw):
-  """member_step vmapped over the leading member axis (data shared)."""
-  return jax.vmap(functools.partial(member_step, **kw), in_axes=(0, None, 0))(state, data, hp)
+  """member_step vmapped over the leading member axis (data shared). Members placed over a
+  mesh's "members" axis stay there (spmd_axis_name), so each device runs its share."""
+  axis = "members" if kw.get("batch_sharding") is not None else None
+  return jax.vmap(functools.partial(member_step, **kw), in_axes=(0, None, 0),
+                  spmd_axis_name=axis)(state, data, hp)
 
 
 def make_chunk(n_steps, **kw):
@@ -196,7 +225,7 @@ def _holdout_monitor(spec, scalers, held):
       lambda p: [model_lib.encode(spec, p, n, x[n]) for n in spec.systems]))
 
   def monitor(params):
-    codes = [np.asarray(c) for c in encode_all(params)]
+    codes = [np.asarray(c) for c in sharding.to_host(encode_all(params))]
     return [metrics_lib.knn_accuracy([c[i] for c in codes]) for i in range(codes[0].shape[0])]
   return monitor
 
@@ -246,7 +275,7 @@ def _model_json(spec, mems, scalers, datasets, prints, held):
       "holdout_states": {n: 0 if held[n] is None else len(held[n]) for n in spec.systems}}, indent=1)
 
 
-def train(config, workdir, datasets, *, force=False, resume=False, progress=True):
+def train(config, workdir, datasets, *, force=False, resume=False, progress=True, devices=None):
   """Trains every member of `config` on `datasets` ({system: Dataset}) into `workdir`.
 
   Returns the final stacked TrainState. Writes the run directory (rundir.py): config.json,
@@ -254,30 +283,41 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
   steps), orbax checkpoints. The last train.holdout_episodes episodes of each dataset are not
   trained on: every train.eval_every steps the log gets `holdout_knn`, the k-NN accuracy of
   telling the systems apart from their held-out codes (1/len(systems) = fused, 1 = disjoint).
+  Every device (`devices`, default all, of every process) trains: members split over them,
+  and each member's batch too when devices are left over (sharding.py).
   """
   config_lib.validate(config)
   spec = model_lib.Spec.from_config(config)
   mems = config_lib.members(config)
   _check_memory(config, spec, len(mems), datasets)
-  workdir = rundir.prepare(workdir, force, resume)
+  mesh = sharding.mesh_for(len(mems), int(config.train.batch_size), devices)
+  writer = sharding.is_writer()  # every process computes; process 0 writes
+  workdir = rundir.prepare(workdir, force, resume) if writer else pathlib.Path(workdir)
+  sharding.barrier("prepare")
   prints = {name: _fingerprint(datasets[name]) for name in spec.systems}
   split = {n: split_holdout(datasets[n], int(config.train.holdout_episodes)) for n in spec.systems}
   held = {n: split[n][1] for n in spec.systems}
   datasets = {n: split[n][0] for n in spec.systems}
-  state, hp, kw = setup(config)
+  state, hp, kw = setup(config, mesh)
   if resume:  # every check before anything of the run is changed
     scalers = _check_resume(workdir, config, spec, prints)
-    restored, done = rundir.restore_intact(workdir, rundir.abstract_of(serialization.to_state_dict(state)))
-    state = serialization.from_state_dict(state, restored)
-    rundir.set_aside_newer(workdir, done)
-    rundir.truncate_metrics(workdir, done)
+    host_state = init_state(spec, mems, kw["opt"])
+    restored, done = rundir.restore_intact(workdir, rundir.abstract_of(serialization.to_state_dict(host_state)))
+    state = place_members(serialization.from_state_dict(host_state, restored), mesh)
+    sharding.barrier("restored")
+    if writer:
+      rundir.set_aside_newer(workdir, done)
+      rundir.truncate_metrics(workdir, done)
   else:
     scalers = {n: model_lib.Scaler.fit(datasets[n].s) for n in spec.systems}
-    rundir.write_text(workdir / "model.json", _model_json(spec, mems, scalers, datasets, prints, held))
-    rundir.write_text(workdir / rundir.METRICS, "")
+    if writer:
+      rundir.write_text(workdir / "model.json", _model_json(spec, mems, scalers, datasets, prints, held))
+      rundir.write_text(workdir / rundir.METRICS, "")
     done = 0
-  rundir.write_text(workdir / "config.json", config_lib.to_json(config))
-  data = scale_data(datasets, scalers)
+  if writer:
+    rundir.write_text(workdir / "config.json", config_lib.to_json(config, runtime=sharding.describe(mesh)))
+  sharding.barrier("written")
+  data = scale_data(datasets, scalers, mesh)
   mngr = rundir.checkpointer(workdir)
   try:
     state = _loop(config, workdir, state, data, hp, kw, mems, mngr, done,
@@ -294,7 +334,8 @@ def _loop(config, workdir, state, data, hp, kw, mems, mngr, done, monitor, progr
 
   t = config.train
   chunks = {}
-  curves = rundir.Curves(workdir)
+  writer = sharding.is_writer()
+  curves = rundir.Curves(workdir) if writer else None
   bar = tqdm(total=int(t.steps), initial=done, disable=not progress, unit="step", dynamic_ncols=True)
   start = time.time()
   last_saved = done or None  # the checkpoint a resume started from
@@ -304,9 +345,9 @@ def _loop(config, workdir, state, data, hp, kw, mems, mngr, done, monitor, progr
       if n not in chunks:
         chunks[n] = make_chunk(n, **kw)
       state, metrics = chunks[n](state, data, hp)
-      metrics = jax.device_get(metrics)
+      metrics = sharding.to_host(metrics)
       done += n
-      finite = np.asarray(_params_finite(state.params))
+      finite = np.asarray(sharding.to_host(_params_finite(state.params)))
       bad = [m.name for i, m in enumerate(mems) if not (np.isfinite(metrics["loss"][i]) and finite[i])]
       if bad:
         where = (f"step {last_saved} in {workdir / rundir.CHECKPOINT_DIR}" if last_saved is not None
@@ -318,17 +359,19 @@ def _loop(config, workdir, state, data, hp, kw, mems, mngr, done, monitor, progr
       if monitor is not None and (done % int(t.eval_every) == 0 or done == t.steps):
         for m, acc in zip(mems, monitor(state.params)):
           line["members"][m.name]["holdout_knn"] = acc
-      rundir.append_metrics(workdir, line)
-      curves.write(done, line["members"])
+      if writer:
+        rundir.append_metrics(workdir, line)
+        curves.write(done, line["members"])
       bar.update(n)
       bar.set_postfix(loss=f"{float(np.mean(metrics['loss'])):.4g}")
       if done % int(t.checkpoint_every) == 0 or done == t.steps:
-        rundir.save(mngr, state)
+        rundir.save(mngr, state, done)
         last_saved = done
       _on_chunk(done)
   finally:
     bar.close()
-    curves.close()
+    if curves is not None:
+      curves.close()
   return state
 
 
@@ -349,12 +392,14 @@ def add_cli(subparsers):
   p.add_argument("--force", action="store_true", help="start over in a non-empty workdir")
   p.add_argument("--resume", action="store_true", help="continue from the workdir's last checkpoint")
   p.add_argument("--no-progress", action="store_true", help="no progress bar")
+  sharding.add_cli_flags(p)
   p.set_defaults(func=run, accepts_overrides=True)
 
 
 def run(args, extra):
   if args.force and args.resume:
     raise UserError("--force and --resume exclude each other")
+  sharding.initialize_from(args)
   if args.config:
     config = config_lib.load(args.config)
   elif args.resume:
@@ -367,6 +412,7 @@ def run(args, extra):
   datasets = dataset.load_datasets(files, tuple(config.systems), config.state_dims)
   state = train(config, args.workdir, datasets, force=args.force, resume=args.resume,
                 progress=not args.no_progress)
-  print(f"trained {len(config_lib.members(config))} member(s) to step "
-        f"{int(np.asarray(state.step)[0])} in {args.workdir}")
+  if sharding.is_writer():
+    print(f"trained {len(config_lib.members(config))} member(s) to step "
+          f"{int(np.asarray(sharding.to_host(state.step))[0])} in {args.workdir}")
   return 0

@@ -173,3 +173,18 @@ def test_holdout_episodes_are_not_trained_on_and_their_overlap_is_logged(wedges,
   # the scaler is fit on the training part only
   mean = np.asarray(saved["scalers"]["wedges_a"]["mean"])
   np.testing.assert_allclose(mean, train.split_holdout(data, 2)[0].s.mean(0), rtol=1e-5)
+
+
+def test_decoder_lr_scale_scales_only_the_decoders_steps(wedges):
+  base = core_helpers.tiny_config(lr=0.01)  # steps well above float32 rounding of the params
+  scaled = core_helpers.tiny_config(lr=0.01, decoder_lr_scale=3.0)
+  deltas = []
+  for config in (base, scaled):
+    state, data, hp, kw = _setup(config, wedges)
+    after = jax.jit(lambda st: train.batched_step(st, data, hp, **kw))(state)[0]
+    deltas.append(jax.tree_util.tree_map(lambda a, b: np.asarray(a - b), after.params, state.params))
+  for part in ("encoders", "dynamics"):
+    for a, b in zip(jax.tree_util.tree_leaves(deltas[0][part]), jax.tree_util.tree_leaves(deltas[1][part])):
+      np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+  for a, b in zip(jax.tree_util.tree_leaves(deltas[0]["decoders"]), jax.tree_util.tree_leaves(deltas[1]["decoders"])):
+    np.testing.assert_allclose(3.0 * a, b, rtol=1e-3, atol=1e-6)

@@ -15,4 +15,7 @@ def get_config():
   c.reward_velocity = 0.35
   c.reward_orientation = 0.15
   c.reward_pose = 0.5
+  # Its 11 DoF step at about 0.76x the walker's rate (MJX, 512 envs): a budget of ~52 min too.
+  c.num_timesteps = 36_000_000
+  c.num_evals = 19
   return c

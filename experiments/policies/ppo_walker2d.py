@@ -30,7 +30,7 @@ def get_config():
   c.eval_action_noise = 0.05
   c.eval_push_scale = 1.0
   # PPO: 41k env steps per iteration, 64 minibatch updates of 2,560 samples each.
-  c.num_timesteps = 36_000_000
+  c.num_timesteps = 48_000_000  # 15.5k env steps/s measured on this CPU, quiet: ~52 min
   c.episode_length = 1000
   c.num_envs = 512
   c.unroll_length = 20
@@ -45,7 +45,7 @@ def get_config():
   c.max_grad_norm = 1.0
   c.reward_scaling = 1.0
   c.normalize_observations = True
-  c.num_evals = 19
+  c.num_evals = 25
   c.num_eval_envs = 64
   # Networks
   c.policy_hidden = (128, 128)
