@@ -11,6 +11,9 @@ Measures, in one run on this machine:
      torch is installed (`make bench-train` installs it), else skipped with a message;
   3. the step's FLOPs (XLA cost analysis of the compiled step) against the FLOP/s of a large
      jitted float32 matmul, measured here: the fraction of the matmul rate the step reaches;
+     and the GEMM limit: the step's own matrix products (every dot_general of its lowered
+     program, forward and backward, at their shapes) timed alone in one program, interleaved
+     with the step: their time over the step's time is the fraction of the limit it reaches;
   4. 5 seeds in one vmapped program against 5 lone runs one after another.
 Every figure is the median of `--repeats` timed rounds after a warm-up, the runners interleaved
 round-robin so that load from other processes falls on all alike; ratios are of medians.
@@ -20,6 +23,7 @@ import l2cds_jax  # noqa: F401  (first: quiets XLA's C++ log before jax loads)
 import argparse
 import functools
 import os
+import re
 import statistics
 import sys
 import time
@@ -93,6 +97,40 @@ def step_flops(data, batch):
   cost = lowered.compile().cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   return float(cost.get("flops", 0.0)) or None
+
+
+_DOT = re.compile(r"stablehlo\.dot_general .*?batching_dims = \[([\d, ]*)\] x \[([\d, ]*)\], "
+                  r"contracting_dims = \[([\d, ]*)\] x \[([\d, ]*)\].*?: \(tensor<([\dx]+)xf32>, "
+                  r"tensor<([\dx]+)xf32>\)")
+
+
+def step_gemms(data, batch):
+  """The training step's own matrix products (forward and backward), read from its lowered
+  program: a list of (lhs shape, rhs shape, dimension numbers, FLOPs)."""
+  state, hp, kw = jax_setup(batch, (0,))
+  kw = dict(kw, nn_block=batch)
+  text = jax.jit(functools.partial(train.batched_step, **kw)).lower(state, data, hp).as_text()
+  ints = lambda g: tuple(int(v) for v in g.replace(" ", "").split(",") if v)
+  gemms = []
+  for m in _DOT.finditer(text):
+    lb, rb, lc, rc = (ints(m.group(i)) for i in range(1, 5))
+    lhs, rhs = (tuple(int(v) for v in m.group(i).split("x")) for i in (5, 6))
+    free = [d for i, d in enumerate(lhs) if i not in lb + lc] + [d for i, d in enumerate(rhs) if i not in rb + rc]
+    flops = 2 * np.prod([lhs[i] for i in lb]) * np.prod([lhs[i] for i in lc]) * np.prod(free)
+    gemms.append((lhs, rhs, ((lc, rc), (lb, rb)), float(flops)))
+  if not gemms:
+    raise SystemExit("found no dot_general in the step's program: the benchmark's parser needs updating")
+  return gemms
+
+
+def gemm_runner(gemms):
+  """All of the step's products in one jitted program, each on its own operands."""
+  keys = jax.random.split(jax.random.PRNGKey(2), 2 * len(gemms))
+  operands = [(jax.random.normal(keys[2 * i], lhs), jax.random.normal(keys[2 * i + 1], rhs))
+              for i, (lhs, rhs, _, _) in enumerate(gemms)]
+  dims = [d for _, _, d, _ in gemms]
+  f = jax.jit(lambda ops: [jax.lax.dot_general(a, b, d) for (a, b), d in zip(ops, dims)])
+  return warm(lambda: jax.block_until_ready(f(operands)))
 
 
 def matmul_runner(n):
@@ -170,8 +208,9 @@ def main(argv=None):
   data_np = synthetic_data()
   data = {n: (jnp.asarray(s), jnp.asarray(sn)) for n, (s, sn) in data_np.items()}
   seeds = tuple(range(args.seeds))
+  gemms = step_gemms(data, args.batch)
   runners = {"jax": jax_runner(data, args.batch, args.steps, (0,)),
-             "matmul": matmul_runner(args.matmul)}
+             "gemms": gemm_runner(gemms), "matmul": matmul_runner(args.matmul)}
   # 5 lone runs, each its own state, one after another; and the same 5 in one vmapped program
   lone = [jax_runner(data, args.batch, args.steps, (s,)) for s in seeds]
   runners["sequential"] = lambda: [go() for go in lone]
@@ -193,6 +232,12 @@ def main(argv=None):
     achieved = flops * jax_rate
     print(f"step FLOPs (XLA cost analysis): {flops / 1e9:.2f} GFLOP/step -> {achieved / 1e9:.1f} GFLOP/s "
           f"= {achieved / rate:.2f} of the matmul rate (bound at that rate: {rate / flops:.1f} steps/s)")
+  gemm_flops = sum(g[3] for g in gemms)
+  gemm_rate = gemm_flops / t["gemms"]
+  print(f"the step's own {len(gemms)} matrix products (forward and backward, {gemm_flops / 1e9:.2f} GFLOP), "
+        f"alone in one program: {1e3 * t['gemms']:.0f} ms = {gemm_rate / 1e9:.1f} GFLOP/s")
+  print(f"-> step time at its products' rate / step time = {t['gemms'] * jax_rate:.2f} of the GEMM limit "
+        f"({1e3 / jax_rate - 1e3 * t['gemms']:.0f} ms/step outside the products' time)")
   torch_times = {k: v for k, v in t.items() if k.startswith("torch")}
   if torch_times:
     import torch

@@ -5,7 +5,7 @@ vmapped program (`make ablation`)."""
 from l2cds_jax import config as config_lib
 
 CPU = {"train.steps": 4500, "train.batch_size": 256, "train.checkpoint_every": 500,
-       "train.eval_every": 500}
+       "train.eval_every": 500, "loss.dynamics_start": 2250}
 
 
 def get_config(scale="full"):

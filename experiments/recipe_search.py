@@ -28,15 +28,19 @@ ORIGINAL_AS_WEIGHTS = {"ae": 1 / 19, "nn": 1.0, "fd": 125.0, "pv": 250.0, "speed
 
 VARIANTS = {
     # The paper's objective as written (sums, 1/1/1e3/1e3), the CPU default of earlier rounds.
-    "paper": dict(),
+    # (Every variant states its reduction, speed weight and warm-up: the experiment's own
+    # defaults are the recipe this search chose, original_warmup at twice the steps.)
+    "paper": {"loss.reduction": "paper", "loss.weights.speed": 0.0, "loss.dynamics_start": 0},
     # The original code's reductions and speed term, weights as in the paper.
-    "original": {"loss.reduction": "original", "loss.weights.speed": 1.0},
+    "original": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                 "loss.dynamics_start": 0},
     # ... with FD and PV off for the first half (the warm-up probe).
     "original_warmup": {"loss.reduction": "original", "loss.weights.speed": 1.0,
                         "loss.dynamics_start": 4000},
     "original_warmup_cos": {"loss.reduction": "original", "loss.weights.speed": 1.0,
                             "loss.dynamics_start": 4000, "train.lr_schedule": "cosine"},
-    "paper_warmup": {"loss.dynamics_start": 4000},
+    "paper_warmup": {"loss.reduction": "paper", "loss.weights.speed": 0.0,
+                     "loss.dynamics_start": 4000},
     "original_warmup_ae5": {"loss.reduction": "original", "loss.weights.speed": 1.0,
                             "loss.dynamics_start": 4000, "loss.weights.ae": 5.0},
     "original_warmup_cos_lr1e-3": {"loss.reduction": "original", "loss.weights.speed": 1.0,
