@@ -4,7 +4,9 @@ than pairs of systems; this checks it, with all six cross paths."""
 
 from l2cds_jax import config as config_lib
 
-CPU = {"train.steps": 16000, "train.batch_size": 2048, "train.checkpoint_every": 2000}
+# Half the main job's CPU steps (a third system costs a third more per step); FD/PV from halfway.
+CPU = {"train.steps": 8000, "train.batch_size": 2048, "train.checkpoint_every": 2000,
+       "loss.dynamics_start": 4000}
 
 
 def get_config(scale="full"):

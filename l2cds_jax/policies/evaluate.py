@@ -19,8 +19,6 @@ from l2cds_jax import paths, protocol, systems
 from l2cds_jax.errors import UserError
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 
-BURN_IN = protocol.BURN_IN  # control steps dropped before the period and speed are measured
-
 
 def run_episodes(system, policy, rng, episodes, steps, action_noise=None, push_scale=None):
   """Batched rollouts; returns host arrays qpos (E, T+1, nq), qvel (E, T+1, nv), fallen (E, T+1)."""
@@ -80,15 +78,15 @@ def metrics(system, qpos, qvel, fallen):
   ok = ~ever
   out = {"episodes": int(len(ever)), "steps": int(steps), "fall_rate": float(ever.mean())}
   if ok.any():
-    dist = qpos[ok, -1, 0] - qpos[ok, BURN_IN, 0]
-    speeds = dist / ((steps - BURN_IN) * CONTROL_DT)
-    periods = [gait_period(qpos[i, BURN_IN:, 3:]) for i in np.flatnonzero(ok)]
+    dist = qpos[ok, -1, 0] - qpos[ok, protocol.BURN_IN, 0]
+    speeds = dist / ((steps - protocol.BURN_IN) * CONTROL_DT)
+    periods = [gait_period(qpos[i, protocol.BURN_IN:, 3:]) for i in np.flatnonzero(ok)]
     vals, counts = np.unique(periods, return_counts=True)
     out.update(
         mean_speed=float(speeds.mean()), speed_std=float(speeds.std()),
         gait_period=int(vals[np.argmax(counts)]),
         period_fraction_20=float(np.mean(np.asarray(periods) == CYCLE_STEPS)),
-        mean_root_height=float(qpos[ok, BURN_IN:, 1].mean()))
+        mean_root_height=float(qpos[ok, protocol.BURN_IN:, 1].mean()))
   else:
     out.update(mean_speed=float("nan"), gait_period=0)
   # The mean root x-velocity over all steps before a fall, for policies that fall.
@@ -99,8 +97,8 @@ def metrics(system, qpos, qvel, fallen):
 
 
 def evaluate_cli(args):
-  if args.episodes < 1 or args.steps <= 2 * BURN_IN:
-    raise UserError(f"need --episodes >= 1 and --steps > {2 * BURN_IN}")
+  if args.episodes < 1 or args.steps <= 2 * protocol.BURN_IN:
+    raise UserError(f"need --episodes >= 1 and --steps > {2 * protocol.BURN_IN}")
   system = systems.get(args.system)
   from l2cds_jax.collect import resolve_policy
   policy, name = resolve_policy(system, args.policy)
@@ -116,7 +114,7 @@ def evaluate_cli(args):
     from l2cds_jax import render
     ep = int(np.argmin(fl.any(1)))  # first episode that never falls, else episode 0
     if args.png:  # 10 snapshots 2 control steps apart (one cycle), after the burn-in
-      shown = BURN_IN + 2 * np.arange(10)
+      shown = protocol.BURN_IN + 2 * np.arange(10)
       render.save_filmstrip(render.render_qpos(system, qp[ep, shown], 240, 320), args.png,
                             labels=[f"t={t}" for t in shown])
     if args.mp4:  # 15 s in real time (20 control steps per second)
