@@ -28,6 +28,32 @@ def _leaves(tree):
   return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
 
 
+def _read_events(path):
+  """The scalars of a TensorBoard event file: {tag: [(step, value)]}. The file is a TFRecord
+  stream (u64 length, u32 crc, payload, u32 crc) of Event protos."""
+  import struct
+  from tensorboardX.proto import event_pb2
+  raw, pos, out = path.read_bytes(), 0, {}
+  while pos < len(raw):
+    (n,) = struct.unpack("<Q", raw[pos:pos + 8])
+    event = event_pb2.Event.FromString(raw[pos + 12:pos + 12 + n])
+    pos += 12 + n + 4
+    for v in event.summary.value:
+      out.setdefault(v.tag, []).append((event.step, v.simple_value))
+  return out
+
+
+def test_tensorboard_shows_the_loss_curves(wedges, tmp_path):
+  train.train(core_helpers.tiny_config(steps=20), tmp_path / "run", wedges, progress=False)
+  (events,) = (tmp_path / "run").glob("events.out.tfevents.*")
+  curves = _read_events(events)
+  logged = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+  for term in ("loss", "ae", "nn", "fd", "pv"):
+    assert [step for step, _ in curves[f"run/{term}"]] == [l["step"] for l in logged]
+    np.testing.assert_allclose([v for _, v in curves[f"run/{term}"]],
+                               [l["members"]["run"][term] for l in logged], rtol=1e-6)
+
+
 def test_jitted_step_equals_unjitted(wedges):
   state, data, hp, kw = _setup(core_helpers.tiny_config(), wedges)
   step = lambda st: train.batched_step(st, data, hp, **kw)
