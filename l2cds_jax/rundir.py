@@ -13,6 +13,7 @@ The read side (evaluate, correspond, export, analysis, figures) needs only this 
 import dataclasses
 import hashlib
 import json
+import logging
 import pathlib
 import shutil
 import sys
@@ -223,9 +224,15 @@ def _restore(checkpointer, path, abstract):
     # As saved, but onto this process's first device: a checkpoint written by a sharded or
     # multi-process run is read back on any topology.
     device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    absl_log = logging.getLogger("absl")
+    level = absl_log.level
+    absl_log.setLevel(logging.ERROR)  # orbax warns that a step-level metadata file is absent
+    try:
+      metadata = checkpointer.metadata(path).item_metadata.tree
+    finally:
+      absl_log.setLevel(level)
     abstract = jax.tree_util.tree_map(
-        lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device),
-        checkpointer.metadata(path).item_metadata.tree)
+        lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device), metadata)
   return checkpointer.restore(path, abstract)
 
 
