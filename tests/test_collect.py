@@ -66,11 +66,12 @@ def test_vmapped_episodes_equal_each_episode_alone(name, small, atol):
   protocol = collect.Protocol(seed=9, **small).resolved(system)
   data = collect.collect(system, system.controller, protocol, chunk=2, progress=False)
   steps = protocol.burn_in + protocol.horizon
+  lone = jax.jit(lambda k: collect.episode(  # compiled once for every episode checked
+      system, system.controller, k, steps=steps, action_noise=protocol.action_noise,
+      push_every=protocol.push_every, push_scale=protocol.push_scale))
   for e in sorted({0, protocol.episodes // 2, protocol.episodes - 1}):
     key = jax.random.fold_in(jax.random.PRNGKey(protocol.seed), e)
-    s, s_next, _, _ = jax.jit(lambda k: collect.episode(
-        system, system.controller, k, steps=steps, action_noise=protocol.action_noise,
-        push_every=protocol.push_every, push_scale=protocol.push_scale))(key)
+    s, s_next, _, _ = lone(key)
     rows = data.episode == e
     np.testing.assert_allclose(data.s[rows], np.asarray(s)[protocol.burn_in:], rtol=1e-5, atol=atol)
     np.testing.assert_allclose(data.s_next[rows], np.asarray(s_next)[protocol.burn_in:], rtol=1e-5, atol=atol)

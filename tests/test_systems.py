@@ -140,7 +140,8 @@ def test_native_physics_matches_mjx(name):
   mjx_sys, nat = systems.get(name), native.get(name)
   keys = jax.random.split(jax.random.PRNGKey(0), 16)
   phases = jnp.arange(16) % CYCLE_STEPS
-  s_mjx, s_nat = jax.vmap(mjx_sys.reset)(keys, phases), jax.vmap(nat.reset)(keys, phases)
+  # jitted: op by op, the MJX reset (a forward pass) takes three times its compile
+  s_mjx, s_nat = jax.jit(jax.vmap(mjx_sys.reset))(keys, phases), jax.vmap(nat.reset)(keys, phases)
   np.testing.assert_array_equal(np.asarray(s_mjx.s), np.asarray(s_nat.s))
   step_mjx = jax.jit(jax.vmap(lambda s: mjx_sys.step(s, mjx_sys.controller(s))))
   step_nat = jax.jit(jax.vmap(lambda s: nat.step(s, nat.controller(s))))
