@@ -14,14 +14,13 @@ are not included (they are the same on both).
 import l2cds_jax  # noqa: F401  (first: quiets XLA's C++ log before jax loads)
 import argparse
 import os
-import statistics
 import sys
-import time
 
 import jax
 
 from l2cds_jax import cache, protocol
 from l2cds_jax.policies.env import BipedEnv
+from timing import round_robin, warm
 
 
 def runner(system, backend, envs, steps):
@@ -41,8 +40,7 @@ def runner(system, backend, envs, steps):
     box[1], k = jax.random.split(box[1])
     box[0] = jax.block_until_ready(unroll(box[0], k))
 
-  go()  # compiles
-  return go
+  return warm(go)
 
 
 def main(argv=None):
@@ -57,13 +55,7 @@ def main(argv=None):
         f"control steps per call, noise 0.05, pushes 1 m/s at 1/{protocol.PUSH_EVERY}; "
         f"medians of {args.repeats}")
   runners = {b: runner(args.system, b, args.envs, args.steps) for b in ("mjx", "native")}
-  times = {b: [] for b in runners}
-  for _ in range(args.repeats):
-    for b, go in runners.items():
-      t = time.perf_counter()
-      go()
-      times[b].append(time.perf_counter() - t)
-  med = {b: statistics.median(v) for b, v in times.items()}
+  med = round_robin(runners, args.repeats)
   for b, t in med.items():
     print(f"{b:>6}: {args.envs * args.steps / t:,.0f} env steps/s ({1e3 * t:.0f} ms per call)")
   print(f"-> native / mjx = {med['mjx'] / med['native']:.2f}x")

@@ -24,9 +24,7 @@ import argparse
 import functools
 import os
 import re
-import statistics
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -34,29 +32,13 @@ import numpy as np
 
 from l2cds_jax import config as config_lib
 from l2cds_jax import train
+from timing import round_robin, warm
 
 SIZES = {"walker2d": 17, "ostrich2d": 21}
 LATENT, HIDDEN = 8, (256, 256)
 WEIGHTS = dict(ae=1.0, nn=1.0, fd=1e3, pv=1e3, speed=0.0)
 NOISE = 5e-3
 N_DATA = 100_000
-
-
-def warm(fn):
-  fn()  # compiles
-  return fn
-
-
-def round_robin(runners, repeats):
-  """Times every runner once per round, `repeats` rounds: load from other processes on the
-  machine drifts, and interleaving spreads it over all runners alike. Returns medians (s)."""
-  times = {k: [] for k in runners}
-  for _ in range(repeats):
-    for k, fn in runners.items():
-      t = time.perf_counter()
-      fn()
-      times[k].append(time.perf_counter() - t)
-  return {k: statistics.median(v) for k, v in times.items()}
 
 
 def synthetic_data(seed=0):

@@ -249,7 +249,9 @@ def set_aside_newer(workdir, step):
 
 
 def abstract_of(tree):
-  return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), tree)
+  # Shape and dtype only: a global array of a multi-process run is not copied to the host.
+  return jax.tree_util.tree_map(
+      lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype), tree)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -165,7 +165,8 @@ def member_step(state, data, hp, *, spec, opt, batch_size, nn_block, reduction="
 
 def batched_step(state, data, hp, **kw):
   """member_step vmapped over the leading member axis (data shared). Members placed over a
-  mesh's "members" axis stay there (spmd_axis_name), so each device runs its share."""
+  mesh's "members" axis stay there by sharding propagation; a batch split over "data" adds a
+  sharding constraint inside member_step, which names the vmapped axis (spmd_axis_name)."""
   axis = "members" if kw.get("batch_sharding") is not None else None
   return jax.vmap(functools.partial(member_step, **kw), in_axes=(0, None, 0),
                   spmd_axis_name=axis)(state, data, hp)
@@ -301,9 +302,8 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
   state, hp, kw = setup(config, mesh)
   if resume:  # every check before anything of the run is changed
     scalers = _check_resume(workdir, config, spec, prints)
-    host_state = init_state(spec, mems, kw["opt"])
-    restored, done = rundir.restore_intact(workdir, rundir.abstract_of(serialization.to_state_dict(host_state)))
-    state = place_members(serialization.from_state_dict(host_state, restored), mesh)
+    restored, done = rundir.restore_intact(workdir, rundir.abstract_of(serialization.to_state_dict(state)))
+    state = place_members(serialization.from_state_dict(state, restored), mesh)
     sharding.barrier("restored")
     if writer:
       rundir.set_aside_newer(workdir, done)
@@ -345,9 +345,8 @@ def _loop(config, workdir, state, data, hp, kw, mems, mngr, done, monitor, progr
       if n not in chunks:
         chunks[n] = make_chunk(n, **kw)
       state, metrics = chunks[n](state, data, hp)
-      metrics = sharding.to_host(metrics)
+      metrics, finite = sharding.to_host((metrics, _params_finite(state.params)))  # one transfer
       done += n
-      finite = np.asarray(sharding.to_host(_params_finite(state.params)))
       bad = [m.name for i, m in enumerate(mems) if not (np.isfinite(metrics["loss"][i]) and finite[i])]
       if bad:
         where = (f"step {last_saved} in {workdir / rundir.CHECKPOINT_DIR}" if last_saved is not None
