@@ -1,10 +1,17 @@
-"""Batched collection of transition datasets: `jax.vmap` over episodes of one `lax.scan`.
+"""Batched collection of transition datasets: `jax.vmap` over episodes of one loop.
 
 Protocol (the original's, protocol.py): each episode starts from `reset`, runs `burn_in` steps
 that are not recorded, then records `horizon` transitions <s_t, s_t+1>. Gaussian noise σ is
-added to every action; every `push_every` steps the pushed velocity changes by the protocol's
-push. A push is applied before s_t is recorded, so every recorded pair is a pure step of the
-dynamics and no pair spans a reset.
+added to every action (an independent draw per joint, or the original's one scalar draw for all
+joints); every `push_every` steps since the last reset the pushed velocity changes by the
+protocol's push. A push is applied before s_t is recorded, so every recorded pair is a pure step
+of the dynamics and no pair spans a reset.
+
+Walking only, as the original recorded: a fall (`System.fallen`) ends the recording of the
+current stretch; the episode is reset, burnt in again for `burn_in` steps, and recording goes
+on until its `horizon` transitions are filled, so no fallen state is recorded and an episode's
+rows stay one contiguous run between resets. An episode that falls more than `max_resets`
+times is dropped (and named in the metadata). `reset_on_fall=False` records through falls.
 
 Episodes are independent: episode e uses the key fold_in(seed, e), so a dataset does not
 depend on how the episodes are chunked; chunks of `chunk` episodes give a progress bar and
@@ -25,6 +32,8 @@ from l2cds_jax import __version__, dataset, paths, protocol, resources, sharding
 from l2cds_jax.errors import UserError
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 
+NOISE_SHAPES = ("joint", "scalar")  # an independent draw per action entry, or one for all
+
 
 @dataclasses.dataclass(frozen=True)
 class Protocol:
@@ -35,6 +44,9 @@ class Protocol:
   push_every: int = protocol.PUSH_EVERY  # 0: no pushes
   push_scale: float | None = None    # None: the system's default
   seed: int = 0
+  noise_shape: str = protocol.NOISE_SHAPE
+  reset_on_fall: bool = True
+  max_resets: int = protocol.MAX_RESETS
 
   def resolved(self, system):
     """The protocol with the system's defaults filled in, checked."""
@@ -42,12 +54,15 @@ class Protocol:
         self,
         action_noise=system.action_noise if self.action_noise is None else self.action_noise,
         push_scale=system.push_scale if self.push_scale is None else self.push_scale)
-    for field, low in (("episodes", 1), ("horizon", 1), ("burn_in", 0), ("push_every", 0)):
+    for field, low in (("episodes", 1), ("horizon", 1), ("burn_in", 0), ("push_every", 0),
+                       ("max_resets", 0)):
       if getattr(p, field) < low:
         raise UserError(f"--{field.replace('_', '-')} must be at least {low}, got {getattr(p, field)}")
     for field in ("action_noise", "push_scale"):
       if not np.isfinite(getattr(p, field)) or getattr(p, field) < 0:
         raise UserError(f"--{field.replace('_', '-')} must be a finite number >= 0, got {getattr(p, field)}")
+    if p.noise_shape not in NOISE_SHAPES:
+      raise UserError(f"--noise-shape must be one of {', '.join(NOISE_SHAPES)}, got {p.noise_shape!r}")
     if not 0 <= p.seed <= 2 ** 32 - 1:
       raise UserError(f"--seed must lie in [0, 2^32 - 1] (a PRNG key holds 32 bits), got {p.seed}")
     if p.episodes * p.horizon > 2 ** 31 - 1:
@@ -55,31 +70,69 @@ class Protocol:
     return p
 
 
-def episode(system, policy, rng, *, steps, action_noise, push_every, push_scale):
-  """One episode of `steps` control steps from reset: returns (s, s_next, phase, fallen),
-  each with a leading time axis. Pure; vmap it over episode keys."""
-  k_reset, k_run = jax.random.split(rng)
-  state = system.reset(k_reset)
+def _pick(tree, i):
+  return jax.tree.map(lambda a: a[i], tree)
 
-  def body(state, t):
-    k_noise, k_push = jax.random.split(jax.random.fold_in(k_run, t))
+
+def _where(cond, a, b):
+  return jax.tree.map(lambda x, y: jnp.where(cond, x, y), a, b)
+
+
+def episode(system, policy, rng, *, burn_in, horizon, action_noise, push_every, push_scale,
+            noise_shape="joint", reset_on_fall=True, max_resets=protocol.MAX_RESETS):
+  """One episode: `horizon` recorded transitions after a `burn_in` from reset, restarted (reset,
+  burn-in) after every fall. Pure; vmap it over episode keys.
+
+  Returns (s, s_next, phase) with a leading axis of `horizon`, the number of fall resets, and
+  `ok`: False if the episode diverged (a non-finite state) or fell more than `max_resets` times,
+  in which case its rows are incomplete."""
+  k_reset, k_run = jax.random.split(rng)
+  # Every start state the episode may need, drawn up front: the first reset's key is the one a
+  # plain episode uses, so an episode that never falls is the same with or without resets.
+  starts = jax.vmap(system.reset)(jnp.concatenate(
+      [k_reset[None], jax.random.split(jax.random.fold_in(k_reset, 1), max_resets)]))
+  first = _pick(starts, 0)
+  d = first.s.shape[-1]
+  buf = (jnp.zeros((horizon, d), first.s.dtype), jnp.zeros((horizon, d), first.s.dtype),
+         jnp.zeros((horizon,), jnp.int32))
+
+  def running(c):
+    _, _, n, resets, bad, _ = c
+    return (n < horizon) & (resets <= max_resets) & ~bad
+
+  def body(c):
+    state, step, n, resets, bad, (b_s, b_next, b_phase) = c
+    k_noise, k_push = jax.random.split(jax.random.fold_in(k_run, step))
     if push_every > 0:
       pushed = system.push(state, protocol.push_delta(k_push, push_scale))
-      do_push = protocol.push_due(t, push_every)
-      state = jax.tree.map(lambda a, b: jnp.where(do_push, a, b), pushed, state)
+      state = _where(protocol.push_due(state.t, push_every), pushed, state)
     action = policy(state)
-    action = action + action_noise * jax.random.normal(k_noise, action.shape, action.dtype)
+    dims = () if noise_shape == "scalar" else action.shape
+    action = action + action_noise * jax.random.normal(k_noise, dims, action.dtype)
     nxt = system.step(state, action)
-    return nxt, (state.s, nxt.s, state.phase, system.fallen(nxt))
+    fell = system.fallen(nxt) & reset_on_fall
+    bad = bad | ~jnp.all(jnp.isfinite(nxt.s))
+    record = (state.t >= burn_in) & ~fell & ~bad
+    i = jnp.minimum(n, horizon - 1)
+    b_s = b_s.at[i].set(jnp.where(record, state.s, b_s[i]))
+    b_next = b_next.at[i].set(jnp.where(record, nxt.s, b_next[i]))
+    b_phase = b_phase.at[i].set(jnp.where(record, state.phase, b_phase[i]))
+    resets = resets + fell
+    restart = _pick(starts, jnp.minimum(resets, max_resets))
+    state = _where(fell, restart, nxt)
+    return state, step + 1, n + record, resets, bad, (b_s, b_next, b_phase)
 
-  _, out = jax.lax.scan(body, state, jnp.arange(steps))
-  return out
+  zero = jnp.zeros((), jnp.int32)
+  init = (first, zero, zero, zero, jnp.asarray(False), buf)
+  _, _, n, resets, bad, (s, s_next, phase) = jax.lax.while_loop(running, body, init)
+  return s, s_next, phase, resets, (n == horizon) & ~bad
 
 
-@functools.partial(jax.jit, static_argnames=("system", "policy", "steps", "push_every"))
-def _run_chunk(keys, action_noise, push_scale, *, system, policy, steps, push_every):
-  run = functools.partial(episode, system, policy, steps=steps, action_noise=action_noise,
-                          push_every=push_every, push_scale=push_scale)
+@functools.partial(jax.jit, static_argnames=("system", "policy", "burn_in", "horizon", "push_every",
+                                             "noise_shape", "reset_on_fall", "max_resets"))
+def _run_chunk(keys, action_noise, push_scale, *, system, policy, **static):
+  run = functools.partial(episode, system, policy, action_noise=action_noise,
+                          push_scale=push_scale, **static)
   return jax.vmap(run)(keys)
 
 
@@ -87,13 +140,12 @@ def collect(system, policy, protocol: Protocol, chunk=256, policy_name="controll
             progress=True) -> dataset.Dataset:
   """Runs `protocol` for `system` under `policy` (State -> action) and returns the dataset."""
   p = protocol.resolved(system)
-  steps = p.burn_in + p.horizon
   chunk = min(chunk, p.episodes)
   n_dev = jax.device_count()
   chunk = -(-chunk // n_dev) * n_dev  # episodes split evenly over every device (sharding.py)
   placement = sharding.episode_sharding(chunk)
   base = jax.random.PRNGKey(p.seed)
-  parts, fell, diverged = [], 0, []
+  parts, resets, dropped = [], [], []
   n_chunks = -(-p.episodes // chunk)
   bar = tqdm.tqdm(total=n_chunks, desc=f"collect {system.name}", unit="chunk",
                   disable=not (progress and n_chunks > 1))
@@ -102,38 +154,44 @@ def collect(system, policy, protocol: Protocol, chunk=256, policy_name="controll
     keys = jax.vmap(lambda e: jax.random.fold_in(base, e))(jnp.asarray(ids))
     if placement is not None:
       keys = sharding.put(np.asarray(keys), placement)
-    s, s_next, phase, fallen = sharding.to_host(_run_chunk(
+    s, s_next, phase, n_resets, ok = sharding.to_host(_run_chunk(
         keys, jnp.float32(p.action_noise), jnp.float32(p.push_scale), system=system,
-        policy=policy, steps=steps, push_every=p.push_every))
+        policy=policy, burn_in=p.burn_in, horizon=p.horizon, push_every=p.push_every,
+        noise_shape=p.noise_shape, reset_on_fall=p.reset_on_fall, max_resets=p.max_resets))
     keep = ids < p.episodes  # the last chunk is padded to the compiled size
-    fell += int(fallen[keep].any(axis=1).sum())
-    # A biped that fell through the floor (only its feet collide) can drive the solver to
-    # infinity; such an episode is dropped whole, so the data stay finite and pair-consistent.
-    finite = np.isfinite(s).all(axis=(1, 2)) & np.isfinite(s_next).all(axis=(1, 2))
-    diverged.extend(int(e) for e in ids[keep & ~finite])
-    keep &= finite
-    sl = slice(p.burn_in, None)
-    parts.append((s[keep, sl], s_next[keep, sl], phase[keep, sl], ids[keep]))
+    # An episode that diverged (a biped through the floor can drive the solver to infinity) or
+    # kept falling is dropped whole, so the data stay finite, walking and pair-consistent.
+    ok = ok & np.isfinite(s).all(axis=(1, 2)) & np.isfinite(s_next).all(axis=(1, 2))
+    dropped.extend(int(e) for e in ids[keep & ~ok])
+    resets.extend(int(r) for r in n_resets[keep])
+    keep &= ok
+    parts.append((s[keep], s_next[keep], phase[keep], ids[keep]))
     bar.update()
   bar.close()
   s, s_next, phase, ids = (np.concatenate(x) for x in zip(*parts))
   d = system.state_dim
-  episode = np.repeat(ids, p.horizon)
+  episode_ids = np.repeat(ids, p.horizon)
   if not len(ids):
-    raise UserError(f"every episode of {system.name} diverged (non-finite states); nothing to write")
+    raise UserError(f"every episode of {system.name} was dropped (non-finite states, or more than "
+                    f"{p.max_resets} falls each); nothing to write")
+  resets = np.asarray(resets)
   meta = {
       "system": system.name, "dt": CONTROL_DT, "cycle_steps": CYCLE_STEPS, "seed": p.seed,
       "episodes": p.episodes, "horizon": p.horizon, "burn_in": p.burn_in,
-      "action_noise": p.action_noise, "push_every": p.push_every, "push_scale": p.push_scale,
-      "policy": policy_name, "fallen_episodes": fell, "dropped_episodes": diverged,
-      "version": __version__,
+      "action_noise": p.action_noise, "noise_shape": p.noise_shape, "push_every": p.push_every,
+      "push_scale": p.push_scale, "reset_on_fall": p.reset_on_fall, "max_resets": p.max_resets,
+      "policy": policy_name,
+      # Episodes that fell at least once (reset and burnt in again when reset_on_fall), and
+      # the falls in all.
+      "fallen_episodes": int((resets > 0).sum()), "fall_resets": int(resets.sum()),
+      "dropped_episodes": dropped, "version": __version__,
   }
-  if diverged:
-    sys.stderr.write(f"collect {system.name}: dropped {len(diverged)} episode(s) whose simulation "
-                     f"diverged (non-finite states): {diverged[:10]}\n")
+  if dropped:
+    sys.stderr.write(f"collect {system.name}: dropped {len(dropped)} episode(s) that diverged "
+                     f"(non-finite states) or fell more than {p.max_resets} times: {dropped[:10]}\n")
   return dataset.Dataset(
       s=s.reshape(-1, d), s_next=s_next.reshape(-1, d), phase=phase.reshape(-1),
-      episode=episode, state_names=system.state_names, meta=meta)
+      episode=episode_ids, state_names=system.state_names, meta=meta)
 
 
 def resolve_policy(system, policy_arg):
@@ -173,6 +231,10 @@ def add_cli(subparsers):
   p.add_argument("--push-every", type=int, default=Protocol.push_every, help="steps between pushes (0: none)")
   p.add_argument("--push-scale", type=float, default=None, help="push scale p (default: per system)")
   p.add_argument("--burn-in", type=int, default=Protocol.burn_in, help="unrecorded steps after each reset")
+  p.add_argument("--noise-shape", choices=NOISE_SHAPES, default=Protocol.noise_shape,
+                 help="action noise: an independent draw per joint, or one scalar for all (the original's)")
+  p.add_argument("--record-falls", action="store_true",
+                 help="record through falls instead of resetting the episode (the data then hold fallen states)")
   p.add_argument("--chunk", type=int, default=256, help="episodes per compiled batch")
   p.add_argument("--force", action="store_true", help="overwrite an existing --out")
   sharding.add_cli_flags(p)
@@ -193,7 +255,8 @@ def run(args):
   system = systems.get(args.system)
   plan = Protocol(episodes=args.episodes, horizon=args.horizon, burn_in=args.burn_in,
                   action_noise=args.action_noise, push_every=args.push_every,
-                  push_scale=args.push_scale, seed=args.seed).resolved(system)
+                  push_scale=args.push_scale, seed=args.seed, noise_shape=args.noise_shape,
+                  reset_on_fall=not args.record_falls).resolved(system)
   steps, chunk = plan.burn_in + plan.horizon, min(args.chunk, plan.episodes)
   floats = 2 * system.state_dim + 2
   resources.check(4 * floats * (plan.episodes * plan.horizon * 2 + chunk * steps * 3),
@@ -205,7 +268,8 @@ def run(args):
   if not sharding.is_writer():  # every process collected its share; process 0 writes
     return 0
   dataset.save(out, data, force=args.force)
-  fell = data.meta["fallen_episodes"]
+  fell, falls = data.meta["fallen_episodes"], data.meta["fall_resets"]
   print(f"wrote {out}: {len(data)} transitions of {system.name} (state size {system.state_dim}), "
-        f"{plan.episodes} episodes, {fell} fell, {time.time() - start:.1f} s")
+        f"{plan.episodes} episodes, {fell} fell ({falls} reset(s) after a fall), "
+        f"{time.time() - start:.1f} s")
   return 0

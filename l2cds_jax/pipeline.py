@@ -73,10 +73,13 @@ def stage_data(config, workdir, policies):
         sharding.barrier(f"data {path}")  # a multi-host run shares its workdir
       out[name, split] = dataset.load(path, expect_dim=system.state_dim)
   for name in config.systems:
-    fell = out[name, "train"].meta.get("fallen_episodes", 0)
-    if fell:
-      log(f"data: WARNING {fell} of the {name} training episodes fell (a policy that falls under "
-          "the protocol's noise and pushes, or none): falls are part of the data")
+    meta = out[name, "train"].meta
+    fell, dropped = meta.get("fallen_episodes", 0), len(meta.get("dropped_episodes", []))
+    if fell or dropped:
+      recorded = ("and were reset (no fallen state recorded)" if meta.get("reset_on_fall")
+                  else "and were recorded through the fall")
+      log(f"data: {fell} of the {meta['episodes']} {name} training episodes fell {recorded}; "
+          f"{dropped} dropped")
   return out
 
 
@@ -262,7 +265,8 @@ def summary(config, workdir, data, evaluation, result):
   for n in config.systems:
     meta = data[n, "train"].meta
     lines.append(f"data {n}: {meta['episodes']} episodes x {meta['horizon']} steps, policy "
-                 f"{meta['policy']}, {meta.get('fallen_episodes', 0)} episodes fell")
+                 f"{meta['policy']}, {meta.get('fallen_episodes', 0)} episodes fell"
+                 + (" (reset, not recorded)" if meta.get("reset_on_fall") else ""))
   lines.append(f"MSNN (raw state space, n={evaluation.get('n')}), mean ± std over members"
                " (cross paths: / the target's sampling floor):")
   for key, v in evaluation["paths"].items():

@@ -16,6 +16,12 @@ HORIZON = 200
 BURN_IN = 40
 PUSH_EVERY = 61
 TEST_EPISODES = 5  # x HORIZON = the paper's n = 1000 test states
+# A fall ends the recording of a stretch: reset, burn in again, record on (collect.py). An
+# episode that falls more often than this is dropped.
+MAX_RESETS = 5
+# Action noise: "joint", an independent N(0, σ) per action entry, or "scalar", the original's
+# one N(0, σ) draw added to every joint at once (docs/systems.md says why "joint").
+NOISE_SHAPE = "joint"
 
 
 def push_delta(rng, scale):

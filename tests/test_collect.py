@@ -1,6 +1,7 @@
 """Batched collection: schema, determinism, no cross-reset pairs, vmap == a lone episode,
 and bad input refused with one clear line and exit code 2."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -11,6 +12,8 @@ import numpy as np
 import pytest
 
 from l2cds_jax import cli, collect, dataset, systems
+from l2cds_jax.errors import UserError
+from l2cds_jax.systems.wedges import Wedges
 
 SMALL = dict(episodes=5, horizon=30, burn_in=7, push_every=11)
 
@@ -65,16 +68,17 @@ def test_vmapped_episodes_equal_each_episode_alone(name, small, atol):
   system = systems.get(name)
   protocol = collect.Protocol(seed=9, **small).resolved(system)
   data = collect.collect(system, system.controller, protocol, chunk=2, progress=False)
-  steps = protocol.burn_in + protocol.horizon
   lone = jax.jit(lambda k: collect.episode(  # compiled once for every episode checked
-      system, system.controller, k, steps=steps, action_noise=protocol.action_noise,
-      push_every=protocol.push_every, push_scale=protocol.push_scale))
+      system, system.controller, k, burn_in=protocol.burn_in, horizon=protocol.horizon,
+      action_noise=protocol.action_noise, push_every=protocol.push_every,
+      push_scale=protocol.push_scale))
   for e in sorted({0, protocol.episodes // 2, protocol.episodes - 1}):
     key = jax.random.fold_in(jax.random.PRNGKey(protocol.seed), e)
-    s, s_next, _, _ = lone(key)
+    s, s_next, _, _, ok = lone(key)
     rows = data.episode == e
-    np.testing.assert_allclose(data.s[rows], np.asarray(s)[protocol.burn_in:], rtol=1e-5, atol=atol)
-    np.testing.assert_allclose(data.s_next[rows], np.asarray(s_next)[protocol.burn_in:], rtol=1e-5, atol=atol)
+    assert bool(ok)
+    np.testing.assert_allclose(data.s[rows], np.asarray(s), rtol=1e-5, atol=atol)
+    np.testing.assert_allclose(data.s_next[rows], np.asarray(s_next), rtol=1e-5, atol=atol)
 
 
 def test_pushes_change_the_pushed_velocity():
@@ -179,3 +183,63 @@ def test_diverged_episodes_are_dropped_whole(capsys):
   assert np.isfinite(data.s).all() and np.isfinite(data.s_next).all()
   assert sorted(set(data.episode)) == sorted(set(range(12)) - set(expected))
   assert "dropped" in capsys.readouterr().err
+
+
+class Sinking(Wedges):
+  """Wedge points that 'fall' once they come within 0.3 of the origin (every start does, after
+  5 to 16 steps): a system whose falls are known in advance."""
+
+  def __init__(self):
+    super().__init__(mirrored=False)
+
+  def fallen(self, state):
+    return jax.numpy.linalg.norm(state.s) < 0.3
+
+
+def test_a_fall_resets_the_episode_and_no_fallen_state_is_recorded():
+  system = Sinking()
+  protocol = collect.Protocol(episodes=6, horizon=12, burn_in=2, push_every=0, seed=1)
+  data = collect.collect(system, system.controller, protocol, chunk=3, progress=False)
+  assert len(data) == 6 * 12 and data.meta["dropped_episodes"] == []
+  radius = np.linalg.norm(data.s_next, axis=1)
+  assert radius.min() >= 0.3  # no fallen state, in s_next nor (hence) in s
+  # Rows continue each other except where a fall restarted the episode: there the next row is
+  # a fresh start (radius 0.5-1.5 after two burn-in steps of x0.9), never the fallen state.
+  same = data.episode[1:] == data.episode[:-1]
+  cont = np.all(data.s_next[:-1] == data.s[1:], axis=1)
+  restarts = same & ~cont
+  assert restarts.sum() == data.meta["fall_resets"] > 0
+  assert data.meta["fallen_episodes"] == 6  # every start sinks within 16 steps
+  np.testing.assert_array_less(0.5 * 0.81 - 1e-6, np.linalg.norm(data.s[1:][restarts], axis=1))
+  # Recording through falls keeps the fallen states.
+  through = collect.collect(system, system.controller,
+                            dataclasses.replace(protocol, reset_on_fall=False), chunk=3, progress=False)
+  assert np.linalg.norm(through.s_next, axis=1).min() < 0.3 and through.meta["fall_resets"] == 0
+
+
+def test_an_episode_that_keeps_falling_is_dropped(capsys):
+  system = Sinking()
+  # Two stretches of 3 to 14 recorded steps each: some episodes fill 15 rows, some do not.
+  protocol = collect.Protocol(episodes=8, horizon=15, burn_in=2, push_every=0, seed=1, max_resets=1)
+  data = collect.collect(system, system.controller, protocol, chunk=4, progress=False)
+  dropped = data.meta["dropped_episodes"]
+  assert 0 < len(dropped) < 8 and len(data) == 15 * (8 - len(dropped))
+  assert not set(dropped) & set(data.episode.tolist())
+  assert "fell more than 1 times" in capsys.readouterr().err
+  with pytest.raises(UserError, match="every episode of wedges_a was dropped"):
+    collect.collect(system, system.controller, dataclasses.replace(protocol, horizon=40), progress=False)
+
+
+def test_scalar_noise_moves_every_joint_alike():
+  system = systems.get("wedges_a")  # s_next = 0.9 R s + action: the noise is readable
+  base = dict(episodes=2, horizon=5, burn_in=0, push_every=0, action_noise=0.1, seed=2)
+  c, sn = np.cos(0.1), np.sin(0.1)
+  rot = np.array([[c, -sn], [sn, c]])
+  for shape, alike in (("scalar", True), ("joint", False)):
+    data = collect.collect(system, system.controller, collect.Protocol(noise_shape=shape, **base),
+                           chunk=2, progress=False)
+    noise = data.s_next - 0.9 * data.s @ rot.T
+    assert np.abs(noise).max() > 1e-3
+    assert np.allclose(noise[:, 0], noise[:, 1], atol=1e-5) == alike
+  with pytest.raises(UserError, match="--noise-shape"):
+    collect.Protocol(noise_shape="one").resolved(system)

@@ -79,6 +79,55 @@ def test_pd_targets_offset_scaled_and_clipped():
   np.testing.assert_allclose(big, np.minimum(ref + 0.5, np.asarray(system.ctrl_high)), atol=1e-6)
 
 
+@pytest.mark.parametrize("name", ["walker2d", "ostrich2d"])
+def test_mirror_swaps_the_legs_and_twice_is_the_identity(name):
+  system = systems.get(name)
+  s = jax.random.normal(jax.random.PRNGKey(1), (system.state_dim,))
+  m = obs.mirror_state(system, s)
+  np.testing.assert_array_equal(np.asarray(obs.mirror_state(system, m)), np.asarray(s))
+  names = system.state_names
+  for i, n in enumerate(names):  # each leg entry takes its partner's value; the root keeps its own
+    partner = n.replace("_r", "_l") if n.endswith("_r") else n.replace("_l", "_r") if n.endswith("_l") else n
+    assert float(m[i]) == float(s[names.index(partner)])
+  a = jnp.arange(system.action_dim, dtype=jnp.float32)
+  np.testing.assert_array_equal(np.asarray(obs.mirror_action(system, obs.mirror_action(system, a))), np.asarray(a))
+  half = system.action_dim // 2
+  np.testing.assert_array_equal(np.asarray(obs.mirror_action(system, a)),
+                                np.concatenate([np.asarray(a)[half:], np.asarray(a)[:half]]))
+
+
+@pytest.mark.parametrize("name", ["walker2d", "ostrich2d"])
+def test_reference_second_half_is_the_mirror_of_the_first(name):
+  system = systems.get(name)
+  for p in range(10):
+    np.testing.assert_allclose(np.asarray(system.reference_action(p + 10)),
+                               np.asarray(obs.mirror_action(system, system.reference_action(p))), atol=1e-6)
+
+
+def test_symmetric_policy_acts_as_the_mirror_of_itself_half_a_cycle_later():
+  """At phase p + 10 on the mirrored state, a symmetric policy's targets are the mirror of its
+  targets at phase p: whatever the network (here a random linear map, in the action's range)."""
+  system = systems.get("walker2d")
+  n_obs = obs.observation_size(system, mirror=True)
+  assert n_obs == 17 + 10
+  w = 0.3 * jax.random.normal(jax.random.PRNGKey(4), (n_obs, system.action_dim))
+  net = lambda o: jnp.tanh(o @ w)
+
+  def targets(state):
+    return obs.pd_targets(system, state, net(obs.observe(system, state, mirror=True)), 0.5, mirror=True)
+
+  for p in (0, 3, 9):
+    st = _state(p)
+    flipped = st.replace(s=obs.mirror_state(system, st.s), phase=jnp.asarray(p + 10, jnp.int32))
+    np.testing.assert_allclose(np.asarray(targets(flipped)),
+                               np.asarray(obs.mirror_action(system, targets(st))), atol=1e-6)
+    # The network sees the same input in both: the folded phase and the reflected state.
+    np.testing.assert_array_equal(np.asarray(obs.observe(system, flipped, mirror=True)),
+                                  np.asarray(obs.observe(system, st, mirror=True)))
+  # Without the mirror, phase p + 10 is a phase of its own.
+  assert obs.observation_size(system) == 17 + 20
+
+
 def test_reward_is_highest_at_the_reference_pose():
   w = reward.WEIGHTS["walker2d"]
   ref = jnp.array([0.0, -0.1, 0.0, 0.3, -0.2, 0.1, -0.3, -0.6, 0.0])
@@ -183,11 +232,32 @@ def test_shipped_policy_meets_the_quality_bar(name):
 
   system = systems.get(name)
   policy = inference.load(name, inference.default_policy_dir(name))
-  qp, qv, fl = evaluate.run_episodes(system, policy, jax.random.PRNGKey(1), 64, 1000)
+  # Walking: the protocol's action noise, no pushes.
+  qp, qv, fl = evaluate.run_episodes(system, policy, jax.random.PRNGKey(1), 64, 1000, push_every=0)
   m = evaluate.metrics(system, qp, qv, fl)
   assert 1.0 - m["fall_rate"] >= 0.95, m
   assert abs(m["mean_speed"] - 1.0) <= 0.2, m
   assert m["gait_period"] == 20, m
+  # Under the protocol's pushes, every 61 steps.
+  qp, qv, fl = evaluate.run_episodes(system, policy, jax.random.PRNGKey(1), 64, 1000)
+  m = evaluate.metrics(system, qp, qv, fl)
+  assert 1.0 - m["fall_rate"] >= 0.80, m
+  assert m["mean_speed"] >= 0.7, m
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["walker2d", "ostrich2d"])
+def test_shipped_policy_collects_walking_data(name):
+  """The collection itself (500 episodes of 40 + 200 steps, seed 0): at most 3 % of the episodes
+  need a reset after a fall, none is dropped, and the recorded states move at >= 0.75 m/s."""
+  from l2cds_jax import collect
+
+  system = systems.get(name)
+  data = collect.collect(system, inference.load(name, inference.default_policy_dir(name)),
+                         collect.Protocol(seed=0), progress=False)
+  assert data.meta["fallen_episodes"] <= 0.03 * 500, data.meta
+  assert data.meta["dropped_episodes"] == []
+  assert data.s[:, system.state_names.index("v_root_x")].mean() >= 0.75
 
 
 def test_lag_grows_standing_still_stays_zero_at_speed_and_restarts():

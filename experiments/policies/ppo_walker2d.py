@@ -1,6 +1,6 @@
-"""PPO hyperparameters for the walker2d walking policy (brax ppo.train; one run from scratch,
-sized to train in under an hour on a 2-core CPU). docs/policies.md tells what earlier rounds
-tried and measured."""
+"""PPO hyperparameters for the walker2d walking policy (brax ppo.train; one command from
+scratch in two stages, walking then pushes, sized to train in under an hour on a 2-core CPU).
+docs/policies.md tells what earlier rounds tried and measured."""
 
 import ml_collections
 
@@ -15,6 +15,10 @@ def get_config():
   c.backend = "native"
   # Env: PD-target offsets of up to action_scale rad around the reference of the next phase.
   c.action_scale = 0.5
+  # A symmetric policy (policies/obs.py), as the original's experts: it sees the state
+  # reflected in the second half cycle and learns one half cycle. A probe here reached at 4M
+  # steps the reward that the plain policy reached at 6M.
+  c.mirror = True
   # Reward weights (velocity, orientation, pose). The original's (0.05, 0.05, 0.9) gave a
   # policy that stepped in place: the speed term was too weak to pay for progress, so velocity
   # gets 0.25, taken from the pose term, which stays dominant; its width is 0.5 m/s (the
@@ -23,14 +27,18 @@ def get_config():
   c.reward_velocity_width = 0.5
   c.reward_orientation = 0.05
   c.reward_pose = 0.7
-  # Training perturbations: the collection's pushes (p = 1 m/s at a 1/61 rate) and a little
-  # target noise, so the policy learns to recover from what collection will do to it.
+  # Walking first: a stage without pushes (the original never trained with any); a probe
+  # here walked whole calm episodes after 3M steps, its speed still rising at 6M.
+  c.walk_timesteps = 14_000_000
+  c.walk_num_evals = 8
+  # Then the collection's pushes (p = 1 m/s at a 1/61 rate) and a little target noise, from
+  # the walking stage's policy, so it learns to recover from what collection will do to it.
   c.train_action_noise = 0.05
   c.train_push_scale = 1.0
   c.eval_action_noise = 0.05
   c.eval_push_scale = 1.0
   # PPO: 41k env steps per iteration, 64 minibatch updates of 2,560 samples each.
-  c.num_timesteps = 48_000_000  # 15.5k env steps/s measured on this CPU, quiet: ~52 min
+  c.num_timesteps = 10_000_000  # the pushed stage, after walk_timesteps (15k env steps/s alone)
   c.episode_length = 1000
   c.num_envs = 512
   c.unroll_length = 20
@@ -39,13 +47,14 @@ def get_config():
   c.num_updates_per_batch = 4
   c.learning_rate = 5e-4
   c.entropy_cost = 1e-3
-  c.discounting = 0.97
+  # 0.99 looks about 5 s ahead at 20 Hz, beyond the 3 s between pushes (0.97: 1.6 s).
+  c.discounting = 0.99
   c.gae_lambda = 0.95
   c.clipping_epsilon = 0.2
   c.max_grad_norm = 1.0
   c.reward_scaling = 1.0
   c.normalize_observations = True
-  c.num_evals = 25
+  c.num_evals = 8
   c.num_eval_envs = 64
   # Networks
   c.policy_hidden = (128, 128)

@@ -6,6 +6,7 @@ import shlex
 import sys
 import time
 
+from l2cds_jax import protocol
 from l2cds_jax.errors import UserError
 
 
@@ -63,6 +64,8 @@ def add_cli(subparsers):
   e.add_argument("--episodes", type=int, default=64)
   e.add_argument("--steps", type=int, default=1000)
   e.add_argument("--seed", type=int, default=1)
+  e.add_argument("--push-every", type=int, default=protocol.PUSH_EVERY,
+                 help=f"control steps between pushes (default {protocol.PUSH_EVERY}, the protocol's; 0: none)")
   e.add_argument("--json", help="also write the result to this json file")
   e.add_argument("--png", help="also write a filmstrip PNG of episode 0")
   e.add_argument("--mp4", help="also write an mp4 of episode 0")

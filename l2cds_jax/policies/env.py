@@ -41,7 +41,7 @@ class BipedEnv(brax_base.Env):
   def __init__(self, system_name: str, action_scale: float = obs_lib.ACTION_SCALE,
                action_noise: float = 0.0, push_scale: float = 0.0,
                push_prob: float = 1.0 / protocol.PUSH_EVERY, lag_limit: float = 0.0, weights=None,
-               backend: str = "mjx"):
+               backend: str = "mjx", mirror: bool = False):
     if backend not in BACKENDS:
       raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     self._backend = backend
@@ -52,6 +52,7 @@ class BipedEnv(brax_base.Env):
     self.push_scale = push_scale      # p of the push distribution; 0 = no pushes
     self.push_prob = push_prob        # per-step chance of a push (1/61: the protocol's rate)
     self.lag_limit = lag_limit        # metres of leaky lag that end an episode; 0 = never
+    self.mirror = bool(mirror)        # a symmetric policy (obs.py): one half cycle, reflected
 
   def reset(self, rng):
     k_phase, k_sys, k_next = jax.random.split(rng, 3)
@@ -59,13 +60,13 @@ class BipedEnv(brax_base.Env):
     ps = self.system.reset(k_sys, phase)
     zero = jnp.zeros(())
     metrics = {"r_pose": zero, "r_orient": zero, "r_vel": zero, "v_x": zero}
-    return brax_base.State(pipeline_state=ps, obs=obs_lib.observe(self.system, ps), reward=zero,
+    return brax_base.State(pipeline_state=ps, obs=obs_lib.observe(self.system, ps, self.mirror), reward=zero,
                            done=zero, metrics=metrics, info={"rng": k_next, "lag": zero})
 
   def step(self, state, action):
     ps = state.pipeline_state
     rng, k_noise, k_push, k_when = jax.random.split(state.info["rng"], 4)
-    target = obs_lib.pd_targets(self.system, ps, action, self.action_scale)
+    target = obs_lib.pd_targets(self.system, ps, action, self.action_scale, self.mirror)
     if self.action_noise > 0:
       target = target + self.action_noise * jax.random.normal(k_noise, target.shape)
     if self.push_scale > 0:
@@ -84,12 +85,12 @@ class BipedEnv(brax_base.Env):
     r = jnp.where(bad, 0.0, r)
     metrics = dict(state.metrics, **terms, v_x=qvel[0])  # wrappers add their own keys
     info = dict(state.info, rng=rng, lag=jnp.where(bad, 0.0, lag))
-    return state.replace(pipeline_state=ps, obs=obs_lib.observe(self.system, ps), reward=r,
+    return state.replace(pipeline_state=ps, obs=obs_lib.observe(self.system, ps, self.mirror), reward=r,
                          done=done, metrics=metrics, info=info)
 
   @property
   def observation_size(self):
-    return obs_lib.observation_size(self.system)
+    return obs_lib.observation_size(self.system, self.mirror)
 
   @property
   def action_size(self):

@@ -2,7 +2,8 @@
 
 Each of `episodes` episodes starts from the reference at a random phase (RSI, as in training)
 and runs `steps` control steps with Gaussian noise (σ = system.action_noise) on the PD targets
-and, every protocol.PUSH_EVERY steps, the protocol's push on the root x-velocity.
+and, every `push_every` steps (protocol.PUSH_EVERY; 0: none), the protocol's push on the root
+x-velocity.
 Reported: the fall rate (fraction of episodes that ever fall), the mean forward speed (root x
 travelled / time, over the episodes that never fall), and the gait period (the lag of the first
 major peak of the actuated joint angles' autocorrelation).
@@ -20,7 +21,8 @@ from l2cds_jax.errors import UserError
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 
 
-def run_episodes(system, policy, rng, episodes, steps, action_noise=None, push_scale=None):
+def run_episodes(system, policy, rng, episodes, steps, action_noise=None, push_scale=None,
+                 push_every=protocol.PUSH_EVERY):
   """Batched rollouts; returns host arrays qpos (E, T+1, nq), qvel (E, T+1, nv), fallen (E, T+1)."""
   noise = system.action_noise if action_noise is None else action_noise
   push = system.push_scale if push_scale is None else push_scale
@@ -36,7 +38,7 @@ def run_episodes(system, policy, rng, episodes, steps, action_noise=None, push_s
       key, k_n, k_p = jax.random.split(key, 3)
       target = policy(s) + noise * jax.random.normal(k_n, (system.action_dim,))
       target = jnp.clip(target, system.ctrl_low, system.ctrl_high)
-      due = protocol.push_due(s.t)
+      due = protocol.push_due(s.t, push_every)
       s = system.push(s, jnp.where(due & (push > 0), protocol.push_delta(k_p, push), 0.0))
       s = system.step(s, target)
       fell = fell | system.fallen(s) | ~jnp.all(jnp.isfinite(s.s))
@@ -99,13 +101,16 @@ def metrics(system, qpos, qvel, fallen):
 def evaluate_cli(args):
   if args.episodes < 1 or args.steps <= 2 * protocol.BURN_IN:
     raise UserError(f"need --episodes >= 1 and --steps > {2 * protocol.BURN_IN}")
+  if args.push_every < 0:
+    raise UserError(f"--push-every must be at least 0 (0: no pushes), got {args.push_every}")
   system = systems.get(args.system)
   from l2cds_jax.collect import resolve_policy
   policy, name = resolve_policy(system, args.policy)
-  qp, qv, fl = run_episodes(system, policy, jax.random.PRNGKey(args.seed), args.episodes, args.steps)
+  qp, qv, fl = run_episodes(system, policy, jax.random.PRNGKey(args.seed), args.episodes, args.steps,
+                            push_every=args.push_every)
   result = {"system": args.system, "policy": name, "seed": args.seed,
             "action_noise": system.action_noise, "push_scale": system.push_scale,
-            "push_period": protocol.PUSH_EVERY, **metrics(system, qp, qv, fl)}
+            "push_period": args.push_every, **metrics(system, qp, qv, fl)}
   if args.json:
     pathlib.Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     with paths.atomic_path(args.json, force=True) as tmp:

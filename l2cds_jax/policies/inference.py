@@ -45,8 +45,10 @@ def load(system_name: str, policy_dir) -> Callable:
   system = systems.get(system_name)
   act, train_cfg = load_raw(system_name, policy_dir)
   scale = float(train_cfg.get("action_scale", obs_lib.ACTION_SCALE))
+  mirror = bool(train_cfg.get("mirror", False))  # policies trained before the mirror have none
 
   def policy(state):
-    return obs_lib.pd_targets(system, state, act(obs_lib.observe(system, state)), scale)
+    observation = obs_lib.observe(system, state, mirror)
+    return obs_lib.pd_targets(system, state, act(observation), scale, mirror)
 
   return policy

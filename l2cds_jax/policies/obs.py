@@ -1,5 +1,5 @@
-"""The one place where a policy's input and output are defined, shared by training and
-inference so the two cannot drift apart.
+"""The one place where a policy's input and output are defined, shared by training, inference
+and evaluation so they cannot drift apart.
 
 Input: the L2CDS state vector `s` followed by a one-hot of the phase. The phase is a discrete
 clock with CYCLE_STEPS values and the reference the policy tracks is a table indexed by it, so a
@@ -9,27 +9,79 @@ phases to share one smooth feature and make phase 0 vs 19 hard to tell apart nea
 Output: an action, clipped to [-1, 1]^nu (the policy is a Gaussian whose mean is the
 deterministic action), scaled by ACTION_SCALE radians and added to the reference PD targets of
 the next phase, then clipped to the joint ranges.
+
+Symmetric policies (`mirror=True`, as the original's experts): in the second half of the cycle
+(phase >= CYCLE_STEPS // 2) the state is reflected, every right-leg entry swapped with its
+left-leg partner in q and in dq, and the phase folded onto the first half, before the policy
+sees them; its action is reflected back before it is added to the reference. The reference's
+second half is the mirror of its first (systems/gaits.py) and a push acts along x, which a leg
+swap leaves alone, so the policy learns one half cycle and the gait is symmetric by
+construction. The permutations are derived from the joint names (`_r` <-> `_l`).
 """
+
+import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from l2cds_jax.systems.base import CYCLE_STEPS
 
 ACTION_SCALE = 0.5  # radians of PD-target offset at |action| = 1
+HALF_CYCLE = CYCLE_STEPS // 2
 
 
-def observation_size(system) -> int:
-  return system.state_dim + CYCLE_STEPS
+def swap_legs(names) -> np.ndarray:
+  """The permutation that swaps every name ending in `_r` with its `_l` partner."""
+  names = list(names)
+  perm = np.arange(len(names))
+  for i, n in enumerate(names):
+    for a, b in (("_r", "_l"), ("_l", "_r")):
+      if n.endswith(a):
+        partner = n[: -len(a)] + b
+        if partner not in names:
+          raise ValueError(f"{n!r} has no mirror partner {partner!r} among {names}")
+        perm[i] = names.index(partner)
+  return perm
 
 
-def observe(system, state) -> jax.Array:
+@functools.cache
+def _perms(system):
+  return swap_legs(system.state_names), swap_legs(system.joint_names[3:])
+
+
+def mirror_state(system, s):
+  """s with the legs swapped (its own inverse)."""
+  return s[..., _perms(system)[0]]
+
+
+def mirror_action(system, a):
+  """An action (or PD targets) over the actuated joints with the legs swapped."""
+  return a[..., _perms(system)[1]]
+
+
+def is_mirrored(phase, mirror):
+  """True where a symmetric policy sees the reflected state: the second half cycle."""
+  return jnp.asarray(mirror) & (phase >= HALF_CYCLE)
+
+
+def observation_size(system, mirror=False) -> int:
+  return system.state_dim + (HALF_CYCLE if mirror else CYCLE_STEPS)
+
+
+def observe(system, state, mirror=False) -> jax.Array:
   """Policy input for one system State."""
-  del system
-  return jnp.concatenate([state.s, jax.nn.one_hot(state.phase, CYCLE_STEPS, dtype=state.s.dtype)])
+  if not mirror:
+    return jnp.concatenate([state.s, jax.nn.one_hot(state.phase, CYCLE_STEPS, dtype=state.s.dtype)])
+  flip = is_mirrored(state.phase, mirror)
+  s = jnp.where(flip, mirror_state(system, state.s), state.s)
+  return jnp.concatenate([s, jax.nn.one_hot(state.phase % HALF_CYCLE, HALF_CYCLE, dtype=s.dtype)])
 
 
-def pd_targets(system, state, action, scale=ACTION_SCALE) -> jax.Array:
+def pd_targets(system, state, action, scale=ACTION_SCALE, mirror=False) -> jax.Array:
   """Absolute PD targets for an action in [-1, 1]: reference of the next phase + offset."""
-  target = system.reference_action(state.phase) + scale * jnp.clip(action, -1.0, 1.0)
+  offset = scale * jnp.clip(action, -1.0, 1.0)
+  if mirror:
+    offset = jnp.where(is_mirrored(state.phase, mirror), mirror_action(system, offset), offset)
+  target = system.reference_action(state.phase) + offset
   return jnp.clip(target, system.ctrl_low, system.ctrl_high)

@@ -3,6 +3,12 @@
 The config (experiments/policies/ppo_<system>.py) holds every hyperparameter; it is written
 beside the checkpoint. The latest parameters are saved at every evaluation, so a run stopped
 early still leaves a usable policy.
+
+Walking first, pushes after: with `walk_timesteps` > 0 a first stage trains without pushes
+(in training and in its evaluations) and its policy is written to `<out>/walk/`; the second
+stage starts from it (normaliser, policy and value) with the config's pushes and trains for
+`num_timesteps` more. Calm walking is quick to learn; recovering from pushes is the hard part,
+and learning it from a policy that already walks costs far fewer steps than from scratch.
 """
 
 import json
@@ -35,18 +41,54 @@ def reward_weights(cfg):
 def make_envs(cfg):
   w = reward_weights(cfg)
   lag = float(cfg.get("lag_limit", 0.0))
-  backend = cfg.get("backend", "mjx")
-  kw = dict(action_scale=cfg.action_scale, action_noise=cfg.train_action_noise,
-            push_scale=cfg.train_push_scale, lag_limit=lag, weights=w, backend=backend)
-  # Evaluation runs the collection protocol's perturbations, so its reward tracks the bar.
-  eval_kw = dict(action_scale=cfg.action_scale, action_noise=cfg.eval_action_noise,
-                 push_scale=cfg.eval_push_scale, lag_limit=lag, weights=w, backend=backend)
+  common = dict(action_scale=cfg.action_scale, lag_limit=lag, weights=w,
+                backend=cfg.get("backend", "mjx"), mirror=bool(cfg.get("mirror", False)))
+  kw = dict(common, action_noise=cfg.train_action_noise, push_scale=cfg.train_push_scale)
+  # Evaluation runs the perturbations the stage aims at, so its reward tracks that bar.
+  eval_kw = dict(common, action_noise=cfg.eval_action_noise, push_scale=cfg.eval_push_scale)
   return BipedEnv(cfg.system, **kw), BipedEnv(cfg.system, **eval_kw)
 
 
+WALK_STAGE = "walk"  # subdirectory of the first, push-free stage
+
+
+def stages(cfg, out_dir):
+  """[(config, directory)] of the PPO stages of `cfg`: one, or walking then pushes."""
+  out_dir = pathlib.Path(out_dir)
+  if int(cfg.get("walk_timesteps", 0)) <= 0:
+    return [(cfg, out_dir)]
+  walk, push = cfg.copy_and_resolve_references(), cfg.copy_and_resolve_references()
+  walk.num_timesteps, walk.num_evals = int(cfg.walk_timesteps), int(cfg.walk_num_evals)
+  walk.train_push_scale = walk.eval_push_scale = 0.0
+  walk.walk_timesteps = 0
+  push.walk_timesteps = 0
+  push.restore_from = str(out_dir / WALK_STAGE)
+  return [(walk, out_dir / WALK_STAGE), (push, out_dir)]
+
+
 def train_and_save(cfg, out_dir, log=print):
+  """Trains every stage of `cfg` into `out_dir`; returns the last stage's summary, with the
+  summed wall time and env steps of all stages."""
   if cfg.system not in BIPEDS:
     raise UserError(f"policy training is for the bipeds {BIPEDS}, not {cfg.system!r}")
+  if cfg.get("restore_from") and int(cfg.get("walk_timesteps", 0)) > 0:
+    raise UserError("restore_from and walk_timesteps exclude each other: the walking stage "
+                    "starts from fresh networks")
+  plan = stages(cfg, out_dir)
+  total_s, total_steps, summary = 0.0, 0, {}
+  for i, (stage_cfg, stage_dir) in enumerate(plan):
+    if len(plan) > 1:
+      log(f"stage {i + 1}/{len(plan)}: {stage_cfg.num_timesteps:,d} env steps, "
+          f"pushes {stage_cfg.train_push_scale} -> {stage_dir}", flush=True)
+    summary = train_stage(stage_cfg, stage_dir, log)
+    total_s += summary["wall_s"]
+    total_steps += summary.get("step", 0)
+  summary.update(total_wall_s=round(total_s, 1), total_steps=total_steps, stages=len(plan))
+  (pathlib.Path(out_dir) / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+  return summary
+
+
+def train_stage(cfg, out_dir, log=print):
   out_dir = pathlib.Path(out_dir)
   out_dir.mkdir(parents=True, exist_ok=True)
   env, eval_env = make_envs(cfg)
