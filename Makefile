@@ -63,14 +63,26 @@ train-walker-ostrich-pendulum: $(STAMP)
 ablation: $(STAMP)
 	$(PY) -m l2cds_jax.pipeline ablation --workdir $(or $(WORKDIR),runs/ablation) $(SCALE)
 
-# Walking policies for the bipeds (brax PPO on native MuJoCo; each run <= 60 min on a 2-core
-# CPU), from scratch, then their evaluation on MJX. Writes experiments/policies/<system>/
-# (checkpoint, config, COMMAND.txt, evaluation.json) and docs/<system>_walking.{png,mp4}.
-# The hyperparameters are in experiments/policies/ppo_<system>.py.
+# Walking policies for the bipeds (brax PPO on native MuJoCo, two stages: walking, then the
+# protocol's pushes), from scratch, then their evaluation on MJX without pushes
+# (evaluation_walk.json, and the filmstrip and video) and with them (evaluation.json). Writes
+# experiments/policies/<system>/ (checkpoint, walk/, config, COMMAND.txt) and
+# docs/<system>_walking.{png,mp4}. The hyperparameters are in experiments/policies/ppo_<system>.py.
 policies: $(STAMP)
 	for s in walker2d ostrich2d; do \
 	  .venv/bin/l2cds policy train --force --system $$s --out experiments/policies/$$s \
 	    --command "make policies (l2cds policy train --system $$s --out experiments/policies/$$s)" || exit 1; \
-	  .venv/bin/l2cds policy evaluate --system $$s --json experiments/policies/$$s/evaluation.json \
-	    --png docs/$${s}_walking.png --mp4 docs/$${s}_walking.mp4 || exit 1; \
+	  $(MAKE) --no-print-directory evaluate-policy SYSTEM=$$s || exit 1; \
 	done
+
+# The evaluations of one shipped policy (SYSTEM=walker2d|ostrich2d), as `make policies` writes them.
+evaluate-policy: $(STAMP)
+	.venv/bin/l2cds policy evaluate --system $(SYSTEM) --push-every 0 --force \
+	  --json experiments/policies/$(SYSTEM)/evaluation_walk.json \
+	  --png docs/$(SYSTEM)_walking.png --mp4 docs/$(SYSTEM)_walking.mp4
+	.venv/bin/l2cds policy evaluate --system $(SYSTEM) --force --json experiments/policies/$(SYSTEM)/evaluation.json
+
+# Every published result, one experiment after another (about 70 minutes on a 2-core CPU).
+results: train-walker-ostrich train-walker-pendulum train-walker-ostrich-pendulum ablation wedges
+
+.PHONY: evaluate-policy results

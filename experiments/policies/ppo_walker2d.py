@@ -14,22 +14,25 @@ def get_config():
   # PPO env steps/s of MJX on this CPU, updates included) or "mjx". Evaluation runs on MJX.
   c.backend = "native"
   # Env: PD-target offsets of up to action_scale rad around the reference of the next phase.
-  c.action_scale = 0.5
+  # 0.75: at 0.5 a calm walker's foot offsets sat at the limit 16-26 % of the time (kp 75 needs
+  # 0.67 rad of offset for 50 N m of stance torque).
+  c.action_scale = 0.75
   # A symmetric policy (policies/obs.py), as the original's experts: it sees the state
   # reflected in the second half cycle and learns one half cycle. A probe here reached at 4M
   # steps the reward that the plain policy reached at 6M.
   c.mirror = True
   # Reward weights (velocity, orientation, pose). The original's (0.05, 0.05, 0.9) gave a
-  # policy that stepped in place: the speed term was too weak to pay for progress, so velocity
-  # gets 0.25, taken from the pose term, which stays dominant; its width is 0.5 m/s (the
-  # original's 1 m/s is nearly flat between 0.5 and 1.5 m/s: earlier policies settled at 0.5).
-  c.reward_velocity = 0.25
+  # policy that stepped in place: the speed term was too weak to pay for progress. 0.25 (from
+  # the pose term) walked calm episodes at 0.44 m/s after 6M steps, so 0.4 here, the pose term
+  # still the largest; its width is 0.5 m/s (the original's 1 m/s is nearly flat between 0.5
+  # and 1.5 m/s: earlier policies settled at 0.5).
+  c.reward_velocity = 0.4
   c.reward_velocity_width = 0.5
   c.reward_orientation = 0.05
-  c.reward_pose = 0.7
+  c.reward_pose = 0.55
   # Walking first: a stage without pushes (the original never trained with any); a probe
   # here walked whole calm episodes after 3M steps, its speed still rising at 6M.
-  c.walk_timesteps = 14_000_000
+  c.walk_timesteps = 12_000_000
   c.walk_num_evals = 8
   # Then the collection's pushes (p = 1 m/s at a 1/61 rate) and a little target noise, from
   # the walking stage's policy, so it learns to recover from what collection will do to it.
@@ -38,7 +41,7 @@ def get_config():
   c.eval_action_noise = 0.05
   c.eval_push_scale = 1.0
   # PPO: 41k env steps per iteration, 64 minibatch updates of 2,560 samples each.
-  c.num_timesteps = 10_000_000  # the pushed stage, after walk_timesteps (15k env steps/s alone)
+  c.num_timesteps = 8_000_000  # the pushed stage, after walk_timesteps (15k env steps/s alone)
   c.episode_length = 1000
   c.num_envs = 512
   c.unroll_length = 20
