@@ -3,7 +3,15 @@
 import os
 
 # MuJoCo picks its GL backend when first imported: offscreen EGL unless the user chose one.
+# A value MuJoCo does not know would make its import (and so every verb, --help too) fail:
+# it is set aside here, and rendering, the only user of GL, refuses it when it runs (render.py).
+GL_CHOICES = ("egl", "osmesa", "glx", "glfw", "", "enable", "enabled", "on", "true", "1", "disable",
+              "disabled", "off", "false", "0")  # mujoco 3.x on Linux
 os.environ.setdefault("MUJOCO_GL", "egl")
+BAD_MUJOCO_GL = None
+if os.environ["MUJOCO_GL"].lower().strip() not in GL_CHOICES:
+  BAD_MUJOCO_GL = os.environ["MUJOCO_GL"]
+  os.environ["MUJOCO_GL"] = "disable"
 # Loading an executable from the persistent compilation cache logs two multi-kilobyte ERROR
 # lines per load on this CPU (XLA's AOT loader flags its own tuning pseudo-features such as
 # +prefer-no-gather as missing from the host). They are harmless and drown every other line, so

@@ -7,6 +7,7 @@ import importlib
 import sys
 
 from l2cds_jax import cache
+from l2cds_jax import errors
 from l2cds_jax.errors import UserError
 
 # Modules that define verbs, in the order `l2cds --help` lists them.
@@ -51,13 +52,14 @@ def main(argv=None):
   if extra and not getattr(args, "accepts_overrides", False):
     parser.error(f"unrecognized arguments: {' '.join(extra)}")
   try:
-    return args.func(args, extra) if getattr(args, "accepts_overrides", False) else args.func(args)
+    with errors.sigterm_raises():
+      return args.func(args, extra) if getattr(args, "accepts_overrides", False) else args.func(args)
   except UserError as e:
     sys.stderr.write(f"l2cds {args.verb}: error: {e}\n")
     return 2
-  except KeyboardInterrupt:
+  except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: temporary files are gone by now
     sys.stderr.write(f"l2cds {args.verb}: interrupted\n")
-    return 130
+    return errors.exit_code(e)
   except MemoryError:
     sys.stderr.write(f"l2cds {args.verb}: error: out of memory; ask for less (fewer steps, "
                      "episodes or states)\n")

@@ -247,8 +247,7 @@ def run(args):
   out = pathlib.Path(args.out)
   if out.suffix != ".npz":
     raise UserError(f"--out {out}: a dataset file must end in .npz")
-  if out.exists() and not args.force:
-    raise UserError(f"{out} exists; pass --force to overwrite it")
+  paths.refuse_existing([out], args.force)  # a link too: with --force, written where it points
   if args.chunk < 1:
     raise UserError(f"--chunk must be at least 1, got {args.chunk}")
   sharding.initialize_from(args)

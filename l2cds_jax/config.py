@@ -102,14 +102,31 @@ def at_scale(config, scale, cpu):
   return config
 
 
+def experiment_names():
+  return sorted(p.stem for p in paths.EXPERIMENTS_DIR.glob("*.py"))
+
+
+def resolve(spec: str) -> pathlib.Path:
+  """The file of a config: a `.py` path as given, or a name ("wedges") in experiments/. A
+  name never resolves to a file of the current folder, so none there can shadow an experiment."""
+  spec = str(spec)
+  if spec.endswith(".py"):
+    path = pathlib.Path(spec)
+    if not path.is_file():
+      raise UserError(f"config {spec}: no such file")
+    return path
+  named = paths.EXPERIMENTS_DIR / f"{spec}.py"
+  if named.is_file():
+    return named
+  hint = ("; to continue a run, pass --resume and no --config (the run's config.json is read)"
+          if spec.endswith(".json") else "")
+  raise UserError(f"config {spec!r}: neither an experiment ({', '.join(experiment_names())}) nor "
+                  f"a .py file with get_config(){hint}")
+
+
 def load_module(spec: str):
-  """The config module of a file path, or of the name of a file in experiments/ ("wedges")."""
-  path = pathlib.Path(spec)
-  if not path.is_file():
-    named = paths.EXPERIMENTS_DIR / f"{spec}.py"
-    if not named.is_file():
-      raise UserError(f"config {spec!r}: no such file (nor experiments/{spec}.py)")
-    path = named
+  """The config module of a `.py` file, or of the name of a file in experiments/ ("wedges")."""
+  path = resolve(spec)
   module_spec = importlib.util.spec_from_file_location(f"_l2cds_config_{path.stem}", path)
   module = importlib.util.module_from_spec(module_spec)
   try:
@@ -118,7 +135,7 @@ def load_module(spec: str):
     raise
   except Exception as e:
     raise UserError(f"config {path}: failed to load ({type(e).__name__}: {e})") from None
-  if not hasattr(module, "get_config"):
+  if not callable(getattr(module, "get_config", None)):
     raise UserError(f"config {path}: defines no get_config()")
   module.path = path
   return module

@@ -3,6 +3,8 @@
 import contextlib
 import os
 import pathlib
+import shutil
+import socket
 import tempfile
 
 PACKAGE_DIR = pathlib.Path(__file__).resolve().parent
@@ -39,8 +41,9 @@ def atomic_path(path, force=False):
   from l2cds_jax.errors import UserError
 
   path = pathlib.Path(path)
-  if path.exists() and not force:
-    raise UserError(f"{path} exists; pass --force to overwrite it")
+  refuse_existing([path], force)
+  if path.is_symlink():  # write where the link points, and keep the link
+    path = path.resolve()
   if path.is_dir():
     raise UserError(f"{path} is a directory, not a file")
   existing = next(p for p in path.parents if p.exists())  # "/" at the latest
@@ -73,3 +76,86 @@ def writable_dir(path):
   except OSError as e:
     raise UserError(f"{path}: cannot write there ({e.strerror or e})") from None
   return path
+
+
+def refuse_existing(outputs, force):
+  """The one rule for a verb's output files, checked before any work: one that exists (a
+  link, even a dangling one, included) is refused unless `force`."""
+  from l2cds_jax.errors import UserError
+
+  for path in outputs:
+    if path is not None and (pathlib.Path(path).exists() or pathlib.Path(path).is_symlink()) and not force:
+      raise UserError(f"{path} exists; pass --force to overwrite it")
+
+
+def claim_dir(path, force, ours, verb, hint="pass --force to start over"):
+  """Checks output directory `path` before anything is written there, and returns the entries
+  that `force` is to remove. A file (or a path below one) is refused; a non-empty directory
+  needs `force`; and `force` removes only what `ours(entry)` says the verb wrote, so a
+  directory holding anything else is refused whole."""
+  from l2cds_jax.errors import UserError
+
+  path = pathlib.Path(path)
+  blocker = next((p for p in (path, *path.parents) if p.exists() or p.is_symlink()), None)
+  if blocker is not None and not blocker.is_dir():
+    where = "is a file" if blocker == path else f"lies below {blocker}, a file"
+    raise UserError(f"{path}: {where}, not a directory; choose another directory")
+  if not path.is_dir():
+    return []
+  entries = sorted(p for p in path.iterdir() if p.name != LOCK)
+  if entries and not force:
+    raise UserError(f"{path}: not empty; {hint}")
+  foreign = [p for p in entries if not ours(p)]
+  if foreign:
+    raise UserError(f"{path}: holds {foreign[0].name}, which {verb} did not write; --force "
+                    f"removes only what {verb} wrote, so move it away or choose another directory")
+  return entries
+
+
+def remove(entries):
+  """Removes the files and directories `entries` (as claim_dir returned them)."""
+  for p in entries:
+    if p.is_dir() and not p.is_symlink():
+      shutil.rmtree(p)
+    else:
+      p.unlink(missing_ok=True)
+
+
+LOCK = ".lock"  # in a directory a verb writes: held while it writes there
+
+
+@contextlib.contextmanager
+def locked(directory, verb):
+  """Holds an exclusive lock on `directory` (created) while the body runs, so a second writer
+  is refused instead of interleaving its files with the first's. The kernel drops the lock
+  when the holder ends, by a crash or a kill too, so a dead process's lock file is no obstacle."""
+  import fcntl
+
+  from l2cds_jax.errors import UserError
+
+  directory = writable_dir(directory)
+  path = directory / LOCK
+  while True:
+    handle = open(path, "a+")
+    try:
+      fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      handle.seek(0)
+      holder = handle.read().strip() or "another process"
+      handle.close()
+      raise UserError(f"{directory}: in use by another {verb} ({holder}); wait for it to end "
+                      "or choose another directory") from None
+    try:  # still the file at `path`? (a holder that was releasing may have just removed it)
+      if os.path.samestat(os.fstat(handle.fileno()), os.stat(path)):
+        break
+    except FileNotFoundError:
+      pass
+    handle.close()
+  handle.truncate(0)
+  handle.write(f"process {os.getpid()} on {socket.gethostname()}\n")
+  handle.flush()
+  try:
+    yield directory
+  finally:
+    os.unlink(path)  # before the unlock, so no one locks a file that is going away
+    handle.close()

@@ -5,20 +5,25 @@
 The experiment is a config in experiments/ (its `get_config(scale)` holds the model, the
 objective, the data protocol and what to report, at each scale). Every stage writes into the
 workdir and is skipped when its output is already there, so an interrupted run continues where
-it stopped and nothing finished is redone or lost; `--force` starts the workdir over.
+it stopped and nothing finished is redone or lost; `--force` starts the workdir over, removing
+only what the pipeline wrote there (the workdir's manifest, .pipeline-manifest, lists it).
+A stage is done only when all its outputs are there and whole; one that runs again makes every
+later one run again.
 """
 
 import argparse
+import contextlib
 import hashlib
 import json
 import pathlib
 import shutil
 import sys
 import time
+import zipfile
 
 import numpy as np
 
-from l2cds_jax import collect, dataset, paths, rundir, sharding, systems
+from l2cds_jax import collect, dataset, errors, paths, rundir, sharding, systems
 from l2cds_jax import config as config_lib
 from l2cds_jax.errors import UserError
 
@@ -32,6 +37,110 @@ def log(msg):
 
 def write_text(path, text):
   rundir.write_text(path, text)
+
+
+def save_array(path, **arrays):
+  """One array (.npy, under the key "a") or several (.npz), written atomically."""
+  with paths.atomic_path(path, force=True) as tmp:
+    with open(tmp, "wb") as f:
+      np.save(f, arrays["a"]) if path.suffix == ".npy" else np.savez(f, **arrays)
+
+
+MANIFEST = ".pipeline-manifest"
+# What a workdir made before the manifest existed holds: adopted as the pipeline's there.
+KNOWN = ("pipeline.json", "data", "model", "eval.json", "analysis.json", "latents.npz", "plots",
+         "videos", "summary.txt", "ablation.md", "mirror.json", "phase_offsets_", "perturbation_")
+
+
+class Manifest:
+  """The top-level entries of a workdir that the pipeline wrote, one name a line in MANIFEST:
+  all that --force may remove. An entry is recorded when it appears during a run (which holds
+  the workdir's lock), so what the user put there is never taken for the pipeline's."""
+
+  def __init__(self, workdir):
+    self.workdir, self.path = workdir, workdir / MANIFEST
+    if self.path.is_file():
+      self.names = set(self.path.read_text(errors="replace").splitlines()) - {""}
+    elif (workdir / "pipeline.json").is_file():
+      self.names = {n for n in self._names() if n in KNOWN or n.startswith(KNOWN[-2:])}
+    else:
+      self.names = set()
+    self.found = self._names() - self.names  # the user's, as the run found them
+
+  def _names(self):
+    if not self.workdir.is_dir():
+      return set()
+    return {p.name for p in self.workdir.iterdir()} - {MANIFEST, paths.LOCK}
+
+  def ours(self, path):
+    return path.name in self.names or path.name == MANIFEST
+
+  def record(self):
+    names = self.names | (self._names() - self.found)
+    if names != self.names or not self.path.is_file():
+      self.names = names
+      write_text(self.path, "".join(f"{n}\n" for n in sorted(names)))
+
+
+def intact(files):
+  """Whether every file is there and whole (a JSON parses, an .npz is a zip; a DONE marker is
+  empty, anything else is not)."""
+  for f in map(pathlib.Path, files):
+    if not f.is_file() or (f.stat().st_size == 0) != (f.name == "DONE"):
+      return False
+    if f.suffix == ".npz" and not zipfile.is_zipfile(f):
+      return False
+    if f.suffix == ".json":
+      try:
+        json.loads(f.read_text())
+      except (json.JSONDecodeError, UnicodeDecodeError, OSError):
+        return False
+  return True
+
+
+def stage_outputs(config, workdir):
+  """{stage: the files that make it done}, for the stages after training, in their order."""
+  from l2cds_jax import analysis
+
+  keys = [f"{src}_{dst}" for src, dst in analysis.ordered_pairs(config.systems)]
+  a, target = config.systems[0], "_".join(config.systems[1:])
+  plots, videos = workdir / "plots", workdir / "videos"
+  out = {"evaluate": [workdir / "eval.json"]}
+  if config.outputs.figures or config.outputs.ablation_table:
+    out["analysis"] = ([workdir / "analysis.json"] + [workdir / f"phase_offsets_{k}.npy" for k in keys]
+                       + [workdir / f"perturbation_{k}.npz" for k in keys])
+  if config.outputs.figures:
+    out["export"] = [workdir / "latents.npz"]
+    out["figures"] = [*(plots / f for f in ("latent_pca.png", "perturbation.png", "phase_offsets.png",
+                                            "latent_rollout.png", f"{a}_to_{target}.png")),
+                      videos / "latent_rollout.mp4", videos / f"{a}_to_{target}.mp4", plots / "DONE"]
+  if config.outputs.mirror:
+    out["mirror"] = [workdir / "mirror.json", plots / "wedges.png"]
+  return out
+
+
+class Plan:
+  """Which stages after training run. A stage is reused only when all its outputs are intact
+  and no stage before it ran; one that runs first removes its outputs and every later stage's
+  (so a rerun interrupted half-way cannot take a stale output for a finished one)."""
+
+  def __init__(self, outputs, retrained):
+    self.outputs, self.redo = outputs, False
+    if retrained:
+      self._invalidate(0)
+
+  def _invalidate(self, start):
+    for stage in list(self.outputs)[start:]:
+      for f in self.outputs[stage]:
+        f.unlink(missing_ok=True)
+    self.redo = True
+
+  def reuse(self, stage):
+    if not self.redo and intact(self.outputs[stage]):
+      return True
+    if not self.redo:
+      self._invalidate(list(self.outputs).index(stage))
+    return False
 
 
 def check_provenance(name, workdir, config, policies):
@@ -50,6 +159,17 @@ def check_provenance(name, workdir, config, policies):
     write_text(record, json.dumps(wanted, indent=1) + "\n")
 
 
+def _reusable_data(path, system):
+  """The dataset at `path` if it is there and whole, else None (a damaged one is said so)."""
+  if not path.exists():
+    return None
+  try:
+    return dataset.load(path, expect_dim=system.state_dim)
+  except UserError as e:
+    log(f"data: {e}; collecting it again")
+    return None
+
+
 def stage_data(config, workdir, policies):
   """{(system, split): Dataset} for splits train and test, collected or reused."""
   d = config.data
@@ -60,7 +180,8 @@ def stage_data(config, workdir, policies):
     for split, seed, episodes in (("train", d.train_seed, d.train_episodes),
                                   ("test", d.test_seed, d.test_episodes)):
       path = workdir / "data" / f"{name}_{split}.npz"
-      if path.exists():
+      reused = _reusable_data(path, system)
+      if reused is not None:
         log(f"data: reusing {path}")
       else:
         seed = int(seed + i * d.seed_stride)
@@ -69,9 +190,11 @@ def stage_data(config, workdir, policies):
                                     push_every=int(d.push_every), seed=seed).resolved(system)
         collected = collect.collect(system, policy, protocol, policy_name=policy_name)
         if sharding.is_writer():
-          dataset.save(path, collected)
+          dataset.save(path, collected, force=True)  # a damaged one of ours goes
         sharding.barrier(f"data {path}")  # a multi-host run shares its workdir
-      out[name, split] = dataset.load(path, expect_dim=system.state_dim)
+      if reused is None:
+        reused = dataset.load(path, expect_dim=system.state_dim)
+      out[name, split] = reused
   for name in config.systems:
     meta = out[name, "train"].meta
     fell, dropped = meta.get("fallen_episodes", 0), len(meta.get("dropped_episodes", []))
@@ -87,11 +210,13 @@ def stage_train(config, workdir, data):
   from l2cds_jax import train
 
   model_dir = workdir / "model"
-  if (model_dir / "DONE").exists():
+  same_data = _trained_on(model_dir, {n: data[n, "train"] for n in config.systems})
+  steps = rundir.checkpoint_steps(model_dir)
+  if (model_dir / "DONE").is_file() and same_data and steps:
     log(f"train: reusing {model_dir}")
-    return model_dir
-  checkpoints = model_dir / rundir.CHECKPOINT_DIR
-  resume = checkpoints.is_dir() and any(p.name.isdigit() for p in checkpoints.iterdir())
+    return model_dir, False
+  (model_dir / "DONE").unlink(missing_ok=True)
+  resume = same_data and bool(steps)
   t = config.train
   log(f"train: {len(config_lib.members(config))} member(s), {t.steps} steps at batch {t.batch_size}"
       + (" (resuming)" if resume else ""))
@@ -102,14 +227,25 @@ def stage_train(config, workdir, data):
   log(f"train: {time.time() - start:.0f} s")
   if sharding.is_writer():
     write_text(model_dir / "DONE", "")
-  return model_dir
+  return model_dir, True
 
 
-def stage_evaluate(config, workdir, run, data):
+def _trained_on(model_dir, datasets):
+  """Whether the run in `model_dir` was trained on exactly these datasets."""
+  from l2cds_jax import train
+
+  try:
+    saved = rundir.read_json(model_dir / "model.json", "the run's model description").get("data", {})
+  except (UserError, AttributeError):
+    return False
+  return all(saved.get(n) == train._fingerprint(d) for n, d in datasets.items())
+
+
+def stage_evaluate(config, workdir, run, data, plan):
   from l2cds_jax import evaluate
 
   out = workdir / "eval.json"
-  if not out.exists():
+  if not plan.reuse("evaluate"):
     log("evaluate: MSNN of every path, sampling floors, latent overlap")
     result = evaluate.evaluate(run, {n: data[n, "test"].s for n in config.systems},
                                references={n: data[n, "train"].s for n in config.systems})
@@ -117,13 +253,13 @@ def stage_evaluate(config, workdir, run, data):
   return rundir.read_json(out, "the evaluation")
 
 
-def stage_analysis(config, workdir, run, data):
+def stage_analysis(config, workdir, run, data, plan):
   """Phase consistency (every member), the appendix-B perturbation regression (member 0) for
   every ordered pair of systems, and the gait of member 0's decoded latent rollout."""
   from l2cds_jax import analysis, export
 
   out = workdir / "analysis.json"
-  if out.exists():
+  if plan.reuse("analysis"):
     return rundir.read_json(out, "the analysis")
   log("analysis: phase consistency, perturbation regression, latent rollout gait")
   tests = {n: data[n, "test"] for n in config.systems}
@@ -136,12 +272,12 @@ def stage_analysis(config, workdir, run, data):
                                    tests[dst].phase, member=i)
       per_member[m.name] = {**analysis.phase_consistency(off), "group": m.group}
       if i == 0:
-        np.save(workdir / f"phase_offsets_{src}_{dst}.npy", off)
+        save_array(workdir / f"phase_offsets_{src}_{dst}.npy", a=off)
     result["phase"][key] = per_member
     reg = analysis.perturbation_regression(
         run, src, dst, tests[src].s, push_index_source=systems.get(src).push_index,
         push_index_target=systems.get(dst).push_index, width=systems.get(src).push_scale or 1.0)
-    np.savez(workdir / f"perturbation_{src}_{dst}.npz", x=reg.pop("x"), y=reg.pop("y"))
+    save_array(workdir / f"perturbation_{src}_{dst}.npz", x=reg.pop("x"), y=reg.pop("y"))
     result["perturbation"][key] = reg
   start = config.systems[0]
   lat = export.export(run, {n: tests[n].s for n in config.systems}, ROLLOUT_STEPS, start)
@@ -152,11 +288,11 @@ def stage_analysis(config, workdir, run, data):
   return result
 
 
-def stage_export(config, workdir, run, data):
+def stage_export(config, workdir, run, data, plan):
   from l2cds_jax import export
 
   out = workdir / "latents.npz"
-  if not out.exists():
+  if not plan.reuse("export"):
     log(f"export: latent codes of the test states and a {ROLLOUT_STEPS}-step latent rollout")
     arrays = export.export(run, {n: data[n, "test"].s for n in config.systems}, ROLLOUT_STEPS,
                            config.systems[0])
@@ -166,13 +302,13 @@ def stage_export(config, workdir, run, data):
   return out
 
 
-def stage_figures(config, workdir, run, data, evaluation, result):
+def stage_figures(config, workdir, run, data, evaluation, result, plan):
   import jax
 
   from l2cds_jax import correspond, model, render, viz
 
   plots = workdir / "plots"
-  if (plots / "DONE").exists():
+  if plan.reuse("figures"):
     return
   plots.mkdir(parents=True, exist_ok=True)
   log("figures: latent field, perturbation, phase offsets, filmstrips, videos")
@@ -234,12 +370,12 @@ def stage_ablation_table(config, workdir, run, data, evaluation, result):
   print(text)
 
 
-def stage_mirror(config, workdir, run, data):
+def stage_mirror(config, workdir, run, data, plan):
   """The wedges' true correspondence is the mirror map: score every member against it."""
   from l2cds_jax import wedges_experiment
 
   out = workdir / "mirror.json"
-  if out.exists():
+  if plan.reuse("mirror"):
     return rundir.read_json(out, "the mirror score")
   a, b = config.systems
   result = wedges_experiment.score(run, data[a, "train"], data[b, "train"], data[a, "test"].s,
@@ -302,29 +438,58 @@ def run_experiment(name, workdir, scale="cpu", force=False, policies=None):
       raise UserError(f"--policy {system}=...: {system!r} is not a system of {name} "
                       f"({', '.join(config.systems)})")
   workdir = pathlib.Path(workdir)
-  if sharding.is_writer():
-    if force and workdir.exists():
-      shutil.rmtree(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    check_provenance(name, workdir, config, policies)
-  sharding.barrier("workdir")
+  writer = sharding.is_writer()
+  stale = _claim(workdir, force) if writer else []
+  with paths.locked(workdir, "pipeline run") if writer else contextlib.nullcontext():
+    paths.remove(stale)
+    manifest = Manifest(workdir) if writer else None
+    try:
+      if writer:
+        check_provenance(name, workdir, config, policies)
+        manifest.record()
+      sharding.barrier("workdir")
+      return _stages(name, config, workdir, policies, manifest)
+    finally:
+      if writer:
+        manifest.record()
+
+
+def _claim(workdir, force):
+  """What --force is to remove from `workdir`: only what the pipeline wrote there (a workdir
+  holding anything else is refused); a non-empty folder that is no pipeline's workdir is
+  refused too, so that the pipeline never writes among the user's files."""
+  if (workdir / "pipeline.json").is_file() and not force:
+    return []
+  return paths.claim_dir(workdir, force, Manifest(workdir).ours, "the pipeline",
+                         hint="it holds no pipeline run (no pipeline.json); choose a new or empty --workdir")
+
+
+def _stages(name, config, workdir, policies, manifest):
+  def record():
+    if manifest is not None:
+      manifest.record()
+
   start = time.time()
   data = stage_data(config, workdir, policies)
-  model_dir = stage_train(config, workdir, data)
+  record()
+  model_dir, retrained = stage_train(config, workdir, data)
+  record()
   if not sharding.is_writer():  # the other processes' share ends with training
     return None, None
   run = rundir.load_run(model_dir)
-  evaluation = stage_evaluate(config, workdir, run, data)
+  plan = Plan(stage_outputs(config, workdir), retrained)
+  evaluation = stage_evaluate(config, workdir, run, data, plan)
   result = {}
   if config.outputs.figures or config.outputs.ablation_table:
-    result = stage_analysis(config, workdir, run, data)
+    result = stage_analysis(config, workdir, run, data, plan)
   if config.outputs.figures:
-    stage_export(config, workdir, run, data)
-    stage_figures(config, workdir, run, data, evaluation, result)
+    stage_export(config, workdir, run, data, plan)
+    record()
+    stage_figures(config, workdir, run, data, evaluation, result, plan)
   if config.outputs.ablation_table:
     stage_ablation_table(config, workdir, run, data, evaluation, result)
   if config.outputs.mirror:
-    result["mirror"] = stage_mirror(config, workdir, run, data)
+    result["mirror"] = stage_mirror(config, workdir, run, data, plan)
   summary(config, workdir, data, evaluation, result)
   if config.scale != "smoke":
     publish(name, workdir)
@@ -345,7 +510,8 @@ def main(argv=None):
   parser.add_argument("--scale", choices=config_lib.SCALES, default="cpu",
                       help="cpu: sized for a 2-core CPU (default); full: the paper's scale (hours "
                            "on a CPU); smoke: a few steps of every stage, to test the pipeline")
-  parser.add_argument("--force", action="store_true", help="start the workdir over")
+  parser.add_argument("--force", action="store_true",
+                      help="start the workdir over (removes only what the pipeline wrote there)")
   parser.add_argument("--policy", action="append", default=[], metavar="SYSTEM=DIR",
                       help="collect SYSTEM with the policy in DIR (default: the shipped one)")
   sharding.add_cli_flags(parser)
@@ -353,15 +519,19 @@ def main(argv=None):
   from l2cds_jax import cache
   cache.enable()
   try:
-    sharding.initialize_from(args)
-    policies = {}
-    for system, path in dataset.parse_named_files(args.policy, "--policy").items():
-      policies[system] = str(path)
-    run_experiment(args.experiment, args.workdir, scale=args.scale, force=args.force,
-                   policies=policies)
+    with errors.sigterm_raises():
+      sharding.initialize_from(args)
+      policies = {}
+      for system, path in dataset.parse_named_files(args.policy, "--policy").items():
+        policies[system] = str(path)
+      run_experiment(args.experiment, args.workdir, scale=args.scale, force=args.force,
+                     policies=policies)
   except UserError as e:
     sys.stderr.write(f"pipeline {args.experiment}: error: {e}\n")
     return 2
+  except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: what is finished stays, temporaries go
+    sys.stderr.write(f"pipeline {args.experiment}: interrupted; run it again to continue\n")
+    return errors.exit_code(e)
   return 0
 
 

@@ -4,10 +4,31 @@ Uses mujoco.Renderer, which needs an offscreen GL: MUJOCO_GL=egl (Mesa EGL, the 
 default, set in l2cds_jax/__init__.py) or osmesa.
 """
 
+import os
+
 import mujoco
 import numpy as np
 
 from l2cds_jax import paths
+from l2cds_jax.errors import UserError
+
+
+def renderer(model, height, width):
+  """mujoco.Renderer, or a UserError that says which MUJOCO_GL to set: the GL set-up is
+  checked here, when something is rendered, not when the package is imported."""
+  import l2cds_jax
+
+  hint = "set MUJOCO_GL=egl (or osmesa) to render offscreen"
+  if l2cds_jax.BAD_MUJOCO_GL is not None:
+    raise UserError(f"MUJOCO_GL={l2cds_jax.BAD_MUJOCO_GL!r} is not a GL backend MuJoCo knows; {hint}")
+  if os.environ.get("MUJOCO_GL", "").lower() in ("disable", "disabled", "off", "false", "0"):
+    raise UserError(f"rendering is disabled (MUJOCO_GL={os.environ['MUJOCO_GL']}); {hint}")
+  try:
+    return mujoco.Renderer(model, height=height, width=width)
+  except Exception as e:  # MuJoCo raises several types when no GL context can be made
+    first = (str(e).splitlines() or [""])[0][:160]
+    raise UserError(f"cannot render with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
+                    f"({type(e).__name__}: {first}); {hint}") from None
 
 
 def render_qpos(system, qpos_seq, width=320, height=320, camera="track"):
@@ -15,12 +36,12 @@ def render_qpos(system, qpos_seq, width=320, height=320, camera="track"):
   model = system.mj_model
   data = mujoco.MjData(model)
   frames = []
-  with mujoco.Renderer(model, height=height, width=width) as renderer:
+  with renderer(model, height, width) as renderer_:
     for qpos in np.asarray(qpos_seq):
       data.qpos[:] = qpos
       mujoco.mj_forward(model, data)
-      renderer.update_scene(data, camera=camera)
-      frames.append(renderer.render().copy())
+      renderer_.update_scene(data, camera=camera)
+      frames.append(renderer_.render().copy())
   return np.stack(frames)
 
 
@@ -33,10 +54,11 @@ def qpos_from_states(system, s, root_x=None):
   return np.concatenate([x, s[:, : system.nq - 1]], axis=1)
 
 
-def save_filmstrip(frames, path, labels=None, row_labels=None):
+def save_filmstrip(frames, path, labels=None, row_labels=None, force=True):
   """Writes frames side by side into one PNG, with optional labels above each frame.
 
-  `frames` is (T, H, W, 3) for one row, or a list of such arrays for several rows."""
+  `frames` is (T, H, W, 3) for one row, or a list of such arrays for several rows. An existing
+  `path` is overwritten only with `force` (a verb passes its --force)."""
   import matplotlib
 
   matplotlib.use("Agg")
@@ -55,13 +77,14 @@ def save_filmstrip(frames, path, labels=None, row_labels=None):
       axes[r][0].text(-0.05, 0.5, row_labels[r], transform=axes[r][0].transAxes, rotation=90,
                       ha="right", va="center", fontsize=8)
   fig.tight_layout(pad=0.2)
-  with paths.atomic_path(path, force=True) as tmp:
+  with paths.atomic_path(path, force=force) as tmp:
     fig.savefig(tmp, dpi=110, format="png")
   plt.close(fig)
 
 
-def save_video(frames, path, fps=20):
-  """Writes an mp4 (imageio-ffmpeg's bundled ffmpeg) or a GIF, by the suffix of `path`."""
+def save_video(frames, path, fps=20, force=True):
+  """Writes an mp4 (imageio-ffmpeg's bundled ffmpeg) or a GIF, by the suffix of `path`; an
+  existing `path` is overwritten only with `force`."""
   import warnings
 
   import imageio.v2 as imageio
@@ -69,7 +92,7 @@ def save_video(frames, path, fps=20):
   # imageio-ffmpeg starts ffmpeg as a subprocess; the fork happens before any JAX work in the
   # child, so JAX's fork warning does not apply.
   warnings.filterwarnings("ignore", message="os.fork\\(\\) was called")
-  with paths.atomic_path(path, force=True) as tmp:
+  with paths.atomic_path(path, force=force) as tmp:
     if str(path).endswith(".gif"):
       imageio.mimsave(tmp, list(frames), format="GIF", duration=1.0 / fps, loop=0)
     else:

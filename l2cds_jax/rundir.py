@@ -33,7 +33,8 @@ CHECKPOINT_DIR = "checkpoints"
 CHECKSUMS = "checksums"  # inside CHECKPOINT_DIR: one JSON of file hashes per step
 METRICS = "metrics.jsonl"
 EVENTS_PREFIX = "events.out.tfevents."
-OUR_FILES = ("config.json", "model.json", METRICS, CHECKPOINT_DIR)
+DAMAGED_DIR = "damaged_checkpoints"  # checkpoints a resume set aside
+OUR_FILES = ("config.json", "model.json", METRICS, CHECKPOINT_DIR, DAMAGED_DIR)
 
 
 def write_text(path, text):
@@ -53,26 +54,23 @@ def read_json(path, what):
     raise UserError(f"{path}: unreadable {what} ({type(e).__name__}: {e})") from None
 
 
+def is_ours(path):
+  """Whether `path`, an entry of a run directory, is one a run writes."""
+  return path.name in OUR_FILES or path.name.startswith(EVENTS_PREFIX)
+
+
 def prepare(workdir, force, resume):
-  """The run directory, checked: --resume needs a run there; a non-empty directory needs
-  --force, which removes only what a run writes (anything else the user put there stays)."""
+  """The run directory, checked before anything is written: --resume needs a run there; a
+  non-empty directory needs --force, which may remove only what a run writes (a directory
+  holding anything else is refused). Returns (workdir, what --force is to remove once the
+  run holds the directory's lock)."""
   workdir = pathlib.Path(workdir)
   if resume:
     if not (workdir / "model.json").is_file() or not (workdir / CHECKPOINT_DIR).is_dir():
       raise UserError(f"{workdir}: no run to resume (needs model.json and {CHECKPOINT_DIR}/)")
-    return workdir
-  if workdir.exists() and not workdir.is_dir():
-    raise UserError(f"{workdir}: exists and is not a directory")
-  if workdir.is_dir() and any(workdir.iterdir()):
-    if not force:
-      raise UserError(f"{workdir}: not empty; pass --force to start over or --resume to continue")
-    for p in [workdir / n for n in OUR_FILES] + sorted(workdir.glob(EVENTS_PREFIX + "*")):
-      if p.is_dir():
-        shutil.rmtree(p)
-      elif p.exists():
-        p.unlink()
-  workdir.mkdir(parents=True, exist_ok=True)
-  return workdir
+    return workdir, []
+  return workdir, paths.claim_dir(workdir, force, is_ours, "l2cds train",
+                                  hint="pass --force to start over or --resume to continue")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -162,8 +160,10 @@ def save(mngr, state, step):
     for old in (root / CHECKSUMS).glob("*.json"):  # orbax keeps the newest two steps
       if not (root / old.stem).is_dir():
         old.unlink()
-  except OSError as e:
-    raise UserError(f"{mngr.directory}: cannot write checkpoint step {step} ({e.strerror or e})") from None
+  except (OSError, ValueError) as e:  # orbax reports a full disk as a ValueError
+    reason = getattr(e, "strerror", None) or (str(e).splitlines() or [type(e).__name__])[0][:160]
+    raise UserError(f"{mngr.directory}: cannot write checkpoint step {step} ({reason}); free "
+                    "disk space (then --resume) or choose another --workdir") from None
 
 
 def checkpoint_steps(workdir):
@@ -202,13 +202,15 @@ def restore_intact(workdir, abstract=None):
   steps = checkpoint_steps(workdir)
   if not steps:
     raise UserError(f"{workdir}: no checkpoint yet")
-  problems = []
+  problems, misfits = [], 0
   for step in steps:
     problem = _check_intact(root, step)
     if problem is None:
       try:
         restored = _restore(ocp.StandardCheckpointer(), root / str(step) / "default", abstract)
       except Exception as e:  # orbax raises many types for a damaged checkpoint
+        # Its files match their checksums (or predate them): it may be whole but not fit `abstract`.
+        misfits += (root / CHECKSUMS / f"{step}.json").is_file()
         problem = f"unreadable ({type(e).__name__}: {str(e).splitlines()[0][:100] if str(e) else ''})"
     if problem is not None:
       problems.append(f"step {step}: {problem}")
@@ -216,6 +218,9 @@ def restore_intact(workdir, abstract=None):
     if problems:
       sys.stderr.write(f"{workdir}: checkpoint {'; '.join(problems)}; using step {step}\n")
     return restored, step
+  if misfits == len(steps):
+    raise UserError(f"{workdir}: no checkpoint restores into this run's state, though their files "
+                    f"are intact (the model or optimiser differs from the saved one?): {problems[0]}")
   raise UserError(f"{workdir}: every checkpoint is damaged ({'; '.join(problems)})")
 
 
@@ -241,7 +246,7 @@ def set_aside_newer(workdir, step):
   damaged_checkpoints/, so the resumed run can write its own and nothing is deleted."""
   root = pathlib.Path(workdir) / CHECKPOINT_DIR
   for newer in [s for s in checkpoint_steps(workdir) if s > step]:
-    target = pathlib.Path(workdir) / "damaged_checkpoints" / f"{newer}-{int(time.time())}"
+    target = pathlib.Path(workdir) / DAMAGED_DIR / f"{newer}-{int(time.time())}"
     target.parent.mkdir(exist_ok=True)
     shutil.move(str(root / str(newer)), str(target))
     (root / CHECKSUMS / f"{newer}.json").unlink(missing_ok=True)

@@ -7,6 +7,7 @@ step's batch and noise depend only on the seed and the step number: a resumed ru
 same steps as an unbroken one, and a member batched with others sees what it sees alone.
 """
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -21,7 +22,7 @@ import optax
 from flax import serialization, struct
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import dataset, losses, resources, rundir, sharding
+from l2cds_jax import dataset, losses, paths, resources, rundir, sharding
 from l2cds_jax import metrics as metrics_lib
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
@@ -249,8 +250,9 @@ def _check_memory(config, spec, n_members, datasets):
                   "ask for a smaller train.batch_size or fewer members")
 
 
-def _check_resume(workdir, config, spec, prints):
-  """The scalers of the run to resume, after checking it is the same run on the same data."""
+def _check_resume(workdir, config, spec, prints, params):
+  """The scalers of the run to resume, after checking it is the same run on the same data,
+  with an optimiser whose state has the structure of the saved one."""
   stored = config_lib.from_json(json.dumps(rundir.read_json(workdir / "config.json", "the run's config")))
   a, b = dict(stored.to_dict()), dict(config.to_dict())
   a.pop("train"), b.pop("train")
@@ -263,7 +265,27 @@ def _check_resume(workdir, config, spec, prints):
   for name in spec.systems:
     if saved.get("data", {}).get(name) != prints[name]:
       raise UserError(f"{workdir}: dataset for {name!r} differs from the one this run trained on")
+  _check_optimiser(workdir, stored, config, params)
   return scalers
+
+
+def _check_optimiser(workdir, stored, config, params):
+  """Names the train.* setting whose change gives the optimiser's state another structure than
+  the checkpoint's (restoring would fail on every checkpoint, which is no damage)."""
+  def structure(c):
+    return jax.tree_util.tree_structure(jax.eval_shape(optimizer(c).init, params))
+
+  if structure(stored) == structure(config):
+    return
+  for key in sorted(k for k in config.train if stored.train.get(k) != config.train[k]):
+    trial = config_lib.from_json(config_lib.to_json(stored))
+    trial.train[key] = config.train[key]
+    if structure(trial) != structure(stored):
+      raise UserError(f"{workdir}: config train.{key}={config.train[key]!r} gives the optimiser "
+                      f"another state than the run's ({stored.train[key]!r}), so its checkpoints "
+                      f"cannot be resumed with it; resume with train.{key}={stored.train[key]!r}")
+  raise UserError(f"{workdir}: this config's optimiser state differs from the run's; resume with "
+                  "the run's train.* settings")
 
 
 def _model_json(spec, mems, scalers, datasets, prints, held):
@@ -293,7 +315,16 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
   _check_memory(config, spec, len(mems), datasets)
   mesh = sharding.mesh_for(len(mems), int(config.train.batch_size), devices)
   writer = sharding.is_writer()  # every process computes; process 0 writes
-  workdir = rundir.prepare(workdir, force, resume) if writer else pathlib.Path(workdir)
+  workdir, stale = rundir.prepare(workdir, force, resume) if writer else (pathlib.Path(workdir), [])
+  # One writer per run directory: a second `train` there is refused, not interleaved.
+  with paths.locked(workdir, "l2cds train") if writer else contextlib.nullcontext():
+    paths.remove(stale)
+    return _train(config, workdir, datasets, spec, mems, mesh, resume, progress)
+
+
+def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
+  """train(), in a checked run directory that this process holds."""
+  writer = sharding.is_writer()
   sharding.barrier("prepare")
   prints = {name: _fingerprint(datasets[name]) for name in spec.systems}
   split = {n: split_holdout(datasets[n], int(config.train.holdout_episodes)) for n in spec.systems}
@@ -301,8 +332,12 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
   datasets = {n: split[n][0] for n in spec.systems}
   state, hp, kw = setup(config, mesh)
   if resume:  # every check before anything of the run is changed
-    scalers = _check_resume(workdir, config, spec, prints)
+    member0 = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), state.params)
+    scalers = _check_resume(workdir, config, spec, prints, member0)
     restored, done = rundir.restore_intact(workdir, rundir.abstract_of(serialization.to_state_dict(state)))
+    if done > config.train.steps:  # config.json would record steps the run went past
+      raise UserError(f"{workdir}: the run is at step {done}, past train.steps={config.train.steps}; "
+                      f"ask for at least {done} steps")
     state = place_members(serialization.from_state_dict(state, restored), mesh)
     sharding.barrier("restored")
     if writer:

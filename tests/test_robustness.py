@@ -318,3 +318,215 @@ def test_fuzz_every_verb_ends_in_0_or_2(files, trained, tmp_path, capsys):
                                *_data_args(files), *TINY, f"--config.{key}={value}"])
     assert rc in (0, 2), (key, value, err)
   assert paths.REPO_DIR.is_dir()
+
+
+# ---------------------------------------------------------------------------------------------
+# Nothing lost, second round (issue 21): --force, locks, overwrites, paths, signals, settings
+
+
+def _snapshot(root):
+  """{relative path: bytes} of every file below `root`, to show a refusal changed nothing."""
+  root = pathlib.Path(root)
+  return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _pipeline_refused(capsys, argv, *needles):
+  from l2cds_jax import pipeline
+  capsys.readouterr()
+  rc = pipeline.main([str(a) for a in argv])
+  err = capsys.readouterr().err
+  assert rc == 2 and "Traceback" not in err and err.count("\n") == 1, err
+  for n in needles:
+    assert n in err, err
+  return err
+
+
+def test_pipeline_force_removes_only_what_the_pipeline_wrote(tmp_path, capsys):
+  from l2cds_jax import pipeline
+  work = tmp_path / "w"
+  (work / "data").mkdir(parents=True)
+  (work / "data" / "a.npz").write_bytes(b"ours")
+  (work / "pipeline.json").write_text("{}")
+  (work / pipeline.MANIFEST).write_text("data\npipeline.json\n")
+  (work / "notes.txt").write_text("the user's")
+  before = _snapshot(tmp_path)
+  _pipeline_refused(capsys, ["wedges", "--workdir", work, "--scale", "smoke", "--force"],
+                    "notes.txt", "did not write")
+  assert _snapshot(tmp_path) == before
+  (work / "notes.txt").unlink()
+  paths.remove(pipeline._claim(work, force=True))
+  assert list(work.iterdir()) == []
+  # A folder that is no pipeline's workdir (the current folder, say) is refused with or
+  # without --force, and left as it was.
+  mine = tmp_path / "mine"
+  mine.mkdir()
+  (mine / "README.md").write_text("mine")
+  before = _snapshot(tmp_path)
+  _pipeline_refused(capsys, ["wedges", "--workdir", mine, "--scale", "smoke"], "not empty")
+  _pipeline_refused(capsys, ["wedges", "--workdir", mine, "--scale", "smoke", "--force"], "README.md")
+  assert _snapshot(tmp_path) == before
+
+
+def test_a_workdir_that_is_a_file_or_below_one(files, tmp_path, capsys):
+  blocker = tmp_path / "a_file"
+  blocker.write_text("keep")
+  for workdir, needle in ((blocker, "is a file"), (blocker / "run", "lies below")):
+    _refused(capsys, ["train", "--config", "wedges", "--workdir", workdir, "--no-progress",
+                      *_data_args(files), *TINY], needle)
+    _pipeline_refused(capsys, ["wedges", "--workdir", workdir, "--scale", "smoke"], needle)
+  assert blocker.read_text() == "keep"
+
+
+def test_a_run_directory_has_one_writer(files, trained, tmp_path, capsys):
+  run = _copy(trained, tmp_path)
+  before = _snapshot(run)
+  with paths.locked(run, "l2cds train"):
+    _refused(capsys, ["train", "--workdir", run, "--resume", "--no-progress", *_data_args(files)],
+             "in use by another l2cds train", f"process {os.getpid()}")
+    _pipeline_refused(capsys, ["wedges", "--workdir", run / "..", "--scale", "smoke"], "not empty")
+  assert _snapshot(run) == before and not (run / paths.LOCK).exists()  # released
+  work = tmp_path / "pipe"
+  with paths.locked(work, "pipeline run"):
+    _pipeline_refused(capsys, ["wedges", "--workdir", work, "--scale", "smoke"], "in use")
+  # A lock file left by a killed process holds no lock: the next writer goes ahead.
+  (work / paths.LOCK).write_text("process 999999 on elsewhere\n")
+  with paths.locked(work, "pipeline run"):
+    pass
+  assert list(work.iterdir()) == []
+
+
+def test_outputs_are_not_overwritten_without_force(tmp_path, capsys):
+  for flag in ("--json", "--png", "--mp4"):
+    existing = tmp_path / f"mine{flag[2:]}"
+    existing.write_text("mine")
+    _refused(capsys, ["policy", "evaluate", "--system", "walker2d", "--policy", "reference",
+                      "--episodes", 1, "--steps", 100, flag, existing], str(existing), "--force")
+    assert existing.read_text() == "mine"
+  out = tmp_path / "policy"
+  out.mkdir()
+  (out / "progress.jsonl").write_text('{"step": 1}\n')
+  _refused(capsys, ["policy", "train", "--system", "walker2d", "--out", out], "not empty", "--force")
+  (out / "notes.txt").write_text("mine")
+  before = _snapshot(out)
+  _refused(capsys, ["policy", "train", "--system", "walker2d", "--out", out, "--force",
+                    "--config.num_timesteps=0"], "num_timesteps")  # the config first
+  _refused(capsys, ["policy", "train", "--system", "walker2d", "--out", out, "--force"], "notes.txt")
+  assert _snapshot(out) == before
+  # collect: a link counts as a file; with --force the data go where it points, the link stays.
+  target, link = tmp_path / "target.npz", tmp_path / "link.npz"
+  link.symlink_to(target)
+  _refused(capsys, ["collect", "--system", "wedges_a", "--episodes", 2, "--horizon", 5, "--out", link],
+           "exists", "--force")
+  assert link.is_symlink() and not target.exists()
+  rc, _, err = _run(capsys, ["collect", "--system", "wedges_a", "--episodes", 2, "--horizon", 5,
+                             "--out", link, "--force"])
+  assert rc == 0, err
+  assert link.is_symlink() and np.load(target)["s"].shape == (10, 2)
+
+
+@pytest.mark.parametrize("override,needle", [
+    ("--config.num_envs=0", "num_envs"),
+    ("--config.num_minibatches=3", "multiple of num_envs"),
+    ("--config.learning_rate=-1", "learning_rate"),
+    ("--config.policy_hidden=(0,)", "policy_hidden[0]"),
+    ("--config.backend='gpu'", "backend"),
+    ("--config.discounting=1.5", "discounting"),
+    ("--config.restore_from='nowhere'", "restore_from"),
+])
+def test_policy_train_checks_its_config_before_its_output(tmp_path, capsys, override, needle):
+  _refused(capsys, ["policy", "train", "--system", "walker2d", "--out", tmp_path / "p", override], needle)
+  assert not (tmp_path / "p").exists()
+
+
+def test_config_is_an_experiment_name_or_a_py_file(trained, tmp_path, capsys, monkeypatch):
+  from l2cds_jax import config as config_lib
+  _refused(capsys, ["train", "--config", trained / "config.json", "--workdir", tmp_path / "w"],
+           "neither an experiment", "--resume")
+  monkeypatch.chdir(tmp_path)
+  pathlib.Path("wedges").write_text("not a config")  # named like an experiment: no shadow
+  assert config_lib.resolve("wedges") == paths.EXPERIMENTS_DIR / "wedges.py"
+  pathlib.Path("mine.py").write_text("x = 1\n")
+  _refused(capsys, ["train", "--config", "mine.py", "--workdir", tmp_path / "w"], "get_config")
+  assert not (tmp_path / "w").exists()
+
+
+def test_a_stage_is_done_only_when_all_its_outputs_are(tmp_path):
+  from l2cds_jax import pipeline
+  outputs = {"analysis": [tmp_path / "analysis.json", tmp_path / "phase_offsets_a_b.npy"],
+             "figures": [tmp_path / "plots" / "x.png", tmp_path / "plots" / "DONE"]}
+  (tmp_path / "plots").mkdir()
+  for files in outputs.values():
+    for f in files:
+      f.write_text("" if f.name == "DONE" else "{}")
+  assert pipeline.Plan(outputs, retrained=False).reuse("analysis")
+  (tmp_path / "phase_offsets_a_b.npy").unlink()  # an intermediate file lost
+  plan = pipeline.Plan(outputs, retrained=False)
+  assert not plan.reuse("analysis") and not plan.reuse("figures")
+  # Redoing a stage removes the later stages' outputs first: a rerun cannot skip them.
+  assert not (tmp_path / "plots" / "DONE").exists() and not (tmp_path / "analysis.json").exists()
+  (tmp_path / "analysis.json").write_text("{not json")
+  assert not pipeline.intact([tmp_path / "analysis.json"])
+
+
+def test_sigterm_removes_temporaries_and_says_interrupted(tmp_path, capsys, monkeypatch):
+  import signal
+  from l2cds_jax import dataset
+
+  def killed(*_, **__):
+    os.kill(os.getpid(), signal.SIGTERM)
+  monkeypatch.setattr(dataset.np, "savez", killed)
+  rc, _, err = _run(capsys, ["collect", "--system", "wedges_a", "--episodes", 2, "--horizon", 5,
+                             "--out", tmp_path / "a.npz"])
+  monkeypatch.undo()
+  assert rc == 128 + signal.SIGTERM and err.strip() == "l2cds collect: interrupted", err
+  assert list(tmp_path.iterdir()) == []  # no hidden temporary left
+
+
+def test_ctrl_c_in_the_pipeline_is_one_line(tmp_path, capsys, monkeypatch):
+  from l2cds_jax import pipeline
+
+  def interrupted(*_):
+    raise KeyboardInterrupt
+  monkeypatch.setattr(pipeline, "stage_data", interrupted)
+  capsys.readouterr()
+  assert pipeline.main(["wedges", "--workdir", str(tmp_path / "w"), "--scale", "smoke"]) == 130
+  err = capsys.readouterr().err
+  assert "interrupted" in err and "Traceback" not in err and err.count("\n") == 1, err
+  assert not (tmp_path / "w" / paths.LOCK).exists()
+
+
+def test_a_bad_mujoco_gl_breaks_only_rendering(tmp_path, monkeypatch):
+  import subprocess
+  import sys
+  import l2cds_jax
+  from l2cds_jax import render
+  from l2cds_jax.errors import UserError
+  env = dict(os.environ, MUJOCO_GL="bogus")
+  done = subprocess.run([sys.executable, "-c", "import l2cds_jax, mujoco, l2cds_jax.render; "
+                         "print(l2cds_jax.BAD_MUJOCO_GL)"], env=env, capture_output=True, text=True,
+                        cwd=paths.REPO_DIR, timeout=120)
+  assert done.returncode == 0 and done.stdout.strip() == "bogus", done.stderr
+  monkeypatch.setattr(l2cds_jax, "BAD_MUJOCO_GL", "bogus")
+  with pytest.raises(UserError, match="MUJOCO_GL='bogus'.*egl"):
+    render.renderer(None, 10, 10)
+
+
+def test_a_full_disk_during_a_checkpoint_save_is_one_line(files, tmp_path, capsys, monkeypatch):
+  import orbax.checkpoint as ocp
+
+  def full(*_, **__):
+    raise ValueError("[Errno 28] No space left on device")
+  monkeypatch.setattr(ocp.CheckpointManager, "save", full)
+  _refused(capsys, ["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress",
+                    *_data_args(files), *TINY], "cannot write checkpoint step 5", "No space left")
+  assert not (tmp_path / "w" / paths.LOCK).exists()
+
+
+def test_resume_names_the_setting_that_changed_the_optimiser(files, trained, tmp_path, capsys):
+  run = _copy(trained, tmp_path)
+  before = _snapshot(run)
+  _refused(capsys, ["train", "--workdir", run, "--resume", "--no-progress", *_data_args(files),
+                    "--config.train.decoder_lr_scale=2.0"], "train.decoder_lr_scale", "resume with")
+  _refused(capsys, ["train", "--workdir", run, "--resume", "--no-progress", *_data_args(files),
+                    "--config.train.steps=5"], "step 10", "train.steps=5")
+  assert _snapshot(run) == before

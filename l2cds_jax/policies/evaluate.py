@@ -103,6 +103,8 @@ def evaluate_cli(args):
     raise UserError(f"need --episodes >= 1 and --steps > {2 * protocol.BURN_IN}")
   if args.push_every < 0:
     raise UserError(f"--push-every must be at least 0 (0: no pushes), got {args.push_every}")
+  force = getattr(args, "force", False)
+  paths.refuse_existing([args.json, args.png, args.mp4], force)  # before minutes of rollouts
   system = systems.get(args.system)
   from l2cds_jax.collect import resolve_policy
   policy, name = resolve_policy(system, args.policy)
@@ -112,8 +114,7 @@ def evaluate_cli(args):
             "action_noise": system.action_noise, "push_scale": system.push_scale,
             "push_period": args.push_every, **metrics(system, qp, qv, fl)}
   if args.json:
-    pathlib.Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    with paths.atomic_path(args.json, force=True) as tmp:
+    with paths.atomic_path(args.json, force=force) as tmp:
       pathlib.Path(tmp).write_text(json.dumps(result, indent=2) + "\n")
   if args.png or args.mp4:
     from l2cds_jax import render
@@ -121,7 +122,8 @@ def evaluate_cli(args):
     if args.png:  # 10 snapshots 2 control steps apart (one cycle), after the burn-in
       shown = protocol.BURN_IN + 2 * np.arange(10)
       render.save_filmstrip(render.render_qpos(system, qp[ep, shown], 240, 320), args.png,
-                            labels=[f"t={t}" for t in shown])
+                            labels=[f"t={t}" for t in shown], force=force)
     if args.mp4:  # 15 s in real time (20 control steps per second)
-      render.save_video(render.render_qpos(system, qp[ep, : min(len(qp[ep]), 301)]), args.mp4)
+      render.save_video(render.render_qpos(system, qp[ep, : min(len(qp[ep]), 301)]), args.mp4,
+                        force=force)
   return result
