@@ -83,8 +83,8 @@ def refuse_existing(outputs, force):
   link, even a dangling one, included) is refused unless `force`."""
   from l2cds_jax.errors import UserError
 
-  for path in outputs:
-    if path is not None and (pathlib.Path(path).exists() or pathlib.Path(path).is_symlink()) and not force:
+  for path in map(pathlib.Path, filter(None, outputs)):
+    if (path.exists() or path.is_symlink()) and not force:
       raise UserError(f"{path} exists; pass --force to overwrite it")
 
 

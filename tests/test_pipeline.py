@@ -22,6 +22,7 @@ def test_pipeline_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
   assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "smoke"]) == 0
   second = capsys.readouterr().out
   assert "reusing" in second and "collecting" not in second
+  assert "evaluate:" not in second and "analysis:" not in second and "figures:" not in second
   # A workdir made at one scale is not silently reused at another.
   assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "cpu"]) == 2
   err = capsys.readouterr().err
@@ -62,3 +63,17 @@ def test_wedges_pipeline_smoke_scores_the_mirror(tmp_path, capsys):
   assert set(evaluation["floors"]) == {"wedges_a", "wedges_b"}
   assert "ratio" in evaluation["paths"]["wedges_a>wedges_b"]
   assert "latent 5-NN accuracy" in capsys.readouterr().out
+  # A stage is done only when all its outputs are: a lost figure redoes the mirror stage.
+  (workdir / "plots" / "wedges.png").unlink()
+  assert pipeline.main(["wedges", "--workdir", str(workdir), "--scale", "smoke"]) == 0
+  assert (workdir / "plots" / "wedges.png").stat().st_size > 0
+  assert "train: reusing" in capsys.readouterr().out
+  # --force removes what the pipeline wrote (its manifest), and nothing else.
+  written = set((workdir / pipeline.MANIFEST).read_text().split())
+  assert {"data", "model", "eval.json", "mirror.json", "plots", "pipeline.json"} <= written
+  (workdir / "notes.txt").write_text("mine")
+  assert pipeline.main(["wedges", "--workdir", str(workdir), "--scale", "smoke", "--force"]) == 2
+  assert "notes.txt" in capsys.readouterr().err
+  (workdir / "notes.txt").unlink()
+  assert pipeline.main(["wedges", "--workdir", str(workdir), "--scale", "smoke", "--force"]) == 0
+  assert "collecting" in capsys.readouterr().out

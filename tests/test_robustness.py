@@ -530,3 +530,37 @@ def test_resume_names_the_setting_that_changed_the_optimiser(files, trained, tmp
   _refused(capsys, ["train", "--workdir", run, "--resume", "--no-progress", *_data_args(files),
                     "--config.train.steps=5"], "step 10", "train.steps=5")
   assert _snapshot(run) == before
+
+
+PPO_KEYS = ["num_envs", "num_minibatches", "batch_size", "num_timesteps", "learning_rate", "discounting",
+            "policy_hidden", "backend", "seed", "max_grad_norm", "walk_timesteps", "restore_from",
+            "mirror", "num_evals", "episode_length", "no_such_key"]
+
+
+def test_fuzz_policy_train_and_the_pipeline_end_in_2(tmp_path, capsys):
+  from l2cds_jax import pipeline
+  rng = np.random.default_rng(1)
+  blocker = tmp_path / "a_file"  # --out: a config that passes every check still trains nothing
+  blocker.write_text("keep")
+  for i in range(25):
+    key, value = PPO_KEYS[int(rng.integers(len(PPO_KEYS)))], NASTY[int(rng.integers(len(NASTY)))]
+    rc, _, err = _run(capsys, ["policy", "train", "--system", "walker2d", "--out", blocker,
+                               f"--config.{key}={value}"])
+    assert rc == 2 and err.count("\n") == 1, (key, value, err)
+  mine = tmp_path / "mine"
+  mine.mkdir()
+  (mine / "notes.txt").write_text("mine")
+  workdirs = [blocker, blocker / "below", mine, tmp_path]
+  extras = [[], ["--force"], ["--policy", "walker2d"], ["--policy", "nope=x"], ["--scale", "big"]]
+  for i in range(12):
+    argv = ["wedges" if rng.integers(4) else "nope", "--workdir", workdirs[int(rng.integers(len(workdirs)))],
+            "--scale", "smoke", *extras[int(rng.integers(len(extras)))]]
+    capsys.readouterr()
+    try:
+      rc = pipeline.main([str(a) for a in argv])
+    except SystemExit as e:  # argparse's usage errors: one line, code 2
+      rc = e.code
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err and err.count("\n") == 1, (argv, err)
+  assert blocker.read_text() == "keep" and (mine / "notes.txt").read_text() == "mine"
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "mine"]
