@@ -9,9 +9,11 @@ import time
 from l2cds_jax import paths, protocol
 from l2cds_jax.errors import UserError
 
-# What `policy train` writes into --out (policies/train.py, policies/checkpoint.py).
+# What `policy train` writes in --out (policies/train.py, policies/checkpoint.py), and the
+# evaluations `make policies` writes beside it (stale once the policy is retrained, so --force
+# removes them too).
 OURS = ("checkpoint", ".checkpoint.tmp", ".checkpoint.old", "config.json", "progress.jsonl",
-        "summary.json", "COMMAND.txt", "walk")
+        "summary.json", "COMMAND.txt", "walk", "evaluation.json", "evaluation_walk.json")
 
 
 def _ours(path):
