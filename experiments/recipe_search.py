@@ -79,6 +79,14 @@ VARIANTS = {
     "original_warmup_nn10_noise0": {"loss.reduction": "original", "loss.weights.speed": 1.0,
                                     "loss.dynamics_start": 4000, "loss.weights.nn": 10.0,
                                     "loss.noise": 0.0},
+    # Round 4, on the symmetric policies' walking-only data: at the switch to FD/PV the speed
+    # term jumped from 2e-5 to 1.35 and the codes split (held-out 5-NN 0.77 -> 0.96): during
+    # the warm-up it alone trains F, to steps of norm 1 that the data's latent steps need not
+    # have. Schedule it with FD/PV, or ramp the switch.
+    "original_warmup_speedsched": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                                   "loss.dynamics_start": 4000, "loss.speed_with_dynamics": True},
+    "original_warmup_ramp2k": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                               "loss.dynamics_start": 4000, "loss.dynamics_ramp": 2000},
 }
 
 

@@ -8,7 +8,8 @@ A config file defines `get_config()` returning an ml_collections ConfigDict with
   loss         weights {ae, nn, fd, pv, speed}, noise (σ), nn_block, reduction ("paper":
                sums over coordinates; "original": AE/FD/PV means, as the paper's code),
                dynamics_start / dynamics_ramp (FD and PV weigh 0 before step dynamics_start,
-               then ramp linearly to their weights over dynamics_ramp steps)
+               then ramp linearly to their weights over dynamics_ramp steps),
+               speed_with_dynamics (the speed term follows that schedule too)
   train        steps, batch_size, lr, lr_schedule ("constant" | "cosine"), lr_final (the
                cosine's final fraction of lr), decoder_lr_scale (the decoders' step size
                relative to lr), log_every, checkpoint_every, holdout_episodes
@@ -52,7 +53,7 @@ def base_config() -> ml_collections.ConfigDict:
       encoder_out="tanh", decoder_out="none", dynamics_out="tanh"))
   c.loss = ml_collections.ConfigDict(dict(
       weights=dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0), noise=0.0, nn_block=256,
-      reduction="paper", dynamics_start=0, dynamics_ramp=0))
+      reduction="paper", dynamics_start=0, dynamics_ramp=0, speed_with_dynamics=False))
   c.train = ml_collections.ConfigDict(dict(
       steps=10_000, batch_size=4096, lr=3e-4, lr_schedule="constant", lr_final=0.1, decoder_lr_scale=1.0,
       log_every=100, checkpoint_every=1000, holdout_episodes=5, eval_every=500))
@@ -356,6 +357,8 @@ def validate(config):
   for k in ("dynamics_start", "dynamics_ramp"):
     _number(f"loss.{k}", loss[k], integer=True, lo=0, hi=10 ** 9)
   _number("loss.nn_block", loss.nn_block, integer=True, lo=1, hi=2 ** 20)
+  if not isinstance(loss.speed_with_dynamics, bool):
+    raise UserError(f"config loss.speed_with_dynamics: must be true or false, got {loss.speed_with_dynamics!r}")
   if "data" in config:
     d = config.data
     for k in ("train_episodes", "horizon", "test_episodes"):

@@ -72,7 +72,7 @@ def step_kwargs(config, opt=None, batch_size=None, mesh=None):
   return dict(spec=model_lib.Spec.from_config(config), opt=opt or optimizer(config),
               batch_size=int(batch_size or config.train.batch_size), nn_block=int(loss.nn_block),
               reduction=str(loss.reduction), dynamics_start=int(loss.dynamics_start),
-              dynamics_ramp=int(loss.dynamics_ramp),
+              dynamics_ramp=int(loss.dynamics_ramp), speed_with_dynamics=bool(loss.speed_with_dynamics),
               batch_sharding=None if mesh is None else sharding.batch_sharding(mesh))
 
 
@@ -150,12 +150,14 @@ def sample_batch(data, key, batch_size, systems, batch_sharding=None):
 
 
 def member_step(state, data, hp, *, spec, opt, batch_size, nn_block, reduction="paper",
-                dynamics_start=0, dynamics_ramp=0, batch_sharding=None):
+                dynamics_start=0, dynamics_ramp=0, speed_with_dynamics=False, batch_sharding=None):
   """One optimiser step of one member (unbatched). Returns (state, metrics)."""
   k_sample, k_noise = jax.random.split(jax.random.fold_in(state.key, state.step))
   batch = sample_batch(data, k_sample, batch_size, spec.systems, batch_sharding)
   factor = dynamics_factor(state.step, dynamics_start, dynamics_ramp)
   weights = dict(hp.weights, fd=hp.weights["fd"] * factor, pv=hp.weights["pv"] * factor)
+  if speed_with_dynamics:  # the speed term shapes F's steps, which only FD ties to the data
+    weights["speed"] = hp.weights["speed"] * factor
   loss_fn = functools.partial(losses.l2cds_loss, spec=spec, weights=weights, noise=hp.noise,
                               nn_block=nn_block, reduction=reduction)
   (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, k_noise)

@@ -177,6 +177,25 @@ def test_warmup_runs_without_dynamics_terms_first(wedges):
   assert not all(np.allclose(a, b) for a, b in zip(_leaves(warm.params), _leaves(zero.params)))
 
 
+def test_speed_term_can_follow_the_dynamics_schedule(wedges):
+  """With loss.speed_with_dynamics, a warm-up step also leaves the speed term out: it equals the
+  step of the same member with FD, PV and speed weighted 0; without it, the speed term pulls."""
+  def step(speed_weight, scheduled, weights=None):
+    config = core_helpers.tiny_config()
+    config.loss.dynamics_start = 5
+    config.loss.speed_with_dynamics = scheduled
+    config.members = [dict(name="run", seed=0, weights=dict(weights or {}, speed=speed_weight))]
+    state, data, hp, kw = _setup(config, wedges)
+    return jax.jit(lambda st: train.batched_step(st, data, hp, **kw))(state)[0]
+
+  scheduled = step(1.0, True)
+  none = step(0.0, False, dict(fd=0.0, pv=0.0))
+  for a, b in zip(_leaves(scheduled.params), _leaves(none.params)):
+    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+  unscheduled = step(1.0, False)
+  assert not all(np.allclose(a, b) for a, b in zip(_leaves(unscheduled.params), _leaves(none.params)))
+
+
 def test_cosine_schedule_decays_to_its_final_fraction():
   config = core_helpers.tiny_config(steps=100, lr_schedule="cosine", lr=1e-3, lr_final=0.1)
   lr = train.learning_rate(config)
