@@ -89,8 +89,9 @@ def episode(system, policy, rng, *, burn_in, horizon, action_noise, push_every, 
   k_reset, k_run = jax.random.split(rng)
   # Every start state the episode may need, drawn up front: the first reset's key is the one a
   # plain episode uses, so an episode that never falls is the same with or without resets.
+  spare = max_resets if reset_on_fall else 0  # recording through falls never restarts
   starts = jax.vmap(system.reset)(jnp.concatenate(
-      [k_reset[None], jax.random.split(jax.random.fold_in(k_reset, 1), max_resets)]))
+      [k_reset[None], jax.random.split(jax.random.fold_in(k_reset, 1), spare)]))
   first = _pick(starts, 0)
   d = first.s.shape[-1]
   buf = (jnp.zeros((horizon, d), first.s.dtype), jnp.zeros((horizon, d), first.s.dtype),
@@ -118,7 +119,7 @@ def episode(system, policy, rng, *, burn_in, horizon, action_noise, push_every, 
     b_next = b_next.at[i].set(jnp.where(record, nxt.s, b_next[i]))
     b_phase = b_phase.at[i].set(jnp.where(record, state.phase, b_phase[i]))
     resets = resets + fell
-    restart = _pick(starts, jnp.minimum(resets, max_resets))
+    restart = _pick(starts, jnp.minimum(resets, spare))
     state = _where(fell, restart, nxt)
     return state, step + 1, n + record, resets, bad, (b_s, b_next, b_phase)
 

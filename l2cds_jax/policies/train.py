@@ -67,13 +67,10 @@ def stages(cfg, out_dir):
 
 
 def train_and_save(cfg, out_dir, log=print):
-  """Trains every stage of `cfg` into `out_dir`; returns the last stage's summary, with the
-  summed wall time and env steps of all stages."""
+  """Trains every stage of `cfg` (checked by policies.cli.validate) into `out_dir`; returns the
+  last stage's summary, with the summed wall time and env steps of all stages."""
   if cfg.system not in BIPEDS:
     raise UserError(f"policy training is for the bipeds {BIPEDS}, not {cfg.system!r}")
-  if cfg.get("restore_from") and int(cfg.get("walk_timesteps", 0)) > 0:
-    raise UserError("restore_from and walk_timesteps exclude each other: the walking stage "
-                    "starts from fresh networks")
   plan = stages(cfg, out_dir)
   total_s, total_steps, summary = 0.0, 0, {}
   for i, (stage_cfg, stage_dir) in enumerate(plan):
