@@ -104,7 +104,9 @@ def at_scale(config, scale, cpu):
 
 
 def experiment_names():
-  return sorted(p.stem for p in paths.EXPERIMENTS_DIR.glob("*.py"))
+  """The experiments: files of experiments/ that define get_config (not its helper scripts)."""
+  return sorted(p.stem for p in paths.EXPERIMENTS_DIR.glob("*.py")
+                if "\ndef get_config(" in p.read_text())
 
 
 def resolve(spec: str) -> pathlib.Path:

@@ -445,6 +445,8 @@ def test_config_is_an_experiment_name_or_a_py_file(trained, tmp_path, capsys, mo
   monkeypatch.chdir(tmp_path)
   pathlib.Path("wedges").write_text("not a config")  # named like an experiment: no shadow
   assert config_lib.resolve("wedges") == paths.EXPERIMENTS_DIR / "wedges.py"
+  # experiments/ also holds scripts (the recipe search): they are not offered as experiments.
+  assert "wedges" in config_lib.experiment_names() and "recipe_search" not in config_lib.experiment_names()
   pathlib.Path("mine.py").write_text("x = 1\n")
   _refused(capsys, ["train", "--config", "mine.py", "--workdir", tmp_path / "w"], "get_config")
   assert not (tmp_path / "w").exists()

@@ -81,7 +81,7 @@ def train_and_save(cfg, out_dir, log=print):
     total_s += summary["wall_s"]
     total_steps += summary.get("step", 0)
   summary.update(total_wall_s=round(total_s, 1), total_steps=total_steps, stages=len(plan))
-  (pathlib.Path(out_dir) / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+  rundir.write_text(pathlib.Path(out_dir) / "summary.json", json.dumps(summary, indent=2) + "\n")
   return summary
 
 
@@ -152,5 +152,5 @@ def train_stage(cfg, out_dir, log=print):
   step = int(last.get("step", cfg.num_timesteps))
   checkpoint.save(out_dir, params, step, env.observation_size, env.action_size, cfg)
   summary = dict(last, wall_s=round(time.time() - t0, 1))
-  (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+  rundir.write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
   return summary
