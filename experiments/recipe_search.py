@@ -87,6 +87,14 @@ VARIANTS = {
                                    "loss.dynamics_start": 4000, "loss.speed_with_dynamics": True},
     "original_warmup_ramp2k": {"loss.reduction": "original", "loss.weights.speed": 1.0,
                                "loss.dynamics_start": 4000, "loss.dynamics_ramp": 2000},
+    # Round 5: the new data's codes after the switch jump between far-apart points from one
+    # step to the next (lag-1 correlation 0.3-0.6 in most latent dimensions; a smooth period-20
+    # cycle has 0.95): the speed term asks for steps of length 1 in the (-1, 1) box, which a
+    # smooth cycle there cannot take. Ask for shorter steps, or for none.
+    "original_warmup_speed0": {"loss.reduction": "original", "loss.weights.speed": 0.0,
+                               "loss.dynamics_start": 4000},
+    "original_warmup_target0.25": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                                   "loss.dynamics_start": 4000, "loss.speed_target": 0.25},
 }
 
 

@@ -9,12 +9,15 @@ A config file defines `get_config()` returning an ml_collections ConfigDict with
                sums over coordinates; "original": AE/FD/PV means, as the paper's code),
                dynamics_start / dynamics_ramp (FD and PV weigh 0 before step dynamics_start,
                then ramp linearly to their weights over dynamics_ramp steps),
-               speed_with_dynamics (the speed term follows that schedule too)
+               speed_with_dynamics (the speed term follows that schedule too), speed_target
+               (the mean latent step length ‖F‖ the speed term asks for; the original code's 1)
   train        steps, batch_size, lr, lr_schedule ("constant" | "cosine"), lr_final (the
                cosine's final fraction of lr), decoder_lr_scale (the decoders' step size
                relative to lr), log_every, checkpoint_every, holdout_episodes
                (the last episodes of each dataset, not trained on), eval_every (how often the
-               held-out latent overlap is logged)
+               held-out latent overlap is logged), members_loop ("vmap": the members batched
+               into one program's products; "map": one member after another inside the same
+               jitted program; the same numbers either way, whichever is faster on the device)
   seed         the seed of a lone run
   members      [] for one run; or a list of {name, seed, group?, weights?, noise?} trained
                together in one vmapped program (weights/noise default to `loss`)
@@ -37,6 +40,7 @@ LOSS_TERMS = ("ae", "nn", "fd", "pv", "speed")
 ACTIVATIONS = ("relu", "leaky_relu", "tanh", "elu", "gelu", "silu")
 SQUASHES = ("tanh", "none")
 LR_SCHEDULES = ("constant", "cosine")
+MEMBERS_LOOPS = ("vmap", "map")  # how a step runs its members (train.batched_step)
 REDUCTIONS = ("paper", "original")  # how losses reduce over coordinates (losses.py)
 
 
@@ -53,10 +57,11 @@ def base_config() -> ml_collections.ConfigDict:
       encoder_out="tanh", decoder_out="none", dynamics_out="tanh"))
   c.loss = ml_collections.ConfigDict(dict(
       weights=dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0), noise=0.0, nn_block=256,
-      reduction="paper", dynamics_start=0, dynamics_ramp=0, speed_with_dynamics=False))
+      reduction="paper", dynamics_start=0, dynamics_ramp=0, speed_with_dynamics=False,
+      speed_target=1.0))
   c.train = ml_collections.ConfigDict(dict(
       steps=10_000, batch_size=4096, lr=3e-4, lr_schedule="constant", lr_final=0.1, decoder_lr_scale=1.0,
-      log_every=100, checkpoint_every=1000, holdout_episodes=5, eval_every=500))
+      log_every=100, checkpoint_every=1000, holdout_episodes=5, eval_every=500, members_loop="vmap"))
   c.members = []
   # What the experiment pipeline collects (l2cds_jax/pipeline.py; `l2cds train` ignores it):
   # the protocol of collect.py; system i collects with seed + i * seed_stride.
@@ -352,6 +357,7 @@ def validate(config):
   if not _number("train.lr", t.lr, lo=0.0) > 0:
     raise UserError(f"config train.lr: must be > 0, got {t.lr}")
   _choice("train.lr_schedule", t.lr_schedule, LR_SCHEDULES)
+  _choice("train.members_loop", t.members_loop, MEMBERS_LOOPS)
   _number("train.lr_final", t.lr_final, lo=0.0, hi=1.0)
   _number("train.decoder_lr_scale", t.decoder_lr_scale, lo=1e-6, hi=1e3)
   loss = config.loss
@@ -359,6 +365,7 @@ def validate(config):
   for k in ("dynamics_start", "dynamics_ramp"):
     _number(f"loss.{k}", loss[k], integer=True, lo=0, hi=10 ** 9)
   _number("loss.nn_block", loss.nn_block, integer=True, lo=1, hi=2 ** 20)
+  _number("loss.speed_target", loss.speed_target, lo=0.0)
   if not isinstance(loss.speed_with_dynamics, bool):
     raise UserError(f"config loss.speed_with_dynamics: must be true or false, got {loss.speed_with_dynamics!r}")
   if "data" in config:

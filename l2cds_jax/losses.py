@@ -126,14 +126,19 @@ def pv_loss(z, z_next, *, over="sum"):
   return loss, {"pv": loss}
 
 
-def speed_loss(dz):
+def speed_loss(dz, target=1.0):
   """The original code's extra term for one system, (mean ‖F(z)‖ − 1)²: it keeps the latent
-  steps from shrinking towards a fixed point (which FD and PV alone would reward)."""
-  loss = (jnp.mean(jnp.linalg.norm(dz, axis=-1)) - 1.0) ** 2
+  steps from shrinking towards a fixed point (which FD and PV alone would reward).
+
+  `target` replaces the 1. A smooth cycle of T steps and radius r has steps of about 2πr/T;
+  in the encoder's (-1, 1) box a period-20 gait cannot take steps of length 1 smoothly, and
+  codes that jump back and forth between far-apart points satisfy FD instead."""
+  loss = (jnp.mean(jnp.linalg.norm(dz, axis=-1)) - target) ** 2
   return loss, {"speed": loss}
 
 
-def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduction="paper"):
+def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduction="paper",
+               speed_target=1.0):
   """The weighted total over all systems: λ_AE·AE + λ_NN·NN + λ_FD·FD + λ_PV·PV + λ_s·speed.
 
   batch: {system: (s, s_next)} in scaled space. weights: {term: scalar}; weights and noise
@@ -156,7 +161,7 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduct
     terms["ae"] += ae_loss(s, s_hat, over=over["ae"])[0]
     terms["fd"] += fd_loss(z, dz, z_next, over=over["fd"])[0]
     terms["pv"] += pv_loss(z, z_next, over=over["pv"])[0] if spec.latent_dim % 2 == 0 else 0.0
-    terms["speed"] += speed_loss(dz)[0]
+    terms["speed"] += speed_loss(dz, speed_target)[0]
   for a, b in itertools.combinations(spec.systems, 2):
     terms["nn"] += nn_loss(codes[a], codes[b], block=nn_block)[0]
   total = sum(weights[k] * terms[k] for k in terms)

@@ -73,6 +73,7 @@ def step_kwargs(config, opt=None, batch_size=None, mesh=None):
               batch_size=int(batch_size or config.train.batch_size), nn_block=int(loss.nn_block),
               reduction=str(loss.reduction), dynamics_start=int(loss.dynamics_start),
               dynamics_ramp=int(loss.dynamics_ramp), speed_with_dynamics=bool(loss.speed_with_dynamics),
+              speed_target=float(loss.speed_target), members_loop=str(config.train.members_loop),
               batch_sharding=None if mesh is None else sharding.batch_sharding(mesh))
 
 
@@ -150,7 +151,8 @@ def sample_batch(data, key, batch_size, systems, batch_sharding=None):
 
 
 def member_step(state, data, hp, *, spec, opt, batch_size, nn_block, reduction="paper",
-                dynamics_start=0, dynamics_ramp=0, speed_with_dynamics=False, batch_sharding=None):
+                dynamics_start=0, dynamics_ramp=0, speed_with_dynamics=False, speed_target=1.0,
+                batch_sharding=None):
   """One optimiser step of one member (unbatched). Returns (state, metrics)."""
   k_sample, k_noise = jax.random.split(jax.random.fold_in(state.key, state.step))
   batch = sample_batch(data, k_sample, batch_size, spec.systems, batch_sharding)
@@ -159,20 +161,29 @@ def member_step(state, data, hp, *, spec, opt, batch_size, nn_block, reduction="
   if speed_with_dynamics:  # the speed term shapes F's steps, which only FD ties to the data
     weights["speed"] = hp.weights["speed"] * factor
   loss_fn = functools.partial(losses.l2cds_loss, spec=spec, weights=weights, noise=hp.noise,
-                              nn_block=nn_block, reduction=reduction)
+                              nn_block=nn_block, reduction=reduction, speed_target=speed_target)
   (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, k_noise)
   updates, opt_state = opt.update(grads, state.opt_state, state.params)
   params = optax.apply_updates(state.params, updates)
   return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
 
-def batched_step(state, data, hp, **kw):
-  """member_step vmapped over the leading member axis (data shared). Members placed over a
+def batched_step(state, data, hp, *, members_loop="vmap", **kw):
+  """member_step over the leading member axis (data shared).
+
+  members_loop "vmap" batches the members into each matrix product; "map" runs them one after
+  another (lax.map) inside the same program, which is faster where one member's products
+  already fill the device (benchmarks/train_step.py measures both). Members placed over a
   mesh's "members" axis stay there by sharding propagation; a batch split over "data" adds a
-  sharding constraint inside member_step, which names the vmapped axis (spmd_axis_name)."""
+  sharding constraint inside member_step, which names the vmapped axis (spmd_axis_name).
+  """
+  step = functools.partial(member_step, **kw)
+  if members_loop == "map":
+    if kw.get("batch_sharding") is not None:
+      raise ValueError("members_loop 'map' is for one device; a batch split over devices needs 'vmap'")
+    return jax.lax.map(lambda args: step(args[0], data, args[1]), (state, hp))
   axis = "members" if kw.get("batch_sharding") is not None else None
-  return jax.vmap(functools.partial(member_step, **kw), in_axes=(0, None, 0),
-                  spmd_axis_name=axis)(state, data, hp)
+  return jax.vmap(step, in_axes=(0, None, 0), spmd_axis_name=axis)(state, data, hp)
 
 
 def make_chunk(n_steps, **kw):
@@ -316,6 +327,9 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
   mems = config_lib.members(config)
   _check_memory(config, spec, len(mems), datasets)
   mesh = sharding.mesh_for(len(mems), int(config.train.batch_size), devices)
+  if config.train.members_loop == "map" and mesh.devices.size > 1:
+    raise UserError(f"config train.members_loop: 'map' runs on one device, this run has "
+                    f"{mesh.devices.size}; use 'vmap' (members then split over the devices)")
   writer = sharding.is_writer()  # every process computes; process 0 writes
   workdir, stale = rundir.prepare(workdir, force, resume) if writer else (pathlib.Path(workdir), [])
   # One writer per run directory: a second `train` there is refused, not interleaved.

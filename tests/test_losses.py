@@ -42,6 +42,7 @@ def test_pv_odd_latent_refused():
 def test_speed_hand_value():
   dz = jnp.array([[3.0, 4.0], [0.0, 0.0]])  # norms 5 and 0: mean 2.5
   assert float(losses.speed_loss(dz)[0]) == pytest.approx(1.5 ** 2)
+  assert float(losses.speed_loss(dz, target=0.25)[0]) == pytest.approx(2.25 ** 2)
 
 
 def test_nn_hand_value():

@@ -128,6 +128,19 @@ def test_vmapped_members_equal_lone_runs(wedges, tmp_path):
   assert not np.allclose(p[0], p[1])
 
 
+def test_members_run_one_after_another_give_the_vmapped_numbers(wedges):
+  config = core_helpers.tiny_config()
+  config.members = [dict(name="full", seed=3), dict(name="no_nn", seed=4, weights=dict(nn=0.0), noise=0.0)]
+  state, data, hp, kw = _setup(config, wedges)
+  assert kw["members_loop"] == "vmap"  # the default
+  runs = {}
+  for loop in ("vmap", "map"):
+    runs[loop] = train.make_chunk(5, **dict(kw, members_loop=loop))(jax.tree_util.tree_map(np.array, state), data, hp)
+  for a, b in zip(_leaves(runs["vmap"]), _leaves(runs["map"])):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+  assert not np.allclose(_leaves(runs["map"][0].params)[0], _leaves(state.params)[0])  # it trained
+
+
 def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(wedges, tmp_path):
   config = core_helpers.tiny_config(steps=50, log_every=1, checkpoint_every=1)
   config.train.lr = 1e12
