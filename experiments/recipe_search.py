@@ -95,6 +95,12 @@ VARIANTS = {
                                "loss.dynamics_start": 4000},
     "original_warmup_target0.25": {"loss.reduction": "original", "loss.weights.speed": 1.0,
                                    "loss.dynamics_start": 4000, "loss.speed_target": 0.25},
+    # Both split as the others did, and without the speed term F's steps grew to 2.3 all the
+    # same: the states themselves are rough (lag-1 correlation of the walker's joint velocities
+    # -0.2 to 0.5). Noise on the decoders' and F's inputs ten times larger, so that neither can
+    # read the fine detail that jitter writes into the codes; and FD/PV from the start.
+    "original_warmup_noise0.05": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                                  "loss.dynamics_start": 4000, "loss.noise": 0.05},
 }
 
 

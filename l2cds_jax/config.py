@@ -77,10 +77,11 @@ def base_config() -> ml_collections.ConfigDict:
 
 
 SCALES = ("full", "cpu", "smoke")
-# A few steps of everything, for the pipeline's own test: not a result.
+# A few steps of everything, for the pipeline's own test: not a result. (As many test episodes
+# as training ones: both sets then run one compiled collection program.)
 SMOKE = {"train.steps": 2, "train.batch_size": 64, "train.checkpoint_every": 1,
          "train.log_every": 1, "train.eval_every": 1, "train.holdout_episodes": 0,
-         "model.hidden": (32, 32), "data.train_episodes": 2, "data.test_episodes": 1,
+         "model.hidden": (32, 32), "data.train_episodes": 2, "data.test_episodes": 2,
          "data.horizon": 40, "data.burn_in": 5}
 
 

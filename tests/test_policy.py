@@ -278,12 +278,14 @@ def test_lag_grows_standing_still_stays_zero_at_speed_and_restarts():
 
 
 def test_env_ends_an_episode_that_lags_behind():
-  env = BipedEnv("walker2d", lag_limit=1e-3)
+  # The lag rule is the env's own, above either physics backend: the native one compiles in
+  # seconds where MJX's step takes half a minute on a CPU.
+  env = BipedEnv("walker2d", lag_limit=1e-3, backend="native")
   s = jax.jit(env.reset)(jax.random.PRNGKey(3))
   mid = s.pipeline_state.replace(t=jnp.asarray(5, jnp.int32))  # mid-episode, far behind
   s = s.replace(pipeline_state=mid, info=dict(s.info, lag=jnp.asarray(10.0)))
   s1 = jax.jit(env.step)(s, jnp.zeros(6))
   assert float(s1.done) == 1.0 and float(s1.info["lag"]) > 1.0
   # Same state without the limit: the episode goes on (the walker has not fallen).
-  s2 = jax.jit(BipedEnv("walker2d").step)(s, jnp.zeros(6))
+  s2 = jax.jit(BipedEnv("walker2d", backend="native").step)(s, jnp.zeros(6))
   assert float(s2.done) == 0.0

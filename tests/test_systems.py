@@ -73,14 +73,6 @@ def test_gait_is_closed_and_mirrored(name):
   np.testing.assert_allclose(gait.qvel[-1, 3:], wrap, rtol=1e-4, atol=1e-4)
 
 
-def test_reset_starts_near_the_reference_pose():
-  walker = systems.get("walker2d")
-  state = jax.jit(walker.reset, static_argnums=1)(jax.random.PRNGKey(0), 5)
-  ref = np.asarray(walker.ref_qpos[5])
-  np.testing.assert_allclose(np.asarray(state.data.qpos)[1:], ref[1:], atol=0.021)
-  assert int(state.phase) == 5
-
-
 def test_wedges_are_mirror_images():
   a, b = systems.get("wedges_a"), systems.get("wedges_b")
   key = jax.random.PRNGKey(1)
@@ -130,10 +122,12 @@ def test_feet_grip_the_floor(name):
   assert np.median(speeds) < 0.1, f"{name}: median contact slip {np.median(speeds):.3f} m/s"
 
 
-@pytest.mark.parametrize("name", ["walker2d", "ostrich2d"])
+# The ostrich's twin check is the walker's on another MJCF, and compiling both physics
+# programs takes three minutes on a CPU: it runs with `make test-slow`.
+@pytest.mark.parametrize("name", ["walker2d", pytest.param("ostrich2d", marks=pytest.mark.slow)])
 def test_native_physics_matches_mjx(name):
-  """The native-MuJoCo twin the policies train on steps the same MJCF with the same solver:
-  from the same states under the same targets the two agree to float precision for three
+  """Resets start near the reference pose of their phase, and the native-MuJoCo twin the
+  policies train on steps the same MJCF with the same solver: from the same states under the same targets the two agree to float precision for three
   control steps (contact events then amplify the last-bit differences chaotically)."""
   from l2cds_jax.systems import native
 
@@ -143,6 +137,10 @@ def test_native_physics_matches_mjx(name):
   # jitted: op by op, the MJX reset (a forward pass) takes three times its compile
   s_mjx, s_nat = jax.jit(jax.vmap(mjx_sys.reset))(keys, phases), jax.vmap(nat.reset)(keys, phases)
   np.testing.assert_array_equal(np.asarray(s_mjx.s), np.asarray(s_nat.s))
+  # Each reset starts near the reference pose of its phase (the root's x aside).
+  ref = np.asarray(mjx_sys.ref_qpos)[np.asarray(phases)]
+  np.testing.assert_allclose(np.asarray(s_mjx.data.qpos)[:, 1:], ref[:, 1:], atol=0.021)
+  np.testing.assert_array_equal(np.asarray(s_mjx.phase), np.asarray(phases))
   step_mjx = jax.jit(jax.vmap(lambda s: mjx_sys.step(s, mjx_sys.controller(s))))
   step_nat = jax.jit(jax.vmap(lambda s: nat.step(s, nat.controller(s))))
   for _ in range(3):
