@@ -2,10 +2,62 @@ import os
 
 import l2cds_jax  # noqa: F401  (first: sets MUJOCO_GL and quiets XLA's log before jax loads)
 import jax
+import pytest
 
-from l2cds_jax import paths
+import core_helpers
+from l2cds_jax import cli, paths
 
 # Compiles dominate the fast tests on a CPU: persist them across runs.
 jax.config.update("jax_compilation_cache_dir",
                   os.environ.get("JAX_COMPILATION_CACHE_DIR", str(paths.REPO_DIR / ".jax_cache")))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+# Fixtures of the CLI tests (test_cli_core, test_robustness). Plain helpers, which the sharding
+# worker's child process needs too, are in core_helpers.py: a conftest is not for importing.
+
+
+@pytest.fixture
+def run_cli(capsys):
+  """run_cli(argv) runs an `l2cds` verb in-process: (exit code, stdout, stderr). Bad input
+  may end in 0, 1 or 2 but never in a traceback."""
+
+  def run(argv):
+    capsys.readouterr()
+    rc = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    assert "Traceback" not in err, err
+    return rc, out, err
+  return run
+
+
+@pytest.fixture
+def refused(run_cli):
+  """refused(argv, *needles): the verb ends in exit code 2 and one line on stderr holding every
+  needle; returns that line."""
+
+  def check(argv, *needles):
+    rc, _, err = run_cli(argv)
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    for n in needles:
+      assert n in lines[0], lines[0]
+    return lines[0]
+  return check
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+  """{system: (train file, test file)} for both wedges systems."""
+  return core_helpers.write_wedges(tmp_path_factory.mktemp("data"))
+
+
+@pytest.fixture(scope="module")
+def trained(files, tmp_path_factory):
+  """A tiny wedges run trained by `l2cds train` on `files` (read it, do not change it: copy it)."""
+  workdir = tmp_path_factory.mktemp("run") / "w"
+  argv = ["train", "--config", "wedges", "--workdir", workdir, "--no-progress",
+          *core_helpers.data_args(files), *core_helpers.TINY]
+  assert cli.main([str(a) for a in argv]) == 0
+  return workdir

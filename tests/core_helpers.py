@@ -1,4 +1,5 @@
-"""Shared tiny fixtures for the core tests (model, losses, train, evaluate, CLI)."""
+"""Shared tiny data, configs and command lines for the core tests (model, losses, train, evaluate,
+CLI); the CLI tests' fixtures are in conftest.py."""
 
 import jax
 import numpy as np
@@ -65,3 +66,20 @@ def write_wedges(tmp_path, seed=0):
     dataset.save(te, wedges_dataset(name, episodes=5, seed=seed + 100 + i))
     out[name] = (tr, te)
   return out
+
+
+# `l2cds train` overrides that shrink the wedges config to test size: 10 steps, a checkpoint
+# and a holdout evaluation every 5.
+TINY = ["--config.model.hidden=(16,16)", "--config.train.steps=10", "--config.train.batch_size=32",
+        "--config.train.log_every=5", "--config.train.checkpoint_every=5", "--config.train.eval_every=5",
+        "--config.loss.nn_block=16", "--config.members=[]"]
+
+
+def data_args(files, split=0):
+  """--data flags for both wedges systems; split 0 the train files, 1 the test files."""
+  return ["--data", f"wedges_a={files['wedges_a'][split]}", "--data", f"wedges_b={files['wedges_b'][split]}"]
+
+
+def evaluate_args(files):
+  """--test flags for both wedges systems' test files."""
+  return ["--test", f"wedges_a={files['wedges_a'][1]}", "--test", f"wedges_b={files['wedges_b'][1]}"]

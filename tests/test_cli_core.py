@@ -1,48 +1,14 @@
 """The train/evaluate/correspond/export verbs end to end, and bad input refused in one line."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
 
 import core_helpers
+from core_helpers import TINY, data_args, evaluate_args
 from l2cds_jax import cli, dataset
-
-TINY = ["--config.model.hidden=(16,16)", "--config.train.steps=10", "--config.train.batch_size=32",
-        "--config.train.log_every=5", "--config.train.checkpoint_every=5", "--config.loss.nn_block=16",
-        "--config.members=[]"]
-
-
-def _run(capsys, argv):
-  capsys.readouterr()
-  rc = cli.main([str(a) for a in argv])
-  out, err = capsys.readouterr()
-  return rc, out, err
-
-
-def _refused(capsys, argv, *needles):
-  rc, _, err = _run(capsys, argv)
-  assert rc == 2, err
-  lines = err.strip().splitlines()
-  assert len(lines) == 1, err
-  for n in needles:
-    assert n in lines[0], lines[0]
-  return lines[0]
-
-
-@pytest.fixture(scope="module")
-def files(tmp_path_factory):
-  return core_helpers.write_wedges(tmp_path_factory.mktemp("data"))
-
-
-@pytest.fixture(scope="module")
-def trained(files, tmp_path_factory):
-  workdir = tmp_path_factory.mktemp("run") / "w"
-  argv = ["train", "--config", "wedges", "--workdir", workdir, "--no-progress",
-          "--data", f"wedges_a={files['wedges_a'][0]}", "--data", f"wedges_b={files['wedges_b'][0]}", *TINY]
-  assert cli.main([str(a) for a in argv]) == 0
-  return workdir
-
 
 @pytest.mark.parametrize("verb", ["train", "evaluate", "correspond", "export"])
 def test_help(verb, capsys):
@@ -52,28 +18,28 @@ def test_help(verb, capsys):
   assert "--workdir" in capsys.readouterr().out
 
 
-def test_train_evaluate_correspond_export(trained, files, tmp_path, capsys):
+def test_train_evaluate_correspond_export(trained, files, tmp_path, run_cli, refused):
   assert json.loads((trained / "config.json").read_text())["train"]["steps"] == 10
-  test_args = ["--test", f"wedges_a={files['wedges_a'][1]}", "--test", f"wedges_b={files['wedges_b'][1]}"]
-  rc, out, err = _run(capsys, ["evaluate", "--workdir", trained, *test_args, "--out", tmp_path / "e.json"])
+  test_args = evaluate_args(files)
+  rc, out, err = run_cli(["evaluate", "--workdir", trained, *test_args, "--out", tmp_path / "e.json"])
   assert rc == 0, err
   result = json.loads((tmp_path / "e.json").read_text())
   assert "wedges_a>wedges_b>wedges_a" in result["paths"] and "wedges_a>wedges_b" in out
-  _refused(capsys, ["evaluate", "--workdir", trained, *test_args, "--out", tmp_path / "e.json"], "exists", "--force")
+  refused(["evaluate", "--workdir", trained, *test_args, "--out", tmp_path / "e.json"], "exists", "--force")
 
   src = dataset.load(files["wedges_a"][1])
   bare = tmp_path / "states.npz"
   np.savez(bare, s=src.s[:7])  # a bare file of states, not a dataset
-  rc, _, err = _run(capsys, ["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b",
-                             "--in", bare, "--out", tmp_path / "c.npz"])
+  rc, _, err = run_cli(["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b",
+                        "--in", bare, "--out", tmp_path / "c.npz"])
   assert rc == 0, err
   with np.load(tmp_path / "c.npz") as z:
     assert z["s"].shape == (7, 2) and np.isfinite(z["s"]).all()
-  _refused(capsys, ["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "pendulum",
-                    "--in", bare, "--out", tmp_path / "c2.npz"], "--target", "pendulum")
+  refused(["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "pendulum",
+           "--in", bare, "--out", tmp_path / "c2.npz"], "--target", "pendulum")
 
-  rc, _, err = _run(capsys, ["export", "--workdir", trained, "--data", f"wedges_a={files['wedges_a'][1]}",
-                             "--steps", 12, "--start", "wedges_a:3", "--out", tmp_path / "l.npz"])
+  rc, _, err = run_cli(["export", "--workdir", trained, "--data", f"wedges_a={files['wedges_a'][1]}",
+                        "--steps", 12, "--start", "wedges_a:3", "--out", tmp_path / "l.npz"])
   assert rc == 0, err
   with np.load(tmp_path / "l.npz") as z:
     assert z["z_wedges_a"].shape == (len(src), 2)
@@ -82,78 +48,69 @@ def test_train_evaluate_correspond_export(trained, files, tmp_path, capsys):
     np.testing.assert_allclose(z["rollout_z"][0], z["z_wedges_a"][3], rtol=1e-6)
 
 
-def _bad(tmp_path, name, **change):
-  d = core_helpers.synthetic_dataset(name, 2, n=50)
-  d = dataset.Dataset(**{**d.__dict__, **change})
-  path = tmp_path / f"bad_{name}_{'_'.join(change)}.npz"
-  dataset.save(path, d)
-  return path
-
-
-def test_bad_data_refused(files, tmp_path, capsys):
+def test_bad_data_refused(files, tmp_path, refused):
   good_b = f"wedges_b={files['wedges_b'][0]}"
   base = ["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress", *TINY]
   wide = core_helpers.synthetic_dataset("wedges_a", 3, n=50)
   dataset.save(tmp_path / "wide.npz", wide)
-  _refused(capsys, [*base, "--data", f"wedges_a={tmp_path / 'wide.npz'}", "--data", good_b],
-           "wide.npz", "state size 3, expected 2")
+  refused([*base, "--data", f"wedges_a={tmp_path / 'wide.npz'}", "--data", good_b],
+          "wide.npz", "state size 3, expected 2")
   nan = core_helpers.synthetic_dataset("wedges_a", 2, n=50)
   nan.s[4, 1] = np.nan
   dataset.save(tmp_path / "nan.npz", nan)
-  _refused(capsys, [*base, "--data", f"wedges_a={tmp_path / 'nan.npz'}", "--data", good_b], "nan.npz", "non-finite")
+  refused([*base, "--data", f"wedges_a={tmp_path / 'nan.npz'}", "--data", good_b], "nan.npz", "non-finite")
   np.savez(tmp_path / "nokeys.npz", s=np.zeros((3, 2), np.float32))
-  _refused(capsys, [*base, "--data", f"wedges_a={tmp_path / 'nokeys.npz'}", "--data", good_b], "missing key")
-  _refused(capsys, [*base, "--data", f"walker9={files['wedges_a'][0]}", "--data", good_b], "walker9")
-  _refused(capsys, [*base, "--data", good_b], "no dataset", "wedges_a")
-  _refused(capsys, [*base, "--data", f"wedges_a={files['wedges_b'][0]}", "--data", good_b],
-           "holds system 'wedges_b'")
+  refused([*base, "--data", f"wedges_a={tmp_path / 'nokeys.npz'}", "--data", good_b], "missing key")
+  refused([*base, "--data", f"walker9={files['wedges_a'][0]}", "--data", good_b], "walker9")
+  refused([*base, "--data", good_b], "no dataset", "wedges_a")
+  refused([*base, "--data", f"wedges_a={files['wedges_b'][0]}", "--data", good_b],
+          "holds system 'wedges_b'")
   assert not (tmp_path / "w").exists()
 
 
-def test_bad_configs_refused(files, tmp_path, capsys):
-  data = ["--data", f"wedges_a={files['wedges_a'][0]}", "--data", f"wedges_b={files['wedges_b'][0]}"]
+def test_bad_configs_refused(files, tmp_path, refused):
+  data = data_args(files)
   base = ["train", "--workdir", tmp_path / "w", "--no-progress", *data]
-  _refused(capsys, [*base, "--config", "nosuch"], "nosuch")
-  _refused(capsys, [*base, "--config", "wedges", "--config.train.stepz=3"], "train.stepz", "no such config key")
-  _refused(capsys, [*base, "--config", "wedges", "--config.train.steps=abc"], "train.steps", "number")
-  _refused(capsys, [*base, "--config", "wedges", "--config.train.steps=2.5"], "integer")
-  _refused(capsys, [*base, "--config", "wedges", "--config.model.latent_dim=3",
-                    "--config.loss.weights.pv=1.0"], "latent_dim=3", "odd", "PV")
-  _refused(capsys, [*base, "--config", "wedges", "--config.systems=('wedges_a','pendulm')"], "unknown system", "pendulm")
-  _refused(capsys, [*base, "--config", "wedges", "--config.systems=('wedges_a',)"], "at least 2")
-  _refused(capsys, [*base, "--config", "wedges", "--config.model.activation=swish9"], "activation")
-  _refused(capsys, [*base, "--config", "wedges", "--config.members=[{'name':'a','sed':1}]"], "sed")
-  _refused(capsys, [*base, "--config", "wedges", "--bogus"], "unrecognized")
-  _refused(capsys, [*base, "--config", "wedges", "--config.train.checkpoint_every=7"], "multiple")
+  refused([*base, "--config", "nosuch"], "nosuch")
+  refused([*base, "--config", "wedges", "--config.train.stepz=3"], "train.stepz", "no such config key")
+  refused([*base, "--config", "wedges", "--config.train.steps=abc"], "train.steps", "number")
+  refused([*base, "--config", "wedges", "--config.train.steps=2.5"], "integer")
+  refused([*base, "--config", "wedges", "--config.model.latent_dim=3",
+           "--config.loss.weights.pv=1.0"], "latent_dim=3", "odd", "PV")
+  refused([*base, "--config", "wedges", "--config.systems=('wedges_a','pendulm')"], "unknown system", "pendulm")
+  refused([*base, "--config", "wedges", "--config.systems=('wedges_a',)"], "at least 2")
+  refused([*base, "--config", "wedges", "--config.model.activation=swish9"], "activation")
+  refused([*base, "--config", "wedges", "--config.members=[{'name':'a','sed':1}]"], "sed")
+  refused([*base, "--config", "wedges", "--bogus"], "unrecognized")
+  refused([*base, "--config", "wedges", "--config.train.checkpoint_every=7"], "multiple")
 
 
-def test_refuses_non_empty_workdir(trained, files, capsys):
+def test_refuses_non_empty_workdir(trained, files, refused):
   argv = ["train", "--config", "wedges", "--workdir", trained, "--no-progress",
-          "--data", f"wedges_a={files['wedges_a'][0]}", "--data", f"wedges_b={files['wedges_b'][0]}", *TINY]
-  _refused(capsys, argv, "not empty", "--force", "--resume")
-  _refused(capsys, ["evaluate", "--workdir", trained / "nope", "--out", trained / "x.json"], "no trained run")
+          *data_args(files), *TINY]
+  refused(argv, "not empty", "--force", "--resume")
+  refused(["evaluate", "--workdir", trained / "nope", "--out", trained / "x.json"], "no trained run")
 
 
-def test_resume_via_cli_extends_a_run(trained, files, tmp_path, capsys):
-  import shutil
+def test_resume_via_cli_extends_a_run(trained, files, tmp_path, run_cli, refused):
   workdir = tmp_path / "copy"
   shutil.copytree(trained, workdir)
-  data = ["--data", f"wedges_a={files['wedges_a'][0]}", "--data", f"wedges_b={files['wedges_b'][0]}"]
-  rc, out, err = _run(capsys, ["train", "--workdir", workdir, "--resume", "--no-progress", *data,
-                               "--config.train.steps=15"])
+  data = data_args(files)
+  rc, out, err = run_cli(["train", "--workdir", workdir, "--resume", "--no-progress", *data,
+                          "--config.train.steps=15"])
   assert rc == 0, err
   assert "to step 15" in out
   lines = (workdir / "metrics.jsonl").read_text().splitlines()
   assert [json.loads(l)["step"] for l in lines] == [5, 10, 15]
-  _refused(capsys, ["train", "--workdir", workdir, "--resume", "--force", *data], "exclude")
+  refused(["train", "--workdir", workdir, "--resume", "--force", *data], "exclude")
 
 
-def test_evaluate_refuses_wrong_test_data(trained, files, tmp_path, capsys):
+def test_evaluate_refuses_wrong_test_data(trained, files, tmp_path, refused):
   wide = core_helpers.synthetic_dataset("wedges_a", 3, n=20)
   dataset.save(tmp_path / "wide.npz", wide)
-  _refused(capsys, ["evaluate", "--workdir", trained, "--test", f"wedges_a={tmp_path / 'wide.npz'}",
-                    "--test", f"wedges_b={files['wedges_b'][1]}", "--out", tmp_path / "e.json"],
-           "wide.npz", "state size 3, expected 2")
-  _refused(capsys, ["evaluate", "--workdir", trained, "--test", f"wedges_b={files['wedges_b'][1]}",
-                    "--out", tmp_path / "e.json"], "no test data", "wedges_a")
+  refused(["evaluate", "--workdir", trained, "--test", f"wedges_a={tmp_path / 'wide.npz'}",
+           "--test", f"wedges_b={files['wedges_b'][1]}", "--out", tmp_path / "e.json"],
+          "wide.npz", "state size 3, expected 2")
+  refused(["evaluate", "--workdir", trained, "--test", f"wedges_b={files['wedges_b'][1]}",
+           "--out", tmp_path / "e.json"], "no test data", "wedges_a")
   assert not (tmp_path / "e.json").exists()

@@ -129,7 +129,7 @@ def test_load_refuses_a_phase_out_of_range(tmp_path):
   bad = dataset.Dataset(s=data.s, s_next=data.s_next, phase=data.phase + 20,
                         episode=data.episode, state_names=data.state_names, meta=data.meta)
   dataset.save(tmp_path / "bad.npz", bad)
-  with pytest.raises(Exception, match=r"key 'phase' must lie in \[0, 20\)"):
+  with pytest.raises(UserError, match=r"key 'phase' must lie in \[0, 20\)"):
     dataset.load(tmp_path / "bad.npz")
 
 

@@ -5,6 +5,7 @@ import pytest
 
 import core_helpers
 from l2cds_jax import evaluate, metrics, rundir, train
+from l2cds_jax import model as model_lib
 
 
 def _msnn_loop(real, recon):
@@ -88,7 +89,7 @@ def test_knn_accuracy_hand_values():
   assert metrics.knn_accuracy([a, a + 0.1], k=1) == 0.0
   # two far-apart clusters: every neighbourhood is one system
   assert metrics.knn_accuracy([a, a + 1000.0], k=2) == 1.0
-  with pytest.raises(ValueError):
+  with pytest.raises(ValueError, match="at least two systems"):
     metrics.knn_accuracy([a])
 
 
@@ -118,7 +119,12 @@ def test_floors_and_ratios(tmp_path):
   assert "ratio" not in result["paths"]["wedges_a>wedges_a"]
   assert "ratio" not in result["paths"]["wedges_a>wedges_b>wedges_a"]
   lo = result["latent_overlap"]
-  assert lo["chance"] == 0.5 and 0.0 <= lo["mean"] <= 1.0 and set(lo["members"]) == {"run"}
+  assert lo["chance"] == 0.5 and set(lo["members"]) == {"run"} and lo["std"] == 0.0
+  # the overlap is the k-NN accuracy of the (subsampled) test states' codes
+  params = rundir.member_params(run, 0)
+  codes = [np.asarray(model_lib.encode(run.spec, params, n, run.scalers[n].scale(metrics.subsample(tests[n], 30))))
+           for n in run.spec.systems]
+  assert lo["mean"] == lo["members"]["run"] == pytest.approx(metrics.knn_accuracy(codes, k=evaluate.KNN_K))
   # without references there are no floors, and the table still prints
   plain = evaluate.evaluate(run, tests, n=30)
   assert plain["floors"] == {} and "ratio" not in plain["paths"]["wedges_a>wedges_b"]

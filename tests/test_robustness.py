@@ -5,56 +5,19 @@ import json
 import os
 import pathlib
 import shutil
+import signal
+import subprocess
+import sys
 
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 
-import core_helpers
-from l2cds_jax import cli, paths
-
-TINY = ["--config.model.hidden=(16,16)", "--config.train.steps=10", "--config.train.batch_size=32",
-        "--config.train.log_every=5", "--config.train.checkpoint_every=5", "--config.train.eval_every=5",
-        "--config.loss.nn_block=16", "--config.members=[]"]
-
-
-def _run(capsys, argv):
-  capsys.readouterr()
-  rc = cli.main([str(a) for a in argv])
-  out, err = capsys.readouterr()
-  assert "Traceback" not in err, err
-  return rc, out, err
-
-
-def _refused(capsys, argv, *needles):
-  rc, _, err = _run(capsys, argv)
-  assert rc == 2, err
-  lines = err.strip().splitlines()
-  assert len(lines) == 1, err
-  for n in needles:
-    assert n in lines[0], lines[0]
-  return lines[0]
-
-
-@pytest.fixture(scope="module")
-def files(tmp_path_factory):
-  return core_helpers.write_wedges(tmp_path_factory.mktemp("data"))
-
-
-def _data_args(files, split=0):
-  return ["--data", f"wedges_a={files['wedges_a'][split]}", "--data", f"wedges_b={files['wedges_b'][split]}"]
-
-
-def _test_args(files):
-  return ["--test", f"wedges_a={files['wedges_a'][1]}", "--test", f"wedges_b={files['wedges_b'][1]}"]
-
-
-@pytest.fixture(scope="module")
-def trained(files, tmp_path_factory):
-  workdir = tmp_path_factory.mktemp("run") / "w"
-  assert cli.main([str(a) for a in ["train", "--config", "wedges", "--workdir", workdir, "--no-progress",
-                                    *_data_args(files), *TINY]]) == 0
-  return workdir
-
+import l2cds_jax
+from core_helpers import TINY, data_args, evaluate_args
+from l2cds_jax import config as config_lib
+from l2cds_jax import dataset, paths, pipeline, render
+from l2cds_jax.errors import UserError
 
 def _copy(trained, tmp_path, name="copy"):
   target = tmp_path / name
@@ -94,20 +57,20 @@ def _variant(path, out, **change):
     ("--config.train.lr_schedule=linear", "lr_schedule"),
     ("--config.loss.reduction=median", "reduction"),
 ])
-def test_bad_values_anywhere_in_the_config(files, tmp_path, capsys, override, needle):
-  _refused(capsys, ["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress",
-                    *_data_args(files), *TINY, override], needle)
+def test_bad_values_anywhere_in_the_config(files, tmp_path, refused, override, needle):
+  refused(["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress",
+           *data_args(files), *TINY, override], needle)
   assert not (tmp_path / "w").exists()
 
 
-def test_seeds_that_would_wrap_are_refused(tmp_path, capsys):
-  _refused(capsys, ["collect", "--system", "wedges_a", "--episodes", 2, "--seed", 2 ** 32,
-                    "--out", tmp_path / "a.npz"], "--seed", "2^32")
-  _refused(capsys, ["collect", "--system", "wedges_a", "--episodes", 2, "--seed", -1,
-                    "--out", tmp_path / "a.npz"], "--seed")
+def test_seeds_that_would_wrap_are_refused(tmp_path, refused):
+  refused(["collect", "--system", "wedges_a", "--episodes", 2, "--seed", 2 ** 32,
+           "--out", tmp_path / "a.npz"], "--seed", "2^32")
+  refused(["collect", "--system", "wedges_a", "--episodes", 2, "--seed", -1,
+           "--out", tmp_path / "a.npz"], "--seed")
 
 
-def test_data_files_of_the_wrong_kind(files, trained, tmp_path, capsys):
+def test_data_files_of_the_wrong_kind(files, trained, tmp_path, refused):
   test_a = files["wedges_a"][1]
   with np.load(test_a) as z:
     s, meta = z["s"], json.loads(str(z["meta"]))
@@ -124,58 +87,58 @@ def test_data_files_of_the_wrong_kind(files, trained, tmp_path, capsys):
   }
   for name, (change, needle) in cases.items():
     bad = _variant(test_a, tmp_path / f"{name}.npz", **change)
-    _refused(capsys, ["evaluate", "--workdir", trained, "--test", f"wedges_a={bad}",
-                      "--test", f"wedges_b={files['wedges_b'][1]}", "--out", tmp_path / "e.json"], needle)
+    refused(["evaluate", "--workdir", trained, "--test", f"wedges_a={bad}",
+             "--test", f"wedges_b={files['wedges_b'][1]}", "--out", tmp_path / "e.json"], needle)
   one_row = tmp_path / "one_row.npz"
-  _refused(capsys, ["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress",
-                    "--data", f"wedges_a={one_row}", "--data", f"wedges_b={files['wedges_b'][0]}", *TINY],
-           "at least 2")
+  refused(["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress",
+           "--data", f"wedges_a={one_row}", "--data", f"wedges_b={files['wedges_b'][0]}", *TINY],
+          "at least 2")
   assert not (tmp_path / "e.json").exists() and not (tmp_path / "w").exists()
 
 
-def test_correspond_and_export_check_the_system_a_file_holds(files, trained, tmp_path, capsys):
+def test_correspond_and_export_check_the_system_a_file_holds(files, trained, tmp_path, refused):
   other = files["wedges_b"][1]
-  _refused(capsys, ["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b",
-                    "--in", other, "--out", tmp_path / "c.npz"], "holds system 'wedges_b'")
-  _refused(capsys, ["export", "--workdir", trained, "--data", f"wedges_a={other}", "--steps", 3,
-                    "--out", tmp_path / "x.npz"], "holds system 'wedges_b'")
+  refused(["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b",
+           "--in", other, "--out", tmp_path / "c.npz"], "holds system 'wedges_b'")
+  refused(["export", "--workdir", trained, "--data", f"wedges_a={other}", "--steps", 3,
+           "--out", tmp_path / "x.npz"], "holds system 'wedges_b'")
   np.savez(tmp_path / "strings.npz", s=np.array([["a", "b"]]))
-  _refused(capsys, ["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b",
-                    "--in", tmp_path / "strings.npz", "--out", tmp_path / "c.npz"], "real numbers")
+  refused(["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b",
+           "--in", tmp_path / "strings.npz", "--out", tmp_path / "c.npz"], "real numbers")
 
 
-def test_collect_refuses_a_policy_for_a_system_without_one(tmp_path, capsys):
-  _refused(capsys, ["collect", "--system", "pendulum", "--episodes", 2, "--policy", "reference",
-                    "--out", tmp_path / "p.npz"], "pendulum has no learned policy")
+def test_collect_refuses_a_policy_for_a_system_without_one(tmp_path, refused):
+  refused(["collect", "--system", "pendulum", "--episodes", 2, "--policy", "reference",
+           "--out", tmp_path / "p.npz"], "pendulum has no learned policy")
 
 
 # ---------------------------------------------------------------------------------------------
 # Outputs that cannot be written; requests too large for the machine
 
 
-def test_unwritable_outputs_name_the_path(files, trained, tmp_path, capsys, monkeypatch):
+def test_unwritable_outputs_name_the_path(files, trained, tmp_path, refused, monkeypatch):
   blocker = tmp_path / "a_file"
   blocker.write_text("")
-  _refused(capsys, ["evaluate", "--workdir", trained, *_test_args(files), "--out", blocker / "e.json"],
-           str(blocker), "not a directory")
+  refused(["evaluate", "--workdir", trained, *evaluate_args(files), "--out", blocker / "e.json"],
+          str(blocker), "not a directory")
 
   def full_disk(*_):
     raise OSError(28, "No space left on device")
   monkeypatch.setattr(os, "replace", full_disk)
-  _refused(capsys, ["evaluate", "--workdir", trained, *_test_args(files), "--out", tmp_path / "e.json"],
-           "e.json", "No space left")
+  refused(["evaluate", "--workdir", trained, *evaluate_args(files), "--out", tmp_path / "e.json"],
+          "e.json", "No space left")
   monkeypatch.undo()
   assert not list(tmp_path.glob(".e.json*"))  # no temporary left behind
 
 
-def test_requests_too_large_are_refused_with_the_figure(files, trained, tmp_path, capsys):
-  _refused(capsys, ["export", "--workdir", trained, "--data", f"wedges_a={files['wedges_a'][1]}",
-                    "--steps", 10 ** 11, "--out", tmp_path / "x.npz"], "GiB", "--steps")
-  _refused(capsys, ["collect", "--system", "wedges_a", "--episodes", 10 ** 5, "--horizon", 10 ** 4,
-                    "--out", tmp_path / "a.npz"], "GiB")
-  _refused(capsys, ["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress",
-                    *_data_args(files), *TINY, "--config.train.batch_size=1000000",
-                    "--config.model.hidden=(4096,4096)"], "GiB", "batch_size")
+def test_requests_too_large_are_refused_with_the_figure(files, trained, tmp_path, refused):
+  refused(["export", "--workdir", trained, "--data", f"wedges_a={files['wedges_a'][1]}",
+           "--steps", 10 ** 11, "--out", tmp_path / "x.npz"], "GiB", "--steps")
+  refused(["collect", "--system", "wedges_a", "--episodes", 10 ** 5, "--horizon", 10 ** 4,
+           "--out", tmp_path / "a.npz"], "GiB")
+  refused(["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress",
+           *data_args(files), *TINY, "--config.train.batch_size=1000000",
+           "--config.model.hidden=(4096,4096)"], "GiB", "batch_size")
   assert not (tmp_path / "x.npz").exists() and not (tmp_path / "w").exists()
 
 
@@ -192,28 +155,28 @@ def _damage_newest_checkpoint(workdir):
   return newest
 
 
-def test_a_damaged_newest_checkpoint_falls_back_for_every_reader(files, trained, tmp_path, capsys):
+def test_a_damaged_newest_checkpoint_falls_back_for_every_reader(files, trained, tmp_path, run_cli):
   run = _copy(trained, tmp_path)
   assert _damage_newest_checkpoint(run) == 10
-  rc, out, err = _run(capsys, ["evaluate", "--workdir", run, *_test_args(files), "--out", tmp_path / "e.json"])
+  rc, out, err = run_cli(["evaluate", "--workdir", run, *evaluate_args(files), "--out", tmp_path / "e.json"])
   assert rc == 0 and "step 10" in err and "using step 5" in err
   assert json.loads((tmp_path / "e.json").read_text())["step"] == 5
-  rc, _, err = _run(capsys, ["export", "--workdir", run, "--data", f"wedges_a={files['wedges_a'][1]}",
-                             "--steps", 3, "--out", tmp_path / "x.npz"])
+  rc, _, err = run_cli(["export", "--workdir", run, "--data", f"wedges_a={files['wedges_a'][1]}",
+                        "--steps", 3, "--out", tmp_path / "x.npz"])
   assert rc == 0 and "using step 5" in err
-  rc, out, err = _run(capsys, ["train", "--workdir", run, "--resume", "--no-progress", *_data_args(files)])
+  rc, out, err = run_cli(["train", "--workdir", run, "--resume", "--no-progress", *data_args(files)])
   assert rc == 0 and "using step 5" in err and "to step 10" in out
   assert (run / "damaged_checkpoints").is_dir()  # set aside, not deleted
-  rc, _, err = _run(capsys, ["evaluate", "--workdir", run, *_test_args(files), "--out", tmp_path / "e2.json"])
+  rc, _, err = run_cli(["evaluate", "--workdir", run, *evaluate_args(files), "--out", tmp_path / "e2.json"])
   assert rc == 0 and err == "" and json.loads((tmp_path / "e2.json").read_text())["step"] == 10
 
 
-def test_resume_equals_unbroken_after_a_torn_metrics_line(files, trained, tmp_path, capsys):
+def test_resume_equals_unbroken_after_a_torn_metrics_line(files, trained, tmp_path, run_cli):
   run = _copy(trained, tmp_path)
   shutil.rmtree(run / "checkpoints" / "10")
   lines = (run / "metrics.jsonl").read_text().splitlines()
   (run / "metrics.jsonl").write_text(lines[0] + "\n" + lines[1][:17])  # a kill mid-append
-  rc, out, err = _run(capsys, ["train", "--workdir", run, "--resume", "--no-progress", *_data_args(files)])
+  rc, out, err = run_cli(["train", "--workdir", run, "--resume", "--no-progress", *data_args(files)])
   assert rc == 0, err
   resumed = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
   unbroken = [json.loads(l) for l in (trained / "metrics.jsonl").read_text().splitlines()]
@@ -227,26 +190,26 @@ def test_resume_equals_unbroken_after_a_torn_metrics_line(files, trained, tmp_pa
     (lambda d: (d / "model.json").write_text('{"spec": 3}'), "model.json"),
     (lambda d: shutil.rmtree(d / "checkpoints"), "no checkpoint"),
 ])
-def test_damaged_run_files_are_one_line(files, trained, tmp_path, capsys, damage, needle):
+def test_damaged_run_files_are_one_line(files, trained, tmp_path, refused, damage, needle):
   run = _copy(trained, tmp_path)
   damage(run)
-  _refused(capsys, ["evaluate", "--workdir", run, *_test_args(files), "--out", tmp_path / "e.json"], needle)
+  refused(["evaluate", "--workdir", run, *evaluate_args(files), "--out", tmp_path / "e.json"], needle)
 
 
-def test_a_refused_resume_leaves_config_json_alone(files, trained, tmp_path, capsys):
+def test_a_refused_resume_leaves_config_json_alone(files, trained, tmp_path, refused):
   run = _copy(trained, tmp_path)
   before = (run / "config.json").read_text()
-  _refused(capsys, ["train", "--workdir", run, "--resume", "--no-progress", *_data_args(files, split=1)],
-           "differs")
+  refused(["train", "--workdir", run, "--resume", "--no-progress", *data_args(files, split=1)],
+          "differs")
   assert (run / "config.json").read_text() == before
   (run / "config.json").write_text("[1, 2")
-  _refused(capsys, ["train", "--workdir", run, "--resume", "--no-progress", *_data_args(files)], "config.json")
+  refused(["train", "--workdir", run, "--resume", "--no-progress", *data_args(files)], "config.json")
 
 
-def test_a_damaged_policy_directory_is_one_line(tmp_path, capsys):
+def test_a_damaged_policy_directory_is_one_line(tmp_path, refused):
   (tmp_path / "checkpoint").mkdir()  # what an interrupted `policy train` can leave
-  _refused(capsys, ["policy", "evaluate", "--system", "walker2d", "--policy", tmp_path,
-                    "--episodes", 1, "--steps", 100], "damaged or incomplete policy")
+  refused(["policy", "evaluate", "--system", "walker2d", "--policy", tmp_path,
+           "--episodes", 1, "--steps", 100], "damaged or incomplete policy")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -282,9 +245,10 @@ def _corrupt_npz(rng, src, out):
     np.savez(out, **arrays)
 
 
-def test_fuzz_every_verb_ends_in_0_or_2(files, trained, tmp_path, capsys):
+def test_fuzz_every_verb_ends_in_0_or_2(files, trained, tmp_path, run_cli):
   rng = np.random.default_rng(0)
   test_a, test_b = files["wedges_a"][1], files["wedges_b"][1]
+  before = _snapshot(trained)
   for i in range(12):
     bad = tmp_path / f"bad{i}.npz"
     _corrupt_npz(rng, test_a, bad)
@@ -296,8 +260,10 @@ def test_fuzz_every_verb_ends_in_0_or_2(files, trained, tmp_path, capsys):
                   "--out", tmp_path / f"x{i}.npz"],
                  ["train", "--config", "wedges", "--workdir", tmp_path / f"t{i}", "--no-progress",
                   "--data", f"wedges_a={bad}", "--data", f"wedges_b={files['wedges_b'][0]}", *TINY]):
-      rc, _, err = _run(capsys, argv)
+      rc, _, err = run_cli(argv)
       assert rc in (0, 2), (argv, err)
+      if rc == 2 and argv[0] != "train":  # a refused verb leaves no output behind
+        assert not pathlib.Path(argv[argv.index("--out") + 1]).exists(), (argv, err)
   for i in range(8):  # damaged run directories
     run = _copy(trained, tmp_path, f"run{i}")
     victims = [p for p in run.rglob("*") if p.is_file()]
@@ -306,18 +272,18 @@ def test_fuzz_every_verb_ends_in_0_or_2(files, trained, tmp_path, capsys):
         victim.unlink()
       else:
         victim.write_bytes(victim.read_bytes()[: int(rng.integers(0, max(victim.stat().st_size, 1)))])
-    for argv in (["evaluate", "--workdir", run, *_test_args(files), "--out", tmp_path / f"re{i}.json"],
+    for argv in (["evaluate", "--workdir", run, *evaluate_args(files), "--out", tmp_path / f"re{i}.json"],
                  ["export", "--workdir", run, "--data", f"wedges_a={test_a}", "--steps", 2,
                   "--out", tmp_path / f"rx{i}.npz"],
-                 ["train", "--workdir", run, "--resume", "--no-progress", *_data_args(files)]):
-      rc, _, err = _run(capsys, argv)
+                 ["train", "--workdir", run, "--resume", "--no-progress", *data_args(files)]):
+      rc, _, err = run_cli(argv)
       assert rc in (0, 2), (argv, err)
   for i in range(25):  # overrides
     key, value = KEYS[int(rng.integers(len(KEYS)))], NASTY[int(rng.integers(len(NASTY)))]
-    rc, _, err = _run(capsys, ["train", "--config", "wedges", "--workdir", tmp_path / f"o{i}", "--no-progress",
-                               *_data_args(files), *TINY, f"--config.{key}={value}"])
+    rc, _, err = run_cli(["train", "--config", "wedges", "--workdir", tmp_path / f"o{i}", "--no-progress",
+                          *data_args(files), *TINY, f"--config.{key}={value}"])
     assert rc in (0, 2), (key, value, err)
-  assert paths.REPO_DIR.is_dir()
+  assert _snapshot(trained) == before  # the readers changed nothing in the run they read
 
 
 # ---------------------------------------------------------------------------------------------
@@ -331,7 +297,6 @@ def _snapshot(root):
 
 
 def _pipeline_refused(capsys, argv, *needles):
-  from l2cds_jax import pipeline
   capsys.readouterr()
   rc = pipeline.main([str(a) for a in argv])
   err = capsys.readouterr().err
@@ -342,7 +307,6 @@ def _pipeline_refused(capsys, argv, *needles):
 
 
 def test_pipeline_force_removes_only_what_the_pipeline_wrote(tmp_path, capsys):
-  from l2cds_jax import pipeline
   work = tmp_path / "w"
   (work / "data").mkdir(parents=True)
   (work / "data" / "a.npz").write_bytes(b"ours")
@@ -367,22 +331,22 @@ def test_pipeline_force_removes_only_what_the_pipeline_wrote(tmp_path, capsys):
   assert _snapshot(tmp_path) == before
 
 
-def test_a_workdir_that_is_a_file_or_below_one(files, tmp_path, capsys):
+def test_a_workdir_that_is_a_file_or_below_one(files, tmp_path, refused, capsys):
   blocker = tmp_path / "a_file"
   blocker.write_text("keep")
   for workdir, needle in ((blocker, "is a file"), (blocker / "run", "lies below")):
-    _refused(capsys, ["train", "--config", "wedges", "--workdir", workdir, "--no-progress",
-                      *_data_args(files), *TINY], needle)
+    refused(["train", "--config", "wedges", "--workdir", workdir, "--no-progress",
+             *data_args(files), *TINY], needle)
     _pipeline_refused(capsys, ["wedges", "--workdir", workdir, "--scale", "smoke"], needle)
   assert blocker.read_text() == "keep"
 
 
-def test_a_run_directory_has_one_writer(files, trained, tmp_path, capsys):
+def test_a_run_directory_has_one_writer(files, trained, tmp_path, refused, capsys):
   run = _copy(trained, tmp_path)
   before = _snapshot(run)
   with paths.locked(run, "l2cds train"):
-    _refused(capsys, ["train", "--workdir", run, "--resume", "--no-progress", *_data_args(files)],
-             "in use by another l2cds train", f"process {os.getpid()}")
+    refused(["train", "--workdir", run, "--resume", "--no-progress", *data_args(files)],
+            "in use by another l2cds train", f"process {os.getpid()}")
     _pipeline_refused(capsys, ["wedges", "--workdir", run / "..", "--scale", "smoke"], "not empty")
   assert _snapshot(run) == before and not (run / paths.LOCK).exists()  # released
   work = tmp_path / "pipe"
@@ -395,31 +359,31 @@ def test_a_run_directory_has_one_writer(files, trained, tmp_path, capsys):
   assert list(work.iterdir()) == []
 
 
-def test_outputs_are_not_overwritten_without_force(tmp_path, capsys):
+def test_outputs_are_not_overwritten_without_force(tmp_path, run_cli, refused):
   for flag in ("--json", "--png", "--mp4"):
     existing = tmp_path / f"mine{flag[2:]}"
     existing.write_text("mine")
-    _refused(capsys, ["policy", "evaluate", "--system", "walker2d", "--policy", "reference",
-                      "--episodes", 1, "--steps", 100, flag, existing], str(existing), "--force")
+    refused(["policy", "evaluate", "--system", "walker2d", "--policy", "reference",
+             "--episodes", 1, "--steps", 100, flag, existing], str(existing), "--force")
     assert existing.read_text() == "mine"
   out = tmp_path / "policy"
   out.mkdir()
   (out / "progress.jsonl").write_text('{"step": 1}\n')
-  _refused(capsys, ["policy", "train", "--system", "walker2d", "--out", out], "not empty", "--force")
+  refused(["policy", "train", "--system", "walker2d", "--out", out], "not empty", "--force")
   (out / "notes.txt").write_text("mine")
   before = _snapshot(out)
-  _refused(capsys, ["policy", "train", "--system", "walker2d", "--out", out, "--force",
-                    "--config.num_timesteps=0"], "num_timesteps")  # the config first
-  _refused(capsys, ["policy", "train", "--system", "walker2d", "--out", out, "--force"], "notes.txt")
+  refused(["policy", "train", "--system", "walker2d", "--out", out, "--force",
+           "--config.num_timesteps=0"], "num_timesteps")  # the config first
+  refused(["policy", "train", "--system", "walker2d", "--out", out, "--force"], "notes.txt")
   assert _snapshot(out) == before
   # collect: a link counts as a file; with --force the data go where it points, the link stays.
   target, link = tmp_path / "target.npz", tmp_path / "link.npz"
   link.symlink_to(target)
-  _refused(capsys, ["collect", "--system", "wedges_a", "--episodes", 2, "--horizon", 5, "--out", link],
-           "exists", "--force")
+  refused(["collect", "--system", "wedges_a", "--episodes", 2, "--horizon", 5, "--out", link],
+          "exists", "--force")
   assert link.is_symlink() and not target.exists()
-  rc, _, err = _run(capsys, ["collect", "--system", "wedges_a", "--episodes", 2, "--horizon", 5,
-                             "--out", link, "--force"])
+  rc, _, err = run_cli(["collect", "--system", "wedges_a", "--episodes", 2, "--horizon", 5,
+                        "--out", link, "--force"])
   assert rc == 0, err
   assert link.is_symlink() and np.load(target)["s"].shape == (10, 2)
 
@@ -433,27 +397,25 @@ def test_outputs_are_not_overwritten_without_force(tmp_path, capsys):
     ("--config.discounting=1.5", "discounting"),
     ("--config.restore_from='nowhere'", "restore_from"),
 ])
-def test_policy_train_checks_its_config_before_its_output(tmp_path, capsys, override, needle):
-  _refused(capsys, ["policy", "train", "--system", "walker2d", "--out", tmp_path / "p", override], needle)
+def test_policy_train_checks_its_config_before_its_output(tmp_path, refused, override, needle):
+  refused(["policy", "train", "--system", "walker2d", "--out", tmp_path / "p", override], needle)
   assert not (tmp_path / "p").exists()
 
 
-def test_config_is_an_experiment_name_or_a_py_file(trained, tmp_path, capsys, monkeypatch):
-  from l2cds_jax import config as config_lib
-  _refused(capsys, ["train", "--config", trained / "config.json", "--workdir", tmp_path / "w"],
-           "neither an experiment", "--resume")
+def test_config_is_an_experiment_name_or_a_py_file(trained, tmp_path, refused, monkeypatch):
+  refused(["train", "--config", trained / "config.json", "--workdir", tmp_path / "w"],
+          "neither an experiment", "--resume")
   monkeypatch.chdir(tmp_path)
   pathlib.Path("wedges").write_text("not a config")  # named like an experiment: no shadow
   assert config_lib.resolve("wedges") == paths.EXPERIMENTS_DIR / "wedges.py"
   # experiments/ also holds scripts (the recipe search): they are not offered as experiments.
   assert "wedges" in config_lib.experiment_names() and "recipe_search" not in config_lib.experiment_names()
   pathlib.Path("mine.py").write_text("x = 1\n")
-  _refused(capsys, ["train", "--config", "mine.py", "--workdir", tmp_path / "w"], "get_config")
+  refused(["train", "--config", "mine.py", "--workdir", tmp_path / "w"], "get_config")
   assert not (tmp_path / "w").exists()
 
 
 def test_a_stage_is_done_only_when_all_its_outputs_are(tmp_path):
-  from l2cds_jax import pipeline
   outputs = {"analysis": [tmp_path / "analysis.json", tmp_path / "phase_offsets_a_b.npy"],
              "figures": [tmp_path / "plots" / "x.png", tmp_path / "plots" / "DONE"]}
   (tmp_path / "plots").mkdir()
@@ -470,22 +432,19 @@ def test_a_stage_is_done_only_when_all_its_outputs_are(tmp_path):
   assert not pipeline.intact([tmp_path / "analysis.json"])
 
 
-def test_sigterm_removes_temporaries_and_says_interrupted(tmp_path, capsys, monkeypatch):
-  import signal
-  from l2cds_jax import dataset
+def test_sigterm_removes_temporaries_and_says_interrupted(tmp_path, run_cli, monkeypatch):
 
   def killed(*_, **__):
     os.kill(os.getpid(), signal.SIGTERM)
   monkeypatch.setattr(dataset.np, "savez", killed)
-  rc, _, err = _run(capsys, ["collect", "--system", "wedges_a", "--episodes", 2, "--horizon", 5,
-                             "--out", tmp_path / "a.npz"])
+  rc, _, err = run_cli(["collect", "--system", "wedges_a", "--episodes", 2, "--horizon", 5,
+                        "--out", tmp_path / "a.npz"])
   monkeypatch.undo()
   assert rc == 128 + signal.SIGTERM and err.strip() == "l2cds collect: interrupted", err
   assert list(tmp_path.iterdir()) == []  # no hidden temporary left
 
 
 def test_ctrl_c_in_the_pipeline_is_one_line(tmp_path, capsys, monkeypatch):
-  from l2cds_jax import pipeline
 
   def interrupted(*_):
     raise KeyboardInterrupt
@@ -498,11 +457,6 @@ def test_ctrl_c_in_the_pipeline_is_one_line(tmp_path, capsys, monkeypatch):
 
 
 def test_a_bad_mujoco_gl_breaks_only_rendering(tmp_path, monkeypatch):
-  import subprocess
-  import sys
-  import l2cds_jax
-  from l2cds_jax import render
-  from l2cds_jax.errors import UserError
   env = dict(os.environ, MUJOCO_GL="bogus")
   done = subprocess.run([sys.executable, "-c", "import l2cds_jax, mujoco, l2cds_jax.render; "
                          "print(l2cds_jax.BAD_MUJOCO_GL)"], env=env, capture_output=True, text=True,
@@ -513,24 +467,23 @@ def test_a_bad_mujoco_gl_breaks_only_rendering(tmp_path, monkeypatch):
     render.renderer(None, 10, 10)
 
 
-def test_a_full_disk_during_a_checkpoint_save_is_one_line(files, tmp_path, capsys, monkeypatch):
-  import orbax.checkpoint as ocp
+def test_a_full_disk_during_a_checkpoint_save_is_one_line(files, tmp_path, refused, monkeypatch):
 
   def full(*_, **__):
     raise ValueError("[Errno 28] No space left on device")
   monkeypatch.setattr(ocp.CheckpointManager, "save", full)
-  _refused(capsys, ["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress",
-                    *_data_args(files), *TINY], "cannot write checkpoint step 5", "No space left")
+  refused(["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress",
+           *data_args(files), *TINY], "cannot write checkpoint step 5", "No space left")
   assert not (tmp_path / "w" / paths.LOCK).exists()
 
 
-def test_resume_names_the_setting_that_changed_the_optimiser(files, trained, tmp_path, capsys):
+def test_resume_names_the_setting_that_changed_the_optimiser(files, trained, tmp_path, refused):
   run = _copy(trained, tmp_path)
   before = _snapshot(run)
-  _refused(capsys, ["train", "--workdir", run, "--resume", "--no-progress", *_data_args(files),
-                    "--config.train.decoder_lr_scale=2.0"], "train.decoder_lr_scale", "resume with")
-  _refused(capsys, ["train", "--workdir", run, "--resume", "--no-progress", *_data_args(files),
-                    "--config.train.steps=5"], "step 10", "train.steps=5")
+  refused(["train", "--workdir", run, "--resume", "--no-progress", *data_args(files),
+           "--config.train.decoder_lr_scale=2.0"], "train.decoder_lr_scale", "resume with")
+  refused(["train", "--workdir", run, "--resume", "--no-progress", *data_args(files),
+           "--config.train.steps=5"], "step 10", "train.steps=5")
   assert _snapshot(run) == before
 
 
@@ -539,15 +492,14 @@ PPO_KEYS = ["num_envs", "num_minibatches", "batch_size", "num_timesteps", "learn
             "mirror", "num_evals", "episode_length", "no_such_key"]
 
 
-def test_fuzz_policy_train_and_the_pipeline_end_in_2(tmp_path, capsys):
-  from l2cds_jax import pipeline
+def test_fuzz_policy_train_and_the_pipeline_end_in_2(tmp_path, run_cli, capsys):
   rng = np.random.default_rng(1)
   blocker = tmp_path / "a_file"  # --out: a config that passes every check still trains nothing
   blocker.write_text("keep")
   for i in range(25):
     key, value = PPO_KEYS[int(rng.integers(len(PPO_KEYS)))], NASTY[int(rng.integers(len(NASTY)))]
-    rc, _, err = _run(capsys, ["policy", "train", "--system", "walker2d", "--out", blocker,
-                               f"--config.{key}={value}"])
+    rc, _, err = run_cli(["policy", "train", "--system", "walker2d", "--out", blocker,
+                          f"--config.{key}={value}"])
     assert rc == 2 and err.count("\n") == 1, (key, value, err)
   mine = tmp_path / "mine"
   mine.mkdir()

@@ -9,7 +9,7 @@ import pytest
 import core_helpers
 from l2cds_jax import config as config_lib
 from l2cds_jax import model as model_lib
-from l2cds_jax import rundir, train
+from l2cds_jax import metrics, rundir, train
 from l2cds_jax.errors import UserError
 
 
@@ -214,7 +214,14 @@ def test_holdout_episodes_are_not_trained_on_and_their_overlap_is_logged(wedges,
   saved = json.loads((tmp_path / "run" / "model.json").read_text())
   assert saved["holdout_states"] == {"wedges_a": 20, "wedges_b": 20}
   lines = [json.loads(l)["members"]["run"] for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-  assert "holdout_knn" not in lines[0] and 0.0 <= lines[1]["holdout_knn"] <= 1.0
+  assert "holdout_knn" not in lines[0]
+  # the logged figure is the k-NN accuracy of the held-out states' codes under the step-20 model
+  run = rundir.load_run(tmp_path / "run")
+  assert run.step == 20
+  codes = [np.asarray(model_lib.encode(run.spec, rundir.member_params(run, 0), n,
+                                       run.scalers[n].scale(train.split_holdout(wedges[n], 2)[1].s)))
+           for n in run.spec.systems]
+  assert lines[1]["holdout_knn"] == pytest.approx(metrics.knn_accuracy(codes))
   # the scaler is fit on the training part only
   mean = np.asarray(saved["scalers"]["wedges_a"]["mean"])
   np.testing.assert_allclose(mean, train.split_holdout(data, 2)[0].s.mean(0), rtol=1e-5)
