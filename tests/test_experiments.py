@@ -1,0 +1,60 @@
+"""Every experiment of experiments/ loads and validates at every scale it offers (no training)."""
+
+import inspect
+
+import pytest
+
+from l2cds_jax import config as config_lib
+from l2cds_jax import systems
+
+
+def _cases():
+  """(experiment, scale) for each experiment and each scale its get_config accepts (as
+  config.load reads it: one without a `scale` argument has only "full")."""
+  for name in config_lib.experiment_names():
+    get_config = config_lib.load_module(name).get_config
+    scales = config_lib.SCALES if "scale" in inspect.signature(get_config).parameters else ("full",)
+    for scale in scales:
+      yield name, scale
+
+
+CASES = list(_cases())
+
+
+def test_every_experiment_is_covered():
+  names = {name for name, _ in CASES}
+  assert names == set(config_lib.experiment_names()) and {"wedges", "walker_ostrich", "ablation"} <= names
+
+
+@pytest.mark.parametrize("name,scale", CASES)
+def test_experiment_loads_and_validates(name, scale):
+  c = config_lib.validate(config_lib.load(name, scale))
+  assert c.scale == scale
+  # the systems are registered ones, and the config's state sizes are theirs
+  assert len(c.systems) >= 2 and set(c.state_dims) == set(c.systems)
+  for s in c.systems:
+    assert c.state_dims[s] == systems.get(s).state_dim, s
+  t = c.train
+  assert t.steps > 0 and t.log_every <= t.steps
+  # the scale's settings are the ones applied: the experiment's own CPU sizes (not another
+  # experiment's it builds on), and the smoke sizes on top of them
+  cpu = getattr(config_lib.load_module(name), "CPU", {})
+  applied = {"full": {}, "cpu": cpu, "smoke": {**cpu, **config_lib.SMOKE}}[scale]
+  for key, value in applied.items():
+    node = c
+    for part in key.split("."):
+      node = node[part]
+    assert node == value, (key, node, value)
+  # FD and PV (when weighed) switch on before training ends. Not at smoke scale: its 2 steps
+  # keep the experiment's dynamics_start, so the smoke run never reaches the dynamics terms.
+  weights = [m.weights for m in config_lib.members(c)]
+  if scale != "smoke" and any(w["fd"] > 0 or w["pv"] > 0 for w in weights):
+    assert c.loss.dynamics_start < t.steps
+  names = [m.name for m in config_lib.members(c)]
+  assert names and len(set(names)) == len(names)
+  # what the pipeline collects (system i with seed + i * seed_stride): no test episode shares
+  # its seed with a training episode of any system
+  d = c.data
+  seeds = {split: {base + i * d.seed_stride for i in range(len(c.systems))}
+           for split, base in (("train", d.train_seed), ("test", d.test_seed))}
+  assert d.train_episodes >= 1 and d.test_episodes >= 1 and not seeds["train"] & seeds["test"]
