@@ -29,18 +29,26 @@ def perturbation_regression(run, source, target, s_source, *, push_index_source,
                             push_index_target, width=1.0, draws=10, seed=0, member=0):
   """Target root x-velocity ~ source root x-velocity under perturbation (appendix B).
 
-  Each state gets `draws` copies with U(-width, width) added to its root x-velocity. Reports the
-  paper's two fits (through the origin, and with an intercept) and a third that answers the
-  question more directly: the within-state slope, how the corresponded velocity responds to the
-  perturbation of one state (x and y centred per state), with its p-value from a t-test over the
-  per-state slopes — the draws of one state are not independent, so the pooled fits' p-values
-  (n = states x draws) overstate significance."""
+  Each state gets `draws` copies with U(-width, width) added to its root x-velocity; the fits
+  are those of `regression_statistics`, beside the regressed x and y."""
   rng = np.random.default_rng(seed)
-  n_states = len(s_source)
   s = np.repeat(np.asarray(s_source, np.float32), draws, axis=0)
   s[:, push_index_source] += rng.uniform(-width, width, len(s)).astype(np.float32)
   x = s[:, push_index_source].astype(np.float64)
   y = correspond(run, source, target, s, member=member)[:, push_index_target].astype(np.float64)
+  return {**regression_statistics(x, y, draws), "x": x, "y": y}
+
+
+def regression_statistics(x, y, draws):
+  """The fits of y on x, where x and y hold `draws` consecutive values per state.
+
+  The paper's two fits (through the origin, and with an intercept) and a third that answers the
+  question more directly: the within-state slope, how the corresponded velocity responds to the
+  perturbation of one state (x and y centred per state), with its p-value from a t-test over the
+  per-state slopes — the draws of one state are not independent, so the pooled fits' p-values
+  (n = states x draws) overstate significance."""
+  x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+  n_states = len(x) // draws
   fit = stats.linregress(x, y)
   # Through the origin: beta = Σxy / Σx², t = beta / se with n - 1 degrees of freedom.
   beta = float(np.dot(x, y) / np.dot(x, x))
@@ -58,7 +66,6 @@ def perturbation_regression(run, source, target, s_source, *, push_index_source,
       "intercept": {"beta0": float(fit.intercept), "beta1": float(fit.slope),
                     "se1": float(fit.stderr), "p": float(fit.pvalue), "r": float(fit.rvalue)},
       "within_state": within,
-      "x": x, "y": y,
   }
 
 
