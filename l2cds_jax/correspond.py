@@ -14,35 +14,6 @@ from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
 
 
-def read_states(path, dim, system):
-  """The `s` array of an npz of `system`'s states: a full dataset is validated by dataset.load
-  (its meta must name `system`); a bare file holding only `s` gets the same shape, type and
-  finiteness checks here."""
-  import pathlib
-  path = pathlib.Path(path)
-  if not path.is_file():
-    raise UserError(f"{path}: no such file")
-  try:
-    with np.load(path, allow_pickle=False) as z:
-      keys = set(z.files)
-      s = z["s"] if "s" in keys else None
-  except Exception as e:
-    raise UserError(f"{path}: not a readable npz file ({type(e).__name__}: {e})") from None
-  if set(dataset.KEYS) <= keys:
-    return dataset.load(path, expect_dim=dim, expect_system=system).s
-  if s is None:
-    raise UserError(f"{path}: missing key 's' (the states to map)")
-  if s.dtype.kind not in "fiu":
-    raise UserError(f"{path}: key 's' must hold real numbers, got dtype {s.dtype}")
-  if s.ndim != 2 or s.shape[1] != dim or not len(s):
-    raise UserError(f"{path}: key 's' must have shape (N >= 1, {dim}), got {s.shape}")
-  with np.errstate(over="ignore"):
-    s = s.astype(np.float32)
-  if not np.isfinite(s).all():
-    raise UserError(f"{path}: key 's' holds non-finite values (in float32)")
-  return s
-
-
 def correspond(run, source, target, s, member=0):
   params = rundir.member_params(run, member)
   fn = jax.jit(lambda p, x: model_lib.correspond(run.spec, p, run.scalers, (source, target), x))
@@ -72,7 +43,8 @@ def run(args):
     if name not in trained.spec.systems:
       raise UserError(f"{flag} {name!r}: not in this run ({', '.join(trained.spec.systems)})")
   index = rundir.member_index(trained, args.member)
-  s = read_states(args.inp, trained.spec.dim(args.source), args.source)
+  s = dataset.load_named({args.source: args.inp}, trained.spec.dims, "--in", require_all=False, min_rows=1,
+                         states=True, bare=True)[args.source]
   with paths.atomic_path(args.out, force=args.force) as tmp:
     out = correspond(trained, args.source, args.target, s, member=index)
     meta = {"source": args.source, "target": args.target, "member": trained.members[index].name,

@@ -145,13 +145,59 @@ def parse_named_files(items, flag):
   return out
 
 
-def load_datasets(files, systems, state_dims, flag="--data", min_rows=2):
-  """Loads one dataset per system, checking names, state sizes and the file's own system."""
-  unknown = sorted(set(files) - set(systems))
+def load_named(files, dims, flag, *, what="dataset", require_all=True, min_rows=2, states=False,
+               bare=False):
+  """The one way the verbs read their state files: {system: Dataset} for `files` ({system:
+  path}), in the order given, every problem a UserError naming flag, file, key or shape.
+
+  dims: {system: state size} of the model's systems; each name in `files` must be one of them,
+  and with require_all each of them needs a file (`what` says what is missing). Each file is
+  checked by `load`: its state size, its own meta's system, at least `min_rows` rows.
+  states: each file's `s` array instead of its Dataset. bare (with states): a file holding only
+  `s`, states to map rather than a dataset, is taken too."""
+  systems = tuple(dims)
+  unknown = [n for n in files if n not in dims]
   if unknown:
     raise UserError(f"{flag}: system {unknown[0]!r} is not in this model's systems ({', '.join(systems)})")
-  missing = [s for s in systems if s not in files]
-  if missing:
-    raise UserError(f"{flag}: no dataset for system(s) {', '.join(missing)}")
-  return {name: load(files[name], expect_dim=int(state_dims[name]), expect_system=name,
-                     min_rows=min_rows) for name in systems}
+  missing = [n for n in systems if n not in files]
+  if missing and require_all:
+    raise UserError(f"{flag}: no {what} for system(s) {', '.join(missing)}")
+  if bare and not states:
+    raise ValueError("load_named: a bare file holds states only; pass states=True with bare=True")
+  out = {}
+  for name, path in files.items():
+    dim = int(dims[name])
+    if bare:
+      out[name] = _states_or_dataset(path, dim, name, min_rows)
+    else:
+      data = load(path, expect_dim=dim, expect_system=name, min_rows=min_rows)
+      out[name] = data.s if states else data
+  return out
+
+
+def _states_or_dataset(path, dim, system, min_rows):
+  """The `s` array of an npz of `system`'s states: a full dataset is validated by `load` (its
+  meta must name `system`); a bare file holding only `s` gets the same shape, type and
+  finiteness checks here."""
+  path = pathlib.Path(path)
+  if not path.is_file():
+    raise UserError(f"{path}: no such file")
+  try:
+    with np.load(path, allow_pickle=False) as z:
+      keys = set(z.files)
+      s = z["s"] if "s" in keys else None
+  except Exception as e:
+    raise UserError(f"{path}: not a readable npz file ({type(e).__name__}: {e})") from None
+  if set(KEYS) <= keys:
+    return load(path, expect_dim=dim, expect_system=system, min_rows=min_rows).s
+  if s is None:
+    raise UserError(f"{path}: missing key 's' (the states to map)")
+  if s.dtype.kind not in "fiu":
+    raise UserError(f"{path}: key 's' must hold real numbers, got dtype {s.dtype}")
+  if s.ndim != 2 or s.shape[1] != dim or len(s) < min_rows:
+    raise UserError(f"{path}: key 's' must have shape (N >= {min_rows}, {dim}), got {s.shape}")
+  with np.errstate(over="ignore"):
+    s = s.astype(np.float32)
+  if not np.isfinite(s).all():
+    raise UserError(f"{path}: key 's' holds non-finite values (in float32)")
+  return s

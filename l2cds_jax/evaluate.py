@@ -85,19 +85,6 @@ def evaluate(run, tests, n=1000, references=None):
   return out
 
 
-def load_tests(files, run, flag="--test", require_all=True):
-  """{system: raw states}, each file checked against the run's systems and state sizes."""
-  spec = run.spec
-  for name in files:
-    if name not in spec.systems:
-      raise UserError(f"{flag}: system {name!r} is not in this run ({', '.join(spec.systems)})")
-  missing = [s for s in spec.systems if s not in files]
-  if missing and require_all:
-    raise UserError(f"{flag}: no test data for system(s) {', '.join(missing)}")
-  return {name: dataset.load(path, expect_dim=spec.dim(name), expect_system=name, min_rows=2).s
-          for name, path in files.items()}
-
-
 def format_table(result):
   """A plain-text table: one row per path, mean ± std over members, cross paths beside their
   floor; then the latent classifier's accuracy."""
@@ -134,9 +121,11 @@ def run(args):
   if not str(args.out).endswith(".json"):
     raise UserError(f"--out {args.out}: must end in .json")
   trained = rundir.load_run(args.workdir)
-  tests = load_tests(dataset.parse_named_files(args.test, "--test"), trained)
+  tests = dataset.load_named(dataset.parse_named_files(args.test, "--test"), trained.spec.dims, "--test",
+                             what="test data", states=True)
   refs = dataset.parse_named_files(args.reference, "--reference")
-  references = load_tests(refs, trained, flag="--reference", require_all=False) if refs else None
+  references = (dataset.load_named(refs, trained.spec.dims, "--reference", require_all=False, states=True)
+                if refs else None)
   with paths.atomic_path(args.out, force=args.force) as tmp:
     result = evaluate(trained, tests, n=args.n, references=references)
     tmp.write_text(json.dumps(result, indent=1))

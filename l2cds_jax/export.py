@@ -58,12 +58,8 @@ def run(args):
   files = dataset.parse_named_files(args.data, "--data")
   if not files:
     raise UserError("--data: give at least one NAME=FILE.npz")
-  from l2cds_jax.correspond import read_states
-  states = {}
-  for name, path in files.items():
-    if name not in trained.spec.systems:
-      raise UserError(f"--data: system {name!r} is not in this run ({', '.join(trained.spec.systems)})")
-    states[name] = read_states(path, trained.spec.dim(name), name)
+  states = dataset.load_named(files, trained.spec.dims, "--data", require_all=False, min_rows=1,
+                              states=True, bare=True)
   start, index = (args.start or next(iter(files))), 0
   if ":" in start:
     start, idx = start.split(":", 1)

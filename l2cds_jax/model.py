@@ -94,6 +94,11 @@ class Spec:
   def dim(self, system):
     return self.state_dims[self.systems.index(system)]
 
+  @property
+  def dims(self):
+    """{system: state size}, in the model's order."""
+    return dict(zip(self.systems, self.state_dims))
+
   def encoder(self, system):
     return MLP(self.hidden, self.latent_dim, self.activation, self.encoder_out)
 

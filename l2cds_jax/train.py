@@ -445,7 +445,7 @@ def run(args, extra):
     raise UserError("--config is required (unless --resume)")
   config = config_lib.validate(config_lib.apply_overrides(config, extra))
   files = dataset.parse_named_files(args.data, "--data")
-  datasets = dataset.load_datasets(files, tuple(config.systems), config.state_dims)
+  datasets = dataset.load_named(files, {n: config.state_dims[n] for n in config.systems}, "--data")
   state = train(config, args.workdir, datasets, force=args.force, resume=args.resume,
                 progress=not args.no_progress)
   if sharding.is_writer():

@@ -133,6 +133,34 @@ def test_load_refuses_a_phase_out_of_range(tmp_path):
     dataset.load(tmp_path / "bad.npz")
 
 
+def test_load_named_is_the_one_path_for_state_files(tmp_path):
+  a, b = small_dataset("wedges_a"), small_dataset("wedges_b", seed=1)
+  dataset.save(tmp_path / "a.npz", a)
+  dataset.save(tmp_path / "b.npz", b)
+  np.savez(tmp_path / "bare.npz", s=a.s[:3])
+  dims = {"wedges_a": 2, "wedges_b": 2}
+  files = {"wedges_b": tmp_path / "b.npz", "wedges_a": tmp_path / "a.npz"}
+  got = dataset.load_named(files, dims, "--data")
+  assert list(got) == ["wedges_b", "wedges_a"]  # in the order given
+  np.testing.assert_array_equal(got["wedges_a"].s_next, a.s_next)
+  np.testing.assert_array_equal(dataset.load_named(files, dims, "--test", states=True)["wedges_b"], b.s)
+  with pytest.raises(UserError, match=r"^--test: no test data for system\(s\) wedges_b$"):
+    dataset.load_named({"wedges_a": files["wedges_a"]}, dims, "--test", what="test data")
+  with pytest.raises(UserError, match=r"^--data: system 'pendulum' is not in this model's systems \(wedges_a, wedges_b\)"):
+    dataset.load_named({**files, "pendulum": files["wedges_a"]}, dims, "--data")
+  with pytest.raises(UserError, match=r"b.npz: holds system 'wedges_b', given as 'wedges_a'"):
+    dataset.load_named({"wedges_a": files["wedges_b"]}, dims, "--data", require_all=False)
+  # a bare file of states only where the caller maps states (correspond, export)
+  bare = {"wedges_a": tmp_path / "bare.npz"}
+  np.testing.assert_array_equal(
+      dataset.load_named(bare, dims, "--in", require_all=False, min_rows=1, states=True, bare=True)["wedges_a"],
+      a.s[:3])
+  with pytest.raises(UserError, match="bare.npz: missing key"):
+    dataset.load_named(bare, dims, "--data", require_all=False, states=True)
+  with pytest.raises(UserError, match=r"bare.npz: key 's' must have shape \(N >= 1, 3\), got \(3, 2\)"):
+    dataset.load_named(bare, {"wedges_a": 3}, "--in", min_rows=1, states=True, bare=True)
+
+
 def test_cli_refuses_to_overwrite(tmp_path, capsys):
   out = tmp_path / "x.npz"
   out.write_bytes(b"precious")
