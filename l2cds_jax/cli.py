@@ -5,6 +5,7 @@ into one line on stderr and exit code 2."""
 import argparse
 import importlib
 import sys
+import traceback
 
 from l2cds_jax import cache
 from l2cds_jax import errors
@@ -65,7 +66,6 @@ def main(argv=None):
                      "episodes or states)\n")
     return 2
   except Exception:  # a bug, not bad input: show where, and ask for a report
-    import traceback
     traceback.print_exc()
     sys.stderr.write(f"l2cds {args.verb}: internal error (a bug in l2cds-jax, not in your input); "
                      "please report it with the command line and the traceback above\n")

@@ -20,6 +20,7 @@ bound memory, and share one compiled program (the last chunk is padded).
 
 import dataclasses
 import functools
+import pathlib
 import sys
 import time
 
@@ -30,6 +31,7 @@ import tqdm
 
 from l2cds_jax import __version__, dataset, paths, protocol, resources, sharding, systems
 from l2cds_jax.errors import UserError
+from l2cds_jax.policies.resolve import resolve_policy
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 
 NOISE_SHAPES = ("joint", "scalar")  # an independent draw per action entry, or one for all
@@ -195,29 +197,6 @@ def collect(system, policy, protocol: Protocol, chunk=256, policy_name="controll
       episode=episode_ids, state_names=system.state_names, meta=meta)
 
 
-def resolve_policy(system, policy_arg):
-  """(policy function, name) for `--policy`: None = the shipped policy of a biped if there
-  is one, else the system's own controller; 'reference' = a biped's open-loop PD tracking of
-  its reference; else a policy directory. The name is repository-relative where it can be."""
-  from l2cds_jax.systems.biped import Biped
-
-  if not isinstance(system, Biped):
-    if policy_arg is not None:
-      raise UserError(f"--policy {policy_arg}: {system.name} has no learned policy (it uses its own controller)")
-    return system.controller, "controller"
-  if policy_arg == "reference":
-    return system.controller, "reference"
-  from l2cds_jax.policies import inference
-  if policy_arg is None:
-    try:
-      policy_arg = inference.default_policy_dir(system.name)
-    except UserError:  # no shipped checkpoint
-      sys.stderr.write(f"l2cds collect: no shipped policy for {system.name}; tracking the reference "
-                       "open loop with PD (the biped will fall)\n")
-      return system.controller, "reference"
-  return inference.load(system.name, policy_arg), paths.display(policy_arg)
-
-
 def add_cli(subparsers):
   p = subparsers.add_parser("collect", help="collect a transition dataset (npz) by batched rollouts",
                             description=__doc__.split("\n\n")[0])
@@ -243,8 +222,6 @@ def add_cli(subparsers):
 
 
 def run(args):
-  import pathlib
-
   out = pathlib.Path(args.out)
   if out.suffix != ".npz":
     raise UserError(f"--out {out}: a dataset file must end in .npz")

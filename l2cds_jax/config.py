@@ -23,6 +23,7 @@ A config file defines `get_config()` returning an ml_collections ConfigDict with
 import ast
 import dataclasses
 import importlib.util
+import inspect
 import json
 import math
 import pathlib
@@ -147,8 +148,6 @@ def load_module(spec: str):
 def load(spec: str, scale: str = "full") -> ml_collections.ConfigDict:
   """A config from a file path, or from the name of a file in experiments/ ("wedges"), at
   `scale` (a config file's get_config(scale); one without the argument has only "full")."""
-  import inspect
-
   module = load_module(spec)
   if "scale" in inspect.signature(module.get_config).parameters:
     return module.get_config(scale=scale)

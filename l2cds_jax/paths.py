@@ -7,6 +7,8 @@ import shutil
 import socket
 import tempfile
 
+from l2cds_jax.errors import UserError
+
 PACKAGE_DIR = pathlib.Path(__file__).resolve().parent
 REPO_DIR = PACKAGE_DIR.parent
 XML_DIR = pathlib.Path(os.environ.get("L2CDS_XML_DIR", REPO_DIR / "envs_xml"))
@@ -38,8 +40,6 @@ def atomic_path(path, force=False):
   failure half-way leaves no partial file behind. A place that cannot be written (read-only,
   full, not a directory) is a UserError naming the path.
   """
-  from l2cds_jax.errors import UserError
-
   path = pathlib.Path(path)
   refuse_existing([path], force)
   if path.is_symlink():  # write where the link points, and keep the link
@@ -66,8 +66,6 @@ def atomic_path(path, force=False):
 
 def writable_dir(path):
   """Creates directory `path` (and parents) or raises a UserError naming it."""
-  from l2cds_jax.errors import UserError
-
   path = pathlib.Path(path)
   try:
     path.mkdir(parents=True, exist_ok=True)
@@ -81,8 +79,6 @@ def writable_dir(path):
 def refuse_existing(outputs, force):
   """The one rule for a verb's output files, checked before any work: one that exists (a
   link, even a dangling one, included) is refused unless `force`."""
-  from l2cds_jax.errors import UserError
-
   for path in map(pathlib.Path, filter(None, outputs)):
     if (path.exists() or path.is_symlink()) and not force:
       raise UserError(f"{path} exists; pass --force to overwrite it")
@@ -93,8 +89,6 @@ def claim_dir(path, force, ours, verb, hint="pass --force to start over"):
   that `force` is to remove. A file (or a path below one) is refused; a non-empty directory
   needs `force`; and `force` removes only what `ours(entry)` says the verb wrote, so a
   directory holding anything else is refused whole."""
-  from l2cds_jax.errors import UserError
-
   path = pathlib.Path(path)
   blocker = next((p for p in (path, *path.parents) if p.exists() or p.is_symlink()), None)
   if blocker is not None and not blocker.is_dir():
@@ -129,9 +123,7 @@ def locked(directory, verb):
   """Holds an exclusive lock on `directory` (created) while the body runs, so a second writer
   is refused instead of interleaving its files with the first's. The kernel drops the lock
   when the holder ends, by a crash or a kill too, so a dead process's lock file is no obstacle."""
-  import fcntl
-
-  from l2cds_jax.errors import UserError
+  import fcntl  # POSIX only: imported where a lock is taken
 
   directory = writable_dir(directory)
   path = directory / LOCK

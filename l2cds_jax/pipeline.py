@@ -21,11 +21,15 @@ import sys
 import time
 import zipfile
 
+import jax
 import numpy as np
 
-from l2cds_jax import collect, dataset, errors, paths, rundir, sharding, systems
+from l2cds_jax import cache, collect, correspond, dataset, errors, evaluate, export, paths, rundir
+from l2cds_jax import render, sharding, systems, tables, train, wedges_experiment
 from l2cds_jax import config as config_lib
+from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
+from l2cds_jax.policies.resolve import resolve_policy
 
 EXPERIMENTS = ("walker_ostrich", "walker_pendulum", "walker_ostrich_pendulum", "ablation", "wedges")
 ROLLOUT_STEPS = 200
@@ -100,7 +104,7 @@ def intact(files):
 
 def stage_outputs(config, workdir):
   """{stage: the files that make it done}, for the stages after training, in their order."""
-  from l2cds_jax import analysis
+  from l2cds_jax import analysis  # scipy (~0.4 s of import): not for a refused command line
 
   keys = [f"{src}_{dst}" for src, dst in analysis.ordered_pairs(config.systems)]
   a, target = config.systems[0], "_".join(config.systems[1:])
@@ -176,7 +180,7 @@ def stage_data(config, workdir, policies):
   out = {}
   for i, name in enumerate(config.systems):
     system = systems.get(name)
-    policy, policy_name = collect.resolve_policy(system, policies.get(name))
+    policy, policy_name = resolve_policy(system, policies.get(name))
     for split, seed, episodes in (("train", d.train_seed, d.train_episodes),
                                   ("test", d.test_seed, d.test_episodes)):
       path = workdir / "data" / f"{name}_{split}.npz"
@@ -207,8 +211,6 @@ def stage_data(config, workdir, policies):
 
 
 def stage_train(config, workdir, data):
-  from l2cds_jax import train
-
   model_dir = workdir / "model"
   same_data = _trained_on(model_dir, {n: data[n, "train"] for n in config.systems})
   steps = rundir.checkpoint_steps(model_dir)
@@ -232,8 +234,6 @@ def stage_train(config, workdir, data):
 
 def _trained_on(model_dir, datasets):
   """Whether the run in `model_dir` was trained on exactly these datasets."""
-  from l2cds_jax import train
-
   try:
     saved = rundir.read_json(model_dir / "model.json", "the run's model description").get("data", {})
   except (UserError, AttributeError):
@@ -242,8 +242,6 @@ def _trained_on(model_dir, datasets):
 
 
 def stage_evaluate(config, workdir, run, data, plan):
-  from l2cds_jax import evaluate
-
   out = workdir / "eval.json"
   if not plan.reuse("evaluate"):
     log("evaluate: MSNN of every path, sampling floors, latent overlap")
@@ -256,7 +254,7 @@ def stage_evaluate(config, workdir, run, data, plan):
 def stage_analysis(config, workdir, run, data, plan):
   """Phase consistency (every member), the appendix-B perturbation regression (member 0) for
   every ordered pair of systems, and the gait of member 0's decoded latent rollout."""
-  from l2cds_jax import analysis, export
+  from l2cds_jax import analysis  # scipy: as in stage_outputs
 
   out = workdir / "analysis.json"
   if plan.reuse("analysis"):
@@ -289,8 +287,6 @@ def stage_analysis(config, workdir, run, data, plan):
 
 
 def stage_export(config, workdir, run, data, plan):
-  from l2cds_jax import export
-
   out = workdir / "latents.npz"
   if not plan.reuse("export"):
     log(f"export: latent codes of the test states and a {ROLLOUT_STEPS}-step latent rollout")
@@ -303,9 +299,7 @@ def stage_export(config, workdir, run, data, plan):
 
 
 def stage_figures(config, workdir, run, data, evaluation, result, plan):
-  import jax
-
-  from l2cds_jax import correspond, model, render, viz
+  from l2cds_jax import viz  # matplotlib (~0.5 s of import): only when figures are drawn
 
   plots = workdir / "plots"
   if plan.reuse("figures"):
@@ -316,7 +310,7 @@ def stage_figures(config, workdir, run, data, evaluation, result, plan):
   lat = np.load(workdir / "latents.npz")
   names = tuple(config.systems)
   codes = {n: lat[f"z_{n}"] for n in names}
-  field = jax.jit(lambda z: model.dynamics(run.spec, params, z))
+  field = jax.jit(lambda z: model_lib.dynamics(run.spec, params, z))
   knn = evaluation["latent_overlap"]["members"][run.members[0].name]
   viz.plot_latent(codes, lat["rollout_z"], field, plots / "latent_pca.png", knn_accuracy=knn)
   regs = {}
@@ -350,8 +344,6 @@ def stage_figures(config, workdir, run, data, evaluation, result, plan):
 
 def stage_ablation_table(config, workdir, run, data, evaluation, result):
   """Writes the ablation table into the workdir and, for a real run, into experiments/results/."""
-  from l2cds_jax import tables
-
   n_train = {n: len(data[n, "train"]) for n in config.systems}
   note = (f"Measured by `make ablation` (scale `{config.scale}`): {len(run.members)} members in one "
           f"vmapped program, {run.step} steps at batch {config.train.batch_size}, "
@@ -372,8 +364,6 @@ def stage_ablation_table(config, workdir, run, data, evaluation, result):
 
 def stage_mirror(config, workdir, run, data, plan):
   """The wedges' true correspondence is the mirror map: score every member against it."""
-  from l2cds_jax import wedges_experiment
-
   out = workdir / "mirror.json"
   if plan.reuse("mirror"):
     return rundir.read_json(out, "the mirror score")
@@ -516,7 +506,6 @@ def main(argv=None):
                       help="collect SYSTEM with the policy in DIR (default: the shipped one)")
   sharding.add_cli_flags(parser)
   args = parser.parse_args(argv)
-  from l2cds_jax import cache
   cache.enable()
   try:
     with errors.sigterm_raises():

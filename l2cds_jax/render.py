@@ -5,10 +5,13 @@ default, set in l2cds_jax/__init__.py) or osmesa.
 """
 
 import os
+import warnings
 
+import imageio.v2 as imageio
 import mujoco
 import numpy as np
 
+import l2cds_jax
 from l2cds_jax import paths
 from l2cds_jax.errors import UserError
 
@@ -16,8 +19,6 @@ from l2cds_jax.errors import UserError
 def renderer(model, height, width):
   """mujoco.Renderer, or a UserError that says which MUJOCO_GL to set: the GL set-up is
   checked here, when something is rendered, not when the package is imported."""
-  import l2cds_jax
-
   hint = "set MUJOCO_GL=egl (or osmesa) to render offscreen"
   if l2cds_jax.BAD_MUJOCO_GL is not None:
     raise UserError(f"MUJOCO_GL={l2cds_jax.BAD_MUJOCO_GL!r} is not a GL backend MuJoCo knows; {hint}")
@@ -59,7 +60,7 @@ def save_filmstrip(frames, path, labels=None, row_labels=None, force=True):
 
   `frames` is (T, H, W, 3) for one row, or a list of such arrays for several rows. An existing
   `path` is overwritten only with `force` (a verb passes its --force)."""
-  import matplotlib
+  import matplotlib  # import time (~0.5 s): only when a filmstrip is drawn
 
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
@@ -85,10 +86,6 @@ def save_filmstrip(frames, path, labels=None, row_labels=None, force=True):
 def save_video(frames, path, fps=20, force=True):
   """Writes an mp4 (imageio-ffmpeg's bundled ffmpeg) or a GIF, by the suffix of `path`; an
   existing `path` is overwritten only with `force`."""
-  import warnings
-
-  import imageio.v2 as imageio
-
   # imageio-ffmpeg starts ffmpeg as a subprocess; the fork happens before any JAX work in the
   # child, so JAX's fork warning does not apply.
   warnings.filterwarnings("ignore", message="os.fork\\(\\) was called")

@@ -114,7 +114,7 @@ class Curves:
   `<member>/<term>` (tensorboardX, a dependency of brax already)."""
 
   def __init__(self, workdir):
-    from tensorboardX import SummaryWriter
+    from tensorboardX import SummaryWriter  # import time (~0.3 s): only when a run trains
     self._writer = SummaryWriter(logdir=str(workdir), flush_secs=30)
 
   def write(self, step, members):
@@ -131,6 +131,7 @@ class Curves:
 
 
 def checkpointer(workdir):
+  # orbax here, not at the top: ~0.3 s of import that every `l2cds` command line would pay
   import orbax.checkpoint as ocp
   return ocp.CheckpointManager(
       (pathlib.Path(workdir) / CHECKPOINT_DIR).absolute(),
@@ -149,7 +150,7 @@ def save(mngr, state, step):
   """Saves a stacked TrainState at its step (synchronously), then the checksums of its files
   (checkpoints/checksums/<step>.json), by which readers tell an intact checkpoint from a
   damaged one without asking orbax to read a broken file."""
-  import orbax.checkpoint as ocp
+  import orbax.checkpoint as ocp  # import time, as in checkpointer
   try:
     mngr.save(step, args=ocp.args.StandardSave(serialization.to_state_dict(state)), force=True)
     mngr.wait_until_finished()
@@ -197,7 +198,7 @@ def restore_intact(workdir, abstract=None):
   """(restored state dict, step) of the newest checkpoint that reads back whole. A damaged
   newer one (a truncated or missing file) is skipped with a line on stderr naming both steps.
   `abstract`: the pytree of ShapeDtypeStructs to restore into (None: as saved)."""
-  import orbax.checkpoint as ocp
+  import orbax.checkpoint as ocp  # import time, as in checkpointer
   root = (pathlib.Path(workdir) / CHECKPOINT_DIR).absolute()
   steps = checkpoint_steps(workdir)
   if not steps:

@@ -20,6 +20,7 @@ import os
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
@@ -110,7 +111,6 @@ def to_host(tree):
   """Global arrays back to NumPy on every process (an all-gather across processes)."""
   if jax.process_count() == 1:
     return jax.device_get(tree)
-  from jax.experimental import multihost_utils
   return multihost_utils.process_allgather(tree, tiled=True)
 
 
@@ -126,5 +126,4 @@ def episode_sharding(n_episodes, devices=None):
 def barrier(name):
   """Waits for every process (a no-op in a single-process run)."""
   if jax.process_count() > 1:
-    from jax.experimental import multihost_utils
     multihost_utils.sync_global_devices(name)

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import serialization, struct
+from tqdm import tqdm
 
 from l2cds_jax import config as config_lib
 from l2cds_jax import dataset, losses, paths, resources, rundir, sharding
@@ -367,8 +368,6 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
 def _loop(config, workdir, state, data, hp, kw, mems, mngr, done, monitor, progress):
   """Runs chunks of train.log_every steps to train.steps, logging and checkpointing; returns
   the final state."""
-  from tqdm import tqdm
-
   t = config.train
   chunks = {}
   writer = sharding.is_writer()

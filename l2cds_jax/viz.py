@@ -7,7 +7,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from l2cds_jax import paths, render  # noqa: E402
+from l2cds_jax import paths, render, systems  # noqa: E402
+from l2cds_jax.analysis import phase_consistency  # noqa: E402
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS  # noqa: E402
 
 COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
@@ -65,8 +66,6 @@ def plot_latent(codes, rollout_z, dynamics_fn, path, grid=15, knn_accuracy=None)
 
 def _pushed_name(system_name):
   """The state entry a push changes: v_root_x for a biped, v_theta for the pendulum."""
-  from l2cds_jax import systems
-
   system = systems.get(system_name)
   return system.state_names[system.push_index]
 
@@ -98,8 +97,6 @@ def plot_perturbation(results, path):
 
 def plot_phase_offsets(offsets, path):
   """offsets: {label: Δφ array}; a histogram per label, titled with its consistency R."""
-  from l2cds_jax.analysis import phase_consistency
-
   fig, axes = plt.subplots(1, len(offsets), figsize=(4 * len(offsets), 3), squeeze=False)
   for ax, (label, off) in zip(axes[0], offsets.items()):
     ax.hist(off, bins=np.arange(CYCLE_STEPS + 1) - 0.5, color="tab:green")

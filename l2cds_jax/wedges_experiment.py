@@ -35,7 +35,7 @@ def mirror_errors(run, test_a, test_b):
 
 
 def draw(run, data_a, data_b, test_a, png, member=0, n_lines=150, seed=0, caption=None):
-  import matplotlib
+  import matplotlib  # import time (~0.5 s): only when the figure is drawn
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 

@@ -1,13 +1,18 @@
 """`l2cds policy train|evaluate`: train a biped's walking policy with brax PPO, or measure one."""
 
+import argparse
 import json
 import pathlib
 import shlex
 import sys
 import time
 
+import jax
+
+from l2cds_jax import config as config_lib
 from l2cds_jax import paths, protocol, rundir
 from l2cds_jax.errors import UserError
+from l2cds_jax.policies import evaluate
 
 # What `policy train` writes in --out (policies/train.py, policies/checkpoint.py), and the
 # evaluations `make policies` writes beside it (stale once the policy is retrained, so --force
@@ -23,10 +28,6 @@ def _ours(path):
 def validate(cfg):
   """Refuses a PPO config that brax cannot train, in one line naming the key: every value
   typed and in range, and the batch arithmetic brax asserts (checked before any work)."""
-  import jax
-
-  from l2cds_jax import config as config_lib
-
   num, choice = config_lib._number, config_lib._choice
 
   def get(key):
@@ -82,8 +83,7 @@ def validate(cfg):
 
 
 def _train(args, extra):
-  from l2cds_jax import config as config_lib
-  from l2cds_jax.policies import train
+  from l2cds_jax.policies import train  # brax: imported when a policy trains, not to build the CLI
 
   config_path = pathlib.Path(args.config) if args.config else train.default_config_path(args.system)
   cfg = config_lib.apply_overrides(config_lib.load(str(config_path)), extra)
@@ -110,8 +110,6 @@ def _train(args, extra):
 
 
 def _evaluate(args):
-  from l2cds_jax.policies import evaluate
-
   result = evaluate.evaluate_cli(args)
   print(json.dumps(result, indent=2))
   return 0
@@ -128,7 +126,7 @@ def add_cli(subparsers):
   t.add_argument("--config", help="config file with get_config() "
                                   "(default experiments/policies/ppo_<system>.py)")
   t.add_argument("--force", action="store_true", help="train over a policy already in --out")
-  t.add_argument("--command", help=argparse_suppress(), default=None)
+  t.add_argument("--command", help=argparse.SUPPRESS, default=None)
   t.set_defaults(func=_train, accepts_overrides=True)
 
   e = sub.add_parser("evaluate", help="fall rate, speed and gait period under noise and pushes")
@@ -144,8 +142,3 @@ def add_cli(subparsers):
   e.add_argument("--mp4", help="also write an mp4 of episode 0")
   e.add_argument("--force", action="store_true", help="overwrite existing --json/--png/--mp4 files")
   e.set_defaults(func=_evaluate)
-
-
-def argparse_suppress():
-  import argparse
-  return argparse.SUPPRESS

@@ -16,8 +16,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from l2cds_jax import paths, protocol, systems
+from l2cds_jax import paths, protocol, render, systems
 from l2cds_jax.errors import UserError
+from l2cds_jax.policies.resolve import resolve_policy
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 
 
@@ -106,7 +107,6 @@ def evaluate_cli(args):
   force = getattr(args, "force", False)
   paths.refuse_existing([args.json, args.png, args.mp4], force)  # before minutes of rollouts
   system = systems.get(args.system)
-  from l2cds_jax.collect import resolve_policy
   policy, name = resolve_policy(system, args.policy)
   qp, qv, fl = run_episodes(system, policy, jax.random.PRNGKey(args.seed), args.episodes, args.steps,
                             push_every=args.push_every)
@@ -117,7 +117,6 @@ def evaluate_cli(args):
     with paths.atomic_path(args.json, force=force) as tmp:
       pathlib.Path(tmp).write_text(json.dumps(result, indent=2) + "\n")
   if args.png or args.mp4:
-    from l2cds_jax import render
     ep = int(np.argmin(fl.any(1)))  # first episode that never falls, else episode 0
     if args.png:  # 10 snapshots 2 control steps apart (one cycle), after the burn-in
       shown = protocol.BURN_IN + 2 * np.arange(10)

@@ -21,6 +21,7 @@ import numpy as np
 from flax import struct
 from mujoco import rollout as mj_rollout
 
+from l2cds_jax import systems
 from l2cds_jax.systems.base import next_phase
 
 
@@ -89,6 +90,4 @@ def native(system_cls):
 @functools.cache
 def get(name):
   """The native-MuJoCo twin of biped `name` (built once)."""
-  from l2cds_jax import systems
-
   return native(type(systems.get(name)))()
