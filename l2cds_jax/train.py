@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import serialization, struct
+from tqdm import tqdm
 
 from l2cds_jax import config as config_lib
 from l2cds_jax import dataset, losses, paths, resources, rundir, sharding
@@ -381,8 +382,6 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
 def _loop(config, workdir, state, data, hp, kw, mems, mngr, done, monitor, progress):
   """Runs chunks of train.log_every steps to train.steps, logging and checkpointing; returns
   the final state."""
-  from tqdm import tqdm
-
   t = config.train
   chunks = {}
   writer = sharding.is_writer()
@@ -459,7 +458,7 @@ def run(args, extra):
     raise UserError("--config is required (unless --resume)")
   config = config_lib.validate(config_lib.apply_overrides(config, extra))
   files = dataset.parse_named_files(args.data, "--data")
-  datasets = dataset.load_datasets(files, tuple(config.systems), config.state_dims)
+  datasets = dataset.load_named(files, {n: config.state_dims[n] for n in config.systems}, "--data")
   state = train(config, args.workdir, datasets, force=args.force, resume=args.resume,
                 progress=not args.no_progress)
   if sharding.is_writer():
