@@ -72,7 +72,9 @@ def base_config() -> ml_collections.ConfigDict:
       train_seed=0, test_seed=1000, seed_stride=0))
   # What the pipeline reports beyond MSNN: figures and videos, the ablation table, the
   # wedges' mirror score.
-  c.outputs = ml_collections.ConfigDict(dict(figures=True, ablation_table=False, mirror=False))
+  # video_frames: the most frames a video of the figures stage shows (rendering is the stage's cost)
+  c.outputs = ml_collections.ConfigDict(dict(figures=True, ablation_table=False, mirror=False,
+                                             video_frames=200))
   c.scale = "full"
   return c
 
@@ -83,7 +85,7 @@ SCALES = ("full", "cpu", "smoke")
 SMOKE = {"train.steps": 2, "train.batch_size": 64, "train.checkpoint_every": 1,
          "train.log_every": 1, "train.eval_every": 1, "train.holdout_episodes": 0,
          "model.hidden": (32, 32), "data.train_episodes": 2, "data.test_episodes": 2,
-         "data.horizon": 40, "data.burn_in": 5}
+         "data.horizon": 40, "data.burn_in": 5, "outputs.video_frames": 12}
 
 
 def set_path(config, key, value):
@@ -377,6 +379,8 @@ def validate(config):
     for k in ("train_seed", "test_seed"):
       _number(f"data.{k}", d[k], integer=True, lo=SEED_RANGE[0],
               hi=SEED_RANGE[1] - d.seed_stride * len(systems))
+  if "outputs" in config and "video_frames" in config.outputs:
+    _number("outputs.video_frames", config.outputs.video_frames, integer=True, lo=1, hi=10 ** 6)
   for mem in members(config):
     if mem.weights["pv"] > 0 and m.latent_dim % 2:
       raise UserError(f"config model.latent_dim={m.latent_dim} is odd, but the PV loss (member "

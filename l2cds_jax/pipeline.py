@@ -322,16 +322,17 @@ def stage_figures(config, workdir, run, data, evaluation, result, plan):
   viz.plot_phase_offsets({key: np.load(workdir / f"phase_offsets_{key.replace('>', '_')}.npy")
                           for key in result["phase"]}, plots / "phase_offsets.png")
   # Appendix A: the latent rollout decoded into every system.
-  decoded = {n: viz.render_states(systems.get(n), lat[f"rollout_{n}"][:60]) for n in names}
+  frames = min(60, int(config.outputs.video_frames))
+  decoded = {n: viz.render_states(systems.get(n), lat[f"rollout_{n}"][:frames]) for n in names}
   render.save_filmstrip([decoded[n][::6][:10] for n in names], plots / "latent_rollout.png",
-                        labels=[f"t={t}" for t in range(0, 60, 6)], row_labels=list(names))
+                        labels=[f"t={t}" for t in range(0, frames, 6)], row_labels=list(names))
   videos = workdir / "videos"
   videos.mkdir(exist_ok=True)
   render.save_video(viz.side_by_side([decoded[n] for n in names]), videos / "latent_rollout.mp4")
   # Qualitative: the first system under its policy, with pushes, beside its correspondences.
   a = names[0]
   test = data[a, "test"]
-  s_src = test.s[test.episode == test.episode[0]]
+  s_src = test.s[test.episode == test.episode[0]][:int(config.outputs.video_frames)]
   frames = viz.side_by_side([viz.render_states(systems.get(a), s_src)]
                             + [viz.render_states(systems.get(b), correspond.correspond(run, a, b, s_src))
                                for b in names[1:]])

@@ -61,8 +61,11 @@ def test_no_pair_spans_a_reset_and_layout():
     # A walker with contacts, noise and a push at t = 1. Batched and lone programs are fused
     # differently by XLA, so they agree to float precision (~1e-6), and a biped's contact and
     # joint-limit events amplify that chaotically within a few steps (measured: up to 2e-4 after two
-    # steps, 0.5 after three, both programs physically valid): compare two steps only.
-    ("walker2d", dict(episodes=2, horizon=2, burn_in=0, push_every=1), 1e-3),
+    # steps, 0.5 after three, both programs physically valid): compare two steps only. Its
+    # two MJX programs take a minute to compile on a CPU (`make test-slow`); the pendulum runs
+    # the same collection code in the fast suite.
+    pytest.param("walker2d", dict(episodes=2, horizon=2, burn_in=0, push_every=1), 1e-3,
+                 marks=pytest.mark.slow),
 ])
 def test_vmapped_episodes_equal_each_episode_alone(name, small, atol):
   system = systems.get(name)
