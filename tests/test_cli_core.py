@@ -125,6 +125,8 @@ def test_bad_configs_refused(files, tmp_path, capsys):
   _refused(capsys, [*base, "--config", "wedges", "--config.members=[{'name':'a','sed':1}]"], "sed")
   _refused(capsys, [*base, "--config", "wedges", "--bogus"], "unrecognized")
   _refused(capsys, [*base, "--config", "wedges", "--config.train.checkpoint_every=7"], "multiple")
+  for bad in ("1.0", "-0.1", "nan"):
+    _refused(capsys, [*base, "--config", "wedges", f"--config.loss.nn_trim={bad}"], "loss.nn_trim")
 
 
 def test_refuses_non_empty_workdir(trained, files, capsys):

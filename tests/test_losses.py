@@ -226,3 +226,54 @@ def test_speed_term_is_summed_over_systems():
   per_system = [float(losses.speed_loss(model_lib.dynamics(
       spec, params, model_lib.encode(spec, params, n, batch[n][0])))[0]) for n in spec.systems]
   assert float(m["speed"]) == pytest.approx(sum(per_system), rel=1e-5)
+
+
+def test_nn_trim_zero_is_the_plain_loss():
+  rng = np.random.default_rng(3)
+  a = jnp.asarray(rng.normal(size=(40, 3)), jnp.float32)
+  b = jnp.asarray(rng.normal(size=(30, 3)), jnp.float32)
+  assert float(losses.nn_loss(a, b, trim=0.0)[0]) == float(losses.nn_loss(a, b)[0])
+  # a trim below one row of either batch leaves nothing out
+  assert float(losses.nn_loss(a, b, trim=0.02)[0]) == float(losses.nn_loss(a, b)[0])
+  spec, params = _spec_params(systems=("p", "q"), dims=(3, 2))
+  batch = _batch(spec)
+  w = dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=1.0)
+  f = lambda **kw: jax.jit(functools.partial(losses.l2cds_loss, spec=spec, weights=w, noise=0.1, **kw))(
+      params, batch, jax.random.PRNGKey(0))[1]
+  plain, trim0 = f(), f(nn_trim=0.0)
+  for k in plain:
+    assert float(trim0[k]) == float(plain[k]), k
+
+
+def test_trimmed_mean_leaves_out_the_largest():
+  d = jnp.asarray(np.random.default_rng(4).permutation(np.arange(1.0, 101.0)), jnp.float32)
+  assert float(losses.trimmed_mean(d, 0.1)) == pytest.approx(np.mean(np.arange(1.0, 91.0)))
+  assert float(jax.jit(lambda d: losses.trimmed_mean(d, 0.29))(d)) == pytest.approx(np.mean(np.arange(1.0, 72.0)))
+  assert float(losses.trimmed_mean(d, 0.0)) == float(jnp.mean(d))
+
+
+def _outlier_pair():
+  # a's last row lies far from every b; b's last row is the farthest b from a (distance 2).
+  z_a = jnp.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [50.0, 50.0]])
+  z_b = jnp.array([[0.0, 1.0], [1.0, 1.0], [2.0, 1.0], [3.0, 1.0]])
+  return z_a, z_b
+
+
+def test_nn_trim_hand_value():
+  z_a, z_b = _outlier_pair()
+  far = 47.0 ** 2 + 49.0 ** 2  # a's outlier to its nearest b, (3, 1)
+  # a -> b: 1, 1, 1, far; b -> a: 1, 1, 1, 2 (from (3, 1) to (2, 0))
+  assert float(losses.nn_loss(z_a, z_b)[0]) == pytest.approx((3 + far) / 4 + 5 / 4)
+  # a quarter trimmed: each direction leaves out its one farthest row, the mean of the rest is 1
+  assert float(losses.nn_loss(z_a, z_b, trim=0.25)[0]) == pytest.approx(2.0)
+  assert float(jax.jit(lambda a, b: losses.nn_loss(a, b, trim=0.25)[0])(z_a, z_b)) == pytest.approx(2.0)
+
+
+def test_nn_trim_gives_the_trimmed_rows_no_gradient():
+  z_a, z_b = _outlier_pair()
+  g_a, g_b = jax.jit(jax.grad(lambda a, b: losses.nn_loss(a, b, trim=0.25)[0], argnums=(0, 1)))(z_a, z_b)
+  assert np.all(np.asarray(g_a[3]) == 0.0) and np.all(np.asarray(g_b[3]) == 0.0)
+  assert np.all(np.linalg.norm(g_a[:3], axis=1) > 0) and np.all(np.linalg.norm(g_b[:3], axis=1) > 0)
+  # untrimmed, the outlier is pulled
+  g_a0, _ = jax.grad(lambda a, b: losses.nn_loss(a, b)[0], argnums=(0, 1))(z_a, z_b)
+  assert np.linalg.norm(g_a0[3]) > 0

@@ -246,3 +246,18 @@ def test_decoder_lr_scale_scales_only_the_decoders_steps(wedges):
       np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
   for a, b in zip(jax.tree_util.tree_leaves(deltas[0]["decoders"]), jax.tree_util.tree_leaves(deltas[1]["decoders"])):
     np.testing.assert_allclose(3.0 * a, b, rtol=1e-3, atol=1e-6)
+
+
+def test_nn_trim_reaches_the_step(wedges):
+  """loss.nn_trim goes through step_kwargs into the loss: the same step's NN term, trimmed,
+  is the smaller (its largest rows are left out), and the other terms are untouched."""
+  config = core_helpers.tiny_config()
+  state, data, hp, kw = _setup(config, wedges)
+  assert kw["nn_trim"] == 0.0
+  config.loss.nn_trim = 0.25
+  assert train.step_kwargs(config)["nn_trim"] == 0.25
+  step = lambda trim: jax.jit(lambda st: train.batched_step(st, data, hp, **dict(kw, nn_trim=trim))[1])(state)
+  plain, trimmed = step(0.0), step(0.25)
+  assert float(trimmed["nn"][0]) < float(plain["nn"][0])
+  for k in ("ae", "fd", "pv"):
+    assert float(trimmed[k][0]) == float(plain[k][0]), k
