@@ -2,6 +2,12 @@
 
 s_B = unscale_B(D_B(E_A(scale_A(s_A)))): any file holding A's states under key `s` (a dataset,
 or a bare npz with just `s`), in the same order, including states the model never saw.
+
+With --outliers, each state also gets an outlier score (outliers.py): the distance of its code
+E_A(s_A) to the nearest of B's training codes, over B's own spread. Above 1, B has no
+counterpart for it. "report" writes the scores beside every mapped state (keys `outlier_score`
+and `outlier`, score > 1); "drop" leaves those states out of `s` and writes the kept ones'
+rows of the input under `index` (and their scores).
 """
 
 import json
@@ -9,7 +15,7 @@ import json
 import jax
 import numpy as np
 
-from l2cds_jax import dataset, paths, rundir
+from l2cds_jax import dataset, outliers, paths, rundir
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
 
@@ -49,6 +55,16 @@ def correspond(run, source, target, s, member=0):
   return np.asarray(fn(params, s))
 
 
+def outlier_scores(run, source, target, s, member=0, quantile=outliers.QUANTILE, reference=None):
+  """Per raw `source` state of s (N, d): its code's distance to the nearest reference code of
+  `target`, over target's calibration threshold (outliers.py; reference: outliers.read(run),
+  read here when None). Above 1: no counterpart in `target`."""
+  reference = outliers.read(run) if reference is None else reference
+  params = rundir.member_params(run, member)
+  fn = jax.jit(lambda p, x: model_lib.encode(run.spec, p, source, run.scalers[source].scale(x)))
+  return reference.scores(target, np.asarray(fn(params, s)), member=member, quantile=quantile)
+
+
 def add_cli(subparsers):
   p = subparsers.add_parser(
       "correspond", help="map states of one system to another's",
@@ -60,6 +76,12 @@ def add_cli(subparsers):
   p.add_argument("--in", dest="inp", required=True, metavar="FILE.npz", help="npz with key `s`")
   p.add_argument("--out", required=True, metavar="FILE.npz", help="npz to write (key `s`)")
   p.add_argument("--member", help="which member of a batched run (default: the first)")
+  p.add_argument("--outliers", choices=("report", "drop"),
+                 help="score each state by how far its code lies from TARGET's training codes "
+                      "(above 1: no counterpart); report: write the scores (keys outlier_score, "
+                      "outlier); drop: leave out states scoring above 1 (default: neither)")
+  p.add_argument("--outlier-quantile", type=float, metavar="Q",
+                 help=f"the quantile of TARGET's own spread that scores 1 (default {outliers.QUANTILE})")
   p.add_argument("--force", action="store_true", help="overwrite --out")
   p.set_defaults(func=run)
 
@@ -71,14 +93,39 @@ def run(args):
   for flag, name in (("--source", args.source), ("--target", args.target)):
     if name not in trained.spec.systems:
       raise UserError(f"{flag} {name!r}: not in this run ({', '.join(trained.spec.systems)})")
+  if args.outliers is None and args.outlier_quantile is not None:
+    raise UserError("--outlier-quantile needs --outliers report or --outliers drop")
+  q = outliers.QUANTILE if args.outlier_quantile is None else args.outlier_quantile
+  if not 0.0 < q <= 1.0:  # NaN fails too
+    raise UserError(f"--outlier-quantile {q}: must be in (0, 1]")
   index = rundir.member_index(trained, args.member)
   s = read_states(args.inp, trained.spec.dim(args.source), args.source)
+  # The reference is read before --out is touched: a run without one writes nothing.
+  reference = outliers.read(trained) if args.outliers else None
   with paths.atomic_path(args.out, force=args.force) as tmp:
     out = correspond(trained, args.source, args.target, s, member=index)
     meta = {"source": args.source, "target": args.target, "member": trained.members[index].name,
             "step": trained.step, "input": str(args.inp)}
+    extra, dropped = {}, 0
+    if reference is not None:
+      score = outlier_scores(trained, args.source, args.target, s, member=index, quantile=q,
+                             reference=reference)
+      meta["outliers"] = {"mode": args.outliers, "quantile": q,
+                          "threshold": reference.threshold(args.target, index, q)}
+      if args.outliers == "drop":
+        keep = np.flatnonzero(score <= 1.0)
+        dropped = len(s) - len(keep)
+        out, extra = out[keep], {"index": keep, "outlier_score": score[keep]}
+      else:
+        extra = {"outlier_score": score, "outlier": score > 1.0}
     names = trained.state_names.get(args.target, [])
     with open(tmp, "wb") as f:
-      np.savez(f, s=out, state_names=np.asarray(names, dtype=str), meta=np.asarray(json.dumps(meta)))
-  print(f"mapped {len(s)} {args.source} state(s) to {args.target}: {args.out}")
+      np.savez(f, s=out, state_names=np.asarray(names, dtype=str), meta=np.asarray(json.dumps(meta)), **extra)
+  if args.outliers == "drop":
+    print(f"left out {dropped} of {len(s)} {args.source} state(s) with an outlier score above 1 "
+          f"(no counterpart in {args.target})")
+  elif args.outliers == "report":
+    print(f"{int(np.sum(extra['outlier']))} of {len(s)} {args.source} state(s) score above 1 "
+          f"(no counterpart in {args.target})")
+  print(f"mapped {len(s) - dropped} {args.source} state(s) to {args.target}: {args.out}")
   return 0

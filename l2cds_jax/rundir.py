@@ -6,6 +6,8 @@
                    during the append, is skipped on reading and dropped on resume)
   events.*         the same curves for TensorBoard (`tensorboard --logdir runs/`)
   checkpoints/     orbax checkpoints (the newest two); readers fall back to the newest intact one
+  reference.npz    per member and system, codes of training states and their spread, written
+                   when training ends (outliers.py: the outlier scores of `l2cds correspond`)
 
 The read side (evaluate, correspond, export, analysis, figures) needs only this module.
 """
@@ -34,7 +36,8 @@ CHECKSUMS = "checksums"  # inside CHECKPOINT_DIR: one JSON of file hashes per st
 METRICS = "metrics.jsonl"
 EVENTS_PREFIX = "events.out.tfevents."
 DAMAGED_DIR = "damaged_checkpoints"  # checkpoints a resume set aside
-OUR_FILES = ("config.json", "model.json", METRICS, CHECKPOINT_DIR, DAMAGED_DIR)
+REFERENCE = "reference.npz"
+OUR_FILES = ("config.json", "model.json", METRICS, CHECKPOINT_DIR, DAMAGED_DIR, REFERENCE)
 
 
 def write_text(path, text):
@@ -271,6 +274,7 @@ class Run:
   params: dict          # stacked over members
   step: int
   state_names: dict
+  workdir: pathlib.Path | None = None  # where it was read from (outliers.read looks there)
 
 
 def read_model_json(workdir):
@@ -312,7 +316,7 @@ def load_run(workdir) -> Run:
     raise UserError(f"{workdir}: checkpoint step {step} does not fit model.json ({e})") from None
   return Run(spec=spec, scalers=scalers, members=members,
              params=jax.tree_util.tree_map(jnp.asarray, params), step=step,
-             state_names=saved.get("state_names", {}))
+             state_names=saved.get("state_names", {}), workdir=workdir)
 
 
 def member_params(run, index):

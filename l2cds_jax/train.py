@@ -22,7 +22,7 @@ import optax
 from flax import serialization, struct
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import dataset, losses, paths, resources, rundir, sharding
+from l2cds_jax import dataset, losses, outliers, paths, resources, rundir, sharding
 from l2cds_jax import metrics as metrics_lib
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
@@ -318,9 +318,10 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
 
   Returns the final stacked TrainState. Writes the run directory (rundir.py): config.json,
   model.json, metrics.jsonl and TensorBoard events (one point per chunk of train.log_every
-  steps), orbax checkpoints. The last train.holdout_episodes episodes of each dataset are not
-  trained on: every train.eval_every steps the log gets `holdout_knn`, the k-NN accuracy of
-  telling the systems apart from their held-out codes (1/len(systems) = fused, 1 = disjoint).
+  steps), orbax checkpoints, and when training ends reference.npz (outliers.py). The last
+  train.holdout_episodes episodes of each dataset are not trained on: every train.eval_every
+  steps the log gets `holdout_knn`, the k-NN accuracy of telling the systems apart from their
+  held-out codes (1/len(systems) = fused, 1 = disjoint).
   Every device (`devices`, default all, of every process) trains: members split over them,
   and each member's batch too when devices are left over (sharding.py).
   """
@@ -377,6 +378,12 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
                   _holdout_monitor(spec, scalers, held), progress)
   finally:
     mngr.close()
+  # The final codes' reference for outlier scores (outliers.py); only a finished run has one
+  # that matches its last checkpoint.
+  reference = outliers.build(spec, state.params, scalers, datasets, held, int(config.train.steps),
+                             [m.name for m in mems])
+  if writer:
+    outliers.write(workdir, reference)
   return state
 
 

@@ -147,6 +147,8 @@ def test_resume_via_cli_extends_a_run(trained, files, tmp_path, capsys):
   assert "to step 15" in out
   lines = (workdir / "metrics.jsonl").read_text().splitlines()
   assert [json.loads(l)["step"] for l in lines] == [5, 10, 15]
+  with np.load(workdir / "reference.npz") as z:  # stored again for the resumed run's end
+    assert json.loads(str(z["meta"]))["step"] == 15
   _refused(capsys, ["train", "--workdir", workdir, "--resume", "--force", *data], "exclude")
 
 
@@ -159,3 +161,57 @@ def test_evaluate_refuses_wrong_test_data(trained, files, tmp_path, capsys):
   _refused(capsys, ["evaluate", "--workdir", trained, "--test", f"wedges_b={files['wedges_b'][1]}",
                     "--out", tmp_path / "e.json"], "no test data", "wedges_a")
   assert not (tmp_path / "e.json").exists()
+
+
+def test_correspond_outlier_scores(trained, files, tmp_path, capsys):
+  src = dataset.load(files["wedges_a"][1])
+  far = np.array([[-6.0, -6.0], [8.0, -8.0], [-9.0, 2.0]], np.float32)
+  states = tmp_path / "states.npz"
+  np.savez(states, s=np.concatenate([src.s[:20], far]))
+  base = ["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b", "--in", states]
+  rc, out, err = _run(capsys, [*base, "--out", tmp_path / "plain.npz"])
+  assert rc == 0, err
+  rc, out, err = _run(capsys, [*base, "--out", tmp_path / "report.npz", "--outliers", "report"])
+  assert rc == 0, err
+  with np.load(tmp_path / "plain.npz") as plain, np.load(tmp_path / "report.npz") as report:
+    np.testing.assert_array_equal(report["s"], plain["s"])  # the mapped states are unchanged
+    assert "outlier_score" not in plain.files
+    score, flagged = report["outlier_score"], report["outlier"]
+    assert score.shape == (23,) and np.isfinite(score).all() and (score >= 0).all()
+    np.testing.assert_array_equal(flagged, score > 1)
+    assert json.loads(str(report["meta"]))["outliers"]["quantile"] == 0.99
+    mapped = report["s"]
+  assert f"{int(flagged.sum())} of 23 wedges_a state(s) score above 1" in out
+  rc, out, err = _run(capsys, [*base, "--out", tmp_path / "drop.npz", "--outliers", "drop"])
+  assert rc == 0, err
+  keep = np.flatnonzero(score <= 1)
+  with np.load(tmp_path / "drop.npz") as drop:
+    np.testing.assert_array_equal(drop["index"], keep)
+    np.testing.assert_array_equal(drop["s"], mapped[keep])
+    np.testing.assert_allclose(drop["outlier_score"], score[keep])
+  assert f"left out {23 - len(keep)} of 23 wedges_a state(s)" in out.splitlines()[0]
+  _refused(capsys, [*base, "--out", tmp_path / "q.npz", "--outlier-quantile", "0.9"], "--outlier-quantile", "--outliers")
+  _refused(capsys, [*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-quantile", "1.5"],
+           "--outlier-quantile", "(0, 1]")
+  assert not (tmp_path / "q.npz").exists()
+
+
+def test_correspond_outliers_refused_for_a_run_without_reference(trained, files, tmp_path, capsys):
+  import shutil
+  old = tmp_path / "old"
+  shutil.copytree(trained, old)
+  (old / "reference.npz").unlink()  # as a run trained before the reference was stored
+  bare = tmp_path / "states.npz"
+  np.savez(bare, s=dataset.load(files["wedges_a"][1]).s[:5])
+  base = ["correspond", "--workdir", old, "--source", "wedges_a", "--target", "wedges_b", "--in", bare]
+  _refused(capsys, [*base, "--out", tmp_path / "c.npz", "--outliers", "report"], str(old / "reference.npz"), "missing")
+  assert not (tmp_path / "c.npz").exists()
+  rc, _, err = _run(capsys, [*base, "--out", tmp_path / "c.npz"])  # without scores, as before
+  assert rc == 0, err
+  (old / "reference.npz").write_bytes(b"not an npz")
+  _refused(capsys, [*base, "--out", tmp_path / "d.npz", "--outliers", "drop"], "reference.npz", "damaged")
+  with np.load(trained / "reference.npz") as z:  # a reference of another step than the checkpoint's
+    arrays = dict(z)
+  arrays["meta"] = np.asarray(json.dumps({**json.loads(str(arrays["meta"])), "step": 5}))
+  np.savez(old / "reference.npz", **arrays)
+  _refused(capsys, [*base, "--out", tmp_path / "d.npz", "--outliers", "drop"], "step 5", "step 10", "--resume")

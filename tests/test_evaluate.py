@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import core_helpers
-from l2cds_jax import evaluate, metrics, rundir, train
+from l2cds_jax import correspond, evaluate, metrics, outliers, rundir, train
 
 
 def _msnn_loop(real, recon):
@@ -123,3 +123,36 @@ def test_floors_and_ratios(tmp_path):
   plain = evaluate.evaluate(run, tests, n=30)
   assert plain["floors"] == {} and "ratio" not in plain["paths"]["wedges_a>wedges_b"]
   assert "5-NN accuracy" in evaluate.format_table(result)
+
+
+def test_nearest_other_leaves_out_the_own_group():
+  x = np.array([[0.0], [0.5], [3.0], [10.0]])
+  np.testing.assert_allclose(outliers.nearest_other(x, [0, 0, 1, 1], block=3), [3.0, 2.5, 2.5, 9.5])
+  # one group only: the nearest other row
+  np.testing.assert_allclose(outliers.nearest_other(x, [0, 0, 0, 0]), [0.5, 0.5, 2.5, 7.0])
+
+
+def test_outlier_scores_flag_states_far_from_the_training_data(tmp_path):
+  data = {n: core_helpers.wedges_dataset(n, episodes=40, seed=i) for i, n in enumerate(("wedges_a", "wedges_b"))}
+  config = core_helpers.tiny_config(steps=200, holdout_episodes=5)
+  config.members = [dict(name="s0", seed=0), dict(name="s1", seed=1)]
+  train.train(config, tmp_path / "run", data, progress=False)
+  run = rundir.load_run(tmp_path / "run")
+  ref = outliers.read(run)
+  assert ref.meta["step"] == 200 and ref.meta["calibration"] == {"wedges_a": "holdout", "wedges_b": "holdout"}
+  assert ref.codes["wedges_b"].shape == (2, 35 * 10, 2)  # every training state: fewer than 2048
+  tests = {n: core_helpers.wedges_dataset(n, episodes=10, seed=50 + i).s for i, n in enumerate(run.spec.systems)}
+  # states of A far outside its wedge (other quadrants, 3-7x its largest radius)
+  angles = np.linspace(2.0, 6.0, 12)
+  far = (np.stack([np.cos(angles), np.sin(angles)], 1) * np.linspace(5.0, 10.0, 12)[:, None]).astype(np.float32)
+  for member in (0, 1):
+    own = correspond.outlier_scores(run, "wedges_b", "wedges_b", tests["wedges_b"], member=member, reference=ref)
+    mapped = correspond.outlier_scores(run, "wedges_a", "wedges_b", tests["wedges_a"], member=member, reference=ref)
+    outside = correspond.outlier_scores(run, "wedges_a", "wedges_b", far, member=member, reference=ref)
+    assert own.shape == (100,) and np.mean(own <= 1) >= 0.9, own
+    assert np.median(mapped) < 1, mapped
+    # Most, not all: the score sees codes only, and an encoder may fold a far state into the
+    # code cloud (in one such run, 1 of these 12 scored 0.97).
+    assert np.mean(outside > 1) >= 0.75 and np.median(outside) > 3, outside
+  # a lower quantile divides by a smaller spread: larger scores
+  assert np.all(correspond.outlier_scores(run, "wedges_b", "wedges_b", tests["wedges_b"], quantile=0.5) >= own)

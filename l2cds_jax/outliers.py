@@ -1,0 +1,138 @@
+"""Outlier scores: how far a state's latent code lies from a system's own codes.
+
+At the end of training, `l2cds train` stores a reference of every system beside model.json
+(reference.npz): per member, the codes of up to REFERENCE_SIZE of the system's training states,
+and calibration distances that measure the system's own spread: the distance from each held-out
+state's code to its nearest reference code, or, for a system with no held-out episodes, from each
+reference code to its nearest reference code of another episode (a neighbour in time would make
+the spread look smaller than a new episode's). Either way a calibration distance is what a new
+state of that system shows.
+
+A code's score in system B is its distance to B's nearest reference code over the `quantile`
+(QUANTILE) of B's calibration distances. Above 1, it lies farther from B's states than that
+fraction of B's own states do: B has no counterpart for it.
+
+Keys of reference.npz (M members, R reference codes, C calibration distances):
+  codes_<system>        (M, R, latent) float32
+  calibration_<system>  (M, C) float32, each row sorted
+  meta                  JSON: step, members, systems, calibration {system: "holdout" | "training"}
+"""
+
+import dataclasses
+import json
+import pathlib
+
+import jax
+import numpy as np
+
+from l2cds_jax import metrics, paths, rundir, sharding
+from l2cds_jax import model as model_lib
+from l2cds_jax.errors import UserError
+
+REFERENCE = rundir.REFERENCE
+REFERENCE_SIZE = 2048   # codes per system: the file stays well under 1 MB per member
+QUANTILE = 0.99
+MIN_THRESHOLD = 1e-6    # codes collapsed to a point still give finite scores
+
+
+def nearest_other(x, groups, block=1024):
+  """For each row of x, the Euclidean distance to its nearest row of another group (float64);
+  with one group only, to its nearest other row (inf for a lone row)."""
+  x, groups = np.asarray(x, np.float64), np.asarray(groups)
+  if len(np.unique(groups)) < 2:
+    groups = np.arange(len(x))
+  sq = np.sum(x ** 2, axis=1)
+  out = np.empty(len(x))
+  for i in range(0, len(x), block):
+    rows = slice(i, i + block)
+    d2 = sq[rows, None] - 2.0 * x[rows] @ x.T + sq[None]
+    d2[groups[rows, None] == groups[None]] = np.inf
+    out[rows] = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
+  return out
+
+
+def build(spec, params, scalers, train_sets, held_sets, step, member_names, size=REFERENCE_SIZE):
+  """The arrays of reference.npz for stacked `params`. train_sets / held_sets: {system: Dataset
+  (held-out: or None)}, the parts the run trained on and held out. Every process calls it (the
+  codes come back to the host by an all-gather)."""
+  ref, episodes, held = {}, {}, {}
+  for n in spec.systems:
+    idx = metrics.subsample(np.arange(len(train_sets[n])), size)
+    ref[n] = np.asarray(scalers[n].scale(train_sets[n].s[idx]), np.float32)
+    episodes[n] = train_sets[n].episode[idx]
+    if held_sets[n] is not None:
+      held[n] = np.asarray(scalers[n].scale(metrics.subsample(held_sets[n].s, size)), np.float32)
+  encode_all = jax.jit(jax.vmap(lambda p, xs: {n: model_lib.encode(spec, p, n, x) for n, x in xs.items()},
+                                in_axes=(0, None)))
+  codes = sharding.to_host(encode_all(params, ref))
+  held_codes = sharding.to_host(encode_all(params, held)) if held else {}
+  out, source = {}, {}
+  for n in spec.systems:
+    c = np.asarray(codes[n], np.float32)
+    if n in held_codes:
+      cal = [metrics.min_dists(h, r) for h, r in zip(np.asarray(held_codes[n]), c)]
+      source[n] = "holdout"
+    else:
+      cal = [nearest_other(r, episodes[n]) for r in c]
+      source[n] = "training"
+    out[f"codes_{n}"] = c
+    out[f"calibration_{n}"] = np.sort(np.stack(cal), axis=1).astype(np.float32)
+  out["meta"] = np.asarray(json.dumps({"step": int(step), "members": list(member_names),
+                                       "systems": list(spec.systems), "calibration": source}))
+  return out
+
+
+def write(workdir, arrays):
+  """reference.npz in `workdir`, atomically (a run killed mid-write leaves the old one or none)."""
+  with paths.atomic_path(pathlib.Path(workdir) / REFERENCE, force=True) as tmp:
+    with open(tmp, "wb") as f:
+      np.savez(f, **arrays)
+
+
+@dataclasses.dataclass(frozen=True)
+class Reference:
+  codes: dict          # {system: (M, R, latent)}
+  calibration: dict    # {system: (M, C)}, rows sorted
+  meta: dict
+
+  def threshold(self, system, member=0, quantile=QUANTILE):
+    """The `quantile` of `system`'s calibration distances (the distance a score divides by)."""
+    cal = self.calibration[system][member]
+    cal = cal[np.isfinite(cal)]
+    if not len(cal):
+      raise UserError(f"{REFERENCE}: system {system!r} has no calibration distances "
+                      "(fewer than 2 training states)")
+    return max(float(np.quantile(cal.astype(np.float64), quantile)), MIN_THRESHOLD)
+
+  def scores(self, system, z, member=0, quantile=QUANTILE):
+    """Per code of z (N, latent): distance to `system`'s nearest reference code / threshold."""
+    return metrics.min_dists(z, self.codes[system][member]) / self.threshold(system, member, quantile)
+
+
+def read(run):
+  """The Reference of a Run (rundir.load_run), checked against it: the same systems, members,
+  latent size, and the step of the checkpoint the run loaded."""
+  path = pathlib.Path(run.workdir) / REFERENCE
+  if not path.is_file():
+    raise UserError(f"{path}: missing (the reference codes that outlier scores need; runs trained "
+                    "before they were stored lack it: train again, or leave out --outliers)")
+  try:
+    with np.load(path, allow_pickle=False) as z:
+      meta = json.loads(str(z["meta"]))
+      codes = {n: np.asarray(z[f"codes_{n}"], np.float32) for n in run.spec.systems}
+      cal = {n: np.asarray(z[f"calibration_{n}"], np.float32) for n in run.spec.systems}
+    m, latent = len(run.members), run.spec.latent_dim
+    if meta["systems"] != list(run.spec.systems) or meta["members"] != [x.name for x in run.members]:
+      raise ValueError(f"it lists systems {meta['systems']} and members {meta['members']}")
+    for n in run.spec.systems:
+      if codes[n].ndim != 3 or codes[n].shape[0] != m or codes[n].shape[2] != latent or not codes[n].shape[1]:
+        raise ValueError(f"codes of {n} have shape {codes[n].shape}")
+      if cal[n].ndim != 2 or cal[n].shape[0] != m:
+        raise ValueError(f"calibration of {n} has shape {cal[n].shape}")
+    step = int(meta["step"])
+  except Exception as e:  # np.load raises many types for a damaged file
+    raise UserError(f"{path}: damaged or from another run ({type(e).__name__}: {e})") from None
+  if step != run.step:
+    raise UserError(f"{path}: holds the codes of step {step}, but the run's checkpoint is step "
+                    f"{run.step} (a run stores them when its training ends: finish it with --resume)")
+  return Reference(codes=codes, calibration=cal, meta=meta)
