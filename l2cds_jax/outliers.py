@@ -23,6 +23,7 @@ import json
 import pathlib
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from l2cds_jax import metrics, paths, rundir, sharding
@@ -51,6 +52,17 @@ def nearest_other(x, groups, block=1024):
   return out
 
 
+def _encode_all(spec, params, states):
+  """{system: (M, N, latent)} codes of scaled `states` under every member's params, on the host.
+  The states enter as constants of the program (as in train._holdout_monitor), not as
+  arguments beside params placed over a mesh of devices or processes."""
+  if not states:
+    return {}
+  xs = {n: jnp.asarray(x) for n, x in states.items()}
+  fn = jax.jit(jax.vmap(lambda p: {n: model_lib.encode(spec, p, n, x) for n, x in xs.items()}))
+  return {n: np.asarray(c) for n, c in sharding.to_host(fn(params)).items()}
+
+
 def build(spec, params, scalers, train_sets, held_sets, step, member_names, size=REFERENCE_SIZE):
   """The arrays of reference.npz for stacked `params`. train_sets / held_sets: {system: Dataset
   (held-out: or None)}, the parts the run trained on and held out. Every process calls it (the
@@ -62,10 +74,7 @@ def build(spec, params, scalers, train_sets, held_sets, step, member_names, size
     episodes[n] = train_sets[n].episode[idx]
     if held_sets[n] is not None:
       held[n] = np.asarray(scalers[n].scale(metrics.subsample(held_sets[n].s, size)), np.float32)
-  encode_all = jax.jit(jax.vmap(lambda p, xs: {n: model_lib.encode(spec, p, n, x) for n, x in xs.items()},
-                                in_axes=(0, None)))
-  codes = sharding.to_host(encode_all(params, ref))
-  held_codes = sharding.to_host(encode_all(params, held)) if held else {}
+  codes, held_codes = _encode_all(spec, params, ref), _encode_all(spec, params, held)
   out, source = {}, {}
   for n in spec.systems:
     c = np.asarray(codes[n], np.float32)
