@@ -23,7 +23,7 @@ from flax import serialization, struct
 from tqdm import tqdm
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import dataset, losses, paths, resources, rundir, sharding
+from l2cds_jax import dataset, losses, outliers, paths, resources, rundir, sharding
 from l2cds_jax import metrics as metrics_lib
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
@@ -74,7 +74,8 @@ def step_kwargs(config, opt=None, batch_size=None, mesh=None):
               batch_size=int(batch_size or config.train.batch_size), nn_block=int(loss.nn_block),
               reduction=str(loss.reduction), dynamics_start=int(loss.dynamics_start),
               dynamics_ramp=int(loss.dynamics_ramp), speed_with_dynamics=bool(loss.speed_with_dynamics),
-              speed_target=float(loss.speed_target), members_loop=str(config.train.members_loop),
+              speed_target=float(loss.speed_target), nn_trim=float(loss.nn_trim),
+              members_loop=str(config.train.members_loop),
               batch_sharding=None if mesh is None else sharding.batch_sharding(mesh))
 
 
@@ -153,7 +154,7 @@ def sample_batch(data, key, batch_size, systems, batch_sharding=None):
 
 def member_step(state, data, hp, *, spec, opt, batch_size, nn_block, reduction="paper",
                 dynamics_start=0, dynamics_ramp=0, speed_with_dynamics=False, speed_target=1.0,
-                batch_sharding=None):
+                nn_trim=0.0, batch_sharding=None):
   """One optimiser step of one member (unbatched). Returns (state, metrics)."""
   k_sample, k_noise = jax.random.split(jax.random.fold_in(state.key, state.step))
   batch = sample_batch(data, k_sample, batch_size, spec.systems, batch_sharding)
@@ -162,7 +163,8 @@ def member_step(state, data, hp, *, spec, opt, batch_size, nn_block, reduction="
   if speed_with_dynamics:  # the speed term shapes F's steps, which only FD ties to the data
     weights["speed"] = hp.weights["speed"] * factor
   loss_fn = functools.partial(losses.l2cds_loss, spec=spec, weights=weights, noise=hp.noise,
-                              nn_block=nn_block, reduction=reduction, speed_target=speed_target)
+                              nn_block=nn_block, reduction=reduction, speed_target=speed_target,
+                              nn_trim=nn_trim)
   (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, k_noise)
   updates, opt_state = opt.update(grads, state.opt_state, state.params)
   params = optax.apply_updates(state.params, updates)
@@ -317,9 +319,10 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
 
   Returns the final stacked TrainState. Writes the run directory (rundir.py): config.json,
   model.json, metrics.jsonl and TensorBoard events (one point per chunk of train.log_every
-  steps), orbax checkpoints. The last train.holdout_episodes episodes of each dataset are not
-  trained on: every train.eval_every steps the log gets `holdout_knn`, the k-NN accuracy of
-  telling the systems apart from their held-out codes (1/len(systems) = fused, 1 = disjoint).
+  steps), orbax checkpoints, and when training ends reference.npz (outliers.py). The last
+  train.holdout_episodes episodes of each dataset are not trained on: every train.eval_every
+  steps the log gets `holdout_knn`, the k-NN accuracy of telling the systems apart from their
+  held-out codes (1/len(systems) = fused, 1 = disjoint).
   Every device (`devices`, default all, of every process) trains: members split over them,
   and each member's batch too when devices are left over (sharding.py).
   """
@@ -376,6 +379,12 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
                   _holdout_monitor(spec, scalers, held), progress)
   finally:
     mngr.close()
+  # The final codes' reference for outlier scores (outliers.py); only a finished run has one
+  # that matches its last checkpoint.
+  reference = outliers.build(spec, state.params, scalers, datasets, held, int(config.train.steps),
+                             [m.name for m in mems])
+  if writer:
+    outliers.write(workdir, reference)
   return state
 
 
