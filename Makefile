@@ -35,7 +35,7 @@ bench: $(STAMP)
 clean-venv:
 	rm -rf .venv
 
-.PHONY: bench-train bench-scaling bench-ppo train-walker-ostrich-pendulum
+.PHONY: bench-train bench-scaling bench-members bench-ppo train-walker-ostrich-pendulum
 
 # The wedges experiment (paper appendix C): writes runs/wedges/ and docs/wedges.png.
 wedges: $(STAMP)
@@ -49,6 +49,10 @@ bench-train: $(STAMP)
 # 1 vs 2 forced host devices: the ablation's members and a lone run's batch (docs/scaling.md).
 bench-scaling: $(STAMP)
 	$(PY) benchmarks/scaling.py
+
+# vmapped members against members one after another in one program (docs/benchmarks.md).
+bench-members: $(STAMP)
+	$(PY) benchmarks/members.py
 
 # Env steps/s of the walking-policy env on MJX and on native MuJoCo (docs/benchmarks.md).
 bench-ppo: $(STAMP)

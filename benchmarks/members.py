@@ -20,7 +20,7 @@ import numpy as np
 
 from l2cds_jax import config as config_lib
 from l2cds_jax import train
-from timing import round_robin, warm
+from timing import chunk_runner, round_robin
 
 SHAPES = {"ablation": dict(members=30, batch=256), "seeds": dict(members=5, batch=2048)}
 N_DATA = 100_000
@@ -42,15 +42,7 @@ def runner(members, batch, loop, steps):
   config.loss.dynamics_start = 0  # every term on, as after the warm-up
   config.members = [dict(name=f"m{i}", seed=i) for i in range(members)]
   state, hp, kw = train.setup(config_lib.validate(config))
-  data = synthetic_data(config)
-  chunk = train.make_chunk(steps, **kw)
-  box = [state]
-
-  def go():
-    box[0], m = chunk(box[0], data, hp)
-    jax.block_until_ready(m)
-
-  return warm(go)
+  return chunk_runner(train.make_chunk(steps, **kw), state, synthetic_data(config), hp)
 
 
 def main(argv=None):

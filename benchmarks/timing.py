@@ -3,6 +3,8 @@
 import statistics
 import time
 
+import jax
+
 
 def warm(fn):
   fn()  # compiles
@@ -19,3 +21,15 @@ def round_robin(runners, repeats):
       fn()
       times[k].append(time.perf_counter() - t)
   return {k: statistics.median(v) for k, v in times.items()}
+
+
+def chunk_runner(chunk, state, data, hp):
+  """A warmed callable running one call of a training chunk (train.make_chunk), which donates
+  its state: each call carries the state on from the last."""
+  box = [state]
+
+  def go():
+    box[0], metrics = chunk(box[0], data, hp)
+    jax.block_until_ready(metrics)
+
+  return warm(go)

@@ -32,7 +32,7 @@ import numpy as np
 
 from l2cds_jax import config as config_lib
 from l2cds_jax import train
-from timing import round_robin, warm
+from timing import chunk_runner, round_robin, warm
 
 SIZES = {"walker2d": 17, "ostrich2d": 21}
 LATENT, HIDDEN = 8, (256, 256)
@@ -60,14 +60,7 @@ def jax_setup(batch, seeds):
 def jax_runner(data, batch, steps, seeds):
   """A callable running `steps` steps of the members `seeds` in one jitted, donating call."""
   state, hp, kw = jax_setup(batch, seeds)
-  chunk = train.make_chunk(steps, **kw)
-  box = [state]
-
-  def go():
-    box[0], m = chunk(box[0], data, hp)
-    jax.block_until_ready(m)
-
-  return warm(go)
+  return chunk_runner(train.make_chunk(steps, **kw), state, data, hp)
 
 
 def step_flops(data, batch):
