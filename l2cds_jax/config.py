@@ -23,7 +23,7 @@ A config file defines `get_config()` returning an ml_collections ConfigDict with
                jitted program; the same numbers either way, whichever is faster on the device)
   seed         the seed of a lone run
   members      [] for one run; or a list of {name, seed, group?, weights?, noise?} trained
-               together in one vmapped program (weights/noise default to `loss`)
+               together in one program (train.members_loop; weights/noise default to `loss`)
 """
 
 import ast
@@ -88,7 +88,8 @@ SCALES = ("full", "cpu", "smoke")
 SMOKE = {"train.steps": 2, "train.batch_size": 64, "train.checkpoint_every": 1,
          "train.log_every": 1, "train.eval_every": 1, "train.holdout_episodes": 0,
          "model.hidden": (32, 32), "data.train_episodes": 2, "data.test_episodes": 2,
-         "data.horizon": 40, "data.burn_in": 5, "outputs.video_frames": 12}
+         "data.horizon": 40, "data.burn_in": 5, "outputs.video_frames": 12,
+         "loss.dynamics_start": 1}  # the second step runs every term, FD and PV too
 
 
 def set_path(config, key, value):

@@ -100,7 +100,7 @@ def trimmed_mean(d, trim=0.0):
   static N) and the rows are chosen by top_k on stop-gradient values, so the shapes stay fixed
   under jit and a left-out row gets exactly zero gradient. trim 0 is jnp.mean(d) itself."""
   n = d.shape[0]
-  k = int(trim * n + 1e-9)  # floor, but 0.29 · 100 (28.999...) leaves out 29
+  k = min(int(trim * n + 1e-9), n - 1)  # floor (0.29 · 100 = 28.999... leaves out 29); one row stays
   if k == 0:
     return jnp.mean(d)
   _, worst = jax.lax.top_k(jax.lax.stop_gradient(d), k)

@@ -124,7 +124,8 @@ def read(run):
   path = pathlib.Path(run.workdir) / REFERENCE
   if not path.is_file():
     raise UserError(f"{path}: missing (the reference codes that outlier scores need; runs trained "
-                    "before they were stored lack it: train again, or leave out --outliers)")
+                    "before they were stored lack it: `l2cds train --workdir ... --resume` with the run's --data "
+                    "stores it without training further; or leave out --outliers)")
   try:
     with np.load(path, allow_pickle=False) as z:
       meta = json.loads(str(z["meta"]))

@@ -147,10 +147,25 @@ class Plan:
     return False
 
 
+# Config keys added after workdirs were first fingerprinted, with their defaults: at the default
+# they are left out of the fingerprint, so a workdir made before they existed is still its own.
+LATER_KEYS = {("loss", "speed_with_dynamics"): False, ("loss", "speed_target"): 1.0, ("loss", "nn_trim"): 0.0,
+              ("train", "members_loop"): "vmap", ("outputs", "video_frames"): 200}
+
+
+def fingerprint(config):
+  """The config's digest, as `pipeline.json` records it."""
+  d = config.to_dict()
+  for (section, key), default in LATER_KEYS.items():
+    if section in d and d[section].get(key, default) == default:
+      d[section].pop(key, None)
+  return hashlib.sha1(json.dumps(d, indent=2, sort_keys=True, default=list).encode()).hexdigest()[:12]
+
+
 def check_provenance(name, workdir, config, policies):
   """Records what a workdir is made of (experiment, scale, the config's fingerprint, policies);
   refuses to reuse one made otherwise, since every stage reuses the outputs it finds."""
-  digest = hashlib.sha1(config_lib.to_json(config).encode()).hexdigest()[:12]
+  digest = fingerprint(config)
   wanted = {"experiment": name, "scale": config.scale, "config": digest,
             "policies": dict(sorted(policies.items()))}
   record = workdir / "pipeline.json"

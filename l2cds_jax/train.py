@@ -175,8 +175,8 @@ def batched_step(state, data, hp, *, members_loop="vmap", **kw):
   """member_step over the leading member axis (data shared).
 
   members_loop "vmap" batches the members into each matrix product; "map" runs them one after
-  another (lax.map) inside the same program, which is faster where one member's products
-  already fill the device (benchmarks/train_step.py measures both). Members placed over a
+  another (lax.map) inside the same program, which holds one member's temporaries at a time
+  (benchmarks/members.py times both). Members placed over a
   mesh's "members" axis stay there by sharding propagation; a batch split over "data" adds a
   sharding constraint inside member_step, which names the vmapped axis (spmd_axis_name).
   """
@@ -261,7 +261,9 @@ def _check_memory(config, spec, n_members, datasets):
   per_system = 2 * batch * (max(spec.state_dims) + widths) * 3 * 3  # E on s and s', D, F; fwd + bwd
   nn = min(int(config.loss.nn_block), batch) * batch * 3
   data = sum(2 * d.s.nbytes for d in datasets.values())
-  resources.check(4 * n_members * (len(spec.systems) * per_system + nn) + data,
+  # vmapped members hold their temporaries side by side; mapped ones one member at a time
+  at_once = 1 if config.train.members_loop == "map" else n_members
+  resources.check(4 * at_once * (len(spec.systems) * per_system + nn) + data,
                   f"training {n_members} member(s) at batch {batch}",
                   "ask for a smaller train.batch_size or fewer members")
 

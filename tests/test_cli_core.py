@@ -136,6 +136,7 @@ def test_correspond_outlier_scores(trained, files, tmp_path, run_cli, refused):
     score, flagged = report["outlier_score"], report["outlier"]
     assert score.shape == (23,) and np.isfinite(score).all() and (score >= 0).all()
     np.testing.assert_array_equal(flagged, score > 1)
+    assert flagged[-3:].any() and score[-3:].max() > score[:20].max()  # the far states stand out
     assert json.loads(str(report["meta"]))["outliers"]["quantile"] == 0.99
     mapped = report["s"]
   assert f"{int(flagged.sum())} of 23 wedges_a state(s) score above 1" in out

@@ -161,4 +161,5 @@ def test_outlier_scores_flag_states_far_from_the_training_data(tmp_path):
     # code cloud (in one such run, 1 of these 12 scored 0.97).
     assert np.mean(outside > 1) >= 0.75 and np.median(outside) > 3, outside
   # a lower quantile divides by a smaller spread: larger scores
-  assert np.all(correspond.outlier_scores(run, "wedges_b", "wedges_b", tests["wedges_b"], quantile=0.5) >= own)
+  assert np.all(correspond.outlier_scores(run, "wedges_b", "wedges_b", tests["wedges_b"], member=1,
+                                          reference=ref, quantile=0.5) >= own)  # own: member 1's

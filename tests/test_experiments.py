@@ -45,10 +45,10 @@ def test_experiment_loads_and_validates(name, scale):
     for part in key.split("."):
       node = node[part]
     assert node == value, (key, node, value)
-  # FD and PV (when weighed) switch on before training ends. Not at smoke scale: its 2 steps
-  # keep the experiment's dynamics_start, so the smoke run never reaches the dynamics terms.
+  # FD and PV (when weighed) switch on before training ends, at smoke scale too (its 2 steps
+  # then run every term of the objective).
   weights = [m.weights for m in config_lib.members(c)]
-  if scale != "smoke" and any(w["fd"] > 0 or w["pv"] > 0 for w in weights):
+  if any(w["fd"] > 0 or w["pv"] > 0 for w in weights):
     assert c.loss.dynamics_start < t.steps
   names = [m.name for m in config_lib.members(c)]
   assert names and len(set(names)) == len(names)

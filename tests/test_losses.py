@@ -277,3 +277,8 @@ def test_nn_trim_gives_the_trimmed_rows_no_gradient():
   # untrimmed, the outlier is pulled
   g_a0, _ = jax.grad(lambda a, b: losses.nn_loss(a, b)[0], argnums=(0, 1))(z_a, z_b)
   assert np.linalg.norm(g_a0[3]) > 0
+
+
+def test_trimmed_mean_keeps_one_row_at_a_trim_just_below_one():
+  d = jnp.arange(64, dtype=jnp.float32)
+  assert float(losses.trimmed_mean(d, 1 - 1e-13)) == 0.0  # the smallest row alone, not 0/0

@@ -77,3 +77,14 @@ def test_wedges_pipeline_smoke_scores_the_mirror(tmp_path, capsys):
   (workdir / "notes.txt").unlink()
   assert pipeline.main(["wedges", "--workdir", str(workdir), "--scale", "smoke", "--force"]) == 0
   assert "collecting" in capsys.readouterr().out
+
+
+def test_a_workdir_made_before_later_config_keys_is_still_recognised():
+  from l2cds_jax import config as config_lib
+  config = config_lib.load("walker_ostrich", "cpu")
+  older = config_lib.load("walker_ostrich", "cpu")  # as a config from before those keys
+  for section, key in pipeline.LATER_KEYS:
+    del older[section][key]
+  assert pipeline.fingerprint(config) == pipeline.fingerprint(older)
+  config.loss.nn_trim = 0.1  # a later key away from its default does change the fingerprint
+  assert pipeline.fingerprint(config) != pipeline.fingerprint(older)
