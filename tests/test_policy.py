@@ -289,3 +289,21 @@ def test_env_ends_an_episode_that_lags_behind():
   # Same state without the limit: the episode goes on (the walker has not fallen).
   s2 = jax.jit(BipedEnv("walker2d", backend="native").step)(s, jnp.zeros(6))
   assert float(s2.done) == 0.0
+
+
+def test_action_rate_penalty_charges_the_change_of_the_offsets():
+  """reward_action_rate w: w * mean(((o_t - o_{t-1}) / scale)^2) less reward, o the body-frame
+  PD-target offsets; nothing on the first step of an episode; w = 0 is the plain reward."""
+  plain = BipedEnv("walker2d", backend="native", mirror=True)
+  rated = BipedEnv("walker2d", backend="native", mirror=True, action_rate=2.0)
+  step_p, step_r = jax.jit(plain.step), jax.jit(rated.step)
+  a0, a1 = jnp.full(6, 0.2), jnp.linspace(-0.5, 0.5, 6)
+  s_p, s_r = jax.jit(plain.reset)(jax.random.PRNGKey(4)), jax.jit(rated.reset)(jax.random.PRNGKey(4))
+  o0 = obs.body_offset(plain.system, s_p.pipeline_state, a0, plain.action_scale, True)
+  s_p, s_r = step_p(s_p, a0), step_r(s_r, a0)
+  assert float(s_r.reward) == pytest.approx(float(s_p.reward), abs=1e-6)  # the first step: no charge
+  np.testing.assert_allclose(np.asarray(s_r.info["offset"]), np.asarray(o0), rtol=1e-6)
+  o1 = obs.body_offset(plain.system, s_p.pipeline_state, a1, plain.action_scale, True)
+  s_p, s_r = step_p(s_p, a1), step_r(s_r, a1)
+  want = 2.0 * float(jnp.mean(((o1 - o0) / plain.action_scale) ** 2))
+  assert want > 0.01 and float(s_p.reward) - float(s_r.reward) == pytest.approx(want, rel=1e-4)

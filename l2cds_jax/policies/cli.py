@@ -48,7 +48,8 @@ def validate(cfg):
   for key in ("entropy_cost", "train_action_noise", "train_push_scale", "eval_action_noise",
               "eval_push_scale"):
     num(key, get(key), lo=0.0)
-  for key in ("lag_limit", "reward_velocity", "reward_orientation", "reward_pose", "reward_velocity_width"):
+  for key in ("lag_limit", "reward_velocity", "reward_orientation", "reward_pose", "reward_velocity_width",
+              "reward_action_rate"):
     if key in cfg:
       num(key, cfg[key], lo=0.0)
   if get("max_grad_norm") is not None and not num("max_grad_norm", cfg.max_grad_norm, lo=0.0) > 0:

@@ -41,7 +41,7 @@ class BipedEnv(brax_base.Env):
   def __init__(self, system_name: str, action_scale: float = obs_lib.ACTION_SCALE,
                action_noise: float = 0.0, push_scale: float = 0.0,
                push_prob: float = 1.0 / protocol.PUSH_EVERY, lag_limit: float = 0.0, weights=None,
-               backend: str = "mjx", mirror: bool = False):
+               backend: str = "mjx", mirror: bool = False, action_rate: float = 0.0):
     if backend not in BACKENDS:
       raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     self._backend = backend
@@ -53,6 +53,10 @@ class BipedEnv(brax_base.Env):
     self.push_prob = push_prob        # per-step chance of a push (1/61: the protocol's rate)
     self.lag_limit = lag_limit        # metres of leaky lag that end an episode; 0 = never
     self.mirror = bool(mirror)        # a symmetric policy (obs.py): one half cycle, reflected
+    # Weight of the action-rate penalty, action_rate * mean(((o_t - o_{t-1}) / action_scale)^2)
+    # on the PD-target offsets o in the body's frame: 0 = the plain reward. A policy free of it
+    # alternates its targets from one control step to the next (experiments/results/recipe_search.md).
+    self.action_rate = float(action_rate)
 
   def reset(self, rng):
     k_phase, k_sys, k_next = jax.random.split(rng, 3)
@@ -61,12 +65,16 @@ class BipedEnv(brax_base.Env):
     zero = jnp.zeros(())
     metrics = {"r_pose": zero, "r_orient": zero, "r_vel": zero, "v_x": zero}
     return brax_base.State(pipeline_state=ps, obs=obs_lib.observe(self.system, ps, self.mirror), reward=zero,
-                           done=zero, metrics=metrics, info={"rng": k_next, "lag": zero})
+                           done=zero, metrics=metrics,
+                           info={"rng": k_next, "lag": zero, "offset": jnp.zeros(self.action_size)})
 
   def step(self, state, action):
     ps = state.pipeline_state
     rng, k_noise, k_push, k_when = jax.random.split(state.info["rng"], 4)
     target = obs_lib.pd_targets(self.system, ps, action, self.action_scale, self.mirror)
+    offset = obs_lib.body_offset(self.system, ps, action, self.action_scale, self.mirror)
+    # brax's auto-reset restores pipeline_state (t = 0), not info: no previous offset then
+    rate = jnp.where(ps.t == 0, 0.0, jnp.mean(((offset - state.info["offset"]) / self.action_scale) ** 2))
     if self.action_noise > 0:
       target = target + self.action_noise * jax.random.normal(k_noise, target.shape)
     if self.push_scale > 0:
@@ -77,6 +85,7 @@ class BipedEnv(brax_base.Env):
     qpos, qvel = ps.data.qpos, ps.data.qvel
     lag = update_lag(state.info["lag"], qpos[0] - x_before, ps.t)
     r, terms = imitation_reward(qpos, qvel, self.system.ref_qpos[ps.phase], self.weights)
+    r = r - self.action_rate * rate
     fallen = self.system.fallen(ps)
     # Physics that blew up counts as a fall, so a NaN never reaches the learner.
     bad = ~jnp.all(jnp.isfinite(ps.s))
@@ -84,7 +93,7 @@ class BipedEnv(brax_base.Env):
     done = (fallen | bad | behind).astype(jnp.float32)
     r = jnp.where(bad, 0.0, r)
     metrics = dict(state.metrics, **terms, v_x=qvel[0])  # wrappers add their own keys
-    info = dict(state.info, rng=rng, lag=jnp.where(bad, 0.0, lag))
+    info = dict(state.info, rng=rng, lag=jnp.where(bad, 0.0, lag), offset=offset)
     return state.replace(pipeline_state=ps, obs=obs_lib.observe(self.system, ps, self.mirror), reward=r,
                          done=done, metrics=metrics, info=info)
 

@@ -78,10 +78,16 @@ def observe(system, state, mirror=False) -> jax.Array:
   return jnp.concatenate([s, jax.nn.one_hot(state.phase % HALF_CYCLE, HALF_CYCLE, dtype=s.dtype)])
 
 
-def pd_targets(system, state, action, scale=ACTION_SCALE, mirror=False) -> jax.Array:
-  """Absolute PD targets for an action in [-1, 1]: reference of the next phase + offset."""
+def body_offset(system, state, action, scale=ACTION_SCALE, mirror=False) -> jax.Array:
+  """The PD-target offset of an action in [-1, 1], in the body's own frame (reflected back
+  where a symmetric policy saw the mirrored state)."""
   offset = scale * jnp.clip(action, -1.0, 1.0)
   if mirror:
     offset = jnp.where(is_mirrored(state.phase, mirror), mirror_action(system, offset), offset)
-  target = system.reference_action(state.phase) + offset
+  return offset
+
+
+def pd_targets(system, state, action, scale=ACTION_SCALE, mirror=False) -> jax.Array:
+  """Absolute PD targets for an action in [-1, 1]: reference of the next phase + offset."""
+  target = system.reference_action(state.phase) + body_offset(system, state, action, scale, mirror)
   return jnp.clip(target, system.ctrl_low, system.ctrl_high)

@@ -42,6 +42,7 @@ def make_envs(cfg):
   w = reward_weights(cfg)
   lag = float(cfg.get("lag_limit", 0.0))
   common = dict(action_scale=cfg.action_scale, lag_limit=lag, weights=w,
+                action_rate=float(cfg.get("reward_action_rate", 0.0)),
                 backend=cfg.get("backend", "mjx"), mirror=bool(cfg.get("mirror", False)))
   kw = dict(common, action_noise=cfg.train_action_noise, push_scale=cfg.train_push_scale)
   # Evaluation runs the perturbations the stage aims at, so its reward tracks that bar.
