@@ -401,6 +401,11 @@ def to_json(config, runtime=None) -> str:
   d = config.to_dict()
   if runtime is not None:
     d["runtime"] = runtime
+  return dict_to_json(d)
+
+
+def dict_to_json(d) -> str:
+  """A config's dict as to_json writes it (pipeline.py fingerprints this text)."""
   return json.dumps(d, indent=2, sort_keys=True, default=list)
 
 

@@ -52,15 +52,16 @@ def nearest_other(x, groups, block=1024):
   return out
 
 
-def _encode_all(spec, params, states):
-  """{system: (M, N, latent)} codes of scaled `states` under every member's params, on the host.
-  The states enter as constants of the program (as in train._holdout_monitor), not as
-  arguments beside params placed over a mesh of devices or processes."""
+def member_encoder(spec, states):
+  """A function of stacked params giving {system: (M, N, latent)} codes of the scaled `states`
+  under every member's params, on the host; compiled once, for calls at several steps. The
+  states enter as constants of the program, not as arguments beside params placed over a mesh
+  of devices or processes."""
   if not states:
-    return {}
+    return lambda params: {}
   xs = {n: jnp.asarray(x) for n, x in states.items()}
   fn = jax.jit(jax.vmap(lambda p: {n: model_lib.encode(spec, p, n, x) for n, x in xs.items()}))
-  return {n: np.asarray(c) for n, c in sharding.to_host(fn(params)).items()}
+  return lambda params: {n: np.asarray(c) for n, c in sharding.to_host(fn(params)).items()}
 
 
 def build(spec, params, scalers, train_sets, held_sets, step, member_names, size=REFERENCE_SIZE):
@@ -74,7 +75,7 @@ def build(spec, params, scalers, train_sets, held_sets, step, member_names, size
     episodes[n] = train_sets[n].episode[idx]
     if held_sets[n] is not None:
       held[n] = np.asarray(scalers[n].scale(metrics.subsample(held_sets[n].s, size)), np.float32)
-  codes, held_codes = _encode_all(spec, params, ref), _encode_all(spec, params, held)
+  codes, held_codes = member_encoder(spec, ref)(params), member_encoder(spec, held)(params)
   out, source = {}, {}
   for n in spec.systems:
     c = np.asarray(codes[n], np.float32)

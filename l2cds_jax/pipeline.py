@@ -159,7 +159,7 @@ def fingerprint(config):
   for (section, key), default in LATER_KEYS.items():
     if section in d and d[section].get(key, default) == default:
       d[section].pop(key, None)
-  return hashlib.sha1(json.dumps(d, indent=2, sort_keys=True, default=list).encode()).hexdigest()[:12]
+  return hashlib.sha1(config_lib.dict_to_json(d).encode()).hexdigest()[:12]
 
 
 def check_provenance(name, workdir, config, policies):

@@ -238,12 +238,11 @@ def _holdout_monitor(spec, scalers, held):
   systems apart from the codes of their held-out states (None when any system has none)."""
   if any(h is None for h in held.values()):
     return None
-  x = {n: jnp.asarray(scalers[n].scale(held[n].s)) for n in spec.systems}
-  encode_all = jax.jit(jax.vmap(
-      lambda p: [model_lib.encode(spec, p, n, x[n]) for n in spec.systems]))
+  encode = outliers.member_encoder(spec, {n: scalers[n].scale(held[n].s) for n in spec.systems})
 
   def monitor(params):
-    codes = [np.asarray(c) for c in sharding.to_host(encode_all(params))]
+    codes = encode(params)
+    codes = [codes[n] for n in spec.systems]
     return [metrics_lib.knn_accuracy([c[i] for c in codes]) for i in range(codes[0].shape[0])]
   return monitor
 
