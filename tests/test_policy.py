@@ -307,3 +307,19 @@ def test_action_rate_penalty_charges_the_change_of_the_offsets():
   s_p, s_r = step_p(s_p, a1), step_r(s_r, a1)
   want = 2.0 * float(jnp.mean(((o1 - o0) / plain.action_scale) ** 2))
   assert want > 0.01 and float(s_p.reward) - float(s_r.reward) == pytest.approx(want, rel=1e-4)
+
+
+def test_stages_walk_without_the_action_rate_penalty_then_push_with_it(tmp_path):
+  from l2cds_jax import config
+  from l2cds_jax.policies import train
+
+  cfg = config.load(str(train.default_config_path("walker2d")))
+  (walk, walk_dir), (push, push_dir) = train.stages(cfg, tmp_path)
+  assert walk_dir == tmp_path / train.WALK_STAGE and push_dir == tmp_path
+  assert (walk.reward_action_rate, push.reward_action_rate) == (0.0, 2.0)
+  assert walk.train_push_scale == 0.0 and push.train_push_scale == 1.0
+  assert push.restore_from == str(walk_dir)
+  # Without a walking-stage weight, both stages run the config's.
+  del cfg["walk_reward_action_rate"]
+  (walk, _), (push, _) = train.stages(cfg, tmp_path)
+  assert walk.reward_action_rate == push.reward_action_rate == 2.0

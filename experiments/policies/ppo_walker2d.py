@@ -30,11 +30,14 @@ def get_config():
   c.reward_velocity_width = 0.5
   c.reward_orientation = 0.05
   c.reward_pose = 0.55
-  # Action-rate penalty (policies/env.py), 0 in the shipped policies, which chatter: their PD
-  # targets alternate from step to step. 2, in a 4M-step probe warm-started from the walking
-  # stage, made the gait smooth enough for the correspondence to hold
-  # (experiments/results/recipe_search.md, round 6); a full retraining with it is to come.
-  c.reward_action_rate = 0.0
+  # Action-rate penalty (policies/env.py) on the pushed stage. Without it the policies chatter:
+  # their PD targets alternate from step to step (joint-velocity lag-1 autocorrelation down
+  # to -0.21), and no correspondence recipe fused such data. 2, in a 4M-step probe
+  # warm-started from the walking stage, made the gait smooth enough for the correspondence to
+  # hold (experiments/results/recipe_search.md, round 6). The walking stage runs without it:
+  # from fresh networks it would tax the exploration noise before there is a gait to smooth.
+  c.reward_action_rate = 2.0
+  c.walk_reward_action_rate = 0.0
   # Walking first: a stage without pushes (the original never trained with any); a probe
   # here walked whole calm episodes after 3M steps, its speed still rising at 6M.
   c.walk_timesteps = 12_000_000

@@ -49,7 +49,7 @@ def validate(cfg):
               "eval_push_scale"):
     num(key, get(key), lo=0.0)
   for key in ("lag_limit", "reward_velocity", "reward_orientation", "reward_pose", "reward_velocity_width",
-              "reward_action_rate"):
+              "reward_action_rate", "walk_reward_action_rate"):
     if key in cfg:
       num(key, cfg[key], lo=0.0)
   if get("max_grad_norm") is not None and not num("max_grad_norm", cfg.max_grad_norm, lo=0.0) > 0:

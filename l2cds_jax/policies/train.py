@@ -61,6 +61,10 @@ def stages(cfg, out_dir):
   walk, push = cfg.copy_and_resolve_references(), cfg.copy_and_resolve_references()
   walk.num_timesteps, walk.num_evals = int(cfg.walk_timesteps), int(cfg.walk_num_evals)
   walk.train_push_scale = walk.eval_push_scale = 0.0
+  # The walking stage's own action-rate weight (default: the config's): a penalty from step 0
+  # taxes the exploration noise of fresh networks, so the shipped configs smooth the gait in
+  # the pushed stage only.
+  walk.reward_action_rate = float(cfg.get("walk_reward_action_rate", cfg.get("reward_action_rate", 0.0)))
   walk.walk_timesteps = 0
   push.walk_timesteps = 0
   push.restore_from = str(out_dir / WALK_STAGE)
