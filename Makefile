@@ -35,7 +35,7 @@ bench: $(STAMP)
 clean-venv:
 	rm -rf .venv
 
-.PHONY: bench-train bench-scaling bench-members bench-ppo train-walker-ostrich-pendulum
+.PHONY: bench-train bench-scaling bench-members bench-ppo train-walker-ostrich-pendulum train-walker-pendulum-tempo
 
 # The wedges experiment (paper appendix C): writes runs/wedges/ and docs/wedges.png.
 wedges: $(STAMP)
@@ -60,6 +60,14 @@ bench-ppo: $(STAMP)
 
 train-walker-pendulum: $(STAMP)
 	$(PY) -m l2cds_jax.pipeline walker_pendulum --workdir $(or $(WORKDIR),runs/walker_pendulum) $(SCALE)
+
+# Systems of another tempo: walker2d (20 steps a cycle) <-> pendulum16 and pendulum25, each with
+# and without the per-system tempo (model.tempo), on the walker <-> pendulum recipe; collects what
+# runs/tempo/data lacks, scores on the test states (seed 1000), writes experiments/results/tempo.md.
+train-walker-pendulum-tempo: $(STAMP)
+	$(PY) experiments/recipe_search.py --collect --data $(or $(WORKDIR),runs/tempo)/data \
+	  --out $(or $(WORKDIR),runs/tempo) --split test --table-out experiments/results/tempo.md \
+	  tempo16_plain tempo16 tempo25_plain tempo25
 
 train-walker-ostrich-pendulum: $(STAMP)
 	$(PY) -m l2cds_jax.pipeline walker_ostrich_pendulum --workdir $(or $(WORKDIR),runs/walker_ostrich_pendulum) $(SCALE)

@@ -1,14 +1,17 @@
-"""The search for a walker2d <-> ostrich2d training recipe in which the full model works.
+"""The search for training recipes in which the full model works, pair by pair.
 
-Each variant is a set of config overrides of `experiments/walker_ostrich.py`, trained on the
-main job's training data and scored on *validation* data (other seeds than the test set the
+Each variant is a set of config overrides of an experiment (`experiments/walker_ostrich.py`
+unless the variant names another, and its own systems when it names them), trained on the
+experiment's training data and scored on *validation* data (other seeds than the test set the
 README reports), so choosing among variants never looks at the reported test set:
 
   python experiments/recipe_search.py --data DIR VARIANT [VARIANT ...] [--out runs/recipe]
 
-DIR holds {walker2d,ostrich2d}_train.npz and the validation sets {system}_val.npz. Each
+DIR holds {system}_train.npz and the validation sets {system}_val.npz of each system a variant
+trains (`--split test` scores on {system}_test.npz instead, once the choice is made). Each
 variant's run goes to OUT/VARIANT/ and its scores to OUT/VARIANT/score.json; `--table` prints
-the Markdown table of every scored variant (experiments/results/recipe_search.md holds ours).
+a Markdown table per pair of systems of every scored variant
+(experiments/results/recipe_search.md holds ours).
 """
 
 import argparse
@@ -18,9 +21,11 @@ import sys
 import time
 
 
-from l2cds_jax import analysis, cache, config as config_lib, dataset, evaluate, export, rundir, systems, train
+from l2cds_jax import analysis, cache, collect, config as config_lib, dataset, evaluate, export, protocol
+from l2cds_jax import rundir, systems, train
+from l2cds_jax import model as model_lib
+from l2cds_jax.policies.resolve import resolve_policy
 
-SYSTEMS = ("walker2d", "ostrich2d")
 
 # The original code's balance, with the reductions written as weights on the paper's sums
 # (AE/FD/PV means over 17-21 / 8 / 4 coordinates), and its speed term (weight 1 per system).
@@ -103,6 +108,27 @@ VARIANTS = {
                                   "loss.dynamics_start": 4000, "loss.noise": 0.05},
 }
 
+# walker2d <-> pendulum (experiments/walker_pendulum.py: latent 2, FD/PV weights 1, σ 0.1). The
+# main pair's recipe first: the original code's reductions and speed term, FD/PV on halfway.
+WP = {"experiment": "walker_pendulum"}
+WP_RECIPE = {**WP, "loss.reduction": "original", "loss.weights.speed": 1.0, "loss.dynamics_start": 4000}
+VARIANTS.update({
+    "wp_paper": {**WP},
+    "wp_original_warmup": WP_RECIPE,
+    "wp_original_warmup_latent4": {**WP_RECIPE, "model.latent_dim": 4},
+    # The main pair's FD/PV weights (1e3, against the pendulum experiment's 1).
+    "wp_original_warmup_fdpv1e3": {**WP_RECIPE, "loss.weights.fd": 1e3, "loss.weights.pv": 1e3},
+})
+# Systems of another tempo (issue: the paper's first limitation): the walker's 20-step cycle
+# against pendulums of 16 and 25 steps per cycle, with and without the per-system tempo
+# (model.tempo), on the walker <-> pendulum recipe.
+for _period in (16, 25):
+  _pair = {**WP_RECIPE, "systems": ("walker2d", f"pendulum{_period}")}
+  VARIANTS[f"tempo{_period}_plain"] = _pair
+  VARIANTS[f"tempo{_period}"] = {**_pair, "model.tempo": True}
+# Keys of a variant that are not config overrides.
+SPECIAL = ("experiment", "steps", "systems")
+
 
 def set_override(config, key, value):
   *parents, leaf = key.split(".")
@@ -115,54 +141,103 @@ def set_override(config, key, value):
 
 
 def variant_config(name, steps, batch):
-  c = config_lib.load("walker_ostrich")
+  variant = VARIANTS[name]
+  c = config_lib.load(variant.get("experiment", "walker_ostrich"))
+  if "systems" in variant:
+    c.systems = tuple(variant["systems"])
+    c.state_dims = {n: systems.get(n).state_dim for n in c.systems}
   c.train.steps, c.train.batch_size, c.train.checkpoint_every = steps, batch, steps
   c.train.eval_every = 1000 if steps % 1000 == 0 else steps
-  for key, value in VARIANTS[name].items():
-    if key == "steps":
-      continue
-    set_override(c, key, value)
+  for key, value in variant.items():
+    if key not in SPECIAL:
+      set_override(c, key, value)
   return config_lib.validate(c)
 
 
-def score(run_dir, data_dir):
-  """Validation scores of a trained run: MSNN with floors, latent overlap, phase consistency,
-  within-state perturbation slopes, and whether the decoded latent rollout walks."""
+def score(run_dir, data_dir, split="val"):
+  """Scores of a trained run on the `split` states: MSNN with floors, latent overlap, phase
+  consistency (cycle fractions), within-state perturbation slopes, whether the decoded latent
+  rollout walks, and the learnt tempo ratios (model.tempo)."""
   run = rundir.load_run(run_dir)
-  val = {n: dataset.load(data_dir / f"{n}_val.npz") for n in SYSTEMS}
-  ref = {n: dataset.load(data_dir / f"{n}_train.npz").s for n in SYSTEMS}
-  ev = evaluate.evaluate(run, {n: val[n].s for n in SYSTEMS}, references=ref)
-  out = {"step": run.step, "paths": {k: v["mean"] for k, v in ev["paths"].items()},
+  names = run.spec.systems
+  val = {n: dataset.load(data_dir / f"{n}_{split}.npz") for n in names}
+  ref = {n: dataset.load(data_dir / f"{n}_train.npz").s for n in names}
+  ev = evaluate.evaluate(run, {n: val[n].s for n in names}, references=ref)
+  out = {"split": split, "systems": list(names), "step": run.step,
+         "paths": {k: v["mean"] for k, v in ev["paths"].items()},
          "ratio": {k: v["ratio"] for k, v in ev["paths"].items() if "ratio" in v},
          "floors": ev["floors"], "knn": ev["latent_overlap"]["mean"], "R": {}, "slope": {}}
-  for src, dst in (SYSTEMS, SYSTEMS[::-1]):
+  if run.spec.tempo:
+    params = rundir.member_params(run, 0)
+    out["tempo"] = {n: float(model_lib.tempo(run.spec, params, n)) for n in names}
+    out["true_tempo"] = {n: systems.cycle_steps(names[0]) / systems.cycle_steps(n) for n in names}
+  for src, dst in analysis.ordered_pairs(names):
     off = analysis.phase_offsets(run, src, dst, val[src].s, val[src].phase, val[dst].s, val[dst].phase)
     out["R"][f"{src}>{dst}"] = analysis.phase_consistency(off)["R"]
     reg = analysis.perturbation_regression(
         run, src, dst, val[src].s, push_index_source=systems.get(src).push_index,
         push_index_target=systems.get(dst).push_index)
     out["slope"][f"{src}>{dst}"] = {k: reg["within_state"][k] for k in ("beta", "p")}
-  lat = export.export(run, {n: val[n].s for n in SYSTEMS}, 200, SYSTEMS[0])
-  out["rollout"] = {n: analysis.rollout_gait(lat[f"rollout_{n}"], val[n].state_names, val[n].s)
-                    for n in SYSTEMS}
+  lat = export.export(run, {n: val[n].s for n in names}, 200, names[0])
+  out["rollout"] = {n: analysis.rollout_gait(lat[f"rollout_{n}"], val[n].state_names, val[n].s,
+                                             cycle_steps=systems.cycle_steps(n))
+                    for n in names}
   return out
 
 
+def short(name):
+  """W, O, P, P16, ...: a system's letter in the tables, with its cycle when it has its own."""
+  return name[0].upper() + name[len(name.rstrip("0123456789")):]
+
+
 def table(out_dir):
-  rows = ["| variant | steps | train min | WLW | OLO | WLOLW | OLWLO | WLO / floor | OLW / floor "
-          "| R W→O | R O→W | 5-NN | slope W→O | slope O→W | rollout period W / O |",
-          "|---|" + "---|" * 14]
+  """A Markdown table per pair of systems of every scored variant in `out_dir`."""
+  groups = {}
   for f in sorted(pathlib.Path(out_dir).glob("*/score.json")):
     s = json.loads(f.read_text())
-    p, r = s["paths"], s["ratio"]
-    w, o = SYSTEMS
-    rows.append(
-        f"| {f.parent.name} | {s['step']} | {s.get('train_min', float('nan')):.1f} "
-        f"| {p[f'{w}>{w}']:.2f} | {p[f'{o}>{o}']:.2f} | {p[f'{w}>{o}>{w}']:.2f} | {p[f'{o}>{w}>{o}']:.2f} "
-        f"| {r[f'{w}>{o}']:.2f} | {r[f'{o}>{w}']:.2f} | {s['R'][f'{w}>{o}']:.2f} | {s['R'][f'{o}>{w}']:.2f} "
-        f"| {s['knn']:.2f} | {s['slope'][f'{w}>{o}']['beta']:.3f} | {s['slope'][f'{o}>{w}']['beta']:.3f} "
-        f"| {s['rollout'][w]['period']:.1f} / {s['rollout'][o]['period']:.1f} |")
-  return "\n".join(rows)
+    groups.setdefault(tuple(s.get("systems", ("walker2d", "ostrich2d"))), []).append((f.parent.name, s))
+  out = []
+  for (a, b), scored in groups.items():
+    A, B = short(a), short(b)
+    tempo = any("tempo" in s for _, s in scored)
+    rows = [f"| variant | steps | train min | {A}L{A} | {B}L{B} | {A}L{B}L{A} | {B}L{A}L{B} | {A}L{B} / floor "
+            f"| {B}L{A} / floor | R {A}→{B} | R {B}→{A} | 5-NN | slope {A}→{B} | slope {B}→{A} "
+            f"| rollout period {A} / {B} |" + (f" tempo {B} (true) |" if tempo else ""),
+            "|---|" + "---|" * (15 if tempo else 14)]
+    for name, s in scored:
+      p, r, slope = s["paths"], s["ratio"], s["slope"]
+      row = (f"| {name} | {s['step']} | {s.get('train_min', float('nan')):.1f} "
+             f"| {p[f'{a}>{a}']:.2f} | {p[f'{b}>{b}']:.2f} | {p[f'{a}>{b}>{a}']:.2f} | {p[f'{b}>{a}>{b}']:.2f} "
+             f"| {r[f'{a}>{b}']:.2f} | {r[f'{b}>{a}']:.2f} | {s['R'][f'{a}>{b}']:.2f} | {s['R'][f'{b}>{a}']:.2f} "
+             f"| {s['knn']:.2f} | {slope[f'{a}>{b}']['beta']:.3f} | {slope[f'{b}>{a}']['beta']:.3f} "
+             f"| {s['rollout'][a]['period']:.1f} / {s['rollout'][b]['period']:.1f} |")
+      if tempo:
+        row += (f" {s['tempo'][b]:.3f} ({s['true_tempo'][b]:.3f}) |" if "tempo" in s else " 1 (fixed) |")
+      rows.append(row)
+    out.append("\n".join(rows))
+  return "\n\n".join(out)
+
+
+# The splits of a data folder: (seed, episodes). Training and test as the pipeline collects them
+# (seeds 0 and 1000); validation from seed 2000.
+SPLITS = {"train": (0, protocol.EPISODES), "val": (2000, protocol.TEST_EPISODES),
+          "test": (1000, protocol.TEST_EPISODES)}
+
+
+def collect_missing(data_dir, names):
+  """Collects each split of `names` that `data_dir` lacks, with the shipped policies."""
+  for name in names:
+    system = systems.get(name)
+    for split, (seed, episodes) in SPLITS.items():
+      path = pathlib.Path(data_dir) / f"{name}_{split}.npz"
+      if path.exists():
+        continue
+      print(f"collecting {name} {split} ({episodes} episodes, seed {seed}) -> {path}", flush=True)
+      path.parent.mkdir(parents=True, exist_ok=True)
+      policy, policy_name = resolve_policy(system, None)
+      data = collect.collect(system, policy, collect.Protocol(episodes=episodes, seed=seed).resolved(system),
+                             policy_name=policy_name)
+      dataset.save(path, data)
 
 
 def main(argv=None):
@@ -172,28 +247,40 @@ def main(argv=None):
   p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/recipe"))
   p.add_argument("--steps", type=int, default=8000)
   p.add_argument("--batch", type=int, default=2048)
+  p.add_argument("--split", choices=("val", "test"), default="val",
+                 help="the states scored: validation (choosing), or test (reporting the choice)")
+  p.add_argument("--collect", action="store_true",
+                 help="collect the splits that --data lacks (shipped policies, the protocol's seeds)")
   p.add_argument("--table", action="store_true", help="print the table of scored variants")
+  p.add_argument("--table-out", type=pathlib.Path, help="write that table to this file too")
   args = p.parse_args(argv)
   cache.enable()
-  datasets = {n: dataset.load(args.data / f"{n}_train.npz") for n in SYSTEMS}
   for name in args.variants:
     if name not in VARIANTS:
       p.error(f"unknown variant {name!r}; known: {', '.join(VARIANTS)}")
+  for name in args.variants:
     run_dir = args.out / name
     if (run_dir / "score.json").exists():
       print(f"{name}: scored already", flush=True)
       continue
     steps = int(VARIANTS[name].get("steps", args.steps))
     config = variant_config(name, steps, args.batch)
+    if args.collect:
+      collect_missing(args.data, config.systems)
+    datasets = {n: dataset.load(args.data / f"{n}_train.npz", expect_system=n) for n in config.systems}
     start = time.time()
     train.train(config, run_dir, datasets, force=True, progress=False)
     minutes = (time.time() - start) / 60
     result = {"variant": name, "overrides": VARIANTS[name], "train_min": minutes,
-              **score(run_dir, args.data)}
-    (run_dir / "score.json").write_text(json.dumps(result, indent=1))
-    print(f"{name}: {json.dumps({k: result[k] for k in ('ratio', 'R', 'knn', 'train_min')})}", flush=True)
-  if args.table:
-    print(table(args.out))
+              **score(run_dir, args.data, args.split)}
+    rundir.write_text(run_dir / "score.json", json.dumps(result, indent=1))
+    print(f"{name}: {json.dumps({k: result.get(k) for k in ('ratio', 'R', 'knn', 'tempo', 'train_min')})}",
+          flush=True)
+  if args.table or args.table_out:
+    text = table(args.out)
+    print(text)
+    if args.table_out:
+      rundir.write_text(args.table_out, text + "\n")
   return 0
 
 

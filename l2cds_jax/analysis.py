@@ -6,8 +6,9 @@
   to a push the same way on the other.
 * `phase_consistency` (not in the paper): map source test states to the target, take the phase
   of the nearest real target state, and measure how constant the offset Δφ is: the mean
-  resultant length R = |mean exp(2πi·Δφ/CYCLE_STEPS)|, 1 for a perfectly consistent timing,
-  near 0 for none. It turns "qualitatively poor timing" into a number.
+  resultant length R = |mean exp(2πi·Δφ)|, 1 for a perfectly consistent timing, near 0 for
+  none. It turns "qualitatively poor timing" into a number. Phases are cycle fractions (the
+  phase clock over the system's cycle_steps), so systems of different tempo compare.
 """
 
 import itertools
@@ -15,6 +16,7 @@ import itertools
 import numpy as np
 from scipy import stats
 
+from l2cds_jax import systems
 from l2cds_jax.correspond import correspond
 from l2cds_jax.losses import nearest_index
 from l2cds_jax.systems.base import CYCLE_STEPS
@@ -70,17 +72,20 @@ def regression_statistics(x, y, draws):
 
 
 def phase_offsets(run, source, target, s_source, phase_source, s_target, phase_target, member=0):
-  """Δφ (mod CYCLE_STEPS) between each source state and the real target state nearest to its
-  correspondence, in the target's raw state space."""
+  """Δφ in cycle fractions, in [0, 1), between each source state and the real target state
+  nearest to its correspondence (in the target's raw state space); each phase clock counts
+  over its own system's cycle_steps."""
   mapped = correspond(run, source, target, np.asarray(s_source, np.float32), member=member)
   nearest = np.asarray(nearest_index(mapped, np.asarray(s_target, np.float32)))
-  return (np.asarray(phase_target)[nearest] - np.asarray(phase_source)) % CYCLE_STEPS
+  frac_target = np.asarray(phase_target)[nearest] / systems.cycle_steps(target)
+  return (frac_target - np.asarray(phase_source) / systems.cycle_steps(source)) % 1.0
 
 
 def phase_consistency(offsets):
-  """Mean resultant length R and circular mean offset (in steps) of phase offsets."""
-  z = np.exp(2j * np.pi * np.asarray(offsets) / CYCLE_STEPS).mean()
-  return {"R": float(np.abs(z)), "mean_offset": float(np.angle(z) * CYCLE_STEPS / (2 * np.pi) % CYCLE_STEPS)}
+  """Mean resultant length R and circular mean offset (a cycle fraction) of phase offsets
+  given in cycle fractions."""
+  z = np.exp(2j * np.pi * np.asarray(offsets, np.float64)).mean()
+  return {"R": float(np.abs(z)), "mean_offset": float(np.angle(z) / (2 * np.pi) % 1.0)}
 
 
 def dominant_period(x):
@@ -93,16 +98,17 @@ def dominant_period(x):
   return float(len(x) / (1 + np.argmax(power[1:])))
 
 
-def rollout_gait(states, state_names, data_states, skip=40):
+def rollout_gait(states, state_names, data_states, skip=40, cycle_steps=CYCLE_STEPS):
   """Does a decoded latent rollout (T, d raw states) move like the system's data?
 
-  After `skip` settling steps (and whole cycles of what is left): the dominant period of the joint angles (q_* except the root's),
+  After `skip` settling steps (and whole cycles of `cycle_steps` of what is left): the dominant
+  period of the joint angles (q_* except the root's),
   their peak-to-peak amplitude as a fraction of the data's (5th-95th percentile range; near 0
   for a rollout that sank into a fixed point), the mean forward velocity (v_root_x, when the
   system has one) and the lowest root height (q_root_z, the offset from standing)."""
   names = list(state_names)
   x = np.asarray(states, np.float64)[skip:]
-  x = x[len(x) % CYCLE_STEPS:]  # whole cycles, so a 20-step period falls on a Fourier bin
+  x = x[len(x) % cycle_steps:]  # whole cycles, so the system's period falls on a Fourier bin
   joints = [i for i, n in enumerate(names) if n.startswith("q_") and not n.startswith("q_root")]
   joints = joints or [i for i, n in enumerate(names) if n.startswith("q_")]
   lo, hi = np.percentile(np.asarray(data_states)[:, joints], [5, 95], axis=0)

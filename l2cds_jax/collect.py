@@ -32,7 +32,7 @@ import tqdm
 from l2cds_jax import __version__, dataset, paths, protocol, resources, sharding, systems
 from l2cds_jax.errors import UserError
 from l2cds_jax.policies.resolve import resolve_policy
-from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
+from l2cds_jax.systems.base import CONTROL_DT
 
 NOISE_SHAPES = ("joint", "scalar")  # an independent draw per action entry, or one for all
 
@@ -179,7 +179,7 @@ def collect(system, policy, protocol: Protocol, chunk=256, policy_name="controll
                     f"{p.max_resets} falls each); nothing to write")
   resets = np.asarray(resets)
   meta = {
-      "system": system.name, "dt": CONTROL_DT, "cycle_steps": CYCLE_STEPS, "seed": p.seed,
+      "system": system.name, "dt": CONTROL_DT, "cycle_steps": system.cycle_steps, "seed": p.seed,
       "episodes": p.episodes, "horizon": p.horizon, "burn_in": p.burn_in,
       "action_noise": p.action_noise, "noise_shape": p.noise_shape, "push_every": p.push_every,
       "push_scale": p.push_scale, "reset_on_fall": p.reset_on_fall, "max_resets": p.max_resets,

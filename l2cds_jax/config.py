@@ -4,7 +4,9 @@ A config file defines `get_config()` returning an ml_collections ConfigDict with
 
   systems      tuple of system names, in the order the model lists them (>= 2)
   state_dims   {name: state size}; every dataset for `name` must have this many columns
-  model        latent_dim, hidden, activation, encoder_out, decoder_out, dynamics_out
+  model        latent_dim, hidden, activation, encoder_out, decoder_out, dynamics_out,
+               tempo (each system but the first advances along the shared F at its own learnt
+               rate: s'_{t+1} = s'_t + τ_k F(s'_t), τ of the first system 1; false: the paper's)
   loss         weights {ae, nn, fd, pv, speed}, noise (σ), nn_block, reduction ("paper":
                sums over coordinates; "original": AE/FD/PV means, as the paper's code),
                dynamics_start / dynamics_ramp (FD and PV weigh 0 before step dynamics_start,
@@ -58,7 +60,7 @@ def base_config() -> ml_collections.ConfigDict:
       latent_dim=2, hidden=(256, 256), activation="relu",
       # Tanh on the encoder bounds the shared latent (the paper's "Tanh at the output");
       # the decoder emits standard-scaled states, which leave (-1, 1) routinely, so linear.
-      encoder_out="tanh", decoder_out="none", dynamics_out="tanh"))
+      encoder_out="tanh", decoder_out="none", dynamics_out="tanh", tempo=False))
   c.loss = ml_collections.ConfigDict(dict(
       weights=dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0), noise=0.0, nn_block=256,
       reduction="paper", dynamics_start=0, dynamics_ramp=0, speed_with_dynamics=False,
@@ -92,16 +94,22 @@ SMOKE = {"train.steps": 2, "train.batch_size": 64, "train.checkpoint_every": 1,
          "loss.dynamics_start": 1}  # the second step runs every term, FD and PV too
 
 
+def _parent(config, key, label):
+  """(node, leaf): the mapping that holds dotted `key` and the key's last part; an unknown key
+  is a UserError starting with `label`."""
+  parts = key.split(".")
+  node = config
+  for i, part in enumerate(parts):
+    if not isinstance(node, (ml_collections.ConfigDict, dict)) or part not in node:
+      raise UserError(f"{label}: no such config key")
+    if i < len(parts) - 1:
+      node = node[part]
+  return node, parts[-1]
+
+
 def set_path(config, key, value):
   """config["a"]["b"] = value for key "a.b"; an unknown key is a UserError."""
-  *parents, leaf = key.split(".")
-  node = config
-  for part in parents:
-    if not isinstance(node, (ml_collections.ConfigDict, dict)) or part not in node:
-      raise UserError(f"config key {key!r}: no such key")
-    node = node[part]
-  if not isinstance(node, (ml_collections.ConfigDict, dict)) or leaf not in node:
-    raise UserError(f"config key {key!r}: no such key")
+  node, leaf = _parent(config, key, f"config key {key!r}")
   node[leaf] = value
 
 
@@ -206,14 +214,7 @@ def apply_overrides(config, extras):
     if not arg.startswith("--config.") or "=" not in arg:
       raise UserError(f"unrecognized argument {arg!r} (overrides look like --config.train.steps=300)")
     key, text = arg[len("--config."):].split("=", 1)
-    *parents, leaf = key.split(".")
-    node = config
-    for part in parents:
-      if not isinstance(node, (ml_collections.ConfigDict, dict)) or part not in node:
-        raise UserError(f"--config.{key}: no such config key")
-      node = node[part]
-    if not isinstance(node, (ml_collections.ConfigDict, dict)) or leaf not in node:
-      raise UserError(f"--config.{key}: no such config key")
+    node, leaf = _parent(config, key, f"--config.{key}")
     node[leaf] = _coerce(key, node[leaf], text)
   return config
 
@@ -347,6 +348,8 @@ def validate(config):
   _choice("model.activation", m.activation, ACTIVATIONS)
   for k in ("encoder_out", "decoder_out", "dynamics_out"):
     _choice(f"model.{k}", m[k], SQUASHES)
+  if not isinstance(m.tempo, bool):
+    raise UserError(f"config model.tempo: expected true/false, got {m.tempo!r}")
   if not isinstance(m.hidden, (tuple, list)) or not m.hidden:
     raise UserError(f"config model.hidden: expected a tuple of layer widths, got {m.hidden!r}")
   for i, h in enumerate(m.hidden):

@@ -15,7 +15,7 @@ import json
 import jax
 import numpy as np
 
-from l2cds_jax import dataset, outliers, paths, rundir
+from l2cds_jax import cli_args, dataset, outliers, paths, rundir
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
 
@@ -37,30 +37,25 @@ def outlier_scores(run, source, target, s, member=0, quantile=outliers.QUANTILE,
 
 
 def add_cli(subparsers):
-  p = subparsers.add_parser(
-      "correspond", help="map states of one system to another's",
-      description="Map the `s` array of a file of SOURCE states to TARGET states (key `s`, "
-                  "same order) through the learned latent space.")
-  p.add_argument("--workdir", required=True, help="a trained run directory")
+  p = cli_args.run_reader(subparsers, "correspond", "map states of one system to another's",
+                          "Map the `s` array of a file of SOURCE states to TARGET states (key `s`, "
+                          "same order) through the learned latent space.")
   p.add_argument("--source", required=True, help="system of the input states")
   p.add_argument("--target", required=True, help="system to map them to")
   p.add_argument("--in", dest="inp", required=True, metavar="FILE.npz", help="npz with key `s`")
-  p.add_argument("--out", required=True, metavar="FILE.npz", help="npz to write (key `s`)")
-  p.add_argument("--member", help="which member of a batched run (default: the first)")
+  cli_args.output(p, ".npz", "npz to write (key `s`)")
+  cli_args.member(p)
   p.add_argument("--outliers", choices=("report", "drop"),
                  help="score each state by how far its code lies from TARGET's training codes "
                       "(above 1: no counterpart); report: write the scores (keys outlier_score, "
                       "outlier); drop: leave out states scoring above 1 (default: neither)")
   p.add_argument("--outlier-quantile", type=float, metavar="Q",
                  help=f"the quantile of TARGET's own spread that scores 1 (default {outliers.QUANTILE})")
-  p.add_argument("--force", action="store_true", help="overwrite --out")
   p.set_defaults(func=run)
 
 
 def run(args):
-  if not str(args.out).endswith(".npz"):
-    raise UserError(f"--out {args.out}: must end in .npz")
-  trained = rundir.load_run(args.workdir)
+  trained = cli_args.open_run(args, ".npz")
   for flag, name in (("--source", args.source), ("--target", args.target)):
     if name not in trained.spec.systems:
       raise UserError(f"{flag} {name!r}: not in this run ({', '.join(trained.spec.systems)})")

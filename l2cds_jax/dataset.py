@@ -4,7 +4,7 @@ An npz file with
   s        (N, d) float32   state at t
   s_next   (N, d) float32   state at t + 1 (never across a reset; where a push comes between
                             two steps, s_next is the state before it and the next row's s after)
-  phase    (N,)   int32     phase clock of `s`, in [0, CYCLE_STEPS)
+  phase    (N,)   int32     phase clock of `s`, in [0, cycle_steps) (meta; CYCLE_STEPS if absent)
   episode  (N,)   int32     episode index of the pair
   state_names (d,) str
   meta     ()     str       JSON: system, dt, cycle_steps, seed, episodes, horizon, ...
@@ -97,8 +97,6 @@ def load(path, expect_dim=None, require_finite=True, expect_system=None, min_row
   phase = arrays["phase"]
   if n < min_rows:
     raise UserError(f"{path}: holds {n} transition(s); at least {min_rows} needed")
-  if n and (phase.min() < 0 or phase.max() >= CYCLE_STEPS):
-    raise UserError(f"{path}: key 'phase' must lie in [0, {CYCLE_STEPS}), got [{phase.min()}, {phase.max()}]")
   names = tuple(str(x) for x in arrays["state_names"])
   if len(names) != d:
     raise UserError(f"{path}: key 'state_names' has {len(names)} names for state size {d}")
@@ -119,6 +117,12 @@ def load(path, expect_dim=None, require_finite=True, expect_system=None, min_row
     raise UserError(f"{path}: key 'meta' is not a JSON string ({e})") from None
   if not isinstance(meta, dict):
     raise UserError(f"{path}: key 'meta' must be a JSON object, got {type(meta).__name__}")
+  cycle = meta.get("cycle_steps", CYCLE_STEPS)
+  if isinstance(cycle, bool) or not isinstance(cycle, int) or cycle < 1:
+    raise UserError(f"{path}: meta 'cycle_steps' must be a positive integer, got {cycle!r}")
+  if n and (phase.min() < 0 or phase.max() >= cycle):
+    raise UserError(f"{path}: key 'phase' must lie in [0, {cycle}) (meta cycle_steps), "
+                    f"got [{phase.min()}, {phase.max()}]")
   if expect_system is not None:
     declared = meta.get("system")
     if declared is None:

@@ -15,10 +15,9 @@ import json
 import jax
 import numpy as np
 
-from l2cds_jax import dataset, paths, rundir
+from l2cds_jax import cli_args, dataset, paths, rundir
 from l2cds_jax import model as model_lib
 from l2cds_jax.metrics import knn_accuracy, msnn, subsample
-from l2cds_jax.errors import UserError
 
 
 def all_paths(systems):
@@ -99,28 +98,19 @@ def format_table(result):
 
 
 def add_cli(subparsers):
-  p = subparsers.add_parser(
-      "evaluate", help="MSNN of every projection path of a trained run",
-      description="MSNN (paper Eq. 9) in raw state space for each system to itself, to every "
-                  "other, and round trips; mean and std over the run's members.")
-  p.add_argument("--workdir", required=True, help="a trained run directory")
-  p.add_argument("--test", action="append", default=[], metavar="NAME=FILE.npz",
-                 help="test data of one system; once per system")
-  p.add_argument("--reference", action="append", default=[], metavar="NAME=FILE.npz",
-                 help="other data of one system (e.g. its training set) for the sampling floor "
-                      "of the cross paths into it; once per system")
-  p.add_argument("--n", type=int, default=1000, help="test states per system (default 1000)")
-  p.add_argument("--out", required=True, help="JSON file to write")
-  p.add_argument("--force", action="store_true", help="overwrite --out")
+  p = cli_args.run_reader(subparsers, "evaluate", "MSNN of every projection path of a trained run",
+                          __doc__.split("\n\n")[0])
+  cli_args.named_files(p, "--test", "test data of one system; once per system")
+  cli_args.named_files(p, "--reference", "other data of one system (e.g. its training set) for "
+                       "the sampling floor of the cross paths into it; once per system")
+  p.add_argument("--n", type=cli_args.at_least(2, " (the latent classifier leaves one out)"), default=1000,
+                 help="test states per system (default 1000)")
+  cli_args.output(p, ".json", "JSON file to write")
   p.set_defaults(func=run)
 
 
 def run(args):
-  if args.n < 2:
-    raise UserError(f"--n must be >= 2 (the latent classifier leaves one out), got {args.n}")
-  if not str(args.out).endswith(".json"):
-    raise UserError(f"--out {args.out}: must end in .json")
-  trained = rundir.load_run(args.workdir)
+  trained = cli_args.open_run(args, ".json")
   tests = dataset.load_named(dataset.parse_named_files(args.test, "--test"), trained.spec.dims, "--test",
                              what="test data", states=True)
   refs = dataset.parse_named_files(args.reference, "--reference")

@@ -3,7 +3,9 @@
 Keys of the output npz (one member; --member picks which):
   z_<system>         (N, latent)     codes of the given states
   rollout_z          (T + 1, latent) s'_{t+1} = s'_t + F(s'_t) from the encoded start state
-  rollout_<system>   (T + 1, d)      that rollout decoded into each system (raw state space)
+  rollout_<system>   (T + 1, d)      that rollout decoded into each system (raw state space);
+                                     with the per-system tempo (model.tempo), each system's
+                                     rollout runs at its own rate, s'_{t+1} = s'_t + τ F(s'_t)
   meta               JSON: member, step, start system and index, steps
 """
 
@@ -13,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from l2cds_jax import dataset, paths, resources, rundir
+from l2cds_jax import cli_args, dataset, paths, resources, rundir
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
 
@@ -25,36 +27,30 @@ def export(run, states, steps, start_system, start_index=0, member=0):
   for name, s in states.items():
     out[f"z_{name}"] = np.asarray(model_lib.encode(spec, params, name, run.scalers[name].scale(jnp.asarray(s))))
   z0 = jnp.asarray(out[f"z_{start_system}"][start_index])
-  zs = jax.jit(lambda p, z: model_lib.latent_rollout(spec, p, z, steps))(params, z0)
-  out["rollout_z"] = np.asarray(zs)
+  rollout = jax.jit(lambda p, z, name: model_lib.latent_rollout(spec, p, z, steps, name),
+                    static_argnums=2)
+  out["rollout_z"] = np.asarray(rollout(params, z0, spec.systems[0]))
   for name in spec.systems:
+    zs = rollout(params, z0, name) if spec.tempo else out["rollout_z"]
     out[f"rollout_{name}"] = np.asarray(run.scalers[name].unscale(model_lib.decode(spec, params, name, zs)))
   return out
 
 
 def add_cli(subparsers):
-  p = subparsers.add_parser(
-      "export", help="latent codes and a decoded latent rollout, to npz",
-      description="Encode each --data file's states, and simulate the latent dynamics from "
-                  "one encoded start state, decoded into every system.")
-  p.add_argument("--workdir", required=True, help="a trained run directory")
-  p.add_argument("--data", action="append", default=[], metavar="NAME=FILE.npz",
-                 help="states of one system to encode (any subset of the run's systems)")
-  p.add_argument("--steps", type=int, required=True, help="latent rollout length T")
+  p = cli_args.run_reader(subparsers, "export", "latent codes and a decoded latent rollout, to npz",
+                          "Encode each --data file's states, and simulate the latent dynamics from "
+                          "one encoded start state, decoded into every system.")
+  cli_args.named_files(p, "--data", "states of one system to encode (any subset of the run's systems)")
+  p.add_argument("--steps", type=cli_args.at_least(0), required=True, help="latent rollout length T")
   p.add_argument("--start", metavar="NAME[:INDEX]",
                  help="start state of the rollout (default: the first --data system, row 0)")
-  p.add_argument("--member", help="which member of a batched run (default: the first)")
-  p.add_argument("--out", required=True, metavar="FILE.npz", help="npz to write")
-  p.add_argument("--force", action="store_true", help="overwrite --out")
+  cli_args.member(p)
+  cli_args.output(p, ".npz", "npz to write")
   p.set_defaults(func=run)
 
 
 def run(args):
-  if args.steps < 0:
-    raise UserError(f"--steps must be >= 0, got {args.steps}")
-  if not str(args.out).endswith(".npz"):
-    raise UserError(f"--out {args.out}: must end in .npz")
-  trained = rundir.load_run(args.workdir)
+  trained = cli_args.open_run(args, ".npz")
   files = dataset.parse_named_files(args.data, "--data")
   if not files:
     raise UserError("--data: give at least one NAME=FILE.npz")

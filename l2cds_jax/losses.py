@@ -126,18 +126,20 @@ def nn_loss(z_a, z_b, *, block=256, trim=0.0):
 
 
 def fd_loss(z, dz, z_next, *, over="sum"):
-  """Latent forward dynamics: E‖(s'_t + F(s'_t)) − s'_{t+1}‖², with dz = F(s'_t)."""
+  """Latent forward dynamics: E‖(s'_t + F(s'_t)) − s'_{t+1}‖², with dz = F(s'_t) (τ·F(s'_t)
+  with the per-system tempo)."""
   loss = squared_error(z + dz - z_next, over)
   return loss, {"fd": loss}
 
 
-def pv_loss(z, z_next, *, over="sum"):
+def pv_loss(z, z_next, *, over="sum", rate=1.0):
   """Pose–velocity: the latent's first half is pose θ', the second its velocity θ̇';
-  E‖(θ'_t + θ̇'_t) − θ'_{t+1}‖². Needs an even latent size (config.validate checks)."""
+  E‖(θ'_t + τ·θ̇'_t) − θ'_{t+1}‖², τ = `rate` the system's tempo (1: the paper's), so the
+  velocity half is per unit of the shared clock. Needs an even latent size (config.validate checks)."""
   k = z.shape[-1] // 2
   if 2 * k != z.shape[-1]:
     raise ValueError(f"pv_loss needs an even latent size, got {z.shape[-1]}")
-  loss = squared_error(z[..., :k] + z[..., k:] - z_next[..., :k], over)
+  loss = squared_error(z[..., :k] + rate * z[..., k:] - z_next[..., :k], over)
   return loss, {"pv": loss}
 
 
@@ -174,9 +176,10 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduct
     codes[name] = z
     s_hat = model_lib.decode(spec, params, name, z + noise * jax.random.normal(k_dec, z.shape))
     dz = model_lib.dynamics(spec, params, z + noise * jax.random.normal(k_dyn, z.shape))
+    rate = model_lib.tempo(spec, params, name)
     terms["ae"] += ae_loss(s, s_hat, over=over["ae"])[0]
-    terms["fd"] += fd_loss(z, dz, z_next, over=over["fd"])[0]
-    terms["pv"] += pv_loss(z, z_next, over=over["pv"])[0] if spec.latent_dim % 2 == 0 else 0.0
+    terms["fd"] += fd_loss(z, rate * dz, z_next, over=over["fd"])[0]
+    terms["pv"] += pv_loss(z, z_next, over=over["pv"], rate=rate)[0] if spec.latent_dim % 2 == 0 else 0.0
     terms["speed"] += speed_loss(dz, speed_target)[0]
   for a, b in itertools.combinations(spec.systems, 2):
     terms["nn"] += nn_loss(codes[a], codes[b], block=nn_block, trim=nn_trim)[0]

@@ -81,6 +81,7 @@ class Spec:
   encoder_out: str = "tanh"
   decoder_out: str = "none"
   dynamics_out: str = "tanh"
+  tempo: bool = False  # a learnt step size on F per system but the first (`tempo`)
 
   @classmethod
   def from_config(cls, config):
@@ -89,7 +90,7 @@ class Spec:
                state_dims=tuple(int(config.state_dims[s]) for s in config.systems),
                latent_dim=int(m.latent_dim), hidden=tuple(int(h) for h in m.hidden),
                activation=m.activation, encoder_out=m.encoder_out, decoder_out=m.decoder_out,
-               dynamics_out=m.dynamics_out)
+               dynamics_out=m.dynamics_out, tempo=bool(m.get("tempo", False)))
 
   def dim(self, system):
     return self.state_dims[self.systems.index(system)]
@@ -120,6 +121,10 @@ def init(spec: Spec, key) -> dict:
         jax.random.fold_in(key, 2 * i + 1), jnp.zeros((1, spec.latent_dim)))["params"]
   params["dynamics"] = spec.dynamics().init(
       jax.random.fold_in(key, 2 * len(spec.systems)), jnp.zeros((1, spec.latent_dim)))["params"]
+  if spec.tempo:
+    # log τ of every system but the first, whose τ is 1: F's scale is free, so one system
+    # fixes it and the others' rates are relative to it. 0 = equal tempo at the start.
+    params["tempo"] = {name: jnp.zeros(()) for name in spec.systems[1:]}
   return params
 
 
@@ -138,6 +143,15 @@ def dynamics(spec, params, z):
   return spec.dynamics().apply({"params": params["dynamics"]}, z)
 
 
+def tempo(spec, params, system):
+  """τ of `system`: how far it advances along F in one control step (1 without `spec.tempo`,
+  and for the first system). A system whose cycle takes fewer steps than the first's has
+  τ > 1; for cycles of T_1 and T_k steps the right value is T_1 / T_k."""
+  if not spec.tempo or system == spec.systems[0]:
+    return jnp.asarray(1.0)
+  return jnp.exp(params["tempo"][system])
+
+
 def correspond(spec, params, scalers, path, s):
   """Raw states of path[0] through latent and decoders along `path` -> raw states of path[-1].
 
@@ -150,10 +164,13 @@ def correspond(spec, params, scalers, path, s):
   return scalers[path[-1]].unscale(x)
 
 
-def latent_rollout(spec, params, z0, steps):
-  """Latent trajectory of `steps` steps from z0: (steps + 1, latent)."""
+def latent_rollout(spec, params, z0, steps, system=None):
+  """Latent trajectory of `steps` steps from z0: (steps + 1, latent), at the tempo of `system`
+  (default: the first system's, τ = 1)."""
+  rate = tempo(spec, params, system or spec.systems[0])
+
   def body(z, _):
-    z_next = z + dynamics(spec, params, z)
+    z_next = z + rate * dynamics(spec, params, z)
     return z_next, z_next
   _, zs = jax.lax.scan(body, z0, None, length=steps)
   return jnp.concatenate([z0[None], zs], axis=0)

@@ -150,7 +150,8 @@ class Plan:
 # Config keys added after workdirs were first fingerprinted, with their defaults: at the default
 # they are left out of the fingerprint, so a workdir made before they existed is still its own.
 LATER_KEYS = {("loss", "speed_with_dynamics"): False, ("loss", "speed_target"): 1.0, ("loss", "nn_trim"): 0.0,
-              ("train", "members_loop"): "vmap", ("outputs", "video_frames"): 200}
+              ("train", "members_loop"): "vmap", ("outputs", "video_frames"): 200,
+              ("model", "tempo"): False}
 
 
 def fingerprint(config):
@@ -295,7 +296,8 @@ def stage_analysis(config, workdir, run, data, plan):
   start = config.systems[0]
   lat = export.export(run, {n: tests[n].s for n in config.systems}, ROLLOUT_STEPS, start)
   result["rollout"] = {"start": f"{start}:0", "steps": ROLLOUT_STEPS, "systems": {
-      n: analysis.rollout_gait(lat[f"rollout_{n}"], tests[n].state_names, tests[n].s)
+      n: analysis.rollout_gait(lat[f"rollout_{n}"], tests[n].state_names, tests[n].s,
+                               cycle_steps=systems.cycle_steps(n))
       for n in config.systems}}
   write_text(out, json.dumps(result, indent=1))
   return result

@@ -23,7 +23,7 @@ from flax import serialization, struct
 from tqdm import tqdm
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import dataset, losses, outliers, paths, resources, rundir, sharding
+from l2cds_jax import cli_args, dataset, losses, outliers, paths, resources, rundir, sharding
 from l2cds_jax import metrics as metrics_lib
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
@@ -446,8 +446,7 @@ def add_cli(subparsers):
   p.add_argument("--config", help="config file, or a name in experiments/ (e.g. wedges); "
                  "optional with --resume (the run's config.json is used)")
   p.add_argument("--workdir", required=True, help="run directory (created)")
-  p.add_argument("--data", action="append", metavar="NAME=FILE.npz", default=[],
-                 help="training data of one system; once per system")
+  cli_args.named_files(p, "--data", "training data of one system; once per system")
   p.add_argument("--force", action="store_true", help="start over in a non-empty workdir")
   p.add_argument("--resume", action="store_true", help="continue from the workdir's last checkpoint")
   p.add_argument("--no-progress", action="store_true", help="no progress bar")

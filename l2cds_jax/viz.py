@@ -96,12 +96,13 @@ def plot_perturbation(results, path):
 
 
 def plot_phase_offsets(offsets, path):
-  """offsets: {label: Δφ array}; a histogram per label, titled with its consistency R."""
+  """offsets: {label: Δφ array in cycle fractions}; a histogram per label (bins of 1/CYCLE_STEPS),
+  titled with its consistency R."""
   fig, axes = plt.subplots(1, len(offsets), figsize=(4 * len(offsets), 3), squeeze=False)
   for ax, (label, off) in zip(axes[0], offsets.items()):
-    ax.hist(off, bins=np.arange(CYCLE_STEPS + 1) - 0.5, color="tab:green")
+    ax.hist(off, bins=(np.arange(CYCLE_STEPS + 1) - 0.5) / CYCLE_STEPS, color="tab:green")
     ax.set_title(f"{label}: R = {phase_consistency(off)['R']:.2f}", fontsize=9)
-    ax.set_xlabel("phase offset Δφ (control steps)")
+    ax.set_xlabel("phase offset Δφ (cycle fraction)")
   fig.tight_layout()
   _save(fig, path)
 

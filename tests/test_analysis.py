@@ -111,3 +111,20 @@ def test_perturbation_regression_perturbs_the_push_index_and_fits(monkeypatch):
   assert got["intercept"]["beta1"] == pytest.approx(3.0, rel=1e-5)
   assert got["intercept"]["beta0"] == pytest.approx(1.0, rel=1e-5)
   assert {k: v for k, v in got.items() if k not in ("x", "y")} == analysis.regression_statistics(x, got["y"], 4)
+
+
+def test_phase_offsets_are_cycle_fractions_of_each_systems_own_cycle(monkeypatch):
+  """walker2d (20 steps) -> pendulum25 (25 steps): a map that keeps the cycle fraction gives
+  the offset 0, though the phase clocks differ. (Source phases 0, 4, ..., 16: fractions that
+  the target's clock also holds, at phases 0, 5, ..., 20.)"""
+  monkeypatch.setattr(analysis, "correspond", lambda run, source, target, s, member=0: s)
+  phase = np.arange(100) * 4 % 20
+  s_source = (phase / 20)[:, None].astype(np.float32)
+  s_target = (np.arange(25) / 25)[:, None].astype(np.float32)
+  off = analysis.phase_offsets(None, "walker2d", "pendulum25", s_source, phase, s_target, np.arange(25))
+  np.testing.assert_allclose(off, 0.0, atol=1e-6)
+  # The same states labelled a quarter cycle (5 steps) later: the target lags by 0.25.
+  late = analysis.phase_offsets(None, "walker2d", "pendulum25", s_source, (phase + 5) % 20,
+                                s_target, np.arange(25))
+  np.testing.assert_allclose(late, 0.75, atol=1e-6)
+  assert analysis.phase_consistency(late)["R"] == pytest.approx(1.0)

@@ -85,6 +85,7 @@ def test_bad_configs_refused(files, tmp_path, refused):
   refused([*base, "--config", "wedges", "--config.train.checkpoint_every=7"], "multiple")
   for bad in ("1.0", "-0.1", "nan"):
     refused([*base, "--config", "wedges", f"--config.loss.nn_trim={bad}"], "loss.nn_trim")
+  refused([*base, "--config", "wedges", "--config.model.tempo=maybe"], "model.tempo")
 
 
 def test_refuses_non_empty_workdir(trained, files, refused):

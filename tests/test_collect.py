@@ -134,6 +134,12 @@ def test_load_refuses_a_phase_out_of_range(tmp_path):
   dataset.save(tmp_path / "bad.npz", bad)
   with pytest.raises(UserError, match=r"key 'phase' must lie in \[0, 20\)"):
     dataset.load(tmp_path / "bad.npz")
+  # A system of another cycle (meta cycle_steps) counts its phase in that cycle.
+  slow = dataset.Dataset(s=data.s, s_next=data.s_next, phase=(data.phase + 20) % 25,
+                         episode=data.episode, state_names=data.state_names,
+                         meta={**data.meta, "cycle_steps": 25})
+  dataset.save(tmp_path / "slow.npz", slow)
+  assert dataset.load(tmp_path / "slow.npz").phase.max() >= 20
 
 
 def test_load_named_is_the_one_path_for_state_files(tmp_path):

@@ -282,3 +282,41 @@ def test_nn_trim_gives_the_trimmed_rows_no_gradient():
 def test_trimmed_mean_keeps_one_row_at_a_trim_just_below_one():
   d = jnp.arange(64, dtype=jnp.float32)
   assert float(losses.trimmed_mean(d, 1 - 1e-13)) == 0.0  # the smallest row alone, not 0/0
+
+
+def test_pv_with_a_tempo_advances_the_pose_by_rate_times_velocity():
+  z = jnp.array([[1.0, 0.0, 2.0, 1.0]])
+  z_next = jnp.array([[3.5, 1.25, 0.0, 0.0]])  # θ + 1.25·θ̇ exactly
+  assert float(losses.pv_loss(z, z_next, rate=1.25)[0]) == pytest.approx(0.0, abs=1e-12)
+  assert float(losses.pv_loss(z, z_next)[0]) == pytest.approx(0.5 ** 2 + 0.25 ** 2)  # summed over θ
+
+
+def test_tempo_at_equal_rates_is_the_plain_model_and_its_rate_gets_a_gradient():
+  """model.tempo with every log τ at 0 gives today's loss to the bit; the rates are learnt
+  (a gradient on each log τ but the first system's, which has none)."""
+  spec, params = _spec_params(latent=4, systems=("p", "q", "r"))
+  tspec = model_lib.Spec(**{**spec.__dict__, "tempo": True})
+  tparams = model_lib.init(tspec, jax.random.PRNGKey(0))
+  assert set(tparams["tempo"]) == {"q", "r"}
+  batch = _batch(spec)
+  w = dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=1.0)
+  f = lambda sp, p: losses.l2cds_loss(p, batch, jax.random.PRNGKey(2), spec=sp, weights=w, noise=0.1)
+  plain, _ = jax.jit(functools.partial(f, spec))(params)
+  same, _ = jax.jit(functools.partial(f, tspec))(tparams)
+  assert float(same) == float(plain)
+  grads = jax.grad(lambda p: f(tspec, p)[0])(tparams)
+  assert all(abs(float(g)) > 0 for g in grads["tempo"].values())
+
+
+def test_fd_with_a_tempo_fits_a_system_that_steps_faster():
+  """Two systems on one latent cycle, the second stepping 1.25x as far per step: F fits the
+  first, and only τ = 1.25 for the second makes its FD and PV terms zero."""
+  spec = model_lib.Spec(systems=("p", "q"), state_dims=(2, 2), latent_dim=2, hidden=(8,), tempo=True)
+  params = model_lib.init(spec, jax.random.PRNGKey(0))
+  z = jnp.array([[0.1, 0.2], [-0.3, 0.4]])
+  dz = model_lib.dynamics(spec, params, z)
+  fd = lambda log_tau: losses.fd_loss(
+      z, model_lib.tempo(spec, {**params, "tempo": {"q": log_tau}}, "q") * dz, z + 1.25 * dz)[0]
+  assert float(fd(jnp.log(1.25))) == pytest.approx(0.0, abs=1e-10)
+  assert float(fd(0.0)) > 0 and float(jax.grad(fd)(0.0)) < 0  # τ = 1 is too slow: raise it
+  assert float(model_lib.tempo(spec, params, "p")) == 1.0

@@ -36,12 +36,15 @@ def test_pipeline_refuses_an_unknown_experiment(tmp_path, capsys):
 
 
 def test_phase_consistency_by_hand():
-  assert abs(analysis.phase_consistency([3, 3, 3])["R"] - 1.0) < 1e-12
-  assert abs(analysis.phase_consistency([3, 3, 3])["mean_offset"] - 3) < 1e-9
+  """Offsets in cycle fractions."""
+  assert abs(analysis.phase_consistency([0.15, 0.15, 0.15])["R"] - 1.0) < 1e-12
+  assert abs(analysis.phase_consistency([0.15, 0.15, 0.15])["mean_offset"] - 0.15) < 1e-9
   # Offsets spread evenly round the cycle carry no timing at all.
-  assert analysis.phase_consistency(np.arange(20))["R"] < 1e-9
+  assert analysis.phase_consistency(np.arange(20) / 20)["R"] < 1e-9
   # Two offsets half a cycle apart cancel.
-  assert analysis.phase_consistency([0, 10])["R"] < 1e-9
+  assert analysis.phase_consistency([0.0, 0.5])["R"] < 1e-9
+  # Either side of 0 is a small offset, not half a cycle.
+  assert analysis.phase_consistency([0.95, 0.05])["R"] > 0.95
 
 
 def test_ablation_table_layout():

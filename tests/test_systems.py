@@ -22,7 +22,8 @@ def run_controller(system, rng, steps):
   return jax.jit(lambda k: jax.lax.scan(body, system.reset(k), None, length=steps))(rng)
 
 
-@pytest.mark.parametrize("name", systems.NAMES)
+# The pendulum's variants of another tempo are built and stepped by the limit-cycle test.
+@pytest.mark.parametrize("name", [n for n in systems.NAMES if n not in ("pendulum16", "pendulum25")])
 def test_builds_jits_and_steps(name):
   system = systems.get(name)
   assert system.state_dim == STATE_DIMS[name] == len(set(system.state_names))
@@ -42,16 +43,21 @@ def test_biped_joint_layout():
   assert systems.get("pendulum").state_names == ("q_theta", "v_theta")
 
 
-def test_pendulum_limit_cycle_period_is_20_steps():
-  pendulum = systems.get("pendulum")
-  _, (s, _) = run_controller(pendulum, jax.random.PRNGKey(3), 400)
+@pytest.mark.parametrize("name, period", [("pendulum", CYCLE_STEPS), ("pendulum16", 16), ("pendulum25", 25)])
+def test_pendulum_limit_cycle_period_is_its_cycle(name, period):
+  """The pendulum settles on a cycle of its cycle_steps (20, the bipeds'; 16 and 25 for the
+  variants of another tempo), and its phase clock counts in that cycle."""
+  pendulum = systems.get(name)
+  assert pendulum.cycle_steps == systems.cycle_steps(name) == period
+  _, (s, phase) = run_controller(pendulum, jax.random.PRNGKey(3), 400)
+  np.testing.assert_array_equal(np.asarray(phase), (np.arange(1, 401)) % period)
   theta = np.asarray(s[200:, 0])  # settled
   theta = theta - theta.mean()
   # Autocorrelation over lags 2..60: its first peak is the period.
   lags = np.arange(2, 61)
   ac = np.array([np.dot(theta[:-lag], theta[lag:]) / (len(theta) - lag) for lag in lags])
-  assert lags[np.argmax(ac)] == CYCLE_STEPS
-  np.testing.assert_allclose(s[-CYCLE_STEPS:], s[-2 * CYCLE_STEPS:-CYCLE_STEPS], atol=1e-4)
+  assert lags[np.argmax(ac)] == period
+  np.testing.assert_allclose(s[-period:], s[-2 * period:-period], atol=1e-4)
 
 
 @pytest.mark.parametrize("name", ["walker2d", "ostrich2d"])

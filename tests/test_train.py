@@ -268,3 +268,24 @@ def test_nn_trim_reaches_the_step(wedges):
   assert float(trimmed["nn"][0]) < float(plain["nn"][0])
   for k in ("ae", "fd", "pv"):
     assert float(trimmed[k][0]) == float(plain[k][0]), k
+
+
+def test_a_run_with_the_per_system_tempo_learns_its_rate_and_reads_back(wedges, tmp_path):
+  """model.tempo through training, the checkpoint and the reader: the second system's log τ
+  is a trained parameter (it moves from 0), and the export's rollouts run at each tempo."""
+  from l2cds_jax import export
+
+  config = core_helpers.tiny_config(steps=20)
+  config.model.tempo = True
+  train.train(config_lib.validate(config), tmp_path / "run", wedges, progress=False)
+  run = rundir.load_run(tmp_path / "run")
+  assert run.spec.tempo
+  log_tau = float(rundir.member_params(run, 0)["tempo"]["wedges_b"])
+  assert log_tau != 0.0
+  out = export.export(run, {n: d.s[:4] for n, d in wedges.items()}, 3, "wedges_a")
+  params = rundir.member_params(run, 0)
+  want_b = model_lib.latent_rollout(run.spec, params, out["z_wedges_a"][0], 3, "wedges_b")
+  np.testing.assert_allclose(out["rollout_wedges_b"], run.scalers["wedges_b"].unscale(
+      model_lib.decode(run.spec, params, "wedges_b", want_b)), rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(out["rollout_z"], model_lib.latent_rollout(
+      run.spec, params, out["z_wedges_a"][0], 3), rtol=1e-6)

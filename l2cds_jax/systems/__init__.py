@@ -11,6 +11,9 @@ _REGISTRY = {
     "walker2d": ("walker2d", "Walker2d", {}),
     "ostrich2d": ("ostrich2d", "Ostrich2d", {}),
     "pendulum": ("pendulum", "Pendulum", {}),
+    # The pendulum at other tempi: cycles of 16 and 25 control steps against the bipeds' 20.
+    "pendulum16": ("pendulum", "Pendulum", {"name": "pendulum16", "cycle_steps": 16}),
+    "pendulum25": ("pendulum", "Pendulum", {"name": "pendulum25", "cycle_steps": 25}),
     "wedges_a": ("wedges", "Wedges", {"mirrored": False}),
     "wedges_b": ("wedges", "Wedges", {"mirrored": True}),
 }
@@ -26,4 +29,11 @@ def get(name: str) -> System:
   return getattr(importlib.import_module(f"l2cds_jax.systems.{module}"), cls)(**kwargs)
 
 
-__all__ = ["CONTROL_DT", "CYCLE_STEPS", "NAMES", "State", "System", "get"]
+def cycle_steps(name: str) -> int:
+  """Control steps per cycle of system `name`, without building it."""
+  if name not in _REGISTRY:
+    raise UserError(f"unknown system {name!r}; known systems: {', '.join(NAMES)}")
+  return int(_REGISTRY[name][2].get("cycle_steps", CYCLE_STEPS))
+
+
+__all__ = ["CONTROL_DT", "CYCLE_STEPS", "NAMES", "State", "System", "cycle_steps", "get"]

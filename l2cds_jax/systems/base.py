@@ -1,8 +1,10 @@
 """What every system shares: the State pytree, the clock, and the System interface.
 
 A system is pure: `reset(rng) -> State` and `step(state, action) -> State`, both jittable
-and vmappable. Every system runs on one control period and one cycle of CYCLE_STEPS control
-steps, so the cycles of all systems align (a limitation of the method that the paper states).
+and vmappable. Every system runs on one control period. The bipeds' cycles are CYCLE_STEPS
+control steps, the paper's setting (its method needs equal cycles, a limitation it states); a
+system may complete its cycle in another number of steps (`cycle_steps`: the pendulum variants),
+and its phase clock then counts in its own cycle.
 """
 
 import abc
@@ -20,7 +22,7 @@ CYCLE_STEPS = 20   # control steps per gait cycle; left/right mirror at CYCLE_ST
 class State:
   data: Any          # physics state: mjx.Data, or the state vector of a pure-JAX system
   s: jax.Array       # the L2CDS state vector (state_dim,), float32
-  phase: jax.Array   # int32 phase clock of `s`, in [0, CYCLE_STEPS)
+  phase: jax.Array   # int32 phase clock of `s`, in [0, the system's cycle_steps)
   t: jax.Array       # int32 control steps since reset
 
 
@@ -30,6 +32,7 @@ class System(abc.ABC):
   name: str
   state_names: tuple[str, ...]
   action_dim: int
+  cycle_steps: int = CYCLE_STEPS  # control steps per cycle of this system's phase clock
   # Collection defaults (the original's protocol, protocol.py), in the units of this system's action.
   action_noise: float = 0.0
   push_scale: float = 0.0
@@ -62,5 +65,5 @@ class System(abc.ABC):
     return jnp.asarray(False)
 
 
-def next_phase(phase):
-  return (phase + 1) % CYCLE_STEPS
+def next_phase(phase, cycle_steps=CYCLE_STEPS):
+  return (phase + 1) % cycle_steps

@@ -71,7 +71,7 @@ class MjxSystem(System):
   def step(self, state, action):
     data = state.data.replace(ctrl=jnp.asarray(action, state.data.ctrl.dtype))
     data = jax.lax.fori_loop(0, self.substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
-    return self._state(data, next_phase(state.phase), state.t + 1)
+    return self._state(data, next_phase(state.phase, self.cycle_steps), state.t + 1)
 
   def push(self, state, delta):
     data = state.data.replace(qvel=state.data.qvel.at[0].add(delta))

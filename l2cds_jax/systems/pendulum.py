@@ -1,12 +1,15 @@
 """pendulum: one hinge, m = 10, l = 0.6, state [θ, θ̇]; θ = 0 hangs straight down.
 
 The action is a motor torque. The default controller is a PD law tracking
-θ*(φ) = (π/3)·cos(2πφ/CYCLE_STEPS), so the pendulum settles on a limit cycle of CYCLE_STEPS
-control steps; collection noise is added to this torque (σ = 10 N·m in the original)."""
+θ*(φ) = (π/3)·cos(2πφ/T), so the pendulum settles on a limit cycle of T control steps
+(T = cycle_steps: CYCLE_STEPS, the bipeds' cycle, for `pendulum`; 16 and 25 for the variants
+`pendulum16` and `pendulum25`, systems of another tempo); collection noise is added to this
+torque (σ = 10 N·m in the original)."""
 
 import jax
 import jax.numpy as jnp
 
+from l2cds_jax import paths
 from l2cds_jax.systems.base import CYCLE_STEPS, State, next_phase
 from l2cds_jax.systems.mjx_system import MjxSystem
 
@@ -17,8 +20,8 @@ KP, KD, TORQUE_LIMIT = 300.0, 30.0, 300.0
 AMPLITUDE = jnp.pi / 3
 
 
-def target_angle(phase):
-  return AMPLITUDE * jnp.cos(2 * jnp.pi * phase / CYCLE_STEPS)
+def target_angle(phase, cycle_steps=CYCLE_STEPS):
+  return AMPLITUDE * jnp.cos(2 * jnp.pi * phase / cycle_steps)
 
 
 class Pendulum(MjxSystem):
@@ -27,6 +30,11 @@ class Pendulum(MjxSystem):
   joint_names = ("theta",)
   action_noise = 10.0
   push_scale = 4.0
+
+  def __init__(self, name="pendulum", cycle_steps=CYCLE_STEPS):
+    # Every variant is the same body (pendulum.xml) on another cycle.
+    self.name, self.cycle_steps = name, int(cycle_steps)
+    super().__init__(paths.XML_DIR / "pendulum.xml")
 
   def reset(self, rng, phase=0):
     k_pos, k_vel = jax.random.split(rng)
@@ -37,5 +45,5 @@ class Pendulum(MjxSystem):
   def controller(self, state: State):
     theta, theta_dot = state.s[0], state.s[1]
     # Track the target of the next phase: the angle to reach by the end of this control step.
-    torque = KP * (target_angle(next_phase(state.phase)) - theta) - KD * theta_dot
+    torque = KP * (target_angle(next_phase(state.phase, self.cycle_steps), self.cycle_steps) - theta) - KD * theta_dot
     return jnp.clip(torque, -TORQUE_LIMIT, TORQUE_LIMIT)[None]

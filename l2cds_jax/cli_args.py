@@ -1,0 +1,53 @@
+"""The arguments that several `l2cds` verbs share, written once: the parser of a verb that
+reads a trained run, the file it writes, the member of a batched run, files of named systems."""
+
+import argparse
+
+from l2cds_jax import rundir
+from l2cds_jax.errors import UserError
+
+
+def run_reader(subparsers, name, help, description):
+  """The parser of a verb that reads a trained run (`--workdir`)."""
+  p = subparsers.add_parser(name, help=help, description=description)
+  p.add_argument("--workdir", required=True, help="a trained run directory")
+  return p
+
+
+def named_files(p, flag, help):
+  """`flag NAME=FILE.npz`, once per system (dataset.parse_named_files reads them)."""
+  p.add_argument(flag, action="append", default=[], metavar="NAME=FILE.npz", help=help)
+
+
+def member(p):
+  p.add_argument("--member", help="which member of a batched run (default: the first)")
+
+
+def output(p, suffix, help):
+  """`--out FILE<suffix>` and `--force` to overwrite it; `open_run` checks the suffix."""
+  p.add_argument("--out", required=True, metavar=f"FILE{suffix}", help=help)
+  p.add_argument("--force", action="store_true", help="overwrite --out")
+
+
+def at_least(low, why=""):
+  """An argparse type: an integer >= `low` (a usage error, one line, otherwise)."""
+  def parse(text):
+    try:
+      value = int(text)
+    except ValueError:
+      raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < low:
+      raise argparse.ArgumentTypeError(f"must be >= {low}{why}, got {value}")
+    return value
+  return parse
+
+
+def check_output(path, suffix):
+  if not str(path).endswith(suffix):
+    raise UserError(f"--out {path}: must end in {suffix}")
+
+
+def open_run(args, suffix):
+  """The trained run of `--workdir`, once `--out` is checked to end in `suffix`."""
+  check_output(args.out, suffix)
+  return rundir.load_run(args.workdir)
