@@ -121,9 +121,10 @@ VARIANTS.update({
 })
 # Systems of another tempo (issue: the paper's first limitation): the walker's 20-step cycle
 # against pendulums of 16 and 25 steps per cycle, with and without the per-system tempo
-# (model.tempo), on the walker <-> pendulum recipe.
+# (model.tempo), on the walker <-> pendulum recipe chosen on validation data (latent 4: the cross
+# paths 1.95x / 1.19x their floors, R 0.99 / 0.98, against 3.2x / 1.42x at latent 2).
 for _period in (16, 25):
-  _pair = {**WP_RECIPE, "systems": ("walker2d", f"pendulum{_period}")}
+  _pair = {**WP_RECIPE, "model.latent_dim": 4, "systems": ("walker2d", f"pendulum{_period}")}
   VARIANTS[f"tempo{_period}_plain"] = _pair
   VARIANTS[f"tempo{_period}"] = {**_pair, "model.tempo": True}
 # Keys of a variant that are not config overrides.
