@@ -41,6 +41,9 @@ def test_mesh_uses_every_device_members_first():
   assert shape(3, 7) == {"members": 1, "data": 1}
 
 
+# Slow: the two-process test below runs the same worker over a 2-device mesh in the fast
+# suite, and test_mesh_uses_every_device_members_first checks the members' mesh shapes.
+@pytest.mark.slow
 def test_two_forced_devices_equal_one(tmp_path):
   proc = subprocess.run([sys.executable, str(WORKER), str(tmp_path)], capture_output=True, text=True,
                         env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"), timeout=600)

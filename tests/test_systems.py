@@ -43,7 +43,8 @@ def test_biped_joint_layout():
   assert systems.get("pendulum").state_names == ("q_theta", "v_theta")
 
 
-@pytest.mark.parametrize("name, period", [("pendulum", CYCLE_STEPS), ("pendulum16", 16), ("pendulum25", 25)])
+@pytest.mark.parametrize("name, period", [("pendulum", CYCLE_STEPS), pytest.param("pendulum16", 16, marks=pytest.mark.slow),
+                                          ("pendulum25", 25)])
 def test_pendulum_limit_cycle_period_is_its_cycle(name, period):
   """The pendulum settles on a cycle of its cycle_steps (20, the bipeds'; 16 and 25 for the
   variants of another tempo), and its phase clock counts in that cycle."""
