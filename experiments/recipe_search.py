@@ -21,7 +21,7 @@ import sys
 import time
 
 
-from l2cds_jax import analysis, cache, collect, config as config_lib, dataset, evaluate, export, protocol
+from l2cds_jax import analysis, cache, collect, config as config_lib, dataset, evaluate, export
 from l2cds_jax import rundir, systems, train
 from l2cds_jax import model as model_lib
 from l2cds_jax.policies.resolve import resolve_policy
@@ -220,22 +220,25 @@ def table(out_dir):
 
 
 # The splits of a data folder: (seed, episodes). Training and test as the pipeline collects them
-# (seeds 0 and 1000); validation from seed 2000.
-SPLITS = {"train": (0, protocol.EPISODES), "val": (2000, protocol.TEST_EPISODES),
-          "test": (1000, protocol.TEST_EPISODES)}
+# (the base config's seeds); validation from seed 2000.
+_DATA = config_lib.base_config().data
+SPLITS = {"train": (_DATA.train_seed, _DATA.train_episodes), "val": (2000, _DATA.test_episodes),
+          "test": (_DATA.test_seed, _DATA.test_episodes)}
 
 
 def collect_missing(data_dir, names):
   """Collects each split of `names` that `data_dir` lacks, with the shipped policies."""
   for name in names:
+    missing = {split: pathlib.Path(data_dir) / f"{name}_{split}.npz" for split in SPLITS}
+    missing = {split: path for split, path in missing.items() if not path.exists()}
+    if not missing:
+      continue
     system = systems.get(name)
-    for split, (seed, episodes) in SPLITS.items():
-      path = pathlib.Path(data_dir) / f"{name}_{split}.npz"
-      if path.exists():
-        continue
+    policy, policy_name = resolve_policy(system, None)  # loaded once per system
+    for split, path in missing.items():
+      seed, episodes = SPLITS[split]
       print(f"collecting {name} {split} ({episodes} episodes, seed {seed}) -> {path}", flush=True)
       path.parent.mkdir(parents=True, exist_ok=True)
-      policy, policy_name = resolve_policy(system, None)
       data = collect.collect(system, policy, collect.Protocol(episodes=episodes, seed=seed).resolved(system),
                              policy_name=policy_name)
       dataset.save(path, data)

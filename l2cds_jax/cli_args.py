@@ -42,12 +42,8 @@ def at_least(low, why=""):
   return parse
 
 
-def check_output(path, suffix):
-  if not str(path).endswith(suffix):
-    raise UserError(f"--out {path}: must end in {suffix}")
-
-
 def open_run(args, suffix):
   """The trained run of `--workdir`, once `--out` is checked to end in `suffix`."""
-  check_output(args.out, suffix)
+  if not str(args.out).endswith(suffix):
+    raise UserError(f"--out {args.out}: must end in {suffix}")
   return rundir.load_run(args.workdir)

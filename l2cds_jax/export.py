@@ -29,9 +29,11 @@ def export(run, states, steps, start_system, start_index=0, member=0):
   z0 = jnp.asarray(out[f"z_{start_system}"][start_index])
   rollout = jax.jit(lambda p, z, name: model_lib.latent_rollout(spec, p, z, steps, name),
                     static_argnums=2)
-  out["rollout_z"] = np.asarray(rollout(params, z0, spec.systems[0]))
+  # One rollout per tempo: without model.tempo every system decodes the first system's.
+  rollouts = {n: np.asarray(rollout(params, z0, n)) for n in (spec.systems if spec.tempo else spec.systems[:1])}
+  out["rollout_z"] = rollouts[spec.systems[0]]
   for name in spec.systems:
-    zs = rollout(params, z0, name) if spec.tempo else out["rollout_z"]
+    zs = rollouts.get(name, out["rollout_z"])
     out[f"rollout_{name}"] = np.asarray(run.scalers[name].unscale(model_lib.decode(spec, params, name, zs)))
   return out
 
