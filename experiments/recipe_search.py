@@ -118,6 +118,10 @@ VARIANTS.update({
     "wp_original_warmup_latent4": {**WP_RECIPE, "model.latent_dim": 4},
     # The main pair's FD/PV weights (1e3, against the pendulum experiment's 1).
     "wp_original_warmup_fdpv1e3": {**WP_RECIPE, "loss.weights.fd": 1e3, "loss.weights.pv": 1e3},
+    # Round 8: at latent 4 walker -> pendulum is bounded by the pendulum's own reconstruction
+    # (PLP 1.8x the floor): σ 0.1 on the decoders' inputs is large against a 2-D state's detail.
+    "wp_latent4_noise0.02": {**WP_RECIPE, "model.latent_dim": 4, "loss.noise": 0.02},
+    "wp_latent4_noise5e-3": {**WP_RECIPE, "model.latent_dim": 4, "loss.noise": 5e-3},
 })
 # Systems of another tempo (issue: the paper's first limitation): the walker's 20-step cycle
 # against pendulums of 16 and 25 steps per cycle, with and without the per-system tempo
@@ -127,6 +131,11 @@ for _period in (16, 25):
   _pair = {**WP_RECIPE, "model.latent_dim": 4, "systems": ("walker2d", f"pendulum{_period}")}
   VARIANTS[f"tempo{_period}_plain"] = _pair
   VARIANTS[f"tempo{_period}"] = {**_pair, "model.tempo": True}
+  # Round 8: the learnt tempo fell below 1 at both periods (0.89, 0.72 against 1.25, 0.80): a
+  # speed term per system holds ‖F‖ at 1 on the pendulum's codes too, so only τ sets the
+  # pendulum's step. With the walker's term alone F's scale is the walker's clock, and the
+  # pendulum's steps are τ·F for FD to fit.
+  VARIANTS[f"tempo{_period}_speedfirst"] = {**_pair, "model.tempo": True, "loss.speed_systems": "first"}
 # Keys of a variant that are not config overrides.
 SPECIAL = ("experiment", "steps", "systems")
 

@@ -1,0 +1,170 @@
+"""Matching that tolerates outliers (the paper's second limitation): the main pair trained on a
+walker sample of which a known fraction lies outside the walking regime, with the plain and
+the trimmed nearest-neighbour term (loss.nn_trim), and the outlier flags measured against the
+known contamination.
+
+  python experiments/outliers.py --data DIR [VARIANT ...] [--out runs/outliers] [--split val|test]
+
+The outside states are the walker's open-loop ones: the reference gait tracked by PD without a
+policy, recorded through its falls (`l2cds collect --policy reference --record-falls`), so they
+are falling or fallen. A contaminated training set is the clean one (DIR/walker2d_train.npz) with
+`--fraction` of its episodes, chosen at random, replaced by outside episodes; its size and the
+ostrich's data are unchanged. Every variant trains the recipe of recipe_search's
+`original_warmup` (experiments/walker_ostrich.py at --steps, FD/PV from half way) and is scored
+on clean `--split` states (the cross paths, their floors and R, as recipe_search scores) and on
+a mixed set: those clean walker states plus outside states from another seed, `--fraction` of
+the mix. A walker state is flagged when its outlier score in the ostrich is above 1 (outliers.py:
+its code lies farther from the ostrich's codes than 99 % of the ostrich's own held-out states'
+codes do); precision and recall count the outside states as the positives.
+
+Variants: `clean` (clean data, plain NN), `plain` (contaminated, plain NN) and `trimT`
+(contaminated, the farthest fraction T of each NN direction's rows left out). Choose T on the
+validation split, then report on `--split test`.
+"""
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import recipe_search  # noqa: E402  (the sibling script: its recipe, data splits and scores)
+
+from l2cds_jax import cache, collect, correspond, dataset, rundir, systems, train  # noqa: E402
+from l2cds_jax import config as config_lib  # noqa: E402
+
+SOURCE, TARGET = "walker2d", "ostrich2d"
+RECIPE = "original_warmup"
+VARIANTS = {"clean": (False, 0.0), "plain": (True, 0.0), "trim0.1": (True, 0.1),
+            "trim0.2": (True, 0.2)}
+# Seeds of the outside states: training, and the mixed sets' (validation, test); none is a seed
+# of the clean splits (recipe_search.SPLITS).
+OUTSIDE_SEEDS = {"train": 5000, "val": 5001, "test": 5002}
+
+
+def outside_states(name, episodes, seed):
+  """`episodes` episodes of `name` tracking its reference open loop, recorded through falls."""
+  system = systems.get(name)
+  protocol = collect.Protocol(episodes=episodes, seed=seed, reset_on_fall=False).resolved(system)
+  return collect.collect(system, system.controller, protocol, policy_name="reference")
+
+
+def contaminate(clean, outside, fraction, seed=0):
+  """`clean` with round(fraction · episodes) of its episodes, chosen with `seed`, replaced by
+  the first episodes of `outside` (the same horizon). Returns (dataset, outside-row mask)."""
+  ids = np.unique(clean.episode)
+  horizon = len(clean) // len(ids)
+  n = int(round(fraction * len(ids)))
+  out_ids = np.unique(outside.episode)
+  if n > len(out_ids) or len(outside) // len(out_ids) != horizon:
+    raise ValueError(f"need {n} outside episodes of {horizon} steps, have {len(out_ids)} of "
+                     f"{len(outside) // max(len(out_ids), 1)}")
+  chosen = np.random.default_rng(seed).choice(ids, n, replace=False)
+  s, s_next, phase = clean.s.copy(), clean.s_next.copy(), clean.phase.copy()
+  mask = np.isin(clean.episode, chosen)
+  take = np.isin(outside.episode, out_ids[:n])
+  # Row order within each replaced episode is kept, so every pair stays one step of dynamics.
+  s[mask], s_next[mask], phase[mask] = outside.s[take], outside.s_next[take], outside.phase[take]
+  meta = dict(clean.meta, contamination={"fraction": fraction, "episodes": sorted(int(e) for e in chosen),
+                                         "outside_policy": outside.meta["policy"]})
+  return dataset.Dataset(s=s, s_next=s_next, phase=phase, episode=clean.episode,
+                         state_names=clean.state_names, meta=meta), mask
+
+
+def flag_scores(run_dir, clean_states, outside):
+  """Precision and recall of the outlier flags (score in TARGET > 1) on clean + outside states."""
+  run = rundir.load_run(run_dir)
+  clean = correspond.outlier_scores(run, SOURCE, TARGET, clean_states)
+  out = correspond.outlier_scores(run, SOURCE, TARGET, outside)
+  tp, fp = int(np.sum(out > 1)), int(np.sum(clean > 1))
+  return {"precision": tp / max(tp + fp, 1), "recall": tp / len(out), "flagged_clean": fp,
+          "clean": len(clean), "outside": len(out),
+          "median_score": {"clean": float(np.median(clean)), "outside": float(np.median(out))}}
+
+
+def table(out_dir, split):
+  rows = ["| variant | data | nn_trim | WLO / floor | OLW / floor | R W→O | R O→W | 5-NN "
+          "| flags: precision | recall | median score clean / outside |", "|---|" + "---|" * 10]
+  for name in VARIANTS:
+    f = pathlib.Path(out_dir) / name / f"score_{split}.json"
+    if not f.exists():
+      continue
+    s = json.loads(f.read_text())
+    r, fl = s["ratio"], s["flags"]
+    rows.append(f"| {name} | {'contaminated' if s['contaminated'] else 'clean'} | {s['nn_trim']} "
+                f"| {r['walker2d>ostrich2d']:.2f} | {r['ostrich2d>walker2d']:.2f} "
+                f"| {s['R']['walker2d>ostrich2d']:.2f} | {s['R']['ostrich2d>walker2d']:.2f} | {s['knn']:.2f} "
+                f"| {fl['precision']:.2f} | {fl['recall']:.2f} "
+                f"| {fl['median_score']['clean']:.2f} / {fl['median_score']['outside']:.2f} |")
+  return "\n".join(rows)
+
+
+def main(argv=None):
+  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  p.add_argument("variants", nargs="*", default=list(VARIANTS), help=", ".join(VARIANTS))
+  p.add_argument("--data", type=pathlib.Path, required=True,
+                 help="clean splits {system}_{train,val,test}.npz (collected when missing)")
+  p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/outliers"))
+  p.add_argument("--fraction", type=float, default=0.1, help="fraction of contaminated episodes")
+  p.add_argument("--steps", type=int, default=8000)
+  p.add_argument("--batch", type=int, default=2048)
+  p.add_argument("--split", choices=("val", "test"), default="val")
+  p.add_argument("--table-out", type=pathlib.Path, help="write the table to this file too")
+  args = p.parse_args(argv)
+  for name in args.variants:
+    if name not in VARIANTS:
+      p.error(f"unknown variant {name!r}; known: {', '.join(VARIANTS)}")
+  if not 0 < args.fraction < 1:
+    p.error(f"--fraction must lie in (0, 1), got {args.fraction}")
+  cache.enable()
+  recipe_search.collect_missing(args.data, (SOURCE, TARGET))
+  clean = {n: dataset.load(args.data / f"{n}_train.npz", expect_system=n) for n in (SOURCE, TARGET)}
+  outside = {}
+  for split, seed in OUTSIDE_SEEDS.items():
+    path = args.out / "data" / f"{SOURCE}_outside_{split}.npz"
+    if not path.exists():
+      # Training: the episodes to replace, and some spare (collection drops an episode that
+      # diverges); the mixed sets: as many episodes as a clean split has.
+      episodes = (int(round(args.fraction * len(np.unique(clean[SOURCE].episode)))) + 10 if split == "train"
+                  else recipe_search.SPLITS[split][1])
+      path.parent.mkdir(parents=True, exist_ok=True)
+      dataset.save(path, outside_states(SOURCE, episodes, seed))
+    outside[split] = dataset.load(path, expect_system=SOURCE)
+  dirty, mask = contaminate(clean[SOURCE], outside["train"], args.fraction)
+  print(f"contaminated {SOURCE}: {int(mask.sum())} of {len(mask)} training rows replaced", flush=True)
+  # The mixed set: clean states plus outside ones, `fraction` of the mix.
+  test_clean = dataset.load(args.data / f"{SOURCE}_{args.split}.npz").s
+  n_out = int(round(args.fraction / (1 - args.fraction) * len(test_clean)))
+  test_outside = outside[args.split].s[:n_out]
+  for name in args.variants:
+    contaminated, trim = VARIANTS[name]
+    run_dir = args.out / name
+    done = run_dir / f"score_{args.split}.json"
+    if done.exists():
+      print(f"{name}: scored already on {args.split}", flush=True)
+      continue
+    if not (run_dir / "trained.txt").exists():
+      config = recipe_search.variant_config(RECIPE, args.steps, args.batch)
+      config.loss.nn_trim = trim
+      config_lib.validate(config)
+      data = {SOURCE: dirty if contaminated else clean[SOURCE], TARGET: clean[TARGET]}
+      start = time.time()
+      train.train(config, run_dir, data, force=True, progress=False)
+      rundir.write_text(run_dir / "trained.txt", f"{(time.time() - start) / 60:.2f} min\n")
+    result = {"variant": name, "contaminated": contaminated, "nn_trim": trim, "fraction": args.fraction,
+              **recipe_search.score(run_dir, args.data, args.split),
+              "flags": flag_scores(run_dir, test_clean, test_outside)}
+    rundir.write_text(done, json.dumps(result, indent=1))
+    print(f"{name}: {json.dumps({k: result[k] for k in ('ratio', 'R', 'knn', 'flags')})}", flush=True)
+  text = table(args.out, args.split)
+  print(text)
+  if args.table_out:
+    rundir.write_text(args.table_out, text + "\n")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
