@@ -22,15 +22,20 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
-from l2cds_jax import collect, systems
-from l2cds_jax import cache
+from l2cds_jax import cache, collect, protocol, systems
+
+
+def action_noise(system):
+  """The protocol's action noise σ of `system`."""
+  return protocol.Protocol().resolved(system).action_noise
 
 
 def time_mjx(system, episodes, steps, repeats):
   keys = jax.vmap(lambda e: jax.random.fold_in(jax.random.PRNGKey(0), e))(jnp.arange(episodes))
+  # Every step recorded (no burn-in), no pushes and no resets: `steps` steps of each episode.
   run = lambda: jax.block_until_ready(collect._run_chunk(
-      keys, jnp.float32(system.action_noise), jnp.float32(0.0), system=system,
-      policy=system.controller, steps=steps, push_every=0))
+      keys, jnp.float32(action_noise(system)), jnp.float32(0.0), system=system,
+      policy=system.controller, burn_in=0, horizon=steps, push_every=0, reset_on_fall=False))
   start = time.perf_counter()
   run()
   compile_s = time.perf_counter() - start
@@ -63,7 +68,7 @@ def time_native(system, episodes, steps, repeats, nthread):
   phases = (np.arange(steps) + 1) % 20
   targets = np.asarray(system.ref_qpos)[phases, 3:]
   rng = np.random.default_rng(0)
-  ctrl = targets[None] + system.action_noise * rng.standard_normal((episodes, steps, system.action_dim))
+  ctrl = targets[None] + action_noise(system) * rng.standard_normal((episodes, steps, system.action_dim))
   ctrl = np.repeat(ctrl, system.substeps, axis=1)
   datas = [mujoco.MjData(model) for _ in range(nthread)]
   times = []

@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import recipe_search  # noqa: E402  (the sibling script: its recipe, data splits and scores)
 
-from l2cds_jax import cache, collect, correspond, dataset, rundir, systems, train  # noqa: E402
+from l2cds_jax import cache, collect, correspond, dataset, protocol, rundir, systems, train  # noqa: E402
 from l2cds_jax import config as config_lib  # noqa: E402
 
 SOURCE, TARGET = "walker2d", "ostrich2d"
@@ -48,8 +48,8 @@ OUTSIDE_SEEDS = {"train": 5000, "val": 5001, "test": 5002}
 def outside_states(name, episodes, seed):
   """`episodes` episodes of `name` tracking its reference open loop, recorded through falls."""
   system = systems.get(name)
-  protocol = collect.Protocol(episodes=episodes, seed=seed, reset_on_fall=False).resolved(system)
-  return collect.collect(system, system.controller, protocol, policy_name="reference")
+  plan = protocol.Protocol(episodes=episodes, seed=seed, reset_on_fall=False)
+  return collect.collect(system, system.controller, plan, policy_name="reference")
 
 
 def contaminate(clean, outside, fraction, seed=0):
@@ -129,7 +129,7 @@ def main(argv=None):
       # Training: the episodes to replace, and some spare (collection drops an episode that
       # diverges); the mixed sets: as many episodes as a clean split has.
       episodes = (int(round(args.fraction * len(np.unique(clean[SOURCE].episode)))) + 10 if split == "train"
-                  else recipe_search.SPLITS[split][1])
+                  else recipe_search.SPLITS[split].episodes)
       path.parent.mkdir(parents=True, exist_ok=True)
       dataset.save(path, outside_states(SOURCE, episodes, seed))
     outside[split] = dataset.load(path, expect_system=SOURCE)

@@ -22,7 +22,7 @@ import time
 
 
 from l2cds_jax import analysis, cache, collect, config as config_lib, dataset, evaluate, export
-from l2cds_jax import rundir, systems, train
+from l2cds_jax import protocol, rundir, systems, train
 from l2cds_jax import model as model_lib
 from l2cds_jax.policies.resolve import resolve_policy
 
@@ -228,11 +228,11 @@ def table(out_dir):
   return "\n\n".join(out)
 
 
-# The splits of a data folder: (seed, episodes). Training and test as the pipeline collects them
-# (the base config's seeds); validation from seed 2000.
+# The splits of a data folder: training and test as the pipeline collects them (the base
+# config's data section), validation as test but from seed 2000.
 _DATA = config_lib.base_config().data
-SPLITS = {"train": (_DATA.train_seed, _DATA.train_episodes), "val": (2000, _DATA.test_episodes),
-          "test": (_DATA.test_seed, _DATA.test_episodes)}
+SPLITS = {"train": protocol.for_split(_DATA, "train"), "val": protocol.for_split(_DATA, "test", seed=2000),
+          "test": protocol.for_split(_DATA, "test")}
 
 
 def collect_missing(data_dir, names):
@@ -245,11 +245,10 @@ def collect_missing(data_dir, names):
     system = systems.get(name)
     policy, policy_name = resolve_policy(system, None)  # loaded once per system
     for split, path in missing.items():
-      seed, episodes = SPLITS[split]
-      print(f"collecting {name} {split} ({episodes} episodes, seed {seed}) -> {path}", flush=True)
+      plan = SPLITS[split]
+      print(f"collecting {name} {split} ({plan.episodes} episodes, seed {plan.seed}) -> {path}", flush=True)
       path.parent.mkdir(parents=True, exist_ok=True)
-      data = collect.collect(system, policy, collect.Protocol(episodes=episodes, seed=seed).resolved(system),
-                             policy_name=policy_name)
+      data = collect.collect(system, policy, plan, policy_name=policy_name)
       dataset.save(path, data)
 
 

@@ -1,7 +1,7 @@
 """Batched collection of transition datasets: `jax.vmap` over episodes of one loop.
 
-Protocol (the original's, protocol.py): each episode starts from `reset`, runs `burn_in` steps
-that are not recorded, then records `horizon` transitions <s_t, s_t+1>. Gaussian noise σ is
+The protocol (protocol.py, the original's): each episode starts from `reset`, runs `burn_in`
+steps that are not recorded, then records `horizon` transitions <s_t, s_t+1>. Gaussian noise σ is
 added to every action (an independent draw per joint, or the original's one scalar draw for all
 joints); every `push_every` steps since the last reset the pushed velocity changes by the
 protocol's push. A push is applied before s_t is recorded, so every recorded pair is a pure step
@@ -18,7 +18,6 @@ depend on how the episodes are chunked; chunks of `chunk` episodes give a progre
 bound memory, and share one compiled program (the last chunk is padded).
 """
 
-import dataclasses
 import functools
 import pathlib
 import sys
@@ -33,44 +32,6 @@ from l2cds_jax import __version__, dataset, paths, protocol, resources, sharding
 from l2cds_jax.errors import UserError
 from l2cds_jax.policies.resolve import resolve_policy
 from l2cds_jax.systems.base import CONTROL_DT
-
-NOISE_SHAPES = ("joint", "scalar")  # an independent draw per action entry, or one for all
-
-
-@dataclasses.dataclass(frozen=True)
-class Protocol:
-  episodes: int = protocol.EPISODES
-  horizon: int = protocol.HORIZON
-  burn_in: int = protocol.BURN_IN
-  action_noise: float | None = None  # None: the system's default
-  push_every: int = protocol.PUSH_EVERY  # 0: no pushes
-  push_scale: float | None = None    # None: the system's default
-  seed: int = 0
-  noise_shape: str = protocol.NOISE_SHAPE
-  reset_on_fall: bool = True
-  max_resets: int = protocol.MAX_RESETS
-
-  def resolved(self, system):
-    """The protocol with the system's defaults filled in, checked."""
-    p = dataclasses.replace(
-        self,
-        action_noise=system.action_noise if self.action_noise is None else self.action_noise,
-        push_scale=system.push_scale if self.push_scale is None else self.push_scale)
-    for field, low in (("episodes", 1), ("horizon", 1), ("burn_in", 0), ("push_every", 0),
-                       ("max_resets", 0)):
-      if getattr(p, field) < low:
-        raise UserError(f"--{field.replace('_', '-')} must be at least {low}, got {getattr(p, field)}")
-    for field in ("action_noise", "push_scale"):
-      if not np.isfinite(getattr(p, field)) or getattr(p, field) < 0:
-        raise UserError(f"--{field.replace('_', '-')} must be a finite number >= 0, got {getattr(p, field)}")
-    if p.noise_shape not in NOISE_SHAPES:
-      raise UserError(f"--noise-shape must be one of {', '.join(NOISE_SHAPES)}, got {p.noise_shape!r}")
-    if not 0 <= p.seed <= 2 ** 32 - 1:
-      raise UserError(f"--seed must lie in [0, 2^32 - 1] (a PRNG key holds 32 bits), got {p.seed}")
-    if p.episodes * p.horizon > 2 ** 31 - 1:
-      raise UserError(f"--episodes x --horizon = {p.episodes * p.horizon} transitions: too many for one file")
-    return p
-
 
 def _pick(tree, i):
   return jax.tree.map(lambda a: a[i], tree)
@@ -139,10 +100,10 @@ def _run_chunk(keys, action_noise, push_scale, *, system, policy, **static):
   return jax.vmap(run)(keys)
 
 
-def collect(system, policy, protocol: Protocol, chunk=256, policy_name="controller",
+def collect(system, policy, plan: protocol.Protocol, chunk=256, policy_name="controller",
             progress=True) -> dataset.Dataset:
-  """Runs `protocol` for `system` under `policy` (State -> action) and returns the dataset."""
-  p = protocol.resolved(system)
+  """Runs the protocol `plan` for `system` under `policy` (State -> action) and returns the dataset."""
+  p = plan.resolved(system)
   chunk = min(chunk, p.episodes)
   n_dev = jax.device_count()
   chunk = -(-chunk // n_dev) * n_dev  # episodes split evenly over every device (sharding.py)
@@ -201,17 +162,17 @@ def add_cli(subparsers):
   p = subparsers.add_parser("collect", help="collect a transition dataset (npz) by batched rollouts",
                             description=__doc__.split("\n\n")[0])
   p.add_argument("--system", required=True, help=f"one of {', '.join(systems.NAMES)}")
-  p.add_argument("--episodes", type=int, default=Protocol.episodes, help="episodes R (resets)")
-  p.add_argument("--horizon", type=int, default=Protocol.horizon, help="recorded steps H per episode")
-  p.add_argument("--seed", type=int, default=Protocol.seed)
+  p.add_argument("--episodes", type=int, default=protocol.Protocol.episodes, help="episodes R (resets)")
+  p.add_argument("--horizon", type=int, default=protocol.Protocol.horizon, help="recorded steps H per episode")
+  p.add_argument("--seed", type=int, default=protocol.Protocol.seed)
   p.add_argument("--out", required=True, help="output .npz file")
   p.add_argument("--policy", default=None,
                  help="policy directory, or 'reference' for open-loop PD tracking (default: the shipped policy)")
   p.add_argument("--action-noise", type=float, default=None, help="σ of Gaussian action noise (default: per system)")
-  p.add_argument("--push-every", type=int, default=Protocol.push_every, help="steps between pushes (0: none)")
+  p.add_argument("--push-every", type=int, default=protocol.Protocol.push_every, help="steps between pushes (0: none)")
   p.add_argument("--push-scale", type=float, default=None, help="push scale p (default: per system)")
-  p.add_argument("--burn-in", type=int, default=Protocol.burn_in, help="unrecorded steps after each reset")
-  p.add_argument("--noise-shape", choices=NOISE_SHAPES, default=Protocol.noise_shape,
+  p.add_argument("--burn-in", type=int, default=protocol.Protocol.burn_in, help="unrecorded steps after each reset")
+  p.add_argument("--noise-shape", choices=protocol.NOISE_SHAPES, default=protocol.Protocol.noise_shape,
                  help="action noise: an independent draw per joint, or one scalar for all (the original's)")
   p.add_argument("--record-falls", action="store_true",
                  help="record through falls instead of resetting the episode (the data then hold fallen states)")
@@ -230,7 +191,7 @@ def run(args):
     raise UserError(f"--chunk must be at least 1, got {args.chunk}")
   sharding.initialize_from(args)
   system = systems.get(args.system)
-  plan = Protocol(episodes=args.episodes, horizon=args.horizon, burn_in=args.burn_in,
+  plan = protocol.Protocol(episodes=args.episodes, horizon=args.horizon, burn_in=args.burn_in,
                   action_noise=args.action_noise, push_every=args.push_every,
                   push_scale=args.push_scale, seed=args.seed, noise_shape=args.noise_shape,
                   reset_on_fall=not args.record_falls).resolved(system)

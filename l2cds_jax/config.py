@@ -74,10 +74,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.members = []
   # What the experiment pipeline collects (l2cds_jax/pipeline.py; `l2cds train` ignores it):
   # the protocol of collect.py; system i collects with seed + i * seed_stride.
-  c.data = ml_collections.ConfigDict(dict(
-      train_episodes=protocol.EPISODES, horizon=protocol.HORIZON, burn_in=protocol.BURN_IN,
-      push_every=protocol.PUSH_EVERY, test_episodes=protocol.TEST_EPISODES,
-      train_seed=0, test_seed=1000, seed_stride=0))
+  c.data = ml_collections.ConfigDict(protocol.data_config())
   # What the pipeline reports beyond MSNN: figures and videos, the ablation table, the
   # wedges' mirror score.
   # video_frames: the most frames a video of the figures stage shows (rendering is the stage's cost)

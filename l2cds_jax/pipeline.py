@@ -25,7 +25,7 @@ import jax
 import numpy as np
 
 from l2cds_jax import cache, collect, correspond, dataset, errors, evaluate, export, paths, rundir
-from l2cds_jax import render, sharding, systems, tables, train, wedges_experiment
+from l2cds_jax import protocol, render, sharding, systems, tables, train, wedges_experiment
 from l2cds_jax import config as config_lib
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
@@ -197,18 +197,15 @@ def stage_data(config, workdir, policies):
   for i, name in enumerate(config.systems):
     system = systems.get(name)
     policy, policy_name = resolve_policy(system, policies.get(name))
-    for split, seed, episodes in (("train", d.train_seed, d.train_episodes),
-                                  ("test", d.test_seed, d.test_episodes)):
+    for split in ("train", "test"):
       path = workdir / "data" / f"{name}_{split}.npz"
       reused = _reusable_data(path, system)
       if reused is not None:
         log(f"data: reusing {path}")
       else:
-        seed = int(seed + i * d.seed_stride)
-        log(f"data: collecting {name} {split} ({episodes} episodes x {d.horizon} steps, seed {seed})")
-        protocol = collect.Protocol(episodes=int(episodes), horizon=int(d.horizon), burn_in=int(d.burn_in),
-                                    push_every=int(d.push_every), seed=seed).resolved(system)
-        collected = collect.collect(system, policy, protocol, policy_name=policy_name)
+        plan = protocol.for_split(d, split, index=i)
+        log(f"data: collecting {name} {split} ({plan.episodes} episodes x {plan.horizon} steps, seed {plan.seed})")
+        collected = collect.collect(system, policy, plan, policy_name=policy_name)
         if sharding.is_writer():
           dataset.save(path, collected, force=True)  # a damaged one of ours goes
         sharding.barrier(f"data {path}")  # a multi-host run shares its workdir
@@ -290,7 +287,8 @@ def stage_analysis(config, workdir, run, data, plan):
     result["phase"][key] = per_member
     reg = analysis.perturbation_regression(
         run, src, dst, tests[src].s, push_index_source=systems.get(src).push_index,
-        push_index_target=systems.get(dst).push_index, width=systems.get(src).push_scale or 1.0)
+        push_index_target=systems.get(dst).push_index,
+        width=protocol.Protocol().resolved(systems.get(src)).push_scale or 1.0)
     save_array(workdir / f"perturbation_{src}_{dst}.npz", x=reg.pop("x"), y=reg.pop("y"))
     result["perturbation"][key] = reg
   start = config.systems[0]

@@ -11,7 +11,7 @@ import jax
 import numpy as np
 import pytest
 
-from l2cds_jax import cli, collect, dataset, systems
+from l2cds_jax import cli, collect, dataset, protocol, systems
 from l2cds_jax.errors import UserError
 from l2cds_jax.systems.wedges import Wedges
 
@@ -20,8 +20,8 @@ SMALL = dict(episodes=5, horizon=30, burn_in=7, push_every=11)
 
 def small_dataset(name="pendulum", seed=0, **kw):
   system = systems.get(name)
-  protocol = collect.Protocol(seed=seed, **{**SMALL, **kw})
-  return collect.collect(system, system.controller, protocol, chunk=2, progress=False)
+  plan = protocol.Protocol(seed=seed, **{**SMALL, **kw})
+  return collect.collect(system, system.controller, plan, chunk=2, progress=False)
 
 
 def test_same_seed_same_data_other_seed_differs():
@@ -33,9 +33,9 @@ def test_same_seed_same_data_other_seed_differs():
 
 def test_chunking_does_not_change_the_data():
   system = systems.get("pendulum")
-  protocol = collect.Protocol(seed=4, **SMALL)
-  a = collect.collect(system, system.controller, protocol, chunk=2, progress=False)
-  b = collect.collect(system, system.controller, protocol, chunk=5, progress=False)
+  plan = protocol.Protocol(seed=4, **SMALL)
+  a = collect.collect(system, system.controller, plan, chunk=2, progress=False)
+  b = collect.collect(system, system.controller, plan, chunk=5, progress=False)
   np.testing.assert_array_equal(a.s, b.s)
 
 
@@ -69,14 +69,14 @@ def test_no_pair_spans_a_reset_and_layout():
 ])
 def test_vmapped_episodes_equal_each_episode_alone(name, small, atol):
   system = systems.get(name)
-  protocol = collect.Protocol(seed=9, **small).resolved(system)
-  data = collect.collect(system, system.controller, protocol, chunk=2, progress=False)
+  plan = protocol.Protocol(seed=9, **small).resolved(system)
+  data = collect.collect(system, system.controller, plan, chunk=2, progress=False)
   lone = jax.jit(lambda k: collect.episode(  # compiled once for every episode checked
-      system, system.controller, k, burn_in=protocol.burn_in, horizon=protocol.horizon,
-      action_noise=protocol.action_noise, push_every=protocol.push_every,
-      push_scale=protocol.push_scale))
-  for e in sorted({0, protocol.episodes // 2, protocol.episodes - 1}):
-    key = jax.random.fold_in(jax.random.PRNGKey(protocol.seed), e)
+      system, system.controller, k, burn_in=plan.burn_in, horizon=plan.horizon,
+      action_noise=plan.action_noise, push_every=plan.push_every,
+      push_scale=plan.push_scale))
+  for e in sorted({0, plan.episodes // 2, plan.episodes - 1}):
+    key = jax.random.fold_in(jax.random.PRNGKey(plan.seed), e)
     s, s_next, _, _, ok = lone(key)
     rows = data.episode == e
     assert bool(ok)
@@ -208,12 +208,12 @@ def test_cli_refuses_missing_or_malformed_xml(tmp_path, xml, message):
 
 def test_diverged_episodes_are_dropped_whole(capsys):
   system = systems.get("wedges_a")
-  protocol = collect.Protocol(episodes=12, horizon=5, burn_in=0, push_every=0, seed=3)
-  clean = collect.collect(system, system.controller, protocol, chunk=4, progress=False)
+  plan = protocol.Protocol(episodes=12, horizon=5, burn_in=0, push_every=0, seed=3)
+  clean = collect.collect(system, system.controller, plan, chunk=4, progress=False)
   start_x = clean.s.reshape(12, 5, 2)[:, 0, 0]
   # A policy that blows up every episode starting right of x = 0.8.
   nan_right = lambda state: jax.numpy.where(state.s[0] > 0.8, jax.numpy.nan, 0.0) * jax.numpy.ones(2)
-  data = collect.collect(system, nan_right, protocol, chunk=4, progress=False)
+  data = collect.collect(system, nan_right, plan, chunk=4, progress=False)
   expected = [int(e) for e in np.flatnonzero(start_x > 0.8)]
   assert 0 < len(expected) < 12
   assert data.meta["dropped_episodes"] == expected
@@ -235,8 +235,8 @@ class Sinking(Wedges):
 
 def test_a_fall_resets_the_episode_and_no_fallen_state_is_recorded():
   system = Sinking()
-  protocol = collect.Protocol(episodes=6, horizon=12, burn_in=2, push_every=0, seed=1)
-  data = collect.collect(system, system.controller, protocol, chunk=3, progress=False)
+  plan = protocol.Protocol(episodes=6, horizon=12, burn_in=2, push_every=0, seed=1)
+  data = collect.collect(system, system.controller, plan, chunk=3, progress=False)
   assert len(data) == 6 * 12 and data.meta["dropped_episodes"] == []
   radius = np.linalg.norm(data.s_next, axis=1)
   assert radius.min() >= 0.3  # no fallen state, in s_next nor (hence) in s
@@ -250,21 +250,21 @@ def test_a_fall_resets_the_episode_and_no_fallen_state_is_recorded():
   np.testing.assert_array_less(0.5 * 0.81 - 1e-6, np.linalg.norm(data.s[1:][restarts], axis=1))
   # Recording through falls keeps the fallen states.
   through = collect.collect(system, system.controller,
-                            dataclasses.replace(protocol, reset_on_fall=False), chunk=3, progress=False)
+                            dataclasses.replace(plan, reset_on_fall=False), chunk=3, progress=False)
   assert np.linalg.norm(through.s_next, axis=1).min() < 0.3 and through.meta["fall_resets"] == 0
 
 
 def test_an_episode_that_keeps_falling_is_dropped(capsys):
   system = Sinking()
   # Two stretches of 3 to 14 recorded steps each: some episodes fill 15 rows, some do not.
-  protocol = collect.Protocol(episodes=8, horizon=15, burn_in=2, push_every=0, seed=1, max_resets=1)
-  data = collect.collect(system, system.controller, protocol, chunk=4, progress=False)
+  plan = protocol.Protocol(episodes=8, horizon=15, burn_in=2, push_every=0, seed=1, max_resets=1)
+  data = collect.collect(system, system.controller, plan, chunk=4, progress=False)
   dropped = data.meta["dropped_episodes"]
   assert 0 < len(dropped) < 8 and len(data) == 15 * (8 - len(dropped))
   assert not set(dropped) & set(data.episode.tolist())
   assert "fell more than 1 times" in capsys.readouterr().err
   with pytest.raises(UserError, match="every episode of wedges_a was dropped"):
-    collect.collect(system, system.controller, dataclasses.replace(protocol, horizon=40), progress=False)
+    collect.collect(system, system.controller, dataclasses.replace(plan, horizon=40), progress=False)
 
 
 def test_scalar_noise_moves_every_joint_alike():
@@ -273,10 +273,10 @@ def test_scalar_noise_moves_every_joint_alike():
   c, sn = np.cos(0.1), np.sin(0.1)
   rot = np.array([[c, -sn], [sn, c]])
   for shape, alike in (("scalar", True), ("joint", False)):
-    data = collect.collect(system, system.controller, collect.Protocol(noise_shape=shape, **base),
+    data = collect.collect(system, system.controller, protocol.Protocol(noise_shape=shape, **base),
                            chunk=2, progress=False)
     noise = data.s_next - 0.9 * data.s @ rot.T
     assert np.abs(noise).max() > 1e-3
     assert np.allclose(noise[:, 0], noise[:, 1], atol=1e-5) == alike
   with pytest.raises(UserError, match="--noise-shape"):
-    collect.Protocol(noise_shape="one").resolved(system)
+    protocol.Protocol(noise_shape="one").resolved(system)

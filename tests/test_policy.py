@@ -11,6 +11,7 @@ from l2cds_jax import systems
 from l2cds_jax.errors import UserError
 from l2cds_jax.policies import checkpoint, inference, obs, reward
 from l2cds_jax.policies.env import BipedEnv
+from l2cds_jax import protocol
 from l2cds_jax.protocol import push_delta
 
 
@@ -254,7 +255,7 @@ def test_shipped_policy_collects_walking_data(name):
 
   system = systems.get(name)
   data = collect.collect(system, inference.load(name, inference.default_policy_dir(name)),
-                         collect.Protocol(seed=0), progress=False)
+                         protocol.Protocol(seed=0), progress=False)
   assert data.meta["fallen_episodes"] <= 0.03 * 500, data.meta
   assert data.meta["dropped_episodes"] == []
   assert data.s[:, system.state_names.index("v_root_x")].mean() >= 0.75

@@ -1,7 +1,7 @@
 """Measures a walking policy under the collection protocol's perturbations.
 
 Each of `episodes` episodes starts from the reference at a random phase (RSI, as in training)
-and runs `steps` control steps with Gaussian noise (σ = system.action_noise) on the PD targets
+and runs `steps` control steps with Gaussian noise (the protocol's σ of the system) on the PD targets
 and, every `push_every` steps (protocol.PUSH_EVERY; 0: none), the protocol's push on the root
 x-velocity.
 Reported: the fall rate (fraction of episodes that ever fall), the mean forward speed (root x
@@ -25,8 +25,9 @@ from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 def run_episodes(system, policy, rng, episodes, steps, action_noise=None, push_scale=None,
                  push_every=protocol.PUSH_EVERY):
   """Batched rollouts; returns host arrays qpos (E, T+1, nq), qvel (E, T+1, nv), fallen (E, T+1)."""
-  noise = system.action_noise if action_noise is None else action_noise
-  push = system.push_scale if push_scale is None else push_scale
+  defaults = protocol.Protocol().resolved(system)
+  noise = defaults.action_noise if action_noise is None else action_noise
+  push = defaults.push_scale if push_scale is None else push_scale
   k_reset, k_phase, k_run = jax.random.split(rng, 3)
   phases = jax.random.randint(k_phase, (episodes,), 0, CYCLE_STEPS)
 
@@ -110,8 +111,9 @@ def evaluate_cli(args):
   policy, name = resolve_policy(system, args.policy)
   qp, qv, fl = run_episodes(system, policy, jax.random.PRNGKey(args.seed), args.episodes, args.steps,
                             push_every=args.push_every)
+  plan = protocol.Protocol().resolved(system)  # the protocol's noise and push of the system
   result = {"system": args.system, "policy": name, "seed": args.seed,
-            "action_noise": system.action_noise, "push_scale": system.push_scale,
+            "action_noise": plan.action_noise, "push_scale": plan.push_scale,
             "push_period": args.push_every, **metrics(system, qp, qv, fl)}
   if args.json:
     with paths.atomic_path(args.json, force=force) as tmp:

@@ -33,7 +33,8 @@ class System(abc.ABC):
   state_names: tuple[str, ...]
   action_dim: int
   cycle_steps: int = CYCLE_STEPS  # control steps per cycle of this system's phase clock
-  # Collection defaults (the original's protocol, protocol.py), in the units of this system's action.
+  # The protocol's action noise σ and push scale p for this system, in the units of its action
+  # and state; read through protocol.Protocol.resolved, which fills them into a collection's plan.
   action_noise: float = 0.0
   push_scale: float = 0.0
   # Index into `s` of the velocity that a push changes (root x-velocity, or θ̇).
