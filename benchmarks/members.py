@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import train
+from l2cds_jax import train_step
 from timing import chunk_runner, round_robin
 
 SHAPES = {"ablation": dict(members=30, batch=256), "seeds": dict(members=5, batch=2048)}
@@ -41,8 +41,8 @@ def runner(members, batch, loop, steps):
   config.train.batch_size, config.train.members_loop = batch, loop
   config.loss.dynamics_start = 0  # every term on, as after the warm-up
   config.members = [dict(name=f"m{i}", seed=i) for i in range(members)]
-  state, hp, kw = train.setup(config_lib.validate(config))
-  return chunk_runner(train.make_chunk(steps, **kw), state, synthetic_data(config), hp)
+  state, hp, kw = train_step.setup(config_lib.validate(config))
+  return chunk_runner(train_step.make_chunk(steps, **kw), state, synthetic_data(config), hp)
 
 
 def main(argv=None):

@@ -25,7 +25,7 @@ def child(n_members, batch, steps, repeats):
   import jax
   import numpy as np
 
-  from l2cds_jax import cache, sharding, train
+  from l2cds_jax import cache, sharding, train_step
   from l2cds_jax import config as config_lib
 
   cache.enable()
@@ -34,14 +34,14 @@ def child(n_members, batch, steps, repeats):
   config.members = [dict(name=f"s{s}", seed=s) for s in range(n_members)]
   config = config_lib.validate(config)
   mesh = sharding.mesh_for(n_members, batch)
-  state, hp, kw = train.setup(config, mesh)
+  state, hp, kw = train_step.setup(config, mesh)
   rng = np.random.default_rng(0)
   data = {}
   for name, d in (("walker2d", 17), ("ostrich2d", 21)):
     s = rng.normal(size=(100_000, d)).astype(np.float32)
     data[name] = (s, (0.95 * s + 0.05 * rng.normal(size=s.shape)).astype(np.float32))
   data = sharding.put(data, sharding.replicated(mesh))
-  chunk = train.make_chunk(steps, **kw)
+  chunk = train_step.make_chunk(steps, **kw)
   state, m = chunk(state, data, hp)
   jax.block_until_ready(m)
   times = []

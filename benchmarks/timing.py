@@ -24,7 +24,7 @@ def round_robin(runners, repeats):
 
 
 def chunk_runner(chunk, state, data, hp):
-  """A warmed callable running one call of a training chunk (train.make_chunk), which donates
+  """A warmed callable running one call of a training chunk (train_step.make_chunk), which donates
   its state: each call carries the state on from the last."""
   box = [state]
 

@@ -3,7 +3,7 @@
   .venv/bin/python benchmarks/train_step.py [--batch 4096] [--repeats 5] [--steps 5]
 
 Measures, in one run on this machine:
-  1. JAX: steps/s of the training step (train.make_chunk: `--steps` steps in one lax.scan, one
+  1. JAX: steps/s of the training step (train_step.make_chunk: `--steps` steps in one lax.scan, one
      jitted, buffer-donating call), walker2d (17) + ostrich2d (21), latent 8, MLPs [256, 256],
      AE/NN/FD/PV = 1/1/1e3/1e3, σ 5e-3, RAdam;
   2. PyTorch eager: the same step (same networks, losses, noise, RAdam, sampling, the same
@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import train
+from l2cds_jax import train_step
 from timing import chunk_runner, round_robin, warm
 
 SIZES = {"walker2d": 17, "ostrich2d": 21}
@@ -54,13 +54,13 @@ def jax_setup(batch, seeds):
   config = config_lib.load("walker_ostrich")
   config.train.batch_size = batch
   config.members = [dict(name=f"s{s}", seed=s, weights=WEIGHTS, noise=NOISE) for s in seeds]
-  return train.setup(config_lib.validate(config))
+  return train_step.setup(config_lib.validate(config))
 
 
 def jax_runner(data, batch, steps, seeds):
   """A callable running `steps` steps of the members `seeds` in one jitted, donating call."""
   state, hp, kw = jax_setup(batch, seeds)
-  return chunk_runner(train.make_chunk(steps, **kw), state, data, hp)
+  return chunk_runner(train_step.make_chunk(steps, **kw), state, data, hp)
 
 
 def step_flops(data, batch):
@@ -68,7 +68,7 @@ def step_flops(data, batch):
   loops (nn_block = batch), since XLA counts a loop body once whatever its trip count."""
   state, hp, kw = jax_setup(batch, (0,))
   kw = dict(kw, nn_block=batch)
-  lowered = jax.jit(functools.partial(train.batched_step, **kw)).lower(state, data, hp)
+  lowered = jax.jit(functools.partial(train_step.batched_step, **kw)).lower(state, data, hp)
   cost = lowered.compile().cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   return float(cost.get("flops", 0.0)) or None
@@ -84,7 +84,7 @@ def step_gemms(data, batch):
   program: a list of (lhs shape, rhs shape, dimension numbers, FLOPs)."""
   state, hp, kw = jax_setup(batch, (0,))
   kw = dict(kw, nn_block=batch)
-  text = jax.jit(functools.partial(train.batched_step, **kw)).lower(state, data, hp).as_text()
+  text = jax.jit(functools.partial(train_step.batched_step, **kw)).lower(state, data, hp).as_text()
   ints = lambda g: tuple(int(v) for v in g.replace(" ", "").split(",") if v)
   gemms = []
   for m in _DOT.finditer(text):

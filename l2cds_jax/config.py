@@ -49,7 +49,7 @@ SPEED_SYSTEMS = ("all", "first")
 ACTIVATIONS = ("relu", "leaky_relu", "tanh", "elu", "gelu", "silu")
 SQUASHES = ("tanh", "none")
 LR_SCHEDULES = ("constant", "cosine")
-MEMBERS_LOOPS = ("vmap", "map")  # how a step runs its members (train.batched_step)
+MEMBERS_LOOPS = ("vmap", "map")  # how a step runs its members (train_step.batched_step)
 REDUCTIONS = ("paper", "original")  # how losses reduce over coordinates (losses.py)
 
 

@@ -9,7 +9,7 @@ import pytest
 import core_helpers
 from l2cds_jax import config as config_lib
 from l2cds_jax import model as model_lib
-from l2cds_jax import metrics, rundir, train
+from l2cds_jax import metrics, rundir, train, train_step
 from l2cds_jax.errors import UserError
 
 
@@ -19,9 +19,9 @@ def wedges():
 
 
 def _setup(config, datasets):
-  state, hp, kw = train.setup(config)
+  state, hp, kw = train_step.setup(config)
   scalers = {n: model_lib.Scaler.fit(d.s) for n, d in datasets.items()}
-  return state, train.scale_data(datasets, scalers), hp, kw
+  return state, train_step.scale_data(datasets, scalers), hp, kw
 
 
 def _leaves(tree):
@@ -56,7 +56,7 @@ def test_tensorboard_shows_the_loss_curves(wedges, tmp_path):
 
 def test_jitted_step_equals_unjitted(wedges):
   state, data, hp, kw = _setup(core_helpers.tiny_config(), wedges)
-  step = lambda st: train.batched_step(st, data, hp, **kw)
+  step = lambda st: train_step.batched_step(st, data, hp, **kw)
   jitted_state, jitted_metrics = jax.jit(step)(state)
   plain_state, plain_metrics = step(state)  # op by op: no outer jit, no fusion
   for a, b in zip(_leaves(jitted_state), _leaves(plain_state)):
@@ -135,7 +135,7 @@ def test_members_run_one_after_another_give_the_vmapped_numbers(wedges):
   assert kw["members_loop"] == "vmap"  # the default
   runs = {}
   for loop in ("vmap", "map"):
-    runs[loop] = train.make_chunk(5, **dict(kw, members_loop=loop))(jax.tree_util.tree_map(np.array, state), data, hp)
+    runs[loop] = train_step.make_chunk(5, **dict(kw, members_loop=loop))(jax.tree_util.tree_map(np.array, state), data, hp)
   for a, b in zip(_leaves(runs["vmap"]), _leaves(runs["map"])):
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
   assert not np.allclose(_leaves(runs["map"][0].params)[0], _leaves(state.params)[0])  # it trained
@@ -165,7 +165,7 @@ def test_workdir_refusals(wedges, tmp_path):
 
 
 def test_dynamics_schedule():
-  f = lambda step, start, ramp: float(train.dynamics_factor(step, start, ramp))
+  f = lambda step, start, ramp: float(train_step.dynamics_factor(step, start, ramp))
   assert [f(s, 3, 0) for s in (0, 2, 3, 10)] == [0.0, 0.0, 1.0, 1.0]
   assert [f(s, 2, 4) for s in (0, 1, 2, 3, 5, 9)] == pytest.approx([0.0, 0.0, 0.25, 0.5, 1.0, 1.0])
   assert f(0, 0, 0) == 1.0  # no warm-up: the paper's objective from the first step
@@ -180,13 +180,13 @@ def test_warmup_runs_without_dynamics_terms_first(wedges):
   plain = core_helpers.tiny_config()
   plain.members = [dict(name="run", seed=0, weights=dict(fd=0.0, pv=0.0))]
   _, _, hp0, kw0 = _setup(plain, wedges)
-  warm = jax.jit(lambda st: train.batched_step(st, data, hp, **kw))(state)[0]
-  zero = jax.jit(lambda st: train.batched_step(st, data, hp0, **kw0))(state)[0]
+  warm = jax.jit(lambda st: train_step.batched_step(st, data, hp, **kw))(state)[0]
+  zero = jax.jit(lambda st: train_step.batched_step(st, data, hp0, **kw0))(state)[0]
   for a, b in zip(_leaves(warm.params), _leaves(zero.params)):
     np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
   later = state.replace(step=state.step + 5)
-  warm = jax.jit(lambda st: train.batched_step(st, data, hp, **kw))(later)[0]
-  zero = jax.jit(lambda st: train.batched_step(st, data, hp0, **kw0))(later)[0]
+  warm = jax.jit(lambda st: train_step.batched_step(st, data, hp, **kw))(later)[0]
+  zero = jax.jit(lambda st: train_step.batched_step(st, data, hp0, **kw0))(later)[0]
   assert not all(np.allclose(a, b) for a, b in zip(_leaves(warm.params), _leaves(zero.params)))
 
 
@@ -199,7 +199,7 @@ def test_speed_term_can_follow_the_dynamics_schedule(wedges):
     config.loss.speed_with_dynamics = scheduled
     config.members = [dict(name="run", seed=0, weights=dict(weights or {}, speed=speed_weight))]
     state, data, hp, kw = _setup(config, wedges)
-    return jax.jit(lambda st: train.batched_step(st, data, hp, **kw))(state)[0]
+    return jax.jit(lambda st: train_step.batched_step(st, data, hp, **kw))(state)[0]
 
   scheduled = step(1.0, True)
   none = step(0.0, False, dict(fd=0.0, pv=0.0))
@@ -211,9 +211,9 @@ def test_speed_term_can_follow_the_dynamics_schedule(wedges):
 
 def test_cosine_schedule_decays_to_its_final_fraction():
   config = core_helpers.tiny_config(steps=100, lr_schedule="cosine", lr=1e-3, lr_final=0.1)
-  lr = train.learning_rate(config)
+  lr = train_step.learning_rate(config)
   assert float(lr(0)) == pytest.approx(1e-3) and float(lr(100)) == pytest.approx(1e-4)
-  assert train.learning_rate(core_helpers.tiny_config(lr=2e-4)) == pytest.approx(2e-4)
+  assert train_step.learning_rate(core_helpers.tiny_config(lr=2e-4)) == pytest.approx(2e-4)
 
 
 def test_holdout_episodes_are_not_trained_on_and_their_overlap_is_logged(wedges, tmp_path):
@@ -246,7 +246,7 @@ def test_decoder_lr_scale_scales_only_the_decoders_steps(wedges):
   deltas = []
   for config in (base, scaled):
     state, data, hp, kw = _setup(config, wedges)
-    after = jax.jit(lambda st: train.batched_step(st, data, hp, **kw))(state)[0]
+    after = jax.jit(lambda st: train_step.batched_step(st, data, hp, **kw))(state)[0]
     deltas.append(jax.tree_util.tree_map(lambda a, b: np.asarray(a - b), after.params, state.params))
   for part in ("encoders", "dynamics"):
     for a, b in zip(jax.tree_util.tree_leaves(deltas[0][part]), jax.tree_util.tree_leaves(deltas[1][part])):
@@ -262,9 +262,9 @@ def test_nn_trim_reaches_the_step(wedges):
   state, data, hp, kw = _setup(config, wedges)
   assert kw["nn_trim"] == 0.0 and kw["speed_systems"] == "all"
   config.loss.nn_trim, config.loss.speed_systems = 0.25, "first"
-  assert train.step_kwargs(config)["nn_trim"] == 0.25
-  assert train.step_kwargs(config)["speed_systems"] == "first"
-  step = lambda trim: jax.jit(lambda st: train.batched_step(st, data, hp, **dict(kw, nn_trim=trim))[1])(state)
+  assert train_step.step_kwargs(config)["nn_trim"] == 0.25
+  assert train_step.step_kwargs(config)["speed_systems"] == "first"
+  step = lambda trim: jax.jit(lambda st: train_step.batched_step(st, data, hp, **dict(kw, nn_trim=trim))[1])(state)
   plain, trimmed = step(0.0), step(0.25)
   assert float(trimmed["nn"][0]) < float(plain["nn"][0])
   for k in ("ae", "fd", "pv"):
