@@ -197,11 +197,17 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
     rundir.write_text(workdir / "config.json", config_lib.to_json(config, runtime=sharding.describe(mesh)))
   sharding.barrier("written")
   data = train_step.scale_data(datasets, scalers, mesh)
+  t = config.train
   mngr = rundir.checkpointer(workdir)
+  checkpoints = Checkpoints(mngr, int(t.checkpoint_every), int(t.steps), last_saved=done or None)
+  log = MetricsLog(workdir, mems, _holdout_monitor(spec, scalers, held), int(t.eval_every), int(t.steps), writer)
+  callbacks = (FiniteCheck(mems, workdir, checkpoints), log, checkpoints,
+               lambda step, *_: _on_chunk(step))
   try:
-    state = _loop(config, workdir, state, data, hp, kw, mems, mngr, done,
-                  _holdout_monitor(spec, scalers, held), progress)
+    state = loop(state, data, hp, kw, steps=int(t.steps), log_every=int(t.log_every), done=done,
+                 callbacks=callbacks, progress=progress)
   finally:
+    log.close()
     mngr.close()
   # The final codes' reference for outlier scores (outliers.py); only a finished run has one
   # that matches its last checkpoint.
@@ -212,49 +218,84 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   return state
 
 
-def _loop(config, workdir, state, data, hp, kw, mems, mngr, done, monitor, progress):
-  """Runs chunks of train.log_every steps to train.steps, logging and checkpointing; returns
-  the final state."""
-  t = config.train
+def loop(state, data, hp, kw, *, steps, log_every, done=0, callbacks=(), progress=True):
+  """Runs the jitted step (train_step.make_chunk) in chunks of `log_every` steps from step
+  `done` to `steps`, and after each chunk every callback(done, state, metrics) in turn, with the
+  chunk's per-member mean metrics on the host; returns the final state. IO lives in the
+  callbacks (a callback that raises stops the run)."""
   chunks = {}
-  writer = sharding.is_writer()
-  curves = rundir.Curves(workdir) if writer else None
-  bar = tqdm(total=int(t.steps), initial=done, disable=not progress, unit="step", dynamic_ncols=True)
-  start = time.time()
-  last_saved = done or None  # the checkpoint a resume started from
+  bar = tqdm(total=int(steps), initial=done, disable=not progress, unit="step", dynamic_ncols=True)
   try:
-    while done < t.steps:
-      n = min(int(t.log_every) - done % int(t.log_every), int(t.steps) - done)
+    while done < steps:
+      n = min(log_every - done % log_every, steps - done)
       if n not in chunks:
         chunks[n] = train_step.make_chunk(n, **kw)
       state, metrics = chunks[n](state, data, hp)
-      metrics, finite = sharding.to_host((metrics, _params_finite(state.params)))  # one transfer
+      metrics = sharding.to_host(metrics)
       done += n
-      bad = [m.name for i, m in enumerate(mems) if not (np.isfinite(metrics["loss"][i]) and finite[i])]
-      if bad:
-        where = (f"step {last_saved} in {workdir / rundir.CHECKPOINT_DIR}" if last_saved is not None
-                 else "none saved yet")
-        raise UserError(f"loss became non-finite by step {done} (member(s) {', '.join(bad)}); "
-                        f"stopped; last good checkpoint: {where}")
-      line = {"step": done, "wall_s": round(time.time() - start, 3), "members": {
-          m.name: {k: float(v[i]) for k, v in metrics.items()} for i, m in enumerate(mems)}}
-      if monitor is not None and (done % int(t.eval_every) == 0 or done == t.steps):
-        for m, acc in zip(mems, monitor(state.params)):
-          line["members"][m.name]["holdout_knn"] = acc
-      if writer:
-        rundir.append_metrics(workdir, line)
-        curves.write(done, line["members"])
+      for callback in callbacks:
+        callback(done, state, metrics)
       bar.update(n)
       bar.set_postfix(loss=f"{float(np.mean(metrics['loss'])):.4g}")
-      if done % int(t.checkpoint_every) == 0 or done == t.steps:
-        rundir.save(mngr, state, done)
-        last_saved = done
-      _on_chunk(done)
   finally:
     bar.close()
-    if curves is not None:
-      curves.close()
   return state
+
+
+class Checkpoints:
+  """Callback: an orbax checkpoint every `every` steps and at the last one."""
+
+  def __init__(self, mngr, every, steps, last_saved=None):
+    self.mngr, self.every, self.steps = mngr, every, steps
+    self.last_saved = last_saved  # the step of the newest checkpoint (a resume's start)
+
+  def __call__(self, done, state, metrics):
+    if done % self.every == 0 or done == self.steps:
+      rundir.save(self.mngr, state, done)
+      self.last_saved = done
+
+
+class FiniteCheck:
+  """Callback: stops the run with a UserError when a member's loss or parameters turned
+  non-finite, naming the members and the last good checkpoint."""
+
+  def __init__(self, mems, workdir, checkpoints):
+    self.mems, self.workdir, self.checkpoints = mems, workdir, checkpoints
+
+  def __call__(self, done, state, metrics):
+    finite = sharding.to_host(_params_finite(state.params))
+    bad = [m.name for i, m in enumerate(self.mems) if not (np.isfinite(metrics["loss"][i]) and finite[i])]
+    if bad:
+      last = self.checkpoints.last_saved
+      where = f"step {last} in {self.workdir / rundir.CHECKPOINT_DIR}" if last is not None else "none saved yet"
+      raise UserError(f"loss became non-finite by step {done} (member(s) {', '.join(bad)}); "
+                      f"stopped; last good checkpoint: {where}")
+
+
+class MetricsLog:
+  """Callback: a line of metrics.jsonl and a TensorBoard point per chunk (this process writes
+  when `writer`), with the held-out k-NN accuracy (`monitor`) every `eval_every` steps and at
+  the last one. close() when done."""
+
+  def __init__(self, workdir, mems, monitor, eval_every, steps, writer):
+    self.workdir, self.mems, self.monitor = workdir, mems, monitor
+    self.eval_every, self.steps, self.writer = eval_every, steps, writer
+    self.curves = rundir.Curves(workdir) if writer else None
+    self.start = time.time()
+
+  def __call__(self, done, state, metrics):
+    line = {"step": done, "wall_s": round(time.time() - self.start, 3), "members": {
+        m.name: {k: float(v[i]) for k, v in metrics.items()} for i, m in enumerate(self.mems)}}
+    if self.monitor is not None and (done % self.eval_every == 0 or done == self.steps):
+      for m, acc in zip(self.mems, self.monitor(state.params)):
+        line["members"][m.name]["holdout_knn"] = acc
+    if self.writer:
+      rundir.append_metrics(self.workdir, line)
+      self.curves.write(done, line["members"])
+
+  def close(self):
+    if self.curves is not None:
+      self.curves.close()
 
 
 # ---------------------------------------------------------------------------------------------
