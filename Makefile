@@ -27,7 +27,7 @@ test-slow: $(STAMP)
 	$(PY) -m pytest -m slow
 
 train-walker-ostrich: $(STAMP)
-	$(PY) -m l2cds_jax.pipeline walker_ostrich --workdir $(or $(WORKDIR),runs/walker_ostrich) $(SCALE)
+	$(PY) -m l2cds_jax.pipeline walker_ostrich --workdir $(or $(WORKDIR),runs/walker_ostrich) $(SCALE) --publish
 
 bench: $(STAMP)
 	$(PY) benchmarks/collect.py
@@ -39,7 +39,7 @@ clean-venv:
 
 # The wedges experiment (paper appendix C): writes runs/wedges/ and docs/wedges.png.
 wedges: $(STAMP)
-	$(PY) -m l2cds_jax.pipeline wedges --workdir $(or $(WORKDIR),runs/wedges) $(SCALE)
+	$(PY) -m l2cds_jax.pipeline wedges --workdir $(or $(WORKDIR),runs/wedges) $(SCALE) --publish
 	cp $(or $(WORKDIR),runs/wedges)/plots/wedges.png docs/wedges.png
 
 bench-train: $(STAMP)
@@ -59,7 +59,7 @@ bench-ppo: $(STAMP)
 	$(PY) benchmarks/ppo_env.py
 
 train-walker-pendulum: $(STAMP)
-	$(PY) -m l2cds_jax.pipeline walker_pendulum --workdir $(or $(WORKDIR),runs/walker_pendulum) $(SCALE)
+	$(PY) -m l2cds_jax.pipeline walker_pendulum --workdir $(or $(WORKDIR),runs/walker_pendulum) $(SCALE) --publish
 
 # Systems of another tempo: walker2d (20 steps a cycle) <-> pendulum16 and pendulum25, each with
 # and without the per-system tempo (model.tempo), on the walker <-> pendulum recipe; collects what
@@ -70,10 +70,10 @@ train-walker-pendulum-tempo: $(STAMP)
 	  tempo16_plain tempo16 tempo25_plain tempo25
 
 train-walker-ostrich-pendulum: $(STAMP)
-	$(PY) -m l2cds_jax.pipeline walker_ostrich_pendulum --workdir $(or $(WORKDIR),runs/walker_ostrich_pendulum) $(SCALE)
+	$(PY) -m l2cds_jax.pipeline walker_ostrich_pendulum --workdir $(or $(WORKDIR),runs/walker_ostrich_pendulum) $(SCALE) --publish
 
 ablation: $(STAMP)
-	$(PY) -m l2cds_jax.pipeline ablation --workdir $(or $(WORKDIR),runs/ablation) $(SCALE)
+	$(PY) -m l2cds_jax.pipeline ablation --workdir $(or $(WORKDIR),runs/ablation) $(SCALE) --publish
 
 # Walking policies for the bipeds (brax PPO on native MuJoCo, two stages: walking, then the
 # protocol's pushes), from scratch, then their evaluation on MJX without pushes

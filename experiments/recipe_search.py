@@ -119,9 +119,12 @@ VARIANTS.update({
     # The main pair's FD/PV weights (1e3, against the pendulum experiment's 1).
     "wp_original_warmup_fdpv1e3": {**WP_RECIPE, "loss.weights.fd": 1e3, "loss.weights.pv": 1e3},
     # Round 8: at latent 4 walker -> pendulum is bounded by the pendulum's own reconstruction
-    # (PLP 1.8x the floor): σ 0.1 on the decoders' inputs is large against a 2-D state's detail.
+    # (PLP 1.8x the floor): is σ 0.1 on the decoders' inputs large against a 2-D state's detail?
     "wp_latent4_noise0.02": {**WP_RECIPE, "model.latent_dim": 4, "loss.noise": 0.02},
-    "wp_latent4_noise5e-3": {**WP_RECIPE, "model.latent_dim": 4, "loss.noise": 5e-3},
+    # σ 0.02 was far worse (3.96x / 1.41x, R 0.66 / 0.64): the noise is what smooths the
+    # pendulum's codes. Larger, or the AE weighed more instead.
+    "wp_latent4_noise0.2": {**WP_RECIPE, "model.latent_dim": 4, "loss.noise": 0.2},
+    "wp_latent4_ae5": {**WP_RECIPE, "model.latent_dim": 4, "loss.weights.ae": 5.0},
 })
 # Systems of another tempo (issue: the paper's first limitation): the walker's 20-step cycle
 # against pendulums of 16 and 25 steps per cycle, with and without the per-system tempo

@@ -8,10 +8,11 @@ workdir and is skipped when its output is already there, so an interrupted run c
 it stopped and nothing finished is redone or lost; `--force` starts the workdir over, removing
 only what the pipeline wrote there (the workdir's manifest, .pipeline-manifest, lists it).
 A stage is done only when all its outputs are there and whole; one that runs again makes every
-later one run again.
+later one run again. Stages hand their results to later ones as values; artefacts.py names the
+files. `--publish` (the make targets pass it) then copies the small results into
+experiments/results/; without it a run writes nothing outside its workdir.
 """
 
-import argparse
 import contextlib
 import hashlib
 import json
@@ -24,8 +25,9 @@ import zipfile
 import jax
 import numpy as np
 
-from l2cds_jax import cache, collect, correspond, dataset, errors, evaluate, export, paths, rundir
-from l2cds_jax import protocol, render, sharding, systems, tables, train, wedges_experiment
+from l2cds_jax import cache, cli, collect, correspond, dataset, errors, evaluate, export, paths
+from l2cds_jax import protocol, render, rundir, sharding, systems, tables, train, wedges_experiment
+from l2cds_jax.artefacts import Analysis, Files, save_json
 from l2cds_jax import config as config_lib
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
@@ -33,21 +35,11 @@ from l2cds_jax.policies.resolve import resolve_policy
 
 EXPERIMENTS = ("walker_ostrich", "walker_pendulum", "walker_ostrich_pendulum", "ablation", "wedges")
 ROLLOUT_STEPS = 200
+ABLATION_TABLE = "ablation_walker_ostrich.md"  # experiments/results/: the published ablation table
 
 
 def log(msg):
   print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
-
-
-def write_text(path, text):
-  rundir.write_text(path, text)
-
-
-def save_array(path, **arrays):
-  """One array (.npy, under the key "a") or several (.npz), written atomically."""
-  with paths.atomic_path(path, force=True) as tmp:
-    with open(tmp, "wb") as f:
-      np.save(f, arrays["a"]) if path.suffix == ".npy" else np.savez(f, **arrays)
 
 
 MANIFEST = ".pipeline-manifest"
@@ -83,7 +75,7 @@ class Manifest:
     names = self.names | (self._names() - self.found)
     if names != self.names or not self.path.is_file():
       self.names = names
-      write_text(self.path, "".join(f"{n}\n" for n in sorted(names)))
+      rundir.write_text(self.path, "".join(f"{n}\n" for n in sorted(names)))
 
 
 def intact(files):
@@ -102,24 +94,20 @@ def intact(files):
   return True
 
 
-def stage_outputs(config, workdir):
+def stage_outputs(config, files):
   """{stage: the files that make it done}, for the stages after training, in their order."""
   from l2cds_jax import analysis  # scipy (~0.4 s of import): not for a refused command line
 
-  keys = [f"{src}_{dst}" for src, dst in analysis.ordered_pairs(config.systems)]
-  a, target = config.systems[0], "_".join(config.systems[1:])
-  plots, videos = workdir / "plots", workdir / "videos"
-  out = {"evaluate": [workdir / "eval.json"]}
+  keys = [f"{src}>{dst}" for src, dst in analysis.ordered_pairs(config.systems)]
+  out = {"evaluate": [files.eval]}
+  if config.outputs.figures:  # before the analysis, which decodes its latent rollout
+    out["export"] = [files.latents]
   if config.outputs.figures or config.outputs.ablation_table:
-    out["analysis"] = ([workdir / "analysis.json"] + [workdir / f"phase_offsets_{k}.npy" for k in keys]
-                       + [workdir / f"perturbation_{k}.npz" for k in keys])
+    out["analysis"] = files.analysis_outputs(keys)
   if config.outputs.figures:
-    out["export"] = [workdir / "latents.npz"]
-    out["figures"] = [*(plots / f for f in ("latent_pca.png", "perturbation.png", "phase_offsets.png",
-                                            "latent_rollout.png", f"{a}_to_{target}.png")),
-                      videos / "latent_rollout.mp4", videos / f"{a}_to_{target}.mp4", plots / "DONE"]
+    out["figures"] = files.figures(tuple(config.systems))
   if config.outputs.mirror:
-    out["mirror"] = [workdir / "mirror.json", plots / "wedges.png"]
+    out["mirror"] = [files.mirror, files.mirror_plot]
   return out
 
 
@@ -163,20 +151,19 @@ def fingerprint(config):
   return hashlib.sha1(config_lib.dict_to_json(d).encode()).hexdigest()[:12]
 
 
-def check_provenance(name, workdir, config, policies):
+def check_provenance(name, files, config, policies):
   """Records what a workdir is made of (experiment, scale, the config's fingerprint, policies);
   refuses to reuse one made otherwise, since every stage reuses the outputs it finds."""
   digest = fingerprint(config)
   wanted = {"experiment": name, "scale": config.scale, "config": digest,
             "policies": dict(sorted(policies.items()))}
-  record = workdir / "pipeline.json"
-  if record.exists():
-    had = rundir.read_json(record, "the pipeline's record of this workdir")
+  if files.record.exists():
+    had = rundir.read_json(files.record, "the pipeline's record of this workdir")
     if had != wanted:
-      raise UserError(f"{workdir} was made with {json.dumps(had)}, not {json.dumps(wanted)}; "
+      raise UserError(f"{files.root} was made with {json.dumps(had)}, not {json.dumps(wanted)}; "
                       "pass --force to start it over, or choose another --workdir")
   else:
-    write_text(record, json.dumps(wanted, indent=1) + "\n")
+    rundir.write_text(files.record, json.dumps(wanted, indent=1) + "\n")
 
 
 def _reusable_data(path, system):
@@ -190,20 +177,19 @@ def _reusable_data(path, system):
     return None
 
 
-def stage_data(config, workdir, policies):
+def stage_data(config, files, policies):
   """{(system, split): Dataset} for splits train and test, collected or reused."""
-  d = config.data
   out = {}
   for i, name in enumerate(config.systems):
     system = systems.get(name)
     policy, policy_name = resolve_policy(system, policies.get(name))
     for split in ("train", "test"):
-      path = workdir / "data" / f"{name}_{split}.npz"
+      path = files.data(name, split)
       reused = _reusable_data(path, system)
       if reused is not None:
         log(f"data: reusing {path}")
       else:
-        plan = protocol.for_split(d, split, index=i)
+        plan = protocol.for_split(config.data, split, index=i)
         log(f"data: collecting {name} {split} ({plan.episodes} episodes x {plan.horizon} steps, seed {plan.seed})")
         collected = collect.collect(system, policy, plan, policy_name=policy_name)
         if sharding.is_writer():
@@ -223,8 +209,9 @@ def stage_data(config, workdir, policies):
   return out
 
 
-def stage_train(config, workdir, data):
-  model_dir = workdir / "model"
+def stage_train(config, files, data):
+  """The trained run's directory, and whether it was trained now (not reused)."""
+  model_dir = files.model
   same_data = _trained_on(model_dir, {n: data[n, "train"] for n in config.systems})
   steps = rundir.checkpoint_steps(model_dir)
   if (model_dir / "DONE").is_file() and same_data and steps:
@@ -241,7 +228,7 @@ def stage_train(config, workdir, data):
               resume=resume, force=not resume)
   log(f"train: {time.time() - start:.0f} s")
   if sharding.is_writer():
-    write_text(model_dir / "DONE", "")
+    rundir.write_text(model_dir / "DONE", "")
   return model_dir, True
 
 
@@ -254,27 +241,31 @@ def _trained_on(model_dir, datasets):
   return all(saved.get(n) == train._fingerprint(d) for n, d in datasets.items())
 
 
-def stage_evaluate(config, workdir, run, data, plan):
-  out = workdir / "eval.json"
-  if not plan.reuse("evaluate"):
-    log("evaluate: MSNN of every path, sampling floors, latent overlap")
-    result = evaluate.evaluate(run, {n: data[n, "test"].s for n in config.systems},
-                               references={n: data[n, "train"].s for n in config.systems})
-    write_text(out, json.dumps(result, indent=1))
-  return rundir.read_json(out, "the evaluation")
+def stage_evaluate(config, files, run, data, plan):
+  """eval.json: MSNN of every path with the sampling floors, and the latent overlap."""
+  if plan.reuse("evaluate"):
+    return rundir.read_json(files.eval, "the evaluation")
+  log("evaluate: MSNN of every path, sampling floors, latent overlap")
+  result = evaluate.evaluate(run, {n: data[n, "test"].s for n in config.systems},
+                             references={n: data[n, "train"].s for n in config.systems})
+  save_json(files.eval, result)
+  return result
 
 
-def stage_analysis(config, workdir, run, data, plan):
+def stage_analysis(config, files, run, data, latents, plan):
   """Phase consistency (every member), the appendix-B perturbation regression (member 0) for
-  every ordered pair of systems, and the gait of member 0's decoded latent rollout."""
+  every ordered pair of systems, and the gait of member 0's decoded latent rollout (from
+  `latents`, the export's arrays; computed here when None). An Analysis."""
   from l2cds_jax import analysis  # scipy: as in stage_outputs
 
-  out = workdir / "analysis.json"
   if plan.reuse("analysis"):
-    return rundir.read_json(out, "the analysis")
+    return Analysis.load(files)
+  if latents is None:
+    latents = export_arrays(config, run, data)
   log("analysis: phase consistency, perturbation regression, latent rollout gait")
   tests = {n: data[n, "test"] for n in config.systems}
-  result = {"phase": {}, "perturbation": {}, "rollout": {}}
+  result = Analysis(summary={"phase": {}, "perturbation": {}, "rollout": {}}, phase_offsets={},
+                    perturbation={})
   for src, dst in analysis.ordered_pairs(config.systems):
     key = f"{src}>{dst}"
     per_member = {}
@@ -283,67 +274,66 @@ def stage_analysis(config, workdir, run, data, plan):
                                    tests[dst].phase, member=i)
       per_member[m.name] = {**analysis.phase_consistency(off), "group": m.group}
       if i == 0:
-        save_array(workdir / f"phase_offsets_{src}_{dst}.npy", a=off)
-    result["phase"][key] = per_member
+        result.phase_offsets[key] = off
+    result.summary["phase"][key] = per_member
     reg = analysis.perturbation_regression(
         run, src, dst, tests[src].s, push_index_source=systems.get(src).push_index,
         push_index_target=systems.get(dst).push_index,
         width=protocol.Protocol().resolved(systems.get(src)).push_scale or 1.0)
-    save_array(workdir / f"perturbation_{src}_{dst}.npz", x=reg.pop("x"), y=reg.pop("y"))
-    result["perturbation"][key] = reg
-  start = config.systems[0]
-  lat = export.export(run, {n: tests[n].s for n in config.systems}, ROLLOUT_STEPS, start)
-  result["rollout"] = {"start": f"{start}:0", "steps": ROLLOUT_STEPS, "systems": {
-      n: analysis.rollout_gait(lat[f"rollout_{n}"], tests[n].state_names, tests[n].s,
+    result.perturbation[key] = {"x": reg.pop("x"), "y": reg.pop("y")}
+    result.summary["perturbation"][key] = reg
+  result.summary["rollout"] = {"start": f"{config.systems[0]}:0", "steps": ROLLOUT_STEPS, "systems": {
+      n: analysis.rollout_gait(latents[f"rollout_{n}"], tests[n].state_names, tests[n].s,
                                cycle_steps=systems.cycle_steps(n))
       for n in config.systems}}
-  write_text(out, json.dumps(result, indent=1))
+  result.save(files)
   return result
 
 
-def stage_export(config, workdir, run, data, plan):
-  out = workdir / "latents.npz"
-  if not plan.reuse("export"):
-    log(f"export: latent codes of the test states and a {ROLLOUT_STEPS}-step latent rollout")
-    arrays = export.export(run, {n: data[n, "test"].s for n in config.systems}, ROLLOUT_STEPS,
-                           config.systems[0])
-    with paths.atomic_path(out, force=True) as tmp:
-      with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-  return out
+def export_arrays(config, run, data):
+  """The latent codes of the test states and a latent rollout from the first system's first
+  test state, decoded into every system (export.py)."""
+  return export.export(run, {n: data[n, "test"].s for n in config.systems}, ROLLOUT_STEPS,
+                       config.systems[0])
 
 
-def stage_figures(config, workdir, run, data, evaluation, result, plan):
+def stage_export(config, files, run, data, plan):
+  """export_arrays, written to latents.npz (read back when reused)."""
+  if plan.reuse("export"):
+    with np.load(files.latents) as z:
+      return dict(z)
+  log(f"export: latent codes of the test states and a {ROLLOUT_STEPS}-step latent rollout")
+  arrays = export_arrays(config, run, data)
+  with paths.atomic_path(files.latents, force=True) as tmp:
+    with open(tmp, "wb") as f:
+      np.savez(f, **arrays)
+  return arrays
+
+
+def stage_figures(config, files, run, data, evaluation, result, latents, plan):
   from l2cds_jax import viz  # matplotlib (~0.5 s of import): only when figures are drawn
 
-  plots = workdir / "plots"
+  plots = files.plots
   if plan.reuse("figures"):
     return
   plots.mkdir(parents=True, exist_ok=True)
   log("figures: latent field, perturbation, phase offsets, filmstrips, videos")
   params = rundir.member_params(run, 0)
-  lat = np.load(workdir / "latents.npz")
   names = tuple(config.systems)
-  codes = {n: lat[f"z_{n}"] for n in names}
+  codes = {n: latents[f"z_{n}"] for n in names}
   field = jax.jit(lambda z: model_lib.dynamics(run.spec, params, z))
   knn = evaluation["latent_overlap"]["members"][run.members[0].name]
-  viz.plot_latent(codes, lat["rollout_z"], field, plots / "latent_pca.png", knn_accuracy=knn)
-  regs = {}
-  for key in result["perturbation"]:
-    src, dst = key.split(">")
-    xy = np.load(workdir / f"perturbation_{src}_{dst}.npz")
-    regs[key] = {**result["perturbation"][key], "x": xy["x"], "y": xy["y"]}
+  viz.plot_latent(codes, latents["rollout_z"], field, plots / "latent_pca.png", knn_accuracy=knn)
+  regs = {key: {**result.summary["perturbation"][key], **xy} for key, xy in result.perturbation.items()}
   viz.plot_perturbation(regs, plots / "perturbation.png")
-  viz.plot_phase_offsets({key: np.load(workdir / f"phase_offsets_{key.replace('>', '_')}.npy")
-                          for key in result["phase"]}, plots / "phase_offsets.png")
+  viz.plot_phase_offsets(result.phase_offsets, plots / "phase_offsets.png")
   # Appendix A: the latent rollout decoded into every system.
   frames = min(60, int(config.outputs.video_frames))
-  decoded = {n: viz.render_states(systems.get(n), lat[f"rollout_{n}"][:frames]) for n in names}
+  decoded = {n: viz.render_states(systems.get(n), latents[f"rollout_{n}"][:frames]) for n in names}
   render.save_filmstrip([decoded[n][::6][:10] for n in names], plots / "latent_rollout.png",
                         labels=[f"t={t}" for t in range(0, frames, 6)], row_labels=list(names))
-  videos = workdir / "videos"
-  videos.mkdir(exist_ok=True)
-  render.save_video(viz.side_by_side([decoded[n] for n in names]), videos / "latent_rollout.mp4")
+  files.videos.mkdir(exist_ok=True)
+  render.save_video(viz.side_by_side([decoded[n] for n in names]), files.videos / "latent_rollout.mp4")
   # Qualitative: the first system under its policy, with pushes, beside its correspondences.
   a = names[0]
   test = data[a, "test"]
@@ -352,89 +342,57 @@ def stage_figures(config, workdir, run, data, evaluation, result, plan):
                             + [viz.render_states(systems.get(b), correspond.correspond(run, a, b, s_src))
                                for b in names[1:]])
   target = "_".join(names[1:])
-  render.save_video(frames, videos / f"{a}_to_{target}.mp4")
+  render.save_video(frames, files.videos / f"{a}_to_{target}.mp4")
   shown = list(range(0, min(len(frames), 100), 10))
   render.save_filmstrip(frames[shown], plots / f"{a}_to_{target}.png", labels=[f"t={t}" for t in shown])
-  write_text(plots / "DONE", "")
+  rundir.write_text(files.figures_done, "")
 
 
-def stage_ablation_table(config, workdir, run, data, evaluation, result):
-  """Writes the ablation table into the workdir and, for a real run, into experiments/results/."""
+def stage_ablation_table(config, files, run, data, evaluation, result):
+  """The ablation table (tables.py), written into the workdir; returns its text."""
   n_train = {n: len(data[n, "train"]) for n in config.systems}
-  note = (f"Measured by `make ablation` (scale `{config.scale}`): {len(run.members)} members in one "
-          f"vmapped program, {run.step} steps at batch {config.train.batch_size}, "
-          f"{', '.join(f'{v} {k} transitions' for k, v in n_train.items())}; MSNN on n = "
-          f"{evaluation['n']} test states (seed {config.data.test_seed}), mean ± std over seeds; "
-          "a cross path's floor is the MSNN between the target's test set and as many of its "
-          "training states; R is the phase consistency of each cross projection (1 = constant "
-          "timing); 5-NN is the accuracy of telling the systems apart from their test codes "
-          "(0.5 = fused, 1 = disjoint).")
-  text = tables.ablation_markdown(evaluation, result, note)
-  write_text(workdir / "ablation.md", text)
-  if config.scale != "smoke":
-    target = paths.EXPERIMENTS_DIR / "results" / "ablation_walker_ostrich.md"
-    write_text(target, text)
-    log(f"table: wrote {target.relative_to(paths.REPO_DIR)}")
+  text = tables.ablation_markdown(evaluation, result.summary, tables.ablation_note(
+      config.scale, len(run.members), run.step, config.train.batch_size, n_train, evaluation["n"],
+      config.data.test_seed))
+  rundir.write_text(files.ablation, text)
   print(text)
+  return text
 
 
-def stage_mirror(config, workdir, run, data, plan):
+def stage_mirror(config, files, run, data, plan):
   """The wedges' true correspondence is the mirror map: score every member against it."""
-  out = workdir / "mirror.json"
   if plan.reuse("mirror"):
-    return rundir.read_json(out, "the mirror score")
+    return rundir.read_json(files.mirror, "the mirror score")
   a, b = config.systems
   result = wedges_experiment.score(run, data[a, "train"], data[b, "train"], data[a, "test"].s,
-                                   data[b, "test"].s, workdir / "plots" / "wedges.png")
-  write_text(out, json.dumps(result, indent=1))
+                                   data[b, "test"].s, files.mirror_plot)
+  save_json(files.mirror, result)
   return result
 
 
 def publish(name, workdir):
-  """Copies the small results (figures, JSON, summary) to experiments/results/NAME/, where they
-  are committed; datasets, checkpoints and videos stay in the workdir."""
+  """Copies a finished run's small results (figures, JSON, summary; the ablation table) to
+  experiments/results/, where they are committed; datasets, checkpoints and videos stay in the
+  workdir. Only on request (--publish): a run never writes into the source tree by itself."""
+  files = Files(workdir)
+  if not files.summary.is_file():
+    raise UserError(f"{files.root}: no finished pipeline run to publish (no {files.summary.name})")
+  scale = rundir.read_json(files.record, "the pipeline's record of this workdir").get("scale")
+  if scale == "smoke":
+    raise UserError(f"{files.root}: a smoke run (a test of the pipeline, not a result) is not published")
   target = paths.EXPERIMENTS_DIR / "results" / name
   target.mkdir(parents=True, exist_ok=True)
-  for src in [workdir / "eval.json", workdir / "analysis.json", workdir / "mirror.json",
-              workdir / "summary.txt", *sorted((workdir / "plots").glob("*.png"))]:
+  for src in [files.eval, files.analysis, files.mirror, files.summary, *sorted(files.plots.glob("*.png"))]:
     if src.exists():
       shutil.copyfile(src, target / src.name)
-  log(f"published figures and results to {target.relative_to(paths.REPO_DIR)}")
-
-
-def summary(config, workdir, data, evaluation, result):
-  lines = [f"== {workdir.name} (scale {config.scale}, {evaluation['step']} training steps) =="]
-  for n in config.systems:
-    meta = data[n, "train"].meta
-    lines.append(f"data {n}: {meta['episodes']} episodes x {meta['horizon']} steps, policy "
-                 f"{meta['policy']}, {meta.get('fallen_episodes', 0)} episodes fell"
-                 + (" (reset, not recorded)" if meta.get("reset_on_fall") else ""))
-  lines.append(f"MSNN (raw state space, n={evaluation.get('n')}), mean ± std over members"
-               " (cross paths: / the target's sampling floor):")
-  for key, v in evaluation["paths"].items():
-    tail = f"   floor {v['floor']:.3f}, ratio {v['ratio']:.2f}" if "ratio" in v else ""
-    lines.append(f"  {key:<32} {v['mean']:8.3f} ± {v['std']:.3f}{tail}")
-  lo = evaluation["latent_overlap"]
-  lines.append(f"latent {lo['k']}-NN accuracy: {lo['mean']:.3f} (chance {lo['chance']:.2f} = fused, 1 = disjoint)")
-  for key, members in result.get("phase", {}).items():
-    rs = [m["R"] for m in members.values()]
-    lines.append(f"phase consistency {key}: R = {np.mean(rs):.3f} (1 = constant timing)")
-  for key, r in result.get("perturbation", {}).items():
-    w = r["within_state"]
-    lines.append(f"perturbation {key}: within-state slope {w['beta']:.3f} (p = {w['p']:.1e}, "
-                 f"{w['n_states']} states); pooled beta = {r['no_intercept']['beta']:.3f}, "
-                 f"beta1 = {r['intercept']['beta1']:.3f}")
-  for n, g in result.get("rollout", {}).get("systems", {}).items():
-    extra = "".join(f", {k} {g[k]:.2f}" for k in ("mean_vx", "min_height") if k in g)
-    lines.append(f"latent rollout decoded into {n}: period {g['period']:.1f} steps, amplitude "
-                 f"{g['amplitude']:.2f} of the data's{extra}")
-  text = "\n".join(lines)
-  write_text(workdir / "summary.txt", text + "\n")
-  print(text)
+  if files.ablation.is_file():
+    shutil.copyfile(files.ablation, paths.EXPERIMENTS_DIR / "results" / ABLATION_TABLE)
+  log(f"published figures and results to {paths.display(target)}")
 
 
 def run_experiment(name, workdir, scale="cpu", force=False, policies=None):
-  """Runs experiment `name` (a config in experiments/) at `scale` into `workdir`."""
+  """Runs experiment `name` (a config in experiments/) at `scale` into `workdir`; returns
+  (the evaluation, the analysis summary) of the trained run."""
   if name not in EXPERIMENTS:
     raise UserError(f"unknown experiment {name!r}; known: {', '.join(EXPERIMENTS)}")
   config = config_lib.validate(config_lib.load(name, scale))
@@ -443,18 +401,18 @@ def run_experiment(name, workdir, scale="cpu", force=False, policies=None):
     if system not in config.systems:
       raise UserError(f"--policy {system}=...: {system!r} is not a system of {name} "
                       f"({', '.join(config.systems)})")
-  workdir = pathlib.Path(workdir)
+  files = Files(workdir)
   writer = sharding.is_writer()
-  stale = _claim(workdir, force) if writer else []
-  with paths.locked(workdir, "pipeline run") if writer else contextlib.nullcontext():
+  stale = _claim(files.root, force) if writer else []
+  with paths.locked(files.root, "pipeline run") if writer else contextlib.nullcontext():
     paths.remove(stale)
-    manifest = Manifest(workdir) if writer else None
+    manifest = Manifest(files.root) if writer else None
     try:
       if writer:
-        check_provenance(name, workdir, config, policies)
+        check_provenance(name, files, config, policies)
         manifest.record()
       sharding.barrier("workdir")
-      return _stages(name, config, workdir, policies, manifest)
+      return _stages(config, files, policies, manifest)
     finally:
       if writer:
         manifest.record()
@@ -470,47 +428,44 @@ def _claim(workdir, force):
                          hint="it holds no pipeline run (no pipeline.json); choose a new or empty --workdir")
 
 
-def _stages(name, config, workdir, policies, manifest):
+def _stages(config, files, policies, manifest):
   def record():
     if manifest is not None:
       manifest.record()
 
   start = time.time()
-  data = stage_data(config, workdir, policies)
+  data = stage_data(config, files, policies)
   record()
-  model_dir, retrained = stage_train(config, workdir, data)
+  model_dir, retrained = stage_train(config, files, data)
   record()
   if not sharding.is_writer():  # the other processes' share ends with training
     return None, None
   run = rundir.load_run(model_dir)
-  plan = Plan(stage_outputs(config, workdir), retrained)
-  evaluation = stage_evaluate(config, workdir, run, data, plan)
-  result = {}
+  plan = Plan(stage_outputs(config, files), retrained)
+  evaluation = stage_evaluate(config, files, run, data, plan)
+  result = None
   if config.outputs.figures or config.outputs.ablation_table:
-    result = stage_analysis(config, workdir, run, data, plan)
-  if config.outputs.figures:
-    stage_export(config, workdir, run, data, plan)
-    record()
-    stage_figures(config, workdir, run, data, evaluation, result, plan)
-  if config.outputs.ablation_table:
-    stage_ablation_table(config, workdir, run, data, evaluation, result)
+    latents = None  # the export's arrays, which the analysis decodes; written with the figures
+    if config.outputs.figures:
+      latents = stage_export(config, files, run, data, plan)
+      record()
+    result = stage_analysis(config, files, run, data, latents, plan)
+    if config.outputs.figures:
+      stage_figures(config, files, run, data, evaluation, result, latents, plan)
+    if config.outputs.ablation_table:
+      stage_ablation_table(config, files, run, data, evaluation, result)
+  summary = dict(result.summary) if result is not None else {}
   if config.outputs.mirror:
-    result["mirror"] = stage_mirror(config, workdir, run, data, plan)
-  summary(config, workdir, data, evaluation, result)
-  if config.scale != "smoke":
-    publish(name, workdir)
+    summary["mirror"] = stage_mirror(config, files, run, data, plan)
+  text = tables.summary_text(config, files.root.name, data, evaluation, summary)
+  rundir.write_text(files.summary, text + "\n")
+  print(text)
   log(f"done in {time.time() - start:.0f} s")
-  return evaluation, result
-
-
-class _Parser(argparse.ArgumentParser):
-  def error(self, message):
-    sys.stderr.write(f"{self.prog}: error: {message} (see --help)\n")
-    sys.exit(2)
+  return evaluation, summary
 
 
 def main(argv=None):
-  parser = _Parser(prog="python -m l2cds_jax.pipeline", description=__doc__.split("\n\n")[0])
+  parser = cli.Parser(prog="python -m l2cds_jax.pipeline", description=__doc__.split("\n\n")[0])
   parser.add_argument("experiment", help=", ".join(EXPERIMENTS))
   parser.add_argument("--workdir", required=True)
   parser.add_argument("--scale", choices=config_lib.SCALES, default="cpu",
@@ -520,6 +475,9 @@ def main(argv=None):
                       help="start the workdir over (removes only what the pipeline wrote there)")
   parser.add_argument("--policy", action="append", default=[], metavar="SYSTEM=DIR",
                       help="collect SYSTEM with the policy in DIR (default: the shipped one)")
+  parser.add_argument("--publish", action="store_true",
+                      help="when the run is done, copy its small results into experiments/results/ "
+                           "(the make targets do; not a smoke run)")
   sharding.add_cli_flags(parser)
   args = parser.parse_args(argv)
   cache.enable()
@@ -529,8 +487,12 @@ def main(argv=None):
       policies = {}
       for system, path in dataset.parse_named_files(args.policy, "--policy").items():
         policies[system] = str(path)
+      if args.publish and args.scale == "smoke":
+        raise UserError("--publish: a smoke run is a test of the pipeline, not a result to publish")
       run_experiment(args.experiment, args.workdir, scale=args.scale, force=args.force,
                      policies=policies)
+      if args.publish and sharding.is_writer():
+        publish(args.experiment, args.workdir)
   except UserError as e:
     sys.stderr.write(f"pipeline {args.experiment}: error: {e}\n")
     return 2

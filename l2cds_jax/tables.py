@@ -1,4 +1,5 @@
-"""The ablation table (paper Table 1) as markdown, beside the paper's own figures."""
+"""The pipeline's text: the ablation table (paper Table 1) as markdown beside the paper's own
+figures, its note, and the summary of a run (pipeline.py writes them; this module formats)."""
 
 import numpy as np
 
@@ -45,3 +46,47 @@ def ablation_markdown(evaluation, analysis, note=""):
   for group, noise, label in ROWS:
     lines.append(f"| {noise} | {label} | " + " | ".join(f"{v:.2f}" for v in PAPER[group]) + " |")
   return "\n".join(([note, ""] if note else []) + lines) + "\n"
+
+
+def ablation_note(scale, members, step, batch_size, n_train, n_test, test_seed):
+  """The paragraph above the ablation table: how it was measured and what its columns mean."""
+  return (f"Measured by `make ablation` (scale `{scale}`): {members} members in one "
+          f"vmapped program, {step} steps at batch {batch_size}, "
+          f"{', '.join(f'{v} {k} transitions' for k, v in n_train.items())}; MSNN on n = "
+          f"{n_test} test states (seed {test_seed}), mean ± std over seeds; "
+          "a cross path's floor is the MSNN between the target's test set and as many of its "
+          "training states; R is the phase consistency of each cross projection (1 = constant "
+          "timing); 5-NN is the accuracy of telling the systems apart from their test codes "
+          "(0.5 = fused, 1 = disjoint).")
+
+
+def summary_text(config, name, data, evaluation, result):
+  """The run's summary (summary.txt): the data, every path's MSNN with the floors, the latent
+  overlap, and from `result` (the analysis summary) phase consistency, the perturbation
+  regressions and the decoded rollout's gait."""
+  lines = [f"== {name} (scale {config.scale}, {evaluation['step']} training steps) =="]
+  for n in config.systems:
+    meta = data[n, "train"].meta
+    lines.append(f"data {n}: {meta['episodes']} episodes x {meta['horizon']} steps, policy "
+                 f"{meta['policy']}, {meta.get('fallen_episodes', 0)} episodes fell"
+                 + (" (reset, not recorded)" if meta.get("reset_on_fall") else ""))
+  lines.append(f"MSNN (raw state space, n={evaluation.get('n')}), mean ± std over members"
+               " (cross paths: / the target's sampling floor):")
+  for key, v in evaluation["paths"].items():
+    tail = f"   floor {v['floor']:.3f}, ratio {v['ratio']:.2f}" if "ratio" in v else ""
+    lines.append(f"  {key:<32} {v['mean']:8.3f} ± {v['std']:.3f}{tail}")
+  lo = evaluation["latent_overlap"]
+  lines.append(f"latent {lo['k']}-NN accuracy: {lo['mean']:.3f} (chance {lo['chance']:.2f} = fused, 1 = disjoint)")
+  for key, members in result.get("phase", {}).items():
+    rs = [m["R"] for m in members.values()]
+    lines.append(f"phase consistency {key}: R = {np.mean(rs):.3f} (1 = constant timing)")
+  for key, r in result.get("perturbation", {}).items():
+    w = r["within_state"]
+    lines.append(f"perturbation {key}: within-state slope {w['beta']:.3f} (p = {w['p']:.1e}, "
+                 f"{w['n_states']} states); pooled beta = {r['no_intercept']['beta']:.3f}, "
+                 f"beta1 = {r['intercept']['beta1']:.3f}")
+  for n, g in result.get("rollout", {}).get("systems", {}).items():
+    extra = "".join(f", {k} {g[k]:.2f}" for k in ("mean_vx", "min_height") if k in g)
+    lines.append(f"latent rollout decoded into {n}: period {g['period']:.1f} steps, amplitude "
+                 f"{g['amplitude']:.2f} of the data's{extra}")
+  return "\n".join(lines)

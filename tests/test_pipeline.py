@@ -4,8 +4,10 @@ and a second run reuses what the first one made."""
 import json
 
 import numpy as np
+import pytest
 
-from l2cds_jax import analysis, pipeline, tables
+from l2cds_jax import analysis, paths, pipeline, tables
+from l2cds_jax.errors import UserError
 
 
 def test_pipeline_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
@@ -23,10 +25,34 @@ def test_pipeline_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
   second = capsys.readouterr().out
   assert "reusing" in second and "collecting" not in second
   assert "evaluate:" not in second and "analysis:" not in second and "figures:" not in second
+  # A smoke run is a test, never a published result.
+  assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "smoke", "--publish"]) == 2
+  assert "smoke" in capsys.readouterr().err
+  with pytest.raises(UserError, match="smoke run"):
+    pipeline.publish("walker_pendulum", workdir)
   # A workdir made at one scale is not silently reused at another.
   assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "cpu"]) == 2
   err = capsys.readouterr().err
   assert "was made with" in err and "--force" in err and err.count("\n") == 1
+
+
+def test_publish_copies_a_finished_runs_small_results(tmp_path, monkeypatch):
+  """publish: eval, analysis, summary and plots into experiments/results/NAME/, the ablation
+  table beside them; a workdir with no finished run is refused."""
+  workdir = tmp_path / "run"
+  (workdir / "plots").mkdir(parents=True)
+  (workdir / "pipeline.json").write_text(json.dumps({"scale": "cpu"}))
+  (workdir / "eval.json").write_text("{}")
+  (workdir / "plots" / "latent_pca.png").write_bytes(b"png")
+  (workdir / "ablation.md").write_text("| table |")
+  monkeypatch.setattr(paths, "EXPERIMENTS_DIR", tmp_path / "experiments")
+  with pytest.raises(UserError, match="no finished pipeline run"):
+    pipeline.publish("ablation", workdir)
+  (workdir / "summary.txt").write_text("summary")
+  pipeline.publish("ablation", workdir)
+  results = tmp_path / "experiments" / "results"
+  assert sorted(p.name for p in (results / "ablation").iterdir()) == ["eval.json", "latent_pca.png", "summary.txt"]
+  assert (results / pipeline.ABLATION_TABLE).read_text() == "| table |"
 
 
 def test_pipeline_refuses_an_unknown_experiment(tmp_path, capsys):

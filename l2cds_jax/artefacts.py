@@ -1,0 +1,96 @@
+"""An experiment workdir's files and the typed results its stages hand on (pipeline.py).
+
+`Files` names every file a pipeline run writes; nothing else in the pipeline spells a file
+name. A stage returns its result as a value (`Analysis`, a dict of arrays), which later stages
+take as an argument; a stage reused from an earlier run reads its result back here.
+"""
+
+import dataclasses
+import json
+import pathlib
+
+import numpy as np
+
+from l2cds_jax import paths, rundir
+
+
+class Files:
+  """The paths of a pipeline workdir."""
+
+  def __init__(self, workdir):
+    self.root = pathlib.Path(workdir)
+    self.record = self.root / "pipeline.json"
+    self.model = self.root / "model"
+    self.eval = self.root / "eval.json"
+    self.analysis = self.root / "analysis.json"
+    self.latents = self.root / "latents.npz"
+    self.plots = self.root / "plots"
+    self.videos = self.root / "videos"
+    self.figures_done = self.plots / "DONE"
+    self.mirror = self.root / "mirror.json"
+    self.mirror_plot = self.plots / "wedges.png"
+    self.summary = self.root / "summary.txt"
+    self.ablation = self.root / "ablation.md"
+
+  def data(self, system, split):
+    return self.root / "data" / f"{system}_{split}.npz"
+
+  def phase_offsets(self, key):
+    """Member 0's phase offsets of the ordered pair `key` ("src>dst")."""
+    return self.root / f"phase_offsets_{key.replace('>', '_')}.npy"
+
+  def perturbation(self, key):
+    """Member 0's appendix-B regression points (x, y) of the pair `key`."""
+    return self.root / f"perturbation_{key.replace('>', '_')}.npz"
+
+  def analysis_outputs(self, keys):
+    """The analysis stage's outputs, for the ordered pairs `keys`."""
+    return [self.analysis, *(self.phase_offsets(k) for k in keys), *(self.perturbation(k) for k in keys)]
+
+  def figures(self, systems):
+    """The figure stage's outputs: plots, videos, then its DONE marker (written last)."""
+    a, target = systems[0], "_".join(systems[1:])
+    plots = [self.plots / f for f in ("latent_pca.png", "perturbation.png", "phase_offsets.png",
+                                      "latent_rollout.png", f"{a}_to_{target}.png")]
+    return [*plots, self.videos / "latent_rollout.mp4", self.videos / f"{a}_to_{target}.mp4",
+            self.figures_done]
+
+
+def save_array(path, **arrays):
+  """One array (.npy, under the key "a") or several (.npz), written atomically."""
+  path = pathlib.Path(path)
+  with paths.atomic_path(path, force=True) as tmp:
+    with open(tmp, "wb") as f:
+      np.save(f, arrays["a"]) if path.suffix == ".npy" else np.savez(f, **arrays)
+
+
+def save_json(path, value):
+  rundir.write_text(path, json.dumps(value, indent=1))
+
+
+@dataclasses.dataclass
+class Analysis:
+  """The analysis stage's result: `summary` is analysis.json (phase consistency per member, the
+  perturbation regressions' statistics, the rollout's gait); the arrays are member 0's phase
+  offsets and regression points per ordered pair ("src>dst")."""
+  summary: dict
+  phase_offsets: dict    # {key: (n,) offsets in cycle fractions}
+  perturbation: dict     # {key: {"x": (n,), "y": (n,)}}
+
+  def save(self, files):
+    for key, off in self.phase_offsets.items():
+      save_array(files.phase_offsets(key), a=off)
+    for key, xy in self.perturbation.items():
+      save_array(files.perturbation(key), **xy)
+    save_json(files.analysis, self.summary)  # last: its presence says the stage finished
+
+  @classmethod
+  def load(cls, files):
+    summary = rundir.read_json(files.analysis, "the analysis")
+    keys = list(summary["phase"])
+    offsets = {k: np.load(files.phase_offsets(k)) for k in keys}
+    points = {}
+    for k in summary["perturbation"]:
+      with np.load(files.perturbation(k)) as xy:
+        points[k] = {"x": xy["x"], "y": xy["y"]}
+    return cls(summary=summary, phase_offsets=offsets, perturbation=points)
