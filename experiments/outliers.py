@@ -13,9 +13,11 @@ ostrich's data are unchanged. Every variant trains the recipe of recipe_search's
 `original_warmup` (experiments/walker_ostrich.py at --steps, FD/PV from half way) and is scored
 on clean `--split` states (the cross paths, their floors and R, as recipe_search scores) and on
 a mixed set: those clean walker states plus outside states from another seed, `--fraction` of
-the mix. A walker state is flagged when its outlier score in the ostrich is above 1 (outliers.py:
-its code lies farther from the ostrich's codes than 99 % of the ostrich's own held-out states'
-codes do); precision and recall count the outside states as the positives.
+the mix. A walker state is flagged when its outlier score in the ostrich is above 1, under
+either calibration of outliers.py ("target": farther from the ostrich's codes than 99 % of the
+ostrich's own held-out codes; "pair": farther than the walker's training codes typically are,
+by 3 robust standard deviations of their log distance); precision and recall count the outside
+states as positives.
 
 Variants: `clean` (clean data, plain NN), `plain` (contaminated, plain NN) and `trimT`
 (contaminated, the farthest fraction T of each NN direction's rows left out). Choose T on the
@@ -33,7 +35,7 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import recipe_search  # noqa: E402  (the sibling script: its recipe, data splits and scores)
 
-from l2cds_jax import cache, collect, correspond, dataset, protocol, rundir, systems, train  # noqa: E402
+from l2cds_jax import cache, collect, correspond, dataset, outliers, protocol, rundir, systems, train  # noqa: E402
 from l2cds_jax import config as config_lib  # noqa: E402
 
 SOURCE, TARGET = "walker2d", "ostrich2d"
@@ -75,30 +77,36 @@ def contaminate(clean, outside, fraction, seed=0):
 
 
 def flag_scores(run_dir, clean_states, outside):
-  """Precision and recall of the outlier flags (score in TARGET > 1) on clean + outside states."""
+  """Per calibration (outliers.CALIBRATIONS), the precision and recall of the outlier flags
+  (score in TARGET > 1) on clean + outside states, the outside states the positives."""
   run = rundir.load_run(run_dir)
-  clean = correspond.outlier_scores(run, SOURCE, TARGET, clean_states)
-  out = correspond.outlier_scores(run, SOURCE, TARGET, outside)
-  tp, fp = int(np.sum(out > 1)), int(np.sum(clean > 1))
-  return {"precision": tp / max(tp + fp, 1), "recall": tp / len(out), "flagged_clean": fp,
-          "clean": len(clean), "outside": len(out),
-          "median_score": {"clean": float(np.median(clean)), "outside": float(np.median(out))}}
+  out = {}
+  for calibration in outliers.CALIBRATIONS:
+    clean, far = (correspond.outlier_scores(run, SOURCE, TARGET, s, calibration=calibration)
+                  for s in (clean_states, outside))
+    tp, fp = int(np.sum(far > 1)), int(np.sum(clean > 1))
+    out[calibration] = {"precision": tp / max(tp + fp, 1), "recall": tp / len(far), "flagged_clean": fp,
+                        "clean": len(clean), "outside": len(far),
+                        "median_score": {"clean": float(np.median(clean)), "outside": float(np.median(far))}}
+  return out
 
 
 def table(out_dir, split):
   rows = ["| variant | data | nn_trim | WLO / floor | OLW / floor | R W→O | R O→W | 5-NN "
-          "| flags: precision | recall | median score clean / outside |", "|---|" + "---|" * 10]
+          "| flags (target): precision / recall | flags (pair): precision / recall "
+          "| median pair score clean / outside |", "|---|" + "---|" * 10]
   for name in VARIANTS:
     f = pathlib.Path(out_dir) / name / f"score_{split}.json"
     if not f.exists():
       continue
     s = json.loads(f.read_text())
-    r, fl = s["ratio"], s["flags"]
+    fl = json.loads((f.parent / f"flags_{split}.json").read_text())
+    r, t, p = s["ratio"], fl["target"], fl["pair"]
     rows.append(f"| {name} | {'contaminated' if s['contaminated'] else 'clean'} | {s['nn_trim']} "
                 f"| {r['walker2d>ostrich2d']:.2f} | {r['ostrich2d>walker2d']:.2f} "
                 f"| {s['R']['walker2d>ostrich2d']:.2f} | {s['R']['ostrich2d>walker2d']:.2f} | {s['knn']:.2f} "
-                f"| {fl['precision']:.2f} | {fl['recall']:.2f} "
-                f"| {fl['median_score']['clean']:.2f} / {fl['median_score']['outside']:.2f} |")
+                f"| {t['precision']:.2f} / {t['recall']:.2f} | {p['precision']:.2f} / {p['recall']:.2f} "
+                f"| {p['median_score']['clean']:.2f} / {p['median_score']['outside']:.2f} |")
   return "\n".join(rows)
 
 
@@ -145,8 +153,7 @@ def main(argv=None):
     done = run_dir / f"score_{args.split}.json"
     if done.exists():
       print(f"{name}: scored already on {args.split}", flush=True)
-      continue
-    if not (run_dir / "trained.txt").exists():
+    elif not (run_dir / "trained.txt").exists():
       config = recipe_search.variant_config(RECIPE, args.steps, args.batch)
       config.loss.nn_trim = trim
       config_lib.validate(config)
@@ -154,11 +161,15 @@ def main(argv=None):
       start = time.time()
       train.train(config, run_dir, data, force=True, progress=False)
       rundir.write_text(run_dir / "trained.txt", f"{(time.time() - start) / 60:.2f} min\n")
-    result = {"variant": name, "contaminated": contaminated, "nn_trim": trim, "fraction": args.fraction,
-              **recipe_search.score(run_dir, args.data, args.split),
-              "flags": flag_scores(run_dir, test_clean, test_outside)}
-    rundir.write_text(done, json.dumps(result, indent=1))
-    print(f"{name}: {json.dumps({k: result[k] for k in ('ratio', 'R', 'knn', 'flags')})}", flush=True)
+    if not done.exists():
+      result = {"variant": name, "contaminated": contaminated, "nn_trim": trim, "fraction": args.fraction,
+                **recipe_search.score(run_dir, args.data, args.split)}
+      rundir.write_text(done, json.dumps(result, indent=1))
+      print(f"{name}: {json.dumps({k: result[k] for k in ('ratio', 'R', 'knn')})}", flush=True)
+    # The flags are cheap (1,111 codes): scored again on every call, both calibrations.
+    flags = flag_scores(run_dir, test_clean, test_outside)
+    rundir.write_text(run_dir / f"flags_{args.split}.json", json.dumps(flags, indent=1))
+    print(f"{name} flags: {json.dumps(flags)}", flush=True)
   text = table(args.out, args.split)
   print(text)
   if args.table_out:

@@ -4,8 +4,9 @@ s_B = unscale_B(D_B(E_A(scale_A(s_A)))): any file holding A's states under key `
 or a bare npz with just `s`), in the same order, including states the model never saw.
 
 With --outliers, each state also gets an outlier score (outliers.py): the distance of its code
-E_A(s_A) to the nearest of B's training codes, over B's own spread. Above 1, B has no
-counterpart for it. "report" writes the scores beside every mapped state (keys `outlier_score`
+E_A(s_A) to the nearest of B's training codes, over B's own spread (the "target" calibration;
+"pair": over A's own training states' typical distance to them). Above 1, B has no counterpart
+for it. "report" writes the scores beside every mapped state (keys `outlier_score`
 and `outlier`, score > 1); "drop" leaves those states out of `s` and writes the kept ones'
 rows of the input under `index` (and their scores).
 """
@@ -26,14 +27,17 @@ def correspond(run, source, target, s, member=0):
   return np.asarray(fn(params, s))
 
 
-def outlier_scores(run, source, target, s, member=0, quantile=outliers.QUANTILE, reference=None):
+def outlier_scores(run, source, target, s, member=0, quantile=outliers.QUANTILE, reference=None,
+                   calibration="target"):
   """Per raw `source` state of s (N, d): its code's distance to the nearest reference code of
-  `target`, over target's calibration threshold (outliers.py; reference: outliers.read(run),
-  read here when None). Above 1: no counterpart in `target`."""
+  `target`, over the threshold of `calibration` (outliers.py: "target", target's own spread at
+  `quantile`; "pair", source's typical distance to target; reference: outliers.read(run), read
+  here when None). Above 1: no counterpart in `target`."""
   reference = outliers.read(run) if reference is None else reference
   params = rundir.member_params(run, member)
   fn = jax.jit(lambda p, x: model_lib.encode(run.spec, p, source, run.scalers[source].scale(x)))
-  return reference.scores(target, np.asarray(fn(params, s)), member=member, quantile=quantile)
+  return reference.scores(target, np.asarray(fn(params, s)), member=member, quantile=quantile,
+                          calibration=calibration, source=source)
 
 
 def add_cli(subparsers):
@@ -49,8 +53,13 @@ def add_cli(subparsers):
                  help="score each state by how far its code lies from TARGET's training codes "
                       "(above 1: no counterpart); report: write the scores (keys outlier_score, "
                       "outlier); drop: leave out states scoring above 1 (default: neither)")
+  p.add_argument("--outlier-calibration", choices=outliers.CALIBRATIONS,
+                 help="what scores 1: target (the default), a quantile of TARGET's own spread; pair, "
+                      "SOURCE's training states' typical distance to TARGET's codes, by a robust rule "
+                      "(for codes close to fused; outliers.py)")
   p.add_argument("--outlier-quantile", type=float, metavar="Q",
-                 help=f"the quantile of TARGET's own spread that scores 1 (default {outliers.QUANTILE})")
+                 help=f"with --outlier-calibration target: the quantile of TARGET's own spread that "
+                      f"scores 1 (default {outliers.QUANTILE})")
   p.set_defaults(func=run)
 
 
@@ -59,8 +68,11 @@ def run(args):
   for flag, name in (("--source", args.source), ("--target", args.target)):
     if name not in trained.spec.systems:
       raise UserError(f"{flag} {name!r}: not in this run ({', '.join(trained.spec.systems)})")
-  if args.outliers is None and args.outlier_quantile is not None:
-    raise UserError("--outlier-quantile needs --outliers report or --outliers drop")
+  if args.outliers is None and (args.outlier_quantile is not None or args.outlier_calibration is not None):
+    raise UserError("--outlier-quantile and --outlier-calibration need --outliers report or --outliers drop")
+  calibration = args.outlier_calibration or "target"
+  if args.outlier_quantile is not None and calibration != "target":
+    raise UserError("--outlier-quantile sets the target calibration's quantile: add --outlier-calibration target")
   q = outliers.QUANTILE if args.outlier_quantile is None else args.outlier_quantile
   if not 0.0 < q <= 1.0:  # NaN fails too
     raise UserError(f"--outlier-quantile {q}: must be in (0, 1]")
@@ -76,9 +88,11 @@ def run(args):
     extra, dropped = {}, 0
     if reference is not None:
       score = outlier_scores(trained, args.source, args.target, s, member=index, quantile=q,
-                             reference=reference)
-      meta["outliers"] = {"mode": args.outliers, "quantile": q,
-                          "threshold": reference.threshold(args.target, index, q)}
+                             reference=reference, calibration=calibration)
+      threshold = (reference.threshold(args.target, index, q) if calibration == "target"
+                   else reference.pair_threshold(args.source, args.target, index))
+      meta["outliers"] = {"mode": args.outliers, "calibration": calibration, "threshold": threshold,
+                          **({"quantile": q} if calibration == "target" else {"k": outliers.ROBUST_K})}
       if args.outliers == "drop":
         keep = np.flatnonzero(score <= 1.0)
         dropped = len(s) - len(keep)

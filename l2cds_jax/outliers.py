@@ -8,9 +8,19 @@ reference code to its nearest reference code of another episode (a neighbour in 
 the spread look smaller than a new episode's). Either way a calibration distance is what a new
 state of that system shows.
 
-A code's score in system B is its distance to B's nearest reference code over the `quantile`
-(QUANTILE) of B's calibration distances. Above 1, it lies farther from B's states than that
-fraction of B's own states do: B has no counterpart for it.
+A code's score in system B is its distance to B's nearest reference code over a threshold;
+above 1, B has no counterpart for it. Two calibrations of the threshold:
+  "target"  the `quantile` (QUANTILE) of B's calibration distances: the code lies farther from
+            B's codes than that fraction of B's own states' codes do;
+  "pair"    for codes of a source system A: from the distances of A's reference codes to B's
+            nearest reference code, in log space (they are positive and skewed to the right),
+            their median plus ROBUST_K robust standard deviations (1.4826 · the median absolute
+            deviation): the code lies farther from B than A's own states typically do. Where A's
+            and B's codes are not fully fused, A's in-regime states sit farther from B than B's
+            own do, and "target" flags many of them; the median and MAD hold while less than
+            half of A's training states lack a counterpart. It needs codes that are close to
+            fused: where all of A's codes lie far from B's, a state outside A's regime is little
+            farther than A's own, and only "target" tells it apart (the default).
 
 Keys of reference.npz (M members, R reference codes, C calibration distances):
   codes_<system>        (M, R, latent) float32
@@ -33,6 +43,8 @@ from l2cds_jax.errors import UserError
 REFERENCE = rundir.REFERENCE
 REFERENCE_SIZE = 2048   # codes per system: the file stays well under 1 MB per member
 QUANTILE = 0.99
+ROBUST_K = 3.0          # the "pair" threshold: median + 3 robust standard deviations
+CALIBRATIONS = ("target", "pair")
 MIN_THRESHOLD = 1e-6    # codes collapsed to a point still give finite scores
 
 
@@ -114,9 +126,24 @@ class Reference:
                       "(fewer than 2 training states)")
     return max(float(np.quantile(cal.astype(np.float64), quantile)), MIN_THRESHOLD)
 
-  def scores(self, system, z, member=0, quantile=QUANTILE):
-    """Per code of z (N, latent): distance to `system`'s nearest reference code / threshold."""
-    return metrics.min_dists(z, self.codes[system][member]) / self.threshold(system, member, quantile)
+  def pair_threshold(self, source, target, member=0, k=ROBUST_K):
+    """The "pair" threshold (module doc): exp(median + k robust standard deviations) of the log
+    distances of `source`'s reference codes to `target`'s nearest reference code."""
+    if source == target:
+      raise UserError(f"the pair calibration needs two systems; source and target are both {source!r}")
+    d = metrics.min_dists(self.codes[source][member], self.codes[target][member])
+    log_d = np.log(np.maximum(d, MIN_THRESHOLD))
+    median = float(np.median(log_d))
+    return max(float(np.exp(median + k * 1.4826 * np.median(np.abs(log_d - median)))), MIN_THRESHOLD)
+
+  def scores(self, system, z, member=0, quantile=QUANTILE, calibration="target", source=None):
+    """Per code of z (N, latent): distance to `system`'s nearest reference code / threshold
+    (calibration "target": of `quantile`; "pair": for codes of system `source`)."""
+    if calibration not in CALIBRATIONS:
+      raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {calibration!r}")
+    threshold = (self.threshold(system, member, quantile) if calibration == "target"
+                 else self.pair_threshold(source, system, member))
+    return metrics.min_dists(z, self.codes[system][member]) / threshold
 
 
 def read(run):

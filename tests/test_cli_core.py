@@ -8,7 +8,7 @@ import pytest
 
 import core_helpers
 from core_helpers import TINY, data_args, evaluate_args
-from l2cds_jax import cli, dataset
+from l2cds_jax import cli, dataset, outliers, rundir
 
 @pytest.mark.parametrize("verb", ["train", "evaluate", "correspond", "export"])
 def test_help(verb, capsys):
@@ -140,6 +140,7 @@ def test_correspond_outlier_scores(trained, files, tmp_path, run_cli, refused):
     np.testing.assert_array_equal(flagged, score > 1)
     assert flagged[-3:].any() and score[-3:].max() > score[:20].max()  # the far states stand out
     assert json.loads(str(report["meta"]))["outliers"]["quantile"] == 0.99
+    report_meta = report["meta"]
     mapped = report["s"]
   assert f"{int(flagged.sum())} of 23 wedges_a state(s) score above 1" in out
   rc, out, err = run_cli([*base, "--out", tmp_path / "drop.npz", "--outliers", "drop"])
@@ -150,6 +151,18 @@ def test_correspond_outlier_scores(trained, files, tmp_path, run_cli, refused):
     np.testing.assert_array_equal(drop["s"], mapped[keep])
     np.testing.assert_allclose(drop["outlier_score"], score[keep])
   assert f"left out {23 - len(keep)} of 23 wedges_a state(s)" in out.splitlines()[0]
+  rc, out, err = run_cli([*base, "--out", tmp_path / "pair.npz", "--outliers", "report",
+                          "--outlier-calibration", "pair"])
+  assert rc == 0, err
+  run = rundir.load_run(trained)
+  with np.load(tmp_path / "pair.npz") as pair:
+    meta = json.loads(str(pair["meta"]))["outliers"]
+    assert meta["calibration"] == "pair" and "quantile" not in meta
+    assert meta["threshold"] == pytest.approx(outliers.read(run).pair_threshold("wedges_a", "wedges_b"))
+    np.testing.assert_allclose(pair["outlier_score"] * meta["threshold"],
+                               score * json.loads(str(report_meta))["outliers"]["threshold"], rtol=1e-5)
+  refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-calibration", "pair",
+           "--outlier-quantile", "0.9"], "--outlier-quantile", "--outlier-calibration target")
   refused([*base, "--out", tmp_path / "q.npz", "--outlier-quantile", "0.9"], "--outlier-quantile", "--outliers")
   refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-quantile", "1.5"],
            "--outlier-quantile", "(0, 1]")

@@ -6,6 +6,7 @@ import pytest
 import core_helpers
 from l2cds_jax import correspond, evaluate, metrics, outliers, rundir, train
 from l2cds_jax import model as model_lib
+from l2cds_jax.errors import UserError
 
 
 def _msnn_loop(real, recon):
@@ -163,3 +164,25 @@ def test_outlier_scores_flag_states_far_from_the_training_data(tmp_path):
   # a lower quantile divides by a smaller spread: larger scores
   assert np.all(correspond.outlier_scores(run, "wedges_b", "wedges_b", tests["wedges_b"], member=1,
                                           reference=ref, quantile=0.5) >= own)  # own: member 1's
+
+
+def test_pair_threshold_is_the_robust_rule_on_log_distances():
+  """exp(median + 3 · 1.4826 · MAD) of the log distances of the source's codes to the target's,
+  by hand; a tenth of the source's codes far from every target code hardly moves it, so they
+  all score above 1."""
+  target = np.zeros((1, 1, 2), np.float32)                      # one target code, at the origin
+  radii = np.exp(np.random.default_rng(0).normal(-3.0, 0.5, 200))
+  source = np.stack([radii, np.zeros_like(radii)], 1)[None].astype(np.float32)
+  ref = outliers.Reference(codes={"a": source, "b": target}, calibration={}, meta={})
+  log_d = np.log(source[0, :, 0].astype(np.float64))
+  med = np.median(log_d)
+  expected = np.exp(med + 3 * 1.4826 * np.median(np.abs(log_d - med)))
+  assert ref.pair_threshold("a", "b") == pytest.approx(expected, rel=1e-5)
+  dirty = source.copy()
+  dirty[0, :20, 0] = 2.0                                         # 10 % far away: no counterpart
+  ref_dirty = outliers.Reference(codes={"a": dirty, "b": target}, calibration={}, meta={})
+  assert ref_dirty.pair_threshold("a", "b") < 2.0 * ref.pair_threshold("a", "b") < 2.0
+  scores = ref_dirty.scores("b", dirty[0], calibration="pair", source="a")
+  assert np.all(scores[:20] > 1) and np.mean(scores[20:] > 1) < 0.05
+  with pytest.raises(UserError, match="two systems"):
+    ref.pair_threshold("a", "a")
