@@ -101,10 +101,13 @@ def _run_chunk(keys, action_noise, push_scale, *, system, policy, **static):
 
 
 def collect(system, policy, plan: protocol.Protocol, chunk=256, policy_name="controller",
-            progress=True) -> dataset.Dataset:
-  """Runs the protocol `plan` for `system` under `policy` (State -> action) and returns the dataset."""
+            progress=True, pad=False) -> dataset.Dataset:
+  """Runs the protocol `plan` for `system` under `policy` (State -> action) and returns the
+  dataset. `pad`: a collection of fewer than `chunk` episodes runs a padded chunk all the same,
+  so that it shares the compiled program of a larger one (the pipeline's test split reuses the
+  training split's: tracing a biped's episode costs more than running a chunk)."""
   p = plan.resolved(system)
-  chunk = min(chunk, p.episodes)
+  chunk = chunk if pad else min(chunk, p.episodes)
   n_dev = jax.device_count()
   chunk = -(-chunk // n_dev) * n_dev  # episodes split evenly over every device (sharding.py)
   placement = sharding.episode_sharding(chunk)

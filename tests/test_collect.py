@@ -37,6 +37,10 @@ def test_chunking_does_not_change_the_data():
   a = collect.collect(system, system.controller, plan, chunk=2, progress=False)
   b = collect.collect(system, system.controller, plan, chunk=5, progress=False)
   np.testing.assert_array_equal(a.s, b.s)
+  # a chunk padded past the episodes (pad=True) leaves the padding out
+  c = collect.collect(system, system.controller, plan, chunk=3 * plan.episodes, pad=True, progress=False)
+  np.testing.assert_array_equal(a.s, c.s)
+  np.testing.assert_array_equal(a.episode, c.episode)
 
 
 def test_no_pair_spans_a_reset_and_layout():
