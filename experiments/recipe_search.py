@@ -134,11 +134,13 @@ for _period in (16, 25):
   _pair = {**WP_RECIPE, "model.latent_dim": 4, "systems": ("walker2d", f"pendulum{_period}")}
   VARIANTS[f"tempo{_period}_plain"] = _pair
   VARIANTS[f"tempo{_period}"] = {**_pair, "model.tempo": True}
-  # Round 8: the learnt tempo fell below 1 at both periods (0.89, 0.72 against 1.25, 0.80): a
-  # speed term per system holds ‖F‖ at 1 on the pendulum's codes too, so only τ sets the
-  # pendulum's step. With the walker's term alone F's scale is the walker's clock, and the
-  # pendulum's steps are τ·F for FD to fit.
-  VARIANTS[f"tempo{_period}_speedfirst"] = {**_pair, "model.tempo": True, "loss.speed_systems": "first"}
+  # Round 8: the learnt tempo fell below 1 at both periods (0.89, 0.72 against 1.25, 0.80).
+  # Measured on those runs' test codes: the pendulum16's latent steps are 1.27x the walker's
+  # (0.874 / 0.686; true 1.25), but the speed term holds ‖F‖ near 1 on both systems' codes
+  # (0.91, 1.01), above the walker's steps, so FD's residual on the walker is 0.29 and τ
+  # comes out as the pendulum's step over ‖F‖ (0.89). Without the speed term F may take the
+  # walker's step length, and τ the ratio of the steps.
+  VARIANTS[f"tempo{_period}_speed0"] = {**_pair, "model.tempo": True, "loss.weights.speed": 0.0}
 # Keys of a variant that are not config overrides.
 SPECIAL = ("experiment", "steps", "systems")
 

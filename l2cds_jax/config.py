@@ -13,8 +13,6 @@ A config file defines `get_config()` returning an ml_collections ConfigDict with
                then ramp linearly to their weights over dynamics_ramp steps),
                speed_with_dynamics (the speed term follows that schedule too), speed_target
                (the mean latent step length ‖F‖ the speed term asks for; the original code's 1),
-               speed_systems ("all": one speed term per system, the original's; "first": the
-               first system's only, so with model.tempo the others' step lengths are theirs to learn),
                nn_trim (in [0, 1): in each direction of the NN term, that fraction of the batch's
                rows farthest from their nearest neighbour is left out of the mean, so states
                with no counterpart in the other system stop pulling the encoders; 0: the paper's)
@@ -45,7 +43,6 @@ from l2cds_jax import systems as systems_lib
 from l2cds_jax.errors import UserError
 
 LOSS_TERMS = ("ae", "nn", "fd", "pv", "speed")
-SPEED_SYSTEMS = ("all", "first")
 ACTIVATIONS = ("relu", "leaky_relu", "tanh", "elu", "gelu", "silu")
 SQUASHES = ("tanh", "none")
 LR_SCHEDULES = ("constant", "cosine")
@@ -67,7 +64,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.loss = ml_collections.ConfigDict(dict(
       weights=dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0), noise=0.0, nn_block=256,
       reduction="paper", dynamics_start=0, dynamics_ramp=0, speed_with_dynamics=False,
-      speed_target=1.0, speed_systems="all", nn_trim=0.0))
+      speed_target=1.0, nn_trim=0.0))
   c.train = ml_collections.ConfigDict(dict(
       steps=10_000, batch_size=4096, lr=3e-4, lr_schedule="constant", lr_final=0.1, decoder_lr_scale=1.0,
       log_every=100, checkpoint_every=1000, holdout_episodes=5, eval_every=500, members_loop="vmap"))
@@ -375,7 +372,6 @@ def validate(config):
     _number(f"loss.{k}", loss[k], integer=True, lo=0, hi=10 ** 9)
   _number("loss.nn_block", loss.nn_block, integer=True, lo=1, hi=2 ** 20)
   _number("loss.speed_target", loss.speed_target, lo=0.0)
-  _choice("loss.speed_systems", loss.speed_systems, SPEED_SYSTEMS)
   if not 0.0 <= _number("loss.nn_trim", loss.nn_trim) < 1.0:
     raise UserError(f"config loss.nn_trim: must be in [0, 1), got {loss.nn_trim}")
   if not isinstance(loss.speed_with_dynamics, bool):

@@ -155,15 +155,13 @@ def speed_loss(dz, target=1.0):
 
 
 def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduction="paper",
-               speed_target=1.0, speed_systems="all", nn_trim=0.0):
+               speed_target=1.0, nn_trim=0.0):
   """The weighted total over all systems: λ_AE·AE + λ_NN·NN + λ_FD·FD + λ_PV·PV + λ_s·speed.
 
   batch: {system: (s, s_next)} in scaled space. weights: {term: scalar}; weights and noise
   may be traced (one value per vmapped member). Gaussian noise σ goes on the inputs of the
   decoders and of F only; the encoders and the NN/PV terms see clean codes. Every term is
-  summed over systems (the speed term too: one (mean‖F‖ − 1)² per system, as the original;
-  speed_systems "first": the first system's only, which leaves the others' step lengths, and so
-  their tempo τ, to FD).
+  summed over systems (the speed term too: one (mean‖F‖ − 1)² per system, as the original).
   nn_trim: the fraction of each NN direction's farthest rows left out (nn_loss; 0: none).
   """
   over = {k: coordinate_reduction(reduction, k) for k in ("ae", "fd", "pv")}
@@ -182,8 +180,7 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduct
     terms["ae"] += ae_loss(s, s_hat, over=over["ae"])[0]
     terms["fd"] += fd_loss(z, rate * dz, z_next, over=over["fd"])[0]
     terms["pv"] += pv_loss(z, z_next, over=over["pv"], rate=rate)[0] if spec.latent_dim % 2 == 0 else 0.0
-    if speed_systems == "all" or i == 0:
-      terms["speed"] += speed_loss(dz, speed_target)[0]
+    terms["speed"] += speed_loss(dz, speed_target)[0]
   for a, b in itertools.combinations(spec.systems, 2):
     terms["nn"] += nn_loss(codes[a], codes[b], block=nn_block, trim=nn_trim)[0]
   total = sum(weights[k] * terms[k] for k in terms)

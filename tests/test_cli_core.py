@@ -86,7 +86,6 @@ def test_bad_configs_refused(files, tmp_path, refused):
   for bad in ("1.0", "-0.1", "nan"):
     refused([*base, "--config", "wedges", f"--config.loss.nn_trim={bad}"], "loss.nn_trim")
   refused([*base, "--config", "wedges", "--config.model.tempo=maybe"], "model.tempo")
-  refused([*base, "--config", "wedges", "--config.loss.speed_systems=second"], "loss.speed_systems", "first")
 
 
 def test_refuses_non_empty_workdir(trained, files, refused):

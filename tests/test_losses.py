@@ -226,10 +226,6 @@ def test_speed_term_is_summed_over_systems():
   per_system = [float(losses.speed_loss(model_lib.dynamics(
       spec, params, model_lib.encode(spec, params, n, batch[n][0])))[0]) for n in spec.systems]
   assert float(m["speed"]) == pytest.approx(sum(per_system), rel=1e-5)
-  _, first = losses.l2cds_loss(params, batch, jax.random.PRNGKey(0), spec=spec, weights=w, noise=0.0,
-                               speed_systems="first")
-  assert float(first["speed"]) == pytest.approx(per_system[0], rel=1e-5)
-  assert per_system[1] > 1e-6  # so leaving the second system's term out shows
 
 
 def test_nn_trim_zero_is_the_plain_loss():
