@@ -108,12 +108,13 @@ VARIANTS = {
                                   "loss.dynamics_start": 4000, "loss.noise": 0.05},
 }
 
-# walker2d <-> pendulum (experiments/walker_pendulum.py: latent 2, FD/PV weights 1, σ 0.1). The
-# main pair's recipe first: the original code's reductions and speed term, FD/PV on halfway.
-WP = {"experiment": "walker_pendulum"}
+# walker2d <-> pendulum (experiments/walker_pendulum.py, FD/PV weights 1, σ 0.1; round 7 ran on
+# the paper's objective at latent 2, which the experiment held then: every variant states it).
+# The main pair's recipe first: the original code's reductions and speed term, FD/PV on halfway.
+WP = {"experiment": "walker_pendulum", "model.latent_dim": 2}
 WP_RECIPE = {**WP, "loss.reduction": "original", "loss.weights.speed": 1.0, "loss.dynamics_start": 4000}
 VARIANTS.update({
-    "wp_paper": {**WP},
+    "wp_paper": {**WP, "loss.reduction": "paper", "loss.weights.speed": 0.0, "loss.dynamics_start": 0},
     "wp_original_warmup": WP_RECIPE,
     "wp_original_warmup_latent4": {**WP_RECIPE, "model.latent_dim": 4},
     # The main pair's FD/PV weights (1e3, against the pendulum experiment's 1).
