@@ -170,10 +170,7 @@ def main(argv=None):
     flags = flag_scores(run_dir, test_clean, test_outside)
     rundir.write_text(run_dir / f"flags_{args.split}.json", json.dumps(flags, indent=1))
     print(f"{name} flags: {json.dumps(flags)}", flush=True)
-  text = table(args.out, args.split)
-  print(text)
-  if args.table_out:
-    rundir.write_text(args.table_out, text + "\n")
+  recipe_search.emit_table(table(args.out, args.split), args.table_out)
   return 0
 
 

@@ -258,6 +258,13 @@ def collect_missing(data_dir, names):
       dataset.save(path, data)
 
 
+def emit_table(text, path=None):
+  """Prints a table, and writes it to `path` too when given."""
+  print(text)
+  if path:
+    rundir.write_text(path, text + "\n")
+
+
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   p.add_argument("variants", nargs="*", help=", ".join(VARIANTS))
@@ -295,10 +302,7 @@ def main(argv=None):
     print(f"{name}: {json.dumps({k: result.get(k) for k in ('ratio', 'R', 'knn', 'tempo', 'train_min')})}",
           flush=True)
   if args.table or args.table_out:
-    text = table(args.out)
-    print(text)
-    if args.table_out:
-      rundir.write_text(args.table_out, text + "\n")
+    emit_table(table(args.out), args.table_out)
   return 0
 
 
