@@ -106,6 +106,11 @@ VARIANTS = {
     # read the fine detail that jitter writes into the codes; and FD/PV from the start.
     "original_warmup_noise0.05": {"loss.reduction": "original", "loss.weights.speed": 1.0,
                                   "loss.dynamics_start": 4000, "loss.noise": 0.05},
+    # Round 8, on the retrained policies' data: the walker <-> pendulum pair is far better at
+    # σ 0.1 than at 0.02 (walker -> pendulum 1.95x against 3.96x its floor): the main pair's σ
+    # (5e-3) may be what keeps its codes apart (5-NN 0.87).
+    "original_warmup_noise0.02": {"loss.reduction": "original", "loss.weights.speed": 1.0,
+                                  "loss.dynamics_start": 4000, "loss.noise": 0.02},
 }
 
 # walker2d <-> pendulum (experiments/walker_pendulum.py, FD/PV weights 1, σ 0.1; round 7 ran on
