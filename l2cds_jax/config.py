@@ -37,6 +37,7 @@ import math
 import pathlib
 
 import ml_collections
+from ml_collections.config_flags import config_path
 
 from l2cds_jax import paths, protocol
 from l2cds_jax import systems as systems_lib
@@ -91,23 +92,20 @@ SMOKE = {"train.steps": 2, "train.batch_size": 64, "train.checkpoint_every": 1,
          "loss.dynamics_start": 1}  # the second step runs every term, FD and PV too
 
 
-def _parent(config, key, label):
-  """(node, leaf): the mapping that holds dotted `key` and the key's last part; an unknown key
-  is a UserError starting with `label`."""
-  parts = key.split(".")
-  node = config
-  for i, part in enumerate(parts):
-    if not isinstance(node, (ml_collections.ConfigDict, dict)) or part not in node:
-      raise UserError(f"{label}: no such config key")
-    if i < len(parts) - 1:
-      node = node[part]
-  return node, parts[-1]
+def _get(config, key, label):
+  """The value at `key` ("a.b", "a.b[0]": ml_collections' config paths); an unknown key is a
+  UserError starting with `label`, with ml_collections' suggestion of a near name."""
+  try:
+    return config_path.get_value(key, config)
+  except (KeyError, IndexError, AttributeError, ValueError) as e:
+    hint = str(e.args[0] if e.args else e).split("\n")[1:]  # "Did you mean ...?" when it has one
+    raise UserError(f"{label}: no such config key" + (f" ({hint[0]})" if hint else "")) from None
 
 
 def set_path(config, key, value):
-  """config["a"]["b"] = value for key "a.b"; an unknown key is a UserError."""
-  node, leaf = _parent(config, key, f"config key {key!r}")
-  node[leaf] = value
+  """Sets the value at config path `key` ("a.b"); an unknown key is a UserError."""
+  _get(config, key, f"config key {key!r}")
+  config_path.set_value(key, config, value)
 
 
 def at_scale(config, scale, cpu):
@@ -211,8 +209,7 @@ def apply_overrides(config, extras):
     if not arg.startswith("--config.") or "=" not in arg:
       raise UserError(f"unrecognized argument {arg!r} (overrides look like --config.train.steps=300)")
     key, text = arg[len("--config."):].split("=", 1)
-    node, leaf = _parent(config, key, f"--config.{key}")
-    node[leaf] = _coerce(key, node[leaf], text)
+    config_path.set_value(key, config, _coerce(key, _get(config, key, f"--config.{key}"), text))
   return config
 
 
