@@ -102,10 +102,21 @@ def _get(config, key, label):
     raise UserError(f"{label}: no such config key" + (f" ({hint[0]})" if hint else "")) from None
 
 
+def _set(config, key, value, label):
+  """Sets the value at config path `key`; a path that cannot be set (an element of a tuple) is
+  a UserError starting with `label`."""
+  try:
+    config_path.set_value(key, config, value)
+  except (KeyError, IndexError, TypeError, AttributeError):
+    parent = key.rsplit("[", 1)[0] if key.endswith("]") else key
+    raise UserError(f"{label}: cannot be set on its own; set the whole value "
+                    f"(--config.{parent}=...)") from None
+
+
 def set_path(config, key, value):
   """Sets the value at config path `key` ("a.b"); an unknown key is a UserError."""
   _get(config, key, f"config key {key!r}")
-  config_path.set_value(key, config, value)
+  _set(config, key, value, f"config key {key!r}")
 
 
 def at_scale(config, scale, cpu):
@@ -209,7 +220,7 @@ def apply_overrides(config, extras):
     if not arg.startswith("--config.") or "=" not in arg:
       raise UserError(f"unrecognized argument {arg!r} (overrides look like --config.train.steps=300)")
     key, text = arg[len("--config."):].split("=", 1)
-    config_path.set_value(key, config, _coerce(key, _get(config, key, f"--config.{key}"), text))
+    _set(config, key, _coerce(key, _get(config, key, f"--config.{key}"), text), f"--config.{key}")
   return config
 
 
