@@ -35,7 +35,7 @@ bench: $(STAMP)
 clean-venv:
 	rm -rf .venv
 
-.PHONY: bench-train bench-scaling bench-members bench-ppo train-walker-ostrich-pendulum train-walker-pendulum-tempo
+.PHONY: bench-train bench-scaling bench-members bench-ppo train-walker-ostrich-pendulum train-walker-pendulum-tempo outliers
 
 # The wedges experiment (paper appendix C): writes runs/wedges/ and docs/wedges.png.
 wedges: $(STAMP)
@@ -68,6 +68,13 @@ train-walker-pendulum-tempo: $(STAMP)
 	$(PY) experiments/recipe_search.py --collect --data $(or $(WORKDIR),runs/tempo)/data \
 	  --out $(or $(WORKDIR),runs/tempo) --split test --table-out experiments/results/tempo.md \
 	  tempo16_plain tempo16 tempo25_plain tempo25
+
+# Matching that tolerates outliers: the main pair on walker data with 10 % open-loop states, plain
+# against trimmed NN, and the outlier flags' precision/recall; collects what runs/outliers/data
+# lacks, scores on the test states, writes experiments/results/outliers.md.
+outliers: $(STAMP)
+	$(PY) experiments/outliers.py --data $(or $(WORKDIR),runs/outliers)/data --out $(or $(WORKDIR),runs/outliers) \
+	  --split test --table-out experiments/results/outliers.md
 
 train-walker-ostrich-pendulum: $(STAMP)
 	$(PY) -m l2cds_jax.pipeline walker_ostrich_pendulum --workdir $(or $(WORKDIR),runs/walker_ostrich_pendulum) $(SCALE) --publish
