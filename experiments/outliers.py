@@ -15,9 +15,8 @@ on clean `--split` states (the cross paths, their floors and R, as recipe_search
 a mixed set: those clean walker states plus outside states from another seed, `--fraction` of
 the mix. A walker state is flagged when its outlier score in the ostrich is above 1, under
 either calibration of outliers.py ("target": farther from the ostrich's codes than 99 % of the
-ostrich's own held-out codes; "pair": farther than the walker's training codes typically are,
-by 3 robust standard deviations of their log distance); precision and recall count the outside
-states as positives.
+ostrich's own held-out codes; "pair": farther than 1 − nn_trim of the walker's training codes,
+99 % untrimmed); precision and recall count the outside states as positives.
 
 Variants: `clean` (clean data, plain NN), `plain` (contaminated, plain NN) and `trimT`
 (contaminated, the farthest fraction T of each NN direction's rows left out). Choose T on the
@@ -81,8 +80,12 @@ def flag_scores(run_dir, clean_states, outside):
   (score in TARGET > 1) on clean + outside states, the outside states the positives."""
   run = rundir.load_run(run_dir)
   out = {}
+  # The pair calibration's quantile: 1 - the run's nn_trim (outliers.Reference.pair_quantile;
+  # runs trained before reference.npz recorded the trim are given it here).
+  trim = json.loads((pathlib.Path(run_dir) / "config.json").read_text())["loss"]["nn_trim"]
   for calibration in outliers.CALIBRATIONS:
-    clean, far = (correspond.outlier_scores(run, SOURCE, TARGET, s, calibration=calibration)
+    q = (1.0 - trim if trim > 0 else None) if calibration == "pair" else None
+    clean, far = (correspond.outlier_scores(run, SOURCE, TARGET, s, calibration=calibration, quantile=q)
                   for s in (clean_states, outside))
     tp, fp = int(np.sum(far > 1)), int(np.sum(clean > 1))
     out[calibration] = {"precision": tp / max(tp + fp, 1), "recall": tp / len(far), "flagged_clean": fp,

@@ -27,12 +27,13 @@ def correspond(run, source, target, s, member=0):
   return np.asarray(fn(params, s))
 
 
-def outlier_scores(run, source, target, s, member=0, quantile=outliers.QUANTILE, reference=None,
+def outlier_scores(run, source, target, s, member=0, quantile=None, reference=None,
                    calibration="target"):
   """Per raw `source` state of s (N, d): its code's distance to the nearest reference code of
-  `target`, over the threshold of `calibration` (outliers.py: "target", target's own spread at
-  `quantile`; "pair", source's typical distance to target; reference: outliers.read(run), read
-  here when None). Above 1: no counterpart in `target`."""
+  `target`, over the threshold of `calibration` at `quantile` (outliers.py: "target", of
+  target's own spread; "pair", of source's training states' distances to target; None: each
+  one's default; reference: outliers.read(run), read here when None). Above 1: no
+  counterpart in `target`."""
   reference = outliers.read(run) if reference is None else reference
   params = rundir.member_params(run, member)
   fn = jax.jit(lambda p, x: model_lib.encode(run.spec, p, source, run.scalers[source].scale(x)))
@@ -55,11 +56,11 @@ def add_cli(subparsers):
                       "outlier); drop: leave out states scoring above 1 (default: neither)")
   p.add_argument("--outlier-calibration", choices=outliers.CALIBRATIONS,
                  help="what scores 1: target (the default), a quantile of TARGET's own spread; pair, "
-                      "SOURCE's training states' typical distance to TARGET's codes, by a robust rule "
-                      "(for codes close to fused; outliers.py)")
+                      "a quantile of SOURCE's training states' distances to TARGET's codes (for codes "
+                      "close to fused; outliers.py)")
   p.add_argument("--outlier-quantile", type=float, metavar="Q",
-                 help=f"with --outlier-calibration target: the quantile of TARGET's own spread that "
-                      f"scores 1 (default {outliers.QUANTILE})")
+                 help=f"that quantile (default: {outliers.QUANTILE}; with pair, 1 - the run's "
+                      "loss.nn_trim when it trimmed)")
   p.set_defaults(func=run)
 
 
@@ -71,10 +72,8 @@ def run(args):
   if args.outliers is None and (args.outlier_quantile is not None or args.outlier_calibration is not None):
     raise UserError("--outlier-quantile and --outlier-calibration need --outliers report or --outliers drop")
   calibration = args.outlier_calibration or "target"
-  if args.outlier_quantile is not None and calibration != "target":
-    raise UserError("--outlier-quantile sets the target calibration's quantile: add --outlier-calibration target")
-  q = outliers.QUANTILE if args.outlier_quantile is None else args.outlier_quantile
-  if not 0.0 < q <= 1.0:  # NaN fails too
+  q = args.outlier_quantile
+  if q is not None and not 0.0 < q <= 1.0:  # NaN fails too
     raise UserError(f"--outlier-quantile {q}: must be in (0, 1]")
   index = rundir.member_index(trained, args.member)
   s = dataset.load_named({args.source: args.inp}, trained.spec.dims, "--in", require_all=False, min_rows=1,
@@ -89,10 +88,14 @@ def run(args):
     if reference is not None:
       score = outlier_scores(trained, args.source, args.target, s, member=index, quantile=q,
                              reference=reference, calibration=calibration)
-      threshold = (reference.threshold(args.target, index, q) if calibration == "target"
-                   else reference.pair_threshold(args.source, args.target, index))
-      meta["outliers"] = {"mode": args.outliers, "calibration": calibration, "threshold": threshold,
-                          **({"quantile": q} if calibration == "target" else {"k": outliers.ROBUST_K})}
+      if calibration == "target":
+        q = outliers.QUANTILE if q is None else q
+        threshold = reference.threshold(args.target, index, q)
+      else:
+        q = reference.pair_quantile() if q is None else q
+        threshold = reference.pair_threshold(args.source, args.target, index, q)
+      meta["outliers"] = {"mode": args.outliers, "calibration": calibration, "quantile": q,
+                          "threshold": threshold}
       if args.outliers == "drop":
         keep = np.flatnonzero(score <= 1.0)
         dropped = len(s) - len(keep)

@@ -12,20 +12,21 @@ A code's score in system B is its distance to B's nearest reference code over a 
 above 1, B has no counterpart for it. Two calibrations of the threshold:
   "target"  the `quantile` (QUANTILE) of B's calibration distances: the code lies farther from
             B's codes than that fraction of B's own states' codes do;
-  "pair"    for codes of a source system A: from the distances of A's reference codes to B's
-            nearest reference code, in log space (they are positive and skewed to the right),
-            their median plus ROBUST_K robust standard deviations (1.4826 · the median absolute
-            deviation): the code lies farther from B than A's own states typically do. Where A's
-            and B's codes are not fully fused, A's in-regime states sit farther from B than B's
-            own do, and "target" flags many of them; the median and MAD hold while less than
-            half of A's training states lack a counterpart. It needs codes that are close to
-            fused: where all of A's codes lie far from B's, a state outside A's regime is little
-            farther than A's own, and only "target" tells it apart (the default).
+  "pair"    for codes of a source system A: the `quantile` of the distances of A's reference
+            codes to B's nearest reference code, by default 1 − the run's loss.nn_trim (the
+            fraction of A's training states the trimmed NN term let stay apart, so the ones it
+            left out score above 1) or QUANTILE for an untrimmed run: the code lies farther from
+            B than that fraction of A's own training states do. Where A's and B's codes are not
+            fully fused, A's in-regime states sit farther from B than B's own do, and "target"
+            flags many of them. It needs codes that are close to fused: where all of A's codes
+            lie far from B's, a state outside A's regime is little farther than A's own, and only
+            "target" tells it apart (the default).
 
 Keys of reference.npz (M members, R reference codes, C calibration distances):
   codes_<system>        (M, R, latent) float32
   calibration_<system>  (M, C) float32, each row sorted
-  meta                  JSON: step, members, systems, calibration {system: "holdout" | "training"}
+  meta                  JSON: step, members, systems, calibration {system: "holdout" | "training"},
+                        nn_trim (the run's loss.nn_trim; the "pair" calibration's default)
 """
 
 import dataclasses
@@ -43,7 +44,6 @@ from l2cds_jax.errors import UserError
 REFERENCE = rundir.REFERENCE
 REFERENCE_SIZE = 2048   # codes per system: the file stays well under 1 MB per member
 QUANTILE = 0.99
-ROBUST_K = 3.0          # the "pair" threshold: median + 3 robust standard deviations
 CALIBRATIONS = ("target", "pair")
 MIN_THRESHOLD = 1e-6    # codes collapsed to a point still give finite scores
 
@@ -76,7 +76,8 @@ def member_encoder(spec, states):
   return lambda params: {n: np.asarray(c) for n, c in sharding.to_host(fn(params)).items()}
 
 
-def build(spec, params, scalers, train_sets, held_sets, step, member_names, size=REFERENCE_SIZE):
+def build(spec, params, scalers, train_sets, held_sets, step, member_names, size=REFERENCE_SIZE,
+          nn_trim=0.0):
   """The arrays of reference.npz for stacked `params`. train_sets / held_sets: {system: Dataset
   (held-out: or None)}, the parts the run trained on and held out. Every process calls it (the
   codes come back to the host by an all-gather)."""
@@ -100,7 +101,8 @@ def build(spec, params, scalers, train_sets, held_sets, step, member_names, size
     out[f"codes_{n}"] = c
     out[f"calibration_{n}"] = np.sort(np.stack(cal), axis=1).astype(np.float32)
   out["meta"] = np.asarray(json.dumps({"step": int(step), "members": list(member_names),
-                                       "systems": list(spec.systems), "calibration": source}))
+                                       "systems": list(spec.systems), "calibration": source,
+                                       "nn_trim": float(nn_trim)}))
   return out
 
 
@@ -126,23 +128,28 @@ class Reference:
                       "(fewer than 2 training states)")
     return max(float(np.quantile(cal.astype(np.float64), quantile)), MIN_THRESHOLD)
 
-  def pair_threshold(self, source, target, member=0, k=ROBUST_K):
-    """The "pair" threshold (module doc): exp(median + k robust standard deviations) of the log
+  def pair_quantile(self):
+    """The "pair" calibration's default quantile: 1 − the run's nn_trim, or QUANTILE."""
+    trim = float(self.meta.get("nn_trim", 0.0))
+    return 1.0 - trim if trim > 0 else QUANTILE
+
+  def pair_threshold(self, source, target, member=0, quantile=None):
+    """The "pair" threshold (module doc): the `quantile` (None: pair_quantile()) of the
     distances of `source`'s reference codes to `target`'s nearest reference code."""
     if source == target:
       raise UserError(f"the pair calibration needs two systems; source and target are both {source!r}")
     d = metrics.min_dists(self.codes[source][member], self.codes[target][member])
-    log_d = np.log(np.maximum(d, MIN_THRESHOLD))
-    median = float(np.median(log_d))
-    return max(float(np.exp(median + k * 1.4826 * np.median(np.abs(log_d - median)))), MIN_THRESHOLD)
+    q = self.pair_quantile() if quantile is None else quantile
+    return max(float(np.quantile(d, q)), MIN_THRESHOLD)
 
-  def scores(self, system, z, member=0, quantile=QUANTILE, calibration="target", source=None):
+  def scores(self, system, z, member=0, quantile=None, calibration="target", source=None):
     """Per code of z (N, latent): distance to `system`'s nearest reference code / threshold
-    (calibration "target": of `quantile`; "pair": for codes of system `source`)."""
+    (calibration "target": at `quantile`, None: QUANTILE; "pair": for codes of system
+    `source`, at `quantile`, None: pair_quantile())."""
     if calibration not in CALIBRATIONS:
       raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {calibration!r}")
-    threshold = (self.threshold(system, member, quantile) if calibration == "target"
-                 else self.pair_threshold(source, system, member))
+    threshold = (self.threshold(system, member, QUANTILE if quantile is None else quantile)
+                 if calibration == "target" else self.pair_threshold(source, system, member, quantile))
     return metrics.min_dists(z, self.codes[system][member]) / threshold
 
 

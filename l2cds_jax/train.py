@@ -212,7 +212,7 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   # The final codes' reference for outlier scores (outliers.py); only a finished run has one
   # that matches its last checkpoint.
   reference = outliers.build(spec, state.params, scalers, datasets, held, int(config.train.steps),
-                             [m.name for m in mems])
+                             [m.name for m in mems], nn_trim=float(config.loss.nn_trim))
   if writer:
     outliers.write(workdir, reference)
   return state

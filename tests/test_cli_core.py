@@ -159,12 +159,10 @@ def test_correspond_outlier_scores(trained, files, tmp_path, run_cli, refused):
   run = rundir.load_run(trained)
   with np.load(tmp_path / "pair.npz") as pair:
     meta = json.loads(str(pair["meta"]))["outliers"]
-    assert meta["calibration"] == "pair" and "quantile" not in meta
+    assert meta["calibration"] == "pair" and meta["quantile"] == 0.99  # an untrimmed run
     assert meta["threshold"] == pytest.approx(outliers.read(run).pair_threshold("wedges_a", "wedges_b"))
     np.testing.assert_allclose(pair["outlier_score"] * meta["threshold"],
                                score * json.loads(str(report_meta))["outliers"]["threshold"], rtol=1e-5)
-  refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-calibration", "pair",
-           "--outlier-quantile", "0.9"], "--outlier-quantile", "--outlier-calibration target")
   refused([*base, "--out", tmp_path / "q.npz", "--outlier-quantile", "0.9"], "--outlier-quantile", "--outliers")
   refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-quantile", "1.5"],
            "--outlier-quantile", "(0, 1]")

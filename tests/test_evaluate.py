@@ -166,23 +166,22 @@ def test_outlier_scores_flag_states_far_from_the_training_data(tmp_path):
                                           reference=ref, quantile=0.5) >= own)  # own: member 1's
 
 
-def test_pair_threshold_is_the_robust_rule_on_log_distances():
-  """exp(median + 3 · 1.4826 · MAD) of the log distances of the source's codes to the target's,
-  by hand; a tenth of the source's codes far from every target code hardly moves it, so they
-  all score above 1."""
+def test_pair_threshold_is_a_quantile_of_the_sources_distances():
+  """The pair threshold: the quantile of the source's reference codes' distances to the target's
+  nearest one, by default 1 - the run's nn_trim (0.99 untrimmed); with a tenth of the source's
+  codes far from every target code and a trim of 0.1, those score above 1 and the rest not."""
   target = np.zeros((1, 1, 2), np.float32)                      # one target code, at the origin
-  radii = np.exp(np.random.default_rng(0).normal(-3.0, 0.5, 200))
+  radii = np.random.default_rng(0).uniform(0.01, 0.1, 200)
+  radii[:20] = np.linspace(1.0, 2.0, 20)                        # 10 %: no counterpart
   source = np.stack([radii, np.zeros_like(radii)], 1)[None].astype(np.float32)
-  ref = outliers.Reference(codes={"a": source, "b": target}, calibration={}, meta={})
-  log_d = np.log(source[0, :, 0].astype(np.float64))
-  med = np.median(log_d)
-  expected = np.exp(med + 3 * 1.4826 * np.median(np.abs(log_d - med)))
-  assert ref.pair_threshold("a", "b") == pytest.approx(expected, rel=1e-5)
-  dirty = source.copy()
-  dirty[0, :20, 0] = 2.0                                         # 10 % far away: no counterpart
-  ref_dirty = outliers.Reference(codes={"a": dirty, "b": target}, calibration={}, meta={})
-  assert ref_dirty.pair_threshold("a", "b") < 2.0 * ref.pair_threshold("a", "b") < 2.0
-  scores = ref_dirty.scores("b", dirty[0], calibration="pair", source="a")
-  assert np.all(scores[:20] > 1) and np.mean(scores[20:] > 1) < 0.05
+  plain = outliers.Reference(codes={"a": source, "b": target}, calibration={}, meta={})
+  trimmed = outliers.Reference(codes={"a": source, "b": target}, calibration={}, meta={"nn_trim": 0.1})
+  assert plain.pair_quantile() == 0.99 and trimmed.pair_quantile() == pytest.approx(0.9)
+  d = source[0, :, 0].astype(np.float64)
+  assert plain.pair_threshold("a", "b") == pytest.approx(np.quantile(d, 0.99), rel=1e-6)
+  assert trimmed.pair_threshold("a", "b") == pytest.approx(np.quantile(d, 0.9), rel=1e-6)
+  assert plain.pair_threshold("a", "b", quantile=0.5) == pytest.approx(np.median(d), rel=1e-6)
+  scores = trimmed.scores("b", source[0], calibration="pair", source="a")
+  assert np.all(scores[:20] > 1) and np.all(scores[20:] <= 1)
   with pytest.raises(UserError, match="two systems"):
-    ref.pair_threshold("a", "a")
+    plain.pair_threshold("a", "a")
