@@ -80,12 +80,8 @@ def flag_scores(run_dir, clean_states, outside):
   (score in TARGET > 1) on clean + outside states, the outside states the positives."""
   run = rundir.load_run(run_dir)
   out = {}
-  # The pair calibration's quantile: 1 - the run's nn_trim (outliers.Reference.pair_quantile;
-  # runs trained before reference.npz recorded the trim are given it here).
-  trim = json.loads((pathlib.Path(run_dir) / "config.json").read_text())["loss"]["nn_trim"]
   for calibration in outliers.CALIBRATIONS:
-    q = (1.0 - trim if trim > 0 else None) if calibration == "pair" else None
-    clean, far = (correspond.outlier_scores(run, SOURCE, TARGET, s, calibration=calibration, quantile=q)
+    clean, far = (correspond.outlier_scores(run, SOURCE, TARGET, s, calibration=calibration)
                   for s in (clean_states, outside))
     tp, fp = int(np.sum(far > 1)), int(np.sum(clean > 1))
     out[calibration] = {"precision": tp / max(tp + fp, 1), "recall": tp / len(far), "flagged_clean": fp,
@@ -102,8 +98,10 @@ def table(out_dir, split):
     f = pathlib.Path(out_dir) / name / f"score_{split}.json"
     if not f.exists():
       continue
-    s = json.loads(f.read_text())
-    fl = json.loads((f.parent / f"flags_{split}.json").read_text())
+    flags = f.parent / f"flags_{split}.json"
+    if not flags.exists():  # scored before the flags had their own file: call again with it
+      continue
+    s, fl = json.loads(f.read_text()), json.loads(flags.read_text())
     r, t, p = s["ratio"], fl["target"], fl["pair"]
     rows.append(f"| {name} | {'contaminated' if s['contaminated'] else 'clean'} | {s['nn_trim']} "
                 f"| {r['walker2d>ostrich2d']:.2f} | {r['ostrich2d>walker2d']:.2f} "

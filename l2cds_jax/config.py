@@ -30,6 +30,7 @@ A config file defines `get_config()` returning an ml_collections ConfigDict with
 
 import ast
 import dataclasses
+import difflib
 import importlib.util
 import inspect
 import json
@@ -71,7 +72,7 @@ def base_config() -> ml_collections.ConfigDict:
       log_every=100, checkpoint_every=1000, holdout_episodes=5, eval_every=500, members_loop="vmap"))
   c.members = []
   # What the experiment pipeline collects (l2cds_jax/pipeline.py; `l2cds train` ignores it):
-  # the protocol of collect.py; system i collects with seed + i * seed_stride.
+  # the protocol of protocol.py; system i collects with seed + i * seed_stride.
   c.data = ml_collections.ConfigDict(protocol.data_config())
   # What the pipeline reports beyond MSNN: figures and videos, the ablation table, the
   # wedges' mirror score.
@@ -92,30 +93,43 @@ SMOKE = {"train.steps": 2, "train.batch_size": 64, "train.checkpoint_every": 1,
          "loss.dynamics_start": 1}  # the second step runs every term, FD and PV too
 
 
-def _get(config, key, label):
-  """The value at `key` ("a.b", "a.b[0]": ml_collections' config paths); an unknown key is a
-  UserError starting with `label`, with ml_collections' suggestion of a near name."""
+def _walk(config, key, label):
+  """(the node holding `key`'s last part, the value at `key`): `key` is an ml_collections config
+  path ("a.b", "a.b[0]"), every part of it a key of its mapping or an index of its sequence (not
+  any attribute, as ml_collections' own lookup allows); else a UserError starting with `label`
+  that names a close key when there is one."""
   try:
-    return config_path.get_value(key, config)
-  except (KeyError, IndexError, AttributeError, ValueError) as e:
-    hint = str(e.args[0] if e.args else e).split("\n")[1:]  # "Did you mean ...?" when it has one
-    raise UserError(f"{label}: no such config key" + (f" ({hint[0]})" if hint else "")) from None
+    parts = config_path.split(key)
+  except ValueError:
+    raise UserError(f"{label}: not a config path") from None
+  holder, node = None, config
+  for part in parts:
+    if isinstance(node, (ml_collections.ConfigDict, dict)) and isinstance(part, str) and part in node:
+      holder, node = node, node[part]
+    elif isinstance(node, (list, tuple)) and isinstance(part, int) and -len(node) <= part < len(node):
+      holder, node = node, node[part]
+    else:
+      near = (difflib.get_close_matches(str(part), [str(k) for k in node], n=1)
+              if isinstance(node, (ml_collections.ConfigDict, dict)) else [])
+      raise UserError(f"{label}: no such config key" + (f" (did you mean {near[0]!r}?)" if near else ""))
+  return holder, node
 
 
 def _set(config, key, value, label):
-  """Sets the value at config path `key`; a path that cannot be set (an element of a tuple) is
-  a UserError starting with `label`."""
+  """Sets the value at config path `key` (checked by _walk); an element of a tuple cannot be set
+  alone, and a value of the wrong type (ConfigDict's type safety) is refused: UserErrors."""
+  holder, _ = _walk(config, key, label)
+  if isinstance(holder, tuple):
+    raise UserError(f"{label}: cannot be set on its own; set the whole value "
+                    f"(--config.{key.rsplit('[', 1)[0]}=...)")
   try:
     config_path.set_value(key, config, value)
-  except (KeyError, IndexError, TypeError, AttributeError):
-    parent = key.rsplit("[", 1)[0] if key.endswith("]") else key
-    raise UserError(f"{label}: cannot be set on its own; set the whole value "
-                    f"(--config.{parent}=...)") from None
+  except TypeError as e:
+    raise UserError(f"{label}: {e}") from None
 
 
 def set_path(config, key, value):
   """Sets the value at config path `key` ("a.b"); an unknown key is a UserError."""
-  _get(config, key, f"config key {key!r}")
   _set(config, key, value, f"config key {key!r}")
 
 
@@ -220,7 +234,7 @@ def apply_overrides(config, extras):
     if not arg.startswith("--config.") or "=" not in arg:
       raise UserError(f"unrecognized argument {arg!r} (overrides look like --config.train.steps=300)")
     key, text = arg[len("--config."):].split("=", 1)
-    _set(config, key, _coerce(key, _get(config, key, f"--config.{key}"), text), f"--config.{key}")
+    _set(config, key, _coerce(key, _walk(config, key, f"--config.{key}")[1], text), f"--config.{key}")
   return config
 
 

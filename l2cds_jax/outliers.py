@@ -175,6 +175,9 @@ def read(run):
       if cal[n].ndim != 2 or cal[n].shape[0] != m:
         raise ValueError(f"calibration of {n} has shape {cal[n].shape}")
     step = int(meta["step"])
+    if "nn_trim" not in meta:  # written before the reference recorded it: the run's config has it
+      meta["nn_trim"] = float(rundir.read_json(pathlib.Path(run.workdir) / "config.json",
+                                               "the run's config").get("loss", {}).get("nn_trim", 0.0))
   except Exception as e:  # np.load raises many types for a damaged file
     raise UserError(f"{path}: damaged or from another run ({type(e).__name__}: {e})") from None
   if step != run.step:

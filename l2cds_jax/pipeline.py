@@ -1,6 +1,6 @@
-"""One experiment end to end: collect -> train -> evaluate -> analyses -> export -> figures.
+"""One experiment end to end: collect -> train -> evaluate -> export -> analyses -> figures.
 
-  python -m l2cds_jax.pipeline walker_ostrich --workdir runs/walker_ostrich [--scale cpu|full|smoke] [--force]
+  python -m l2cds_jax.pipeline walker_ostrich --workdir runs/walker_ostrich [--scale cpu|full|smoke] [--force] [--publish]
 
 The experiment is a config in experiments/ (its `get_config(scale)` holds the model, the
 objective, the data protocol and what to report, at each scale). Every stage writes into the
@@ -393,9 +393,10 @@ def publish(name, workdir):
   log(f"published figures and results to {paths.display(target)}")
 
 
-def run_experiment(name, workdir, scale="cpu", force=False, policies=None):
+def run_experiment(name, workdir, scale="cpu", force=False, policies=None, publish_results=False):
   """Runs experiment `name` (a config in experiments/) at `scale` into `workdir`; returns
-  (the evaluation, the analysis summary) of the trained run."""
+  (the evaluation, the analysis summary with the mirror score when there is one) of the
+  trained run. `publish_results`: then publish() them, while the workdir is still locked."""
   if name not in EXPERIMENTS:
     raise UserError(f"unknown experiment {name!r}; known: {', '.join(EXPERIMENTS)}")
   config = config_lib.validate(config_lib.load(name, scale))
@@ -415,7 +416,10 @@ def run_experiment(name, workdir, scale="cpu", force=False, policies=None):
         check_provenance(name, files, config, policies)
         manifest.record()
       sharding.barrier("workdir")
-      return _stages(config, files, policies, manifest)
+      results = _stages(config, files, policies, manifest)
+      if publish_results and writer:
+        publish(name, files.root)
+      return results
     finally:
       if writer:
         manifest.record()
@@ -493,9 +497,7 @@ def main(argv=None):
       if args.publish and args.scale == "smoke":
         raise UserError("--publish: a smoke run is a test of the pipeline, not a result to publish")
       run_experiment(args.experiment, args.workdir, scale=args.scale, force=args.force,
-                     policies=policies)
-      if args.publish and sharding.is_writer():
-        publish(args.experiment, args.workdir)
+                     policies=policies, publish_results=args.publish)
   except UserError as e:
     sys.stderr.write(f"pipeline {args.experiment}: error: {e}\n")
     return 2

@@ -199,15 +199,17 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   data = train_step.scale_data(datasets, scalers, mesh)
   t = config.train
   mngr = rundir.checkpointer(workdir)
-  checkpoints = Checkpoints(mngr, int(t.checkpoint_every), int(t.steps), last_saved=done or None)
-  log = MetricsLog(workdir, mems, _holdout_monitor(spec, scalers, held), int(t.eval_every), int(t.steps), writer)
-  callbacks = (FiniteCheck(mems, workdir, checkpoints), log, checkpoints,
-               lambda step, *_: _on_chunk(step))
+  log = None
   try:
+    checkpoints = Checkpoints(mngr, int(t.checkpoint_every), int(t.steps), last_saved=done or None)
+    log = MetricsLog(workdir, mems, _holdout_monitor(spec, scalers, held), int(t.eval_every), int(t.steps), writer)
+    callbacks = (FiniteCheck(mems, workdir, checkpoints), log, checkpoints,
+                 lambda step, *_: _on_chunk(step))
     state = loop(state, data, hp, kw, steps=int(t.steps), log_every=int(t.log_every), done=done,
                  callbacks=callbacks, progress=progress)
   finally:
-    log.close()
+    if log is not None:
+      log.close()
     mngr.close()
   # The final codes' reference for outlier scores (outliers.py); only a finished run has one
   # that matches its last checkpoint.

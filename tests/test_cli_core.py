@@ -73,7 +73,8 @@ def test_bad_configs_refused(files, tmp_path, refused):
   base = ["train", "--workdir", tmp_path / "w", "--no-progress", *data]
   refused([*base, "--config", "nosuch"], "nosuch")
   refused([*base, "--config", "wedges", "--config.train.stepz=3"], "train.stepz", "no such config key",
-          'Did you mean "steps"')
+          "did you mean 'steps'")
+  refused([*base, "--config", "wedges", "--config.train.get=1"], "train.get", "no such config key")
   refused([*base, "--config", "wedges", "--config.model.hidden[0]=64"], "model.hidden[0]",
           "--config.model.hidden=")
   refused([*base, "--config", "wedges", "--config.train.steps=abc"], "train.steps", "number")
