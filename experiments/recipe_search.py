@@ -131,6 +131,9 @@ VARIANTS.update({
     # pendulum's codes. Larger, or the AE weighed more instead.
     "wp_latent4_noise0.2": {**WP_RECIPE, "model.latent_dim": 4, "loss.noise": 0.2},
     "wp_latent4_ae5": {**WP_RECIPE, "model.latent_dim": 4, "loss.weights.ae": 5.0},
+    # σ 0.02 sharpened the pendulum's reconstruction (PLP at its floor) and broke the
+    # correspondence: keep σ 0.1 on F's input and the walker's decoder, 0.02 on the pendulum's.
+    "wp_latent4_pdec0.2": {**WP_RECIPE, "model.latent_dim": 4, "loss.decoder_noise_scale": {"pendulum": 0.2}},
 })
 # Systems of another tempo (issue: the paper's first limitation): the walker's 20-step cycle
 # against pendulums of 16 and 25 steps per cycle, with and without the per-system tempo

@@ -15,7 +15,9 @@ A config file defines `get_config()` returning an ml_collections ConfigDict with
                (the mean latent step length ‖F‖ the speed term asks for; the original code's 1),
                nn_trim (in [0, 1): in each direction of the NN term, that fraction of the batch's
                rows farthest from their nearest neighbour is left out of the mean, so states
-               with no counterpart in the other system stop pulling the encoders; 0: the paper's)
+               with no counterpart in the other system stop pulling the encoders; 0: the paper's),
+               decoder_noise_scale ({system: factor}: that system's decoder sees σ x factor on its
+               input, F still σ; {}: every factor 1, the paper's)
   train        steps, batch_size, lr, lr_schedule ("constant" | "cosine"), lr_final (the
                cosine's final fraction of lr), decoder_lr_scale (the decoders' step size
                relative to lr), log_every, checkpoint_every, holdout_episodes
@@ -66,7 +68,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.loss = ml_collections.ConfigDict(dict(
       weights=dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0), noise=0.0, nn_block=256,
       reduction="paper", dynamics_start=0, dynamics_ramp=0, speed_with_dynamics=False,
-      speed_target=1.0, nn_trim=0.0))
+      speed_target=1.0, nn_trim=0.0, decoder_noise_scale={}))
   c.train = ml_collections.ConfigDict(dict(
       steps=10_000, batch_size=4096, lr=3e-4, lr_schedule="constant", lr_final=0.1, decoder_lr_scale=1.0,
       log_every=100, checkpoint_every=1000, holdout_episodes=5, eval_every=500, members_loop="vmap"))
@@ -291,6 +293,14 @@ def _weights(key, value, base=None):
   return out
 
 
+def decoder_noise_scale(config):
+  """loss.decoder_noise_scale as a tuple in config.systems' order (None when every factor is 1,
+  so the loss is the paper's as written)."""
+  scales = dict(config.loss.get("decoder_noise_scale", {}))
+  factors = tuple(float(scales.get(n, 1.0)) for n in config.systems)
+  return None if all(f == 1.0 for f in factors) else factors
+
+
 def members(config) -> list[Member]:
   """The runs a config asks for; one named "run" when `config.members` is empty."""
   base_w = _weights("loss.weights", config.loss.weights)
@@ -321,7 +331,7 @@ def members(config) -> list[Member]:
   return out
 
 
-FREE_KEYS = ("state_dims", "loss.weights")  # dicts whose keys are systems or loss terms
+FREE_KEYS = ("state_dims", "loss.weights", "loss.decoder_noise_scale")  # keyed by systems or loss terms
 
 
 def _missing(config, reference, prefix=""):
@@ -390,6 +400,11 @@ def validate(config):
   _number("train.decoder_lr_scale", t.decoder_lr_scale, lo=1e-6, hi=1e3)
   loss = config.loss
   _choice("loss.reduction", loss.reduction, REDUCTIONS)
+  scales = _mapping("loss.decoder_noise_scale", loss.get("decoder_noise_scale", {}))
+  for name, factor in scales.items():
+    if name not in systems:
+      raise UserError(f"config loss.decoder_noise_scale: {name!r} is not one of the systems ({', '.join(systems)})")
+    _number(f"loss.decoder_noise_scale.{name}", factor, lo=0.0, hi=1e3)
   for k in ("dynamics_start", "dynamics_ramp"):
     _number(f"loss.{k}", loss[k], integer=True, lo=0, hi=10 ** 9)
   _number("loss.nn_block", loss.nn_block, integer=True, lo=1, hi=2 ** 20)

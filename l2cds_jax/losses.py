@@ -155,7 +155,7 @@ def speed_loss(dz, target=1.0):
 
 
 def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduction="paper",
-               speed_target=1.0, nn_trim=0.0):
+               speed_target=1.0, nn_trim=0.0, decoder_noise_scale=None):
   """The weighted total over all systems: λ_AE·AE + λ_NN·NN + λ_FD·FD + λ_PV·PV + λ_s·speed.
 
   batch: {system: (s, s_next)} in scaled space. weights: {term: scalar}; weights and noise
@@ -163,6 +163,8 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduct
   decoders and of F only; the encoders and the NN/PV terms see clean codes. Every term is
   summed over systems (the speed term too: one (mean‖F‖ − 1)² per system, as the original).
   nn_trim: the fraction of each NN direction's farthest rows left out (nn_loss; 0: none).
+  decoder_noise_scale: per system (a tuple in spec.systems' order; None: all 1), the factor on
+  σ for that system's decoder input (F's input keeps σ).
   """
   over = {k: coordinate_reduction(reduction, k) for k in ("ae", "fd", "pv")}
   terms = {"ae": 0.0, "nn": 0.0, "fd": 0.0, "pv": 0.0, "speed": 0.0}
@@ -174,7 +176,8 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduct
     z_both = model_lib.encode(spec, params, name, jnp.concatenate([s, s_next], axis=0))
     z, z_next = z_both[:n], z_both[n:]
     codes[name] = z
-    s_hat = model_lib.decode(spec, params, name, z + noise * jax.random.normal(k_dec, z.shape))
+    dec_noise = noise if decoder_noise_scale is None else noise * decoder_noise_scale[i]
+    s_hat = model_lib.decode(spec, params, name, z + dec_noise * jax.random.normal(k_dec, z.shape))
     dz = model_lib.dynamics(spec, params, z + noise * jax.random.normal(k_dyn, z.shape))
     rate = model_lib.tempo(spec, params, name)
     terms["ae"] += ae_loss(s, s_hat, over=over["ae"])[0]

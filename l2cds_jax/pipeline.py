@@ -140,7 +140,7 @@ class Plan:
 # they are left out of the fingerprint, so a workdir made before they existed is still its own.
 LATER_KEYS = {("loss", "speed_with_dynamics"): False, ("loss", "speed_target"): 1.0, ("loss", "nn_trim"): 0.0,
               ("train", "members_loop"): "vmap", ("outputs", "video_frames"): 200,
-              ("model", "tempo"): False}
+              ("model", "tempo"): False, ("loss", "decoder_noise_scale"): {}}
 
 
 def fingerprint(config):

@@ -90,6 +90,8 @@ def test_bad_configs_refused(files, tmp_path, refused):
   for bad in ("1.0", "-0.1", "nan"):
     refused([*base, "--config", "wedges", f"--config.loss.nn_trim={bad}"], "loss.nn_trim")
   refused([*base, "--config", "wedges", "--config.model.tempo=maybe"], "model.tempo")
+  refused([*base, "--config", "wedges", "--config.loss.decoder_noise_scale={'pendulum':0.2}"],
+          "loss.decoder_noise_scale", "'pendulum' is not one of the systems")
 
 
 def test_refuses_non_empty_workdir(trained, files, refused):

@@ -320,3 +320,21 @@ def test_fd_with_a_tempo_fits_a_system_that_steps_faster():
   assert float(fd(jnp.log(1.25))) == pytest.approx(0.0, abs=1e-10)
   assert float(fd(0.0)) > 0 and float(jax.grad(fd)(0.0)) < 0  # τ = 1 is too slow: raise it
   assert float(model_lib.tempo(spec, params, "p")) == 1.0
+
+
+def test_decoder_noise_scale_changes_only_the_decoders_noise():
+  """Factors 0 give every decoder clean codes (the AE term of σ 0) and leave F's noisy input
+  (the FD term of σ); factors 1 are the plain loss."""
+  spec, params = _spec_params(systems=("p", "q"), dims=(3, 2))
+  batch = _batch(spec)
+  w = dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=1.0)
+  f = lambda noise, **kw: losses.l2cds_loss(params, batch, jax.random.PRNGKey(0), spec=spec, weights=w,
+                                            noise=noise, **kw)[1]
+  noisy, clean = f(0.3), f(0.0)
+  quiet = f(0.3, decoder_noise_scale=(0.0, 0.0))
+  assert float(quiet["ae"]) == pytest.approx(float(clean["ae"]), rel=1e-6)
+  assert float(quiet["fd"]) == pytest.approx(float(noisy["fd"]), rel=1e-6)
+  assert float(noisy["ae"]) != pytest.approx(float(clean["ae"]), rel=1e-3)  # so the test can fail
+  ones = f(0.3, decoder_noise_scale=(1.0, 1.0))
+  for k in noisy:
+    assert float(ones[k]) == float(noisy[k]), k

@@ -260,9 +260,11 @@ def test_nn_trim_reaches_the_step(wedges):
   is the smaller (its largest rows are left out), and the other terms are untouched."""
   config = core_helpers.tiny_config()
   state, data, hp, kw = _setup(config, wedges)
-  assert kw["nn_trim"] == 0.0
+  assert kw["nn_trim"] == 0.0 and kw["decoder_noise_scale"] is None
   config.loss.nn_trim = 0.25
+  config.loss.decoder_noise_scale = {"wedges_b": 0.5}
   assert train_step.step_kwargs(config)["nn_trim"] == 0.25
+  assert train_step.step_kwargs(config)["decoder_noise_scale"] == (1.0, 0.5)
   step = lambda trim: jax.jit(lambda st: train_step.batched_step(st, data, hp, **dict(kw, nn_trim=trim))[1])(state)
   plain, trimmed = step(0.0), step(0.25)
   assert float(trimmed["nn"][0]) < float(plain["nn"][0])
