@@ -34,7 +34,7 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import recipe_search  # noqa: E402  (the sibling script: its recipe, data splits and scores)
 
-from l2cds_jax import cache, collect, correspond, dataset, outliers, protocol, rundir, systems, train  # noqa: E402
+from l2cds_jax import cache, collect, correspond, dataset, outliers, paths, protocol, rundir, systems, train  # noqa: E402
 from l2cds_jax import config as config_lib  # noqa: E402
 
 SOURCE, TARGET = "walker2d", "ostrich2d"
@@ -161,15 +161,15 @@ def main(argv=None):
       data = {SOURCE: dirty if contaminated else clean[SOURCE], TARGET: clean[TARGET]}
       start = time.time()
       train.train(config, run_dir, data, force=True, progress=False)
-      rundir.write_text(run_dir / "trained.txt", f"{(time.time() - start) / 60:.2f} min\n")
+      paths.write_text(run_dir / "trained.txt", f"{(time.time() - start) / 60:.2f} min\n")
     if not done.exists():
       result = {"variant": name, "contaminated": contaminated, "nn_trim": trim, "fraction": args.fraction,
                 **recipe_search.score(run_dir, args.data, args.split)}
-      rundir.write_text(done, json.dumps(result, indent=1))
+      paths.write_text(done, json.dumps(result, indent=1))
       print(f"{name}: {json.dumps({k: result[k] for k in ('ratio', 'R', 'knn')})}", flush=True)
     # The flags are cheap (1,111 codes): scored again on every call, both calibrations.
     flags = flag_scores(run_dir, test_clean, test_outside)
-    rundir.write_text(run_dir / f"flags_{args.split}.json", json.dumps(flags, indent=1))
+    paths.write_text(run_dir / f"flags_{args.split}.json", json.dumps(flags, indent=1))
     print(f"{name} flags: {json.dumps(flags)}", flush=True)
   recipe_search.emit_table(table(args.out, args.split), args.table_out)
   return 0

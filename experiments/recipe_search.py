@@ -22,7 +22,7 @@ import time
 
 
 from l2cds_jax import analysis, cache, collect, config as config_lib, dataset, evaluate, export
-from l2cds_jax import protocol, rundir, systems, train
+from l2cds_jax import paths, protocol, rundir, systems, train
 from l2cds_jax import model as model_lib
 from l2cds_jax.policies.resolve import resolve_policy
 
@@ -270,7 +270,7 @@ def emit_table(text, path=None):
   """Prints a table, and writes it to `path` too when given."""
   print(text)
   if path:
-    rundir.write_text(path, text + "\n")
+    paths.write_text(path, text + "\n")
 
 
 def main(argv=None):
@@ -306,7 +306,7 @@ def main(argv=None):
     minutes = (time.time() - start) / 60
     result = {"variant": name, "overrides": VARIANTS[name], "train_min": minutes,
               **score(run_dir, args.data, args.split)}
-    rundir.write_text(run_dir / "score.json", json.dumps(result, indent=1))
+    paths.write_text(run_dir / "score.json", json.dumps(result, indent=1))
     print(f"{name}: {json.dumps({k: result.get(k) for k in ('ratio', 'R', 'knn', 'tempo', 'train_min')})}",
           flush=True)
   if args.table or args.table_out:

@@ -65,7 +65,7 @@ def save_array(path, **arrays):
 
 
 def save_json(path, value):
-  rundir.write_text(path, json.dumps(value, indent=1))
+  paths.write_text(path, json.dumps(value, indent=1))
 
 
 @dataclasses.dataclass

@@ -151,3 +151,9 @@ def locked(directory, verb):
   finally:
     os.unlink(path)  # before the unlock, so no one locks a file that is going away
     handle.close()
+
+
+def write_text(path, text):
+  """Atomic: a process killed mid-write leaves the old file or none, never half of one."""
+  with atomic_path(path, force=True) as tmp:
+    tmp.write_text(text)

@@ -76,7 +76,7 @@ class Manifest:
     names = self.names | (self._names() - self.found)
     if names != self.names or not self.path.is_file():
       self.names = names
-      rundir.write_text(self.path, "".join(f"{n}\n" for n in sorted(names)))
+      paths.write_text(self.path, "".join(f"{n}\n" for n in sorted(names)))
 
 
 def intact(files):
@@ -164,7 +164,7 @@ def check_provenance(name, files, config, policies):
       raise UserError(f"{files.root} was made with {json.dumps(had)}, not {json.dumps(wanted)}; "
                       "pass --force to start it over, or choose another --workdir")
   else:
-    rundir.write_text(files.record, json.dumps(wanted, indent=1) + "\n")
+    paths.write_text(files.record, json.dumps(wanted, indent=1) + "\n")
 
 
 def _reusable_data(path, system):
@@ -231,7 +231,7 @@ def stage_train(config, files, data):
               resume=resume, force=not resume)
   log(f"train: {time.time() - start:.0f} s")
   if sharding.is_writer():
-    rundir.write_text(model_dir / "DONE", "")
+    paths.write_text(model_dir / "DONE", "")
   return model_dir, True
 
 
@@ -348,7 +348,7 @@ def stage_figures(config, files, run, data, evaluation, result, latents, plan):
   render.save_video(frames, files.videos / f"{a}_to_{target}.mp4")
   shown = list(range(0, min(len(frames), 100), 10))
   render.save_filmstrip(frames[shown], plots / f"{a}_to_{target}.png", labels=[f"t={t}" for t in shown])
-  rundir.write_text(files.figures_done, "")
+  paths.write_text(files.figures_done, "")
 
 
 def stage_ablation_table(config, files, run, data, evaluation, result):
@@ -357,7 +357,7 @@ def stage_ablation_table(config, files, run, data, evaluation, result):
   text = tables.ablation_markdown(evaluation, result.summary, tables.ablation_note(
       config.scale, len(run.members), run.step, config.train.batch_size, n_train, evaluation["n"],
       config.data.test_seed))
-  rundir.write_text(files.ablation, text)
+  paths.write_text(files.ablation, text)
   print(text)
   return text
 
@@ -465,7 +465,7 @@ def _stages(config, files, policies, manifest):
   if config.outputs.mirror:
     summary["mirror"] = stage_mirror(config, files, run, data, plan)
   text = tables.summary_text(config, files.root.name, data, evaluation, summary)
-  rundir.write_text(files.summary, text + "\n")
+  paths.write_text(files.summary, text + "\n")
   print(text)
   log(f"done in {time.time() - start:.0f} s")
   return evaluation, summary

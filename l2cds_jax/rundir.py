@@ -9,7 +9,8 @@
   reference.npz    per member and system, codes of training states and their spread, written
                    when training ends (outliers.py: the outlier scores of `l2cds correspond`)
 
-The read side (evaluate, correspond, export, analysis, figures) needs only this module.
+The read side (evaluate, correspond, export, analysis, figures) needs only this module; the
+write side is here too (model.json, metrics, checkpoints), TensorBoard curves in curves.py.
 """
 
 import dataclasses
@@ -38,12 +39,6 @@ EVENTS_PREFIX = "events.out.tfevents."
 DAMAGED_DIR = "damaged_checkpoints"  # checkpoints a resume set aside
 REFERENCE = "reference.npz"
 OUR_FILES = ("config.json", "model.json", METRICS, CHECKPOINT_DIR, DAMAGED_DIR, REFERENCE)
-
-
-def write_text(path, text):
-  """Atomic: a run killed mid-write leaves the old file or none, never half of one."""
-  with paths.atomic_path(path, force=True) as tmp:
-    tmp.write_text(text)
 
 
 def read_json(path, what):
@@ -109,24 +104,7 @@ def truncate_metrics(workdir, step):
   """Keeps the lines up to `step` (and drops a torn one), so a resumed log ends as an
   unbroken run's does."""
   kept = [l for l in read_metrics(workdir) if l["step"] <= step]
-  write_text(pathlib.Path(workdir) / METRICS, "".join(json.dumps(l) + "\n" for l in kept))
-
-
-class Curves:
-  """TensorBoard event files beside metrics.jsonl: one scalar per member and term, tagged
-  `<member>/<term>` (tensorboardX, a dependency of brax already)."""
-
-  def __init__(self, workdir):
-    from tensorboardX import SummaryWriter  # import time (~0.3 s): only when a run trains
-    self._writer = SummaryWriter(logdir=str(workdir), flush_secs=30)
-
-  def write(self, step, members):
-    for member, terms in members.items():
-      for term, value in terms.items():
-        self._writer.add_scalar(f"{member}/{term}", value, step)
-
-  def close(self):
-    self._writer.close()
+  paths.write_text(pathlib.Path(workdir) / METRICS, "".join(json.dumps(l) + "\n" for l in kept))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -160,7 +138,7 @@ def save(mngr, state, step):
     if jax.process_index() != 0:  # every process saves its shards; process 0 the checksums
       return
     root = pathlib.Path(mngr.directory)
-    write_text(root / CHECKSUMS / f"{step}.json", json.dumps(_digest(root / str(step))))
+    paths.write_text(root / CHECKSUMS / f"{step}.json", json.dumps(_digest(root / str(step))))
     for old in (root / CHECKSUMS).glob("*.json"):  # orbax keeps the newest two steps
       if not (root / old.stem).is_dir():
         old.unlink()
@@ -276,6 +254,18 @@ class Run:
   step: int
   state_names: dict
   workdir: pathlib.Path | None = None  # where it was read from (outliers.read looks there)
+
+
+def write_model_json(workdir, spec, members, scalers, state_names, data_prints, holdout_states):
+  """model.json: the spec, the members, each system's scaler and state names, the fingerprints
+  of the datasets trained on and the count of held-out states (read_model_json reads it)."""
+  paths.write_text(pathlib.Path(workdir) / "model.json", json.dumps({
+      "spec": dataclasses.asdict(spec),
+      "members": [dataclasses.asdict(m) for m in members],
+      "scalers": {n: scalers[n].to_dict() for n in spec.systems},
+      "state_names": {n: list(state_names[n]) for n in spec.systems},
+      "data": data_prints,
+      "holdout_states": holdout_states}, indent=1))
 
 
 def read_model_json(workdir):

@@ -4,7 +4,6 @@ and the `l2cds train` command.
 """
 
 import contextlib
-import dataclasses
 import hashlib
 import json
 import pathlib
@@ -17,7 +16,7 @@ from flax import serialization
 from tqdm import tqdm
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import cli_args, dataset, outliers, paths, resources, rundir, sharding, train_step
+from l2cds_jax import cli_args, curves, dataset, outliers, paths, resources, rundir, sharding, train_step
 from l2cds_jax import metrics as metrics_lib
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
@@ -128,16 +127,6 @@ def _check_optimiser(workdir, stored, config, params):
                   "the run's train.* settings")
 
 
-def _model_json(spec, mems, scalers, datasets, prints, held):
-  return json.dumps({
-      "spec": dataclasses.asdict(spec),
-      "members": [dataclasses.asdict(m) for m in mems],
-      "scalers": {n: scalers[n].to_dict() for n in spec.systems},
-      "state_names": {n: list(datasets[n].state_names) for n in spec.systems},
-      "data": prints,
-      "holdout_states": {n: 0 if held[n] is None else len(held[n]) for n in spec.systems}}, indent=1)
-
-
 def train(config, workdir, datasets, *, force=False, resume=False, progress=True, devices=None):
   """Trains every member of `config` on `datasets` ({system: Dataset}) into `workdir`.
 
@@ -190,11 +179,12 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   else:
     scalers = {n: model_lib.Scaler.fit(datasets[n].s) for n in spec.systems}
     if writer:
-      rundir.write_text(workdir / "model.json", _model_json(spec, mems, scalers, datasets, prints, held))
-      rundir.write_text(workdir / rundir.METRICS, "")
+      rundir.write_model_json(workdir, spec, mems, scalers, {n: datasets[n].state_names for n in spec.systems},
+                              prints, {n: 0 if held[n] is None else len(held[n]) for n in spec.systems})
+      paths.write_text(workdir / rundir.METRICS, "")
     done = 0
   if writer:
-    rundir.write_text(workdir / "config.json", config_lib.to_json(config, runtime=sharding.describe(mesh)))
+    paths.write_text(workdir / "config.json", config_lib.to_json(config, runtime=sharding.describe(mesh)))
   sharding.barrier("written")
   data = train_step.scale_data(datasets, scalers, mesh)
   t = config.train
@@ -282,7 +272,7 @@ class MetricsLog:
   def __init__(self, workdir, mems, monitor, eval_every, steps, writer):
     self.workdir, self.mems, self.monitor = workdir, mems, monitor
     self.eval_every, self.steps, self.writer = eval_every, steps, writer
-    self.curves = rundir.Curves(workdir) if writer else None
+    self.curves = curves.Curves(workdir) if writer else None
     self.start = time.time()
 
   def __call__(self, done, state, metrics):

@@ -10,7 +10,7 @@ import time
 import jax
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import paths, protocol, rundir
+from l2cds_jax import paths, protocol
 from l2cds_jax.errors import UserError
 from l2cds_jax.policies import evaluate
 
@@ -100,7 +100,7 @@ def _train(args, extra):
   t0 = time.time()
   summary = train.train_and_save(cfg, out)
   command = "l2cds " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if args.command is None else args.command
-  rundir.write_text(out / "COMMAND.txt",
+  paths.write_text(out / "COMMAND.txt",
       f"{command}\n\n"
       f"env steps: {summary.get('step')}\n"
       f"final eval reward (64 episodes, <=1000 steps, noise + pushes): {summary.get('eval/episode_reward')}\n"

@@ -18,7 +18,7 @@ import time
 import jax
 from brax.training.agents.ppo import train as ppo
 
-from l2cds_jax import paths, rundir
+from l2cds_jax import curves, paths
 from l2cds_jax.errors import UserError
 from l2cds_jax.policies import checkpoint
 from l2cds_jax.policies import reward as reward_lib
@@ -86,7 +86,7 @@ def train_and_save(cfg, out_dir, log=print):
     total_s += summary["wall_s"]
     total_steps += summary.get("step", 0)
   summary.update(total_wall_s=round(total_s, 1), total_steps=total_steps, stages=len(plan))
-  rundir.write_text(pathlib.Path(out_dir) / "summary.json", json.dumps(summary, indent=2) + "\n")
+  paths.write_text(pathlib.Path(out_dir) / "summary.json", json.dumps(summary, indent=2) + "\n")
   return summary
 
 
@@ -96,7 +96,7 @@ def train_stage(cfg, out_dir, log=print):
   env, eval_env = make_envs(cfg)
   progress_path = out_dir / "progress.jsonl"
   progress_path.write_text("")
-  curves = rundir.Curves(out_dir)  # TensorBoard events beside progress.jsonl
+  board = curves.Curves(out_dir)  # TensorBoard events beside progress.jsonl
   t0 = time.time()
   last = {}
 
@@ -107,7 +107,7 @@ def train_stage(cfg, out_dir, log=print):
     last.update(row)
     with open(progress_path, "a") as f:
       f.write(json.dumps(row) + "\n")
-    curves.write(row["step"], {"ppo": {k: v for k, v in row.items() if k != "step"}})
+    board.write(row["step"], {"ppo": {k: v for k, v in row.items() if k != "step"}})
     log(f"step {row['step']:>10,d}  t {row['time_s']:7.1f}s  "
         f"reward {row.get('eval/episode_reward', float('nan')):8.2f}  "
         f"len {row.get('eval/avg_episode_length', float('nan')):6.1f}  "
@@ -153,9 +153,9 @@ def train_stage(cfg, out_dir, log=print):
       policy_params_fn=save_params,
   )
   del make_policy
-  curves.close()
+  board.close()
   step = int(last.get("step", cfg.num_timesteps))
   checkpoint.save(out_dir, params, step, env.observation_size, env.action_size, cfg)
   summary = dict(last, wall_s=round(time.time() - t0, 1))
-  rundir.write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+  paths.write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
   return summary
