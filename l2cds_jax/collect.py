@@ -33,6 +33,9 @@ from l2cds_jax.errors import UserError
 from l2cds_jax.policies.resolve import resolve_policy
 from l2cds_jax.systems.base import CONTROL_DT
 
+CHUNK = 256  # episodes per compiled batch
+
+
 def _pick(tree, i):
   return jax.tree.map(lambda a: a[i], tree)
 
@@ -100,7 +103,7 @@ def _run_chunk(keys, action_noise, push_scale, *, system, policy, **static):
   return jax.vmap(run)(keys)
 
 
-def collect(system, policy, plan: protocol.Protocol, chunk=256, policy_name="controller",
+def collect(system, policy, plan: protocol.Protocol, chunk=CHUNK, policy_name="controller",
             progress=True, pad=False) -> dataset.Dataset:
   """Runs the protocol `plan` for `system` under `policy` (State -> action) and returns the
   dataset. `pad`: a collection of fewer than `chunk` episodes runs a padded chunk all the same,
@@ -179,7 +182,7 @@ def add_cli(subparsers):
                  help="action noise: an independent draw per joint, or one scalar for all (the original's)")
   p.add_argument("--record-falls", action="store_true",
                  help="record through falls instead of resetting the episode (the data then hold fallen states)")
-  p.add_argument("--chunk", type=int, default=256, help="episodes per compiled batch")
+  p.add_argument("--chunk", type=int, default=CHUNK, help="episodes per compiled batch")
   p.add_argument("--force", action="store_true", help="overwrite an existing --out")
   sharding.add_cli_flags(p)
   p.set_defaults(func=run)

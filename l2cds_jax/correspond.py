@@ -88,12 +88,7 @@ def run(args):
     if reference is not None:
       score = outlier_scores(trained, args.source, args.target, s, member=index, quantile=q,
                              reference=reference, calibration=calibration)
-      if calibration == "target":
-        q = outliers.QUANTILE if q is None else q
-        threshold = reference.threshold(args.target, index, q)
-      else:
-        q = reference.pair_quantile() if q is None else q
-        threshold = reference.pair_threshold(args.source, args.target, index, q)
+      q, threshold = reference.calibrated(args.target, index, q, calibration, args.source)
       meta["outliers"] = {"mode": args.outliers, "calibration": calibration, "quantile": q,
                           "threshold": threshold}
       if args.outliers == "drop":

@@ -142,14 +142,22 @@ class Reference:
     q = self.pair_quantile() if quantile is None else quantile
     return max(float(np.quantile(d, q)), MIN_THRESHOLD)
 
-  def scores(self, system, z, member=0, quantile=None, calibration="target", source=None):
-    """Per code of z (N, latent): distance to `system`'s nearest reference code / threshold
-    (calibration "target": at `quantile`, None: QUANTILE; "pair": for codes of system
-    `source`, at `quantile`, None: pair_quantile())."""
+  def calibrated(self, system, member=0, quantile=None, calibration="target", source=None):
+    """(quantile, threshold) of `calibration` for scores in `system`: "target" at `quantile`
+    (None: QUANTILE); "pair", for codes of system `source`, at `quantile` (None:
+    pair_quantile())."""
     if calibration not in CALIBRATIONS:
       raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {calibration!r}")
-    threshold = (self.threshold(system, member, QUANTILE if quantile is None else quantile)
-                 if calibration == "target" else self.pair_threshold(source, system, member, quantile))
+    if calibration == "target":
+      q = QUANTILE if quantile is None else quantile
+      return q, self.threshold(system, member, q)
+    q = self.pair_quantile() if quantile is None else quantile
+    return q, self.pair_threshold(source, system, member, q)
+
+  def scores(self, system, z, member=0, quantile=None, calibration="target", source=None):
+    """Per code of z (N, latent): distance to `system`'s nearest reference code / the
+    threshold of `calibrated`."""
+    _, threshold = self.calibrated(system, member, quantile, calibration, source)
     return metrics.min_dists(z, self.codes[system][member]) / threshold
 
 

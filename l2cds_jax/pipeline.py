@@ -35,7 +35,6 @@ from l2cds_jax.policies.resolve import resolve_policy
 
 EXPERIMENTS = ("walker_ostrich", "walker_pendulum", "walker_ostrich_pendulum", "ablation", "wedges")
 ROLLOUT_STEPS = 200
-COLLECT_CHUNK = 256  # episodes per compiled collection batch (collect.collect's default)
 ABLATION_TABLE = "ablation_walker_ostrich.md"  # experiments/results/: the published ablation table
 
 
@@ -193,7 +192,7 @@ def stage_data(config, files, policies):
         plan = protocol.for_split(config.data, split, index=i)
         log(f"data: collecting {name} {split} ({plan.episodes} episodes x {plan.horizon} steps, seed {plan.seed})")
         # Both splits run chunks of one size, so the test split reuses the training one's program.
-        chunk = min(COLLECT_CHUNK, int(config.data.train_episodes))
+        chunk = min(collect.CHUNK, int(config.data.train_episodes))
         collected = collect.collect(system, policy, plan, chunk=chunk, pad=True, policy_name=policy_name)
         if sharding.is_writer():
           dataset.save(path, collected, force=True)  # a damaged one of ours goes
