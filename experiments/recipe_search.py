@@ -34,7 +34,7 @@ ORIGINAL_AS_WEIGHTS = {"ae": 1 / 19, "nn": 1.0, "fd": 125.0, "pv": 250.0, "speed
 VARIANTS = {
     # The paper's objective as written (sums, 1/1/1e3/1e3), the CPU default of earlier rounds.
     # (Every variant states its reduction, speed weight and warm-up: the experiment's own
-    # defaults are the recipe this search chose, original_warmup at twice the steps.)
+    # defaults are the recipe this search chose, original_warmup_noise0.02 at twice the steps.)
     "paper": {"loss.reduction": "paper", "loss.weights.speed": 0.0, "loss.dynamics_start": 0},
     # The original code's reductions and speed term, weights as in the paper.
     "original": {"loss.reduction": "original", "loss.weights.speed": 1.0,
@@ -112,6 +112,11 @@ VARIANTS = {
     "original_warmup_noise0.02": {"loss.reduction": "original", "loss.weights.speed": 1.0,
                                   "loss.dynamics_start": 4000, "loss.noise": 0.02},
 }
+
+# The main pair's variants ran at the paper's σ 5e-3, the experiment's default until round 8
+# chose 0.02 (original_warmup_noise0.02): those that name no σ keep the one they ran at.
+for _overrides in VARIANTS.values():
+  _overrides.setdefault("loss.noise", 5e-3)
 
 # walker2d <-> pendulum (experiments/walker_pendulum.py, FD/PV weights 1, σ 0.1; round 7 ran on
 # the paper's objective at latent 2, which the experiment held then: every variant states it).

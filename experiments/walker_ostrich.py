@@ -1,10 +1,12 @@
-"""walker2d <-> ostrich2d (paper Sec. 4.3): latent 8, AE/NN/FD/PV = 1/1/1e3/1e3, σ 5e-3.
+"""walker2d <-> ostrich2d (paper Sec. 4.3): latent 8, AE/NN/FD/PV = 1/1/1e3/1e3, σ 0.02.
 
 The recipe (experiments/results/recipe_search.md has the search): the original code's
 reductions (AE/FD/PV means over coordinates, NN a sum) and its speed term (weight 1), and FD/PV
 switched on halfway, so the codes first fuse under AE + NN and the dynamics then shape a fused
 latent. With the paper's sums and FD/PV from step 0 the codes stay apart (cross projections
-3-4x their sampling floor, gait phases unaligned).
+3-4x their sampling floor, gait phases unaligned). σ is 0.02, four times the paper's 5e-3:
+chosen on validation seeds (round 8 of the search), where it brought both cross paths closer
+to their floors.
 
 `ablation_members()` gives the paper's Table 1 ablations over 5 seeds (experiments/ablation.py
 trains them all at once). By default one full-model run.
@@ -13,7 +15,7 @@ trains them all at once). By default one full-model run.
 from l2cds_jax import config as config_lib
 
 FULL = dict(ae=1.0, nn=1.0, fd=1e3, pv=1e3, speed=1.0)
-NOISE = 5e-3
+NOISE = 0.02
 # The CPU default: sized to end to end in about 20 minutes on a 2-core CPU.
 CPU = {"train.steps": 16000, "train.batch_size": 2048, "train.checkpoint_every": 2000,
        "loss.dynamics_start": 8000}

@@ -19,17 +19,11 @@ CPU = {"train.steps": 8000, "train.batch_size": 2048, "train.checkpoint_every": 
 
 
 def get_config(scale="full"):
-  c = config_lib.base_config()
+  walker_ostrich = config_lib.load_module("walker_ostrich")
+  c = walker_ostrich.get_config()  # the main pair's recipe, length and batch at full scale
   c.systems = ("walker2d", "pendulum")
   c.state_dims = {"walker2d": 17, "pendulum": 2}
   c.model.latent_dim = 4
   c.loss.weights = dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=1.0)
   c.loss.noise = 0.1
-  c.loss.reduction = "original"
-  c.loss.dynamics_start = 36_000  # half of training, as in the CPU runs the recipe was chosen by
-  c.train.steps = 72_000
-  c.train.batch_size = 4096
-  c.train.log_every = 100
-  c.train.checkpoint_every = 2000
-  c.train.eval_every = 1000
   return config_lib.at_scale(c, scale, CPU)

@@ -14,23 +14,31 @@ import numpy as np
 from l2cds_jax import paths, rundir
 
 
+# Every fixed file of a workdir, relative to it, by the attribute of `Files` that names it.
+LAYOUT = {
+    "record": "pipeline.json",
+    "model": "model",
+    "eval": "eval.json",
+    "analysis": "analysis.json",
+    "latents": "latents.npz",
+    "plots": "plots",
+    "videos": "videos",
+    "figures_done": "plots/DONE",
+    "mirror": "mirror.json",
+    "mirror_plot": "plots/wedges.png",
+    "summary": "summary.txt",
+    "ablation": "ablation.md",
+}
+
+
 class Files:
-  """The paths of a pipeline workdir."""
+  """The paths of a pipeline workdir: the LAYOUT's as attributes, per-system and per-pair ones
+  as methods."""
 
   def __init__(self, workdir):
     self.root = pathlib.Path(workdir)
-    self.record = self.root / "pipeline.json"
-    self.model = self.root / "model"
-    self.eval = self.root / "eval.json"
-    self.analysis = self.root / "analysis.json"
-    self.latents = self.root / "latents.npz"
-    self.plots = self.root / "plots"
-    self.videos = self.root / "videos"
-    self.figures_done = self.plots / "DONE"
-    self.mirror = self.root / "mirror.json"
-    self.mirror_plot = self.plots / "wedges.png"
-    self.summary = self.root / "summary.txt"
-    self.ablation = self.root / "ablation.md"
+    for name, relative in LAYOUT.items():
+      setattr(self, name, self.root / relative)
 
   def data(self, system, split):
     return self.root / "data" / f"{system}_{split}.npz"
