@@ -20,8 +20,11 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+# One worker per core (TEST_JOBS=0: no workers, in this process); a module's tests share a worker,
+# so its fixtures (a trained run, datasets) are built once.
+TEST_JOBS ?= auto
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(TEST_JOBS) --dist loadfile
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -m slow

@@ -21,6 +21,7 @@ import time
 
 
 def child(n_members, batch, steps, repeats):
+  # jax here, not at the top: the parent only spawns children, each with its own XLA_FLAGS
   import l2cds_jax  # noqa: F401
   import jax
   import numpy as np

@@ -19,18 +19,15 @@ bound memory, and share one compiled program (the last chunk is padded).
 """
 
 import functools
-import pathlib
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import tqdm
 
-from l2cds_jax import __version__, dataset, paths, protocol, resources, sharding, systems
+from l2cds_jax import __version__, dataset, protocol, sharding
 from l2cds_jax.errors import UserError
-from l2cds_jax.policies.resolve import resolve_policy
 from l2cds_jax.systems.base import CONTROL_DT
 
 CHUNK = 256  # episodes per compiled batch
@@ -162,58 +159,3 @@ def collect(system, policy, plan: protocol.Protocol, chunk=CHUNK, policy_name="c
   return dataset.Dataset(
       s=s.reshape(-1, d), s_next=s_next.reshape(-1, d), phase=phase.reshape(-1),
       episode=episode_ids, state_names=system.state_names, meta=meta)
-
-
-def add_cli(subparsers):
-  p = subparsers.add_parser("collect", help="collect a transition dataset (npz) by batched rollouts",
-                            description=__doc__.split("\n\n")[0])
-  p.add_argument("--system", required=True, help=f"one of {', '.join(systems.NAMES)}")
-  p.add_argument("--episodes", type=int, default=protocol.Protocol.episodes, help="episodes R (resets)")
-  p.add_argument("--horizon", type=int, default=protocol.Protocol.horizon, help="recorded steps H per episode")
-  p.add_argument("--seed", type=int, default=protocol.Protocol.seed)
-  p.add_argument("--out", required=True, help="output .npz file")
-  p.add_argument("--policy", default=None,
-                 help="policy directory, or 'reference' for open-loop PD tracking (default: the shipped policy)")
-  p.add_argument("--action-noise", type=float, default=None, help="σ of Gaussian action noise (default: per system)")
-  p.add_argument("--push-every", type=int, default=protocol.Protocol.push_every, help="steps between pushes (0: none)")
-  p.add_argument("--push-scale", type=float, default=None, help="push scale p (default: per system)")
-  p.add_argument("--burn-in", type=int, default=protocol.Protocol.burn_in, help="unrecorded steps after each reset")
-  p.add_argument("--noise-shape", choices=protocol.NOISE_SHAPES, default=protocol.Protocol.noise_shape,
-                 help="action noise: an independent draw per joint, or one scalar for all (the original's)")
-  p.add_argument("--record-falls", action="store_true",
-                 help="record through falls instead of resetting the episode (the data then hold fallen states)")
-  p.add_argument("--chunk", type=int, default=CHUNK, help="episodes per compiled batch")
-  p.add_argument("--force", action="store_true", help="overwrite an existing --out")
-  sharding.add_cli_flags(p)
-  p.set_defaults(func=run)
-
-
-def run(args):
-  out = pathlib.Path(args.out)
-  if out.suffix != ".npz":
-    raise UserError(f"--out {out}: a dataset file must end in .npz")
-  paths.refuse_existing([out], args.force)  # a link too: with --force, written where it points
-  if args.chunk < 1:
-    raise UserError(f"--chunk must be at least 1, got {args.chunk}")
-  sharding.initialize_from(args)
-  system = systems.get(args.system)
-  plan = protocol.Protocol(episodes=args.episodes, horizon=args.horizon, burn_in=args.burn_in,
-                  action_noise=args.action_noise, push_every=args.push_every,
-                  push_scale=args.push_scale, seed=args.seed, noise_shape=args.noise_shape,
-                  reset_on_fall=not args.record_falls).resolved(system)
-  steps, chunk = plan.burn_in + plan.horizon, min(args.chunk, plan.episodes)
-  floats = 2 * system.state_dim + 2
-  resources.check(4 * floats * (plan.episodes * plan.horizon * 2 + chunk * steps * 3),
-                  f"collect --episodes {plan.episodes} --horizon {plan.horizon}",
-                  "ask for fewer episodes or a shorter horizon (or a smaller --chunk)")
-  policy, name = resolve_policy(system, args.policy)
-  start = time.time()
-  data = collect(system, policy, plan, chunk=args.chunk, policy_name=name)
-  if not sharding.is_writer():  # every process collected its share; process 0 writes
-    return 0
-  dataset.save(out, data, force=args.force)
-  fell, falls = data.meta["fallen_episodes"], data.meta["fall_resets"]
-  print(f"wrote {out}: {len(data)} transitions of {system.name} (state size {system.state_dim}), "
-        f"{plan.episodes} episodes, {fell} fell ({falls} reset(s) after a fall), "
-        f"{time.time() - start:.1f} s")
-  return 0

@@ -10,12 +10,11 @@ trips pair each state with its own reconstruction and have no such floor.
 """
 
 import itertools
-import json
 
 import jax
 import numpy as np
 
-from l2cds_jax import cli_args, dataset, paths, rundir
+from l2cds_jax import rundir
 from l2cds_jax import model as model_lib
 from l2cds_jax.metrics import knn_accuracy, msnn, subsample
 
@@ -95,29 +94,3 @@ def format_table(result):
   lines.append(f"latent {lo['k']}-NN accuracy (chance {lo['chance']:.2f} = fused, 1 = disjoint): "
                f"{lo['mean']:.3f} ± {lo['std']:.3f}")
   return "\n".join(lines)
-
-
-def add_cli(subparsers):
-  p = cli_args.run_reader(subparsers, "evaluate", "MSNN of every projection path of a trained run",
-                          __doc__.split("\n\n")[0])
-  cli_args.named_files(p, "--test", "test data of one system; once per system")
-  cli_args.named_files(p, "--reference", "other data of one system (e.g. its training set) for "
-                       "the sampling floor of the cross paths into it; once per system")
-  p.add_argument("--n", type=cli_args.at_least(2, " (the latent classifier leaves one out)"), default=1000,
-                 help="test states per system (default 1000)")
-  cli_args.output(p, ".json", "JSON file to write")
-  p.set_defaults(func=run)
-
-
-def run(args):
-  trained = cli_args.open_run(args, ".json")
-  tests = dataset.load_named(dataset.parse_named_files(args.test, "--test"), trained.spec.dims, "--test",
-                             what="test data", states=True)
-  refs = dataset.parse_named_files(args.reference, "--reference")
-  references = (dataset.load_named(refs, trained.spec.dims, "--reference", require_all=False, states=True)
-                if refs else None)
-  with paths.atomic_path(args.out, force=args.force) as tmp:
-    result = evaluate(trained, tests, n=args.n, references=references)
-    tmp.write_text(json.dumps(result, indent=1))
-  print(format_table(result))
-  return 0

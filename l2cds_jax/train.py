@@ -1,6 +1,6 @@
 """Training runs: the loop over chunks of the jitted step (train_step.py), the run directory it
-writes and resumes (rundir.py: config, model.json, metrics, checkpoints, outlier reference),
-and the `l2cds train` command.
+writes and resumes (rundir.py: config, model.json, metrics, checkpoints, outlier reference).
+The `l2cds train` command is cli/train.py.
 """
 
 import contextlib
@@ -16,7 +16,7 @@ from flax import serialization
 from tqdm import tqdm
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import cli_args, curves, dataset, outliers, paths, resources, rundir, sharding, train_step
+from l2cds_jax import curves, dataset, outliers, paths, resources, rundir, sharding, train_step
 from l2cds_jax import metrics as metrics_lib
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
@@ -288,45 +288,3 @@ class MetricsLog:
   def close(self):
     if self.curves is not None:
       self.curves.close()
-
-
-# ---------------------------------------------------------------------------------------------
-# CLI
-
-
-def add_cli(subparsers):
-  p = subparsers.add_parser(
-      "train", help="train L2CDS on datasets of two or more systems",
-      description="Train L2CDS. Config values can be overridden with --config.a.b=v, "
-                  "e.g. --config.train.steps=300 --config.model.latent_dim=8.")
-  p.add_argument("--config", help="config file, or a name in experiments/ (e.g. wedges); "
-                 "optional with --resume (the run's config.json is used)")
-  p.add_argument("--workdir", required=True, help="run directory (created)")
-  cli_args.named_files(p, "--data", "training data of one system; once per system")
-  p.add_argument("--force", action="store_true", help="start over in a non-empty workdir")
-  p.add_argument("--resume", action="store_true", help="continue from the workdir's last checkpoint")
-  p.add_argument("--no-progress", action="store_true", help="no progress bar")
-  sharding.add_cli_flags(p)
-  p.set_defaults(func=run, accepts_overrides=True)
-
-
-def run(args, extra):
-  if args.force and args.resume:
-    raise UserError("--force and --resume exclude each other")
-  sharding.initialize_from(args)
-  if args.config:
-    config = config_lib.load(args.config)
-  elif args.resume:
-    stored = rundir.read_json(pathlib.Path(args.workdir) / "config.json", "the run's config to resume with")
-    config = config_lib.from_json(json.dumps(stored))
-  else:
-    raise UserError("--config is required (unless --resume)")
-  config = config_lib.validate(config_lib.apply_overrides(config, extra))
-  files = dataset.parse_named_files(args.data, "--data")
-  datasets = dataset.load_named(files, {n: config.state_dims[n] for n in config.systems}, "--data")
-  state = train(config, args.workdir, datasets, force=args.force, resume=args.resume,
-                progress=not args.no_progress)
-  if sharding.is_writer():
-    print(f"trained {len(config_lib.members(config))} member(s) to step "
-          f"{int(np.asarray(sharding.to_host(state.step))[0])} in {args.workdir}")
-  return 0

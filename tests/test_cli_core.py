@@ -1,5 +1,6 @@
 """The train/evaluate/correspond/export verbs end to end, and bad input refused in one line."""
 
+import ast
 import json
 import shutil
 
@@ -8,7 +9,35 @@ import pytest
 
 import core_helpers
 from core_helpers import TINY, data_args, evaluate_args
-from l2cds_jax import cli, dataset, outliers, rundir
+from l2cds_jax import cli, dataset, outliers, paths, rundir
+
+
+def _imports(path):
+  """The modules a source file imports (for `from a import b`, both a and a.b)."""
+  names = set()
+  for node in ast.walk(ast.parse(path.read_text())):
+    if isinstance(node, ast.Import):
+      names.update(a.name for a in node.names)
+    elif isinstance(node, ast.ImportFrom) and node.module:
+      names.add(node.module)
+      names.update(f"{node.module}.{a.name}" for a in node.names)
+  return names
+
+
+def test_the_library_knows_nothing_of_the_command_line():
+  """Arrows run one way: cli/ calls the library; no library module imports argparse or a verb
+  module (the pipeline, an entry point of its own, takes only cli.Parser)."""
+  package = paths.REPO_DIR / "l2cds_jax"
+  library = [f for f in package.rglob("*.py") if "cli" not in f.relative_to(package).parts]
+  assert len(library) > 30
+  for f in library:
+    imported = _imports(f)
+    verbs = {n for n in imported if n.startswith("l2cds_jax.cli.")}
+    assert not verbs and "argparse" not in imported, (f, verbs)
+  verb_modules = {f"l2cds_jax.cli.{f.stem}" for f in (package / "cli").glob("*.py")
+                  if f.stem not in ("__init__", "__main__", "args")}
+  assert set(cli.VERB_MODULES) == verb_modules
+
 
 @pytest.mark.parametrize("verb", ["train", "evaluate", "correspond", "export"])
 def test_help(verb, capsys):

@@ -34,10 +34,9 @@ def test_same_seed_same_data_other_seed_differs():
 def test_chunking_does_not_change_the_data():
   system = systems.get("pendulum")
   plan = protocol.Protocol(seed=4, **SMALL)
+  # chunks of 2 do not divide the 5 episodes; one chunk padded past them (pad=True) must leave
+  # the padding out
   a = collect.collect(system, system.controller, plan, chunk=2, progress=False)
-  b = collect.collect(system, system.controller, plan, chunk=5, progress=False)
-  np.testing.assert_array_equal(a.s, b.s)
-  # a chunk padded past the episodes (pad=True) leaves the padding out
   c = collect.collect(system, system.controller, plan, chunk=3 * plan.episodes, pad=True, progress=False)
   np.testing.assert_array_equal(a.s, c.s)
   np.testing.assert_array_equal(a.episode, c.episode)

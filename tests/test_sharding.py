@@ -41,8 +41,7 @@ def test_mesh_uses_every_device_members_first():
   assert shape(3, 7) == {"members": 1, "data": 1}
 
 
-# Slow: the two-process test below runs the same worker over a 2-device mesh in the fast
-# suite, and test_mesh_uses_every_device_members_first checks the members' mesh shapes.
+# Slow, as the two-process test below: the same worker over 2 forced host devices.
 @pytest.mark.slow
 def test_two_forced_devices_equal_one(tmp_path):
   proc = subprocess.run([sys.executable, str(WORKER), str(tmp_path)], capture_output=True, text=True,
@@ -61,6 +60,10 @@ def _free_port():
     return s.getsockname()[1]
 
 
+# Slow: two processes each import jax and compile four programs (47 s on 2 cores); the fast
+# suite keeps the mesh layout (test_mesh_uses_every_device_members_first) and
+# test_train's members-equal-lone-runs check.
+@pytest.mark.slow
 def test_two_processes_equal_one_process(tmp_path):
   port = _free_port()
   procs = [subprocess.Popen([sys.executable, str(WORKER), str(tmp_path), "--coordinator", f"localhost:{port}",

@@ -129,9 +129,10 @@ def test_feet_grip_the_floor(name):
   assert np.median(speeds) < 0.1, f"{name}: median contact slip {np.median(speeds):.3f} m/s"
 
 
-# The ostrich's twin check is the walker's on another MJCF, and compiling both physics
-# programs takes three minutes on a CPU: it runs with `make test-slow`.
-@pytest.mark.parametrize("name", ["walker2d", pytest.param("ostrich2d", marks=pytest.mark.slow)])
+# Slow (43 s for the walker, three minutes for the ostrich on 2 cores): the twin is the env
+# `make policies` trains on, and the shipped policies' checks run with `make test-slow` too.
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["walker2d", "ostrich2d"])
 def test_native_physics_matches_mjx(name):
   """Resets start near the reference pose of their phase, and the native-MuJoCo twin the
   policies train on steps the same MJCF with the same solver: from the same states under the same targets the two agree to float precision for three

@@ -9,16 +9,11 @@ travelled / time, over the episodes that never fall), and the gait period (the l
 major peak of the actuated joint angles' autocorrelation).
 """
 
-import json
-import pathlib
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from l2cds_jax import paths, protocol, render, systems
-from l2cds_jax.errors import UserError
-from l2cds_jax.policies.resolve import resolve_policy
+from l2cds_jax import protocol
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 
 
@@ -98,33 +93,3 @@ def metrics(system, qpos, qvel, fallen):
   out["mean_vx_alive"] = float((qvel[:, 1:, 0] * alive).sum() / max(alive.sum(), 1))
   out["mean_steps_before_fall"] = float(alive.sum(1).mean())
   return out
-
-
-def evaluate_cli(args):
-  if args.episodes < 1 or args.steps <= 2 * protocol.BURN_IN:
-    raise UserError(f"need --episodes >= 1 and --steps > {2 * protocol.BURN_IN}")
-  if args.push_every < 0:
-    raise UserError(f"--push-every must be at least 0 (0: no pushes), got {args.push_every}")
-  force = getattr(args, "force", False)
-  paths.refuse_existing([args.json, args.png, args.mp4], force)  # before minutes of rollouts
-  system = systems.get(args.system)
-  policy, name = resolve_policy(system, args.policy)
-  qp, qv, fl = run_episodes(system, policy, jax.random.PRNGKey(args.seed), args.episodes, args.steps,
-                            push_every=args.push_every)
-  plan = protocol.Protocol().resolved(system)  # the protocol's noise and push of the system
-  result = {"system": args.system, "policy": name, "seed": args.seed,
-            "action_noise": plan.action_noise, "push_scale": plan.push_scale,
-            "push_period": args.push_every, **metrics(system, qp, qv, fl)}
-  if args.json:
-    with paths.atomic_path(args.json, force=force) as tmp:
-      pathlib.Path(tmp).write_text(json.dumps(result, indent=2) + "\n")
-  if args.png or args.mp4:
-    ep = int(np.argmin(fl.any(1)))  # first episode that never falls, else episode 0
-    if args.png:  # 10 snapshots 2 control steps apart (one cycle), after the burn-in
-      shown = protocol.BURN_IN + 2 * np.arange(10)
-      render.save_filmstrip(render.render_qpos(system, qp[ep, shown], 240, 320), args.png,
-                            labels=[f"t={t}" for t in shown], force=force)
-    if args.mp4:  # 15 s in real time (20 control steps per second)
-      render.save_video(render.render_qpos(system, qp[ep, : min(len(qp[ep]), 301)]), args.mp4,
-                        force=force)
-  return result

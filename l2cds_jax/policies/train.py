@@ -18,6 +18,7 @@ import time
 import jax
 from brax.training.agents.ppo import train as ppo
 
+from l2cds_jax import config as config_lib
 from l2cds_jax import curves, paths
 from l2cds_jax.errors import UserError
 from l2cds_jax.policies import checkpoint
@@ -72,7 +73,7 @@ def stages(cfg, out_dir):
 
 
 def train_and_save(cfg, out_dir, log=print):
-  """Trains every stage of `cfg` (checked by policies.cli.validate) into `out_dir`; returns the
+  """Trains every stage of `cfg` (checked by `validate`) into `out_dir`; returns the
   last stage's summary, with the summed wall time and env steps of all stages."""
   if cfg.system not in BIPEDS:
     raise UserError(f"policy training is for the bipeds {BIPEDS}, not {cfg.system!r}")
@@ -159,3 +160,61 @@ def train_stage(cfg, out_dir, log=print):
   summary = dict(last, wall_s=round(time.time() - t0, 1))
   paths.write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
   return summary
+
+
+def validate(cfg):
+  """Refuses a PPO config that brax cannot train, in one line naming the key: every value
+  typed and in range, and the batch arithmetic brax asserts (checked before any work)."""
+  num, choice = config_lib._number, config_lib._choice
+
+  def get(key):
+    if key not in cfg:
+      raise UserError(f"config {key}: missing")
+    return cfg[key]
+
+  ints = ("num_timesteps", "episode_length", "num_envs", "num_eval_envs", "num_evals",
+          "unroll_length", "batch_size", "num_minibatches", "num_updates_per_batch")
+  for key in ints:
+    num(key, get(key), integer=True, lo=1, hi=10 ** 12)
+  num("seed", get("seed"), integer=True, lo=config_lib.SEED_RANGE[0], hi=config_lib.SEED_RANGE[1])
+  for key in ("learning_rate", "clipping_epsilon", "reward_scaling", "init_noise_std", "action_scale"):
+    if not num(key, get(key), lo=0.0) > 0:
+      raise UserError(f"config {key}: must be > 0, got {cfg[key]}")
+  for key in ("discounting", "gae_lambda"):
+    num(key, get(key), lo=0.0, hi=1.0)
+  for key in ("entropy_cost", "train_action_noise", "train_push_scale", "eval_action_noise",
+              "eval_push_scale"):
+    num(key, get(key), lo=0.0)
+  for key in ("lag_limit", "reward_velocity", "reward_orientation", "reward_pose", "reward_velocity_width",
+              "reward_action_rate", "walk_reward_action_rate"):
+    if key in cfg:
+      num(key, cfg[key], lo=0.0)
+  if get("max_grad_norm") is not None and not num("max_grad_norm", cfg.max_grad_norm, lo=0.0) > 0:
+    raise UserError(f"config max_grad_norm: must be > 0 (or None), got {cfg.max_grad_norm}")
+  choice("backend", cfg.get("backend", "mjx"), ("native", "mjx"))
+  for key in ("normalize_observations", "mirror"):
+    if not isinstance(cfg.get(key, False), bool):
+      raise UserError(f"config {key}: expected true/false, got {cfg[key]!r}")
+  for key in ("policy_hidden", "value_hidden"):
+    layers = get(key)
+    if not isinstance(layers, (tuple, list)) or not layers:
+      raise UserError(f"config {key}: expected a tuple of layer widths, got {layers!r}")
+    for i, h in enumerate(layers):
+      num(f"{key}[{i}]", h, integer=True, lo=1, hi=65_536)
+  walk = num("walk_timesteps", cfg.get("walk_timesteps", 0), integer=True, lo=0, hi=10 ** 12)
+  if walk:
+    num("walk_num_evals", get("walk_num_evals"), integer=True, lo=1, hi=10 ** 6)
+  restore = cfg.get("restore_from", "")
+  if not isinstance(restore, str) or (restore and not (pathlib.Path(restore) / "checkpoint").is_dir()):
+    raise UserError(f"config restore_from: {restore!r} is no policy directory (no checkpoint/ in it)")
+  if restore and walk:
+    raise UserError("config restore_from and walk_timesteps exclude each other: the walking "
+                    "stage starts from fresh networks")
+  # brax's own asserts, said in the config's terms.
+  if (cfg.batch_size * cfg.num_minibatches) % cfg.num_envs:
+    raise UserError(f"config batch_size x num_minibatches ({cfg.batch_size} x {cfg.num_minibatches}) "
+                    f"must be a multiple of num_envs ({cfg.num_envs})")
+  devices = jax.device_count()
+  for key in ("num_envs", "num_eval_envs"):
+    if cfg[key] % devices:
+      raise UserError(f"config {key} ({cfg[key]}) must be a multiple of the device count ({devices})")

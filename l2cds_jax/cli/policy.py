@@ -8,11 +8,13 @@ import sys
 import time
 
 import jax
+import numpy as np
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import paths, protocol
+from l2cds_jax import paths, protocol, render, systems
 from l2cds_jax.errors import UserError
 from l2cds_jax.policies import evaluate
+from l2cds_jax.policies.resolve import resolve_policy
 
 # What `policy train` writes in --out (policies/train.py, policies/checkpoint.py), and the
 # evaluations `make policies` writes beside it (stale once the policy is retrained, so --force
@@ -25,64 +27,6 @@ def _ours(path):
   return path.name in OURS or path.name.startswith("events.out.tfevents.")
 
 
-def validate(cfg):
-  """Refuses a PPO config that brax cannot train, in one line naming the key: every value
-  typed and in range, and the batch arithmetic brax asserts (checked before any work)."""
-  num, choice = config_lib._number, config_lib._choice
-
-  def get(key):
-    if key not in cfg:
-      raise UserError(f"config {key}: missing")
-    return cfg[key]
-
-  ints = ("num_timesteps", "episode_length", "num_envs", "num_eval_envs", "num_evals",
-          "unroll_length", "batch_size", "num_minibatches", "num_updates_per_batch")
-  for key in ints:
-    num(key, get(key), integer=True, lo=1, hi=10 ** 12)
-  num("seed", get("seed"), integer=True, lo=config_lib.SEED_RANGE[0], hi=config_lib.SEED_RANGE[1])
-  for key in ("learning_rate", "clipping_epsilon", "reward_scaling", "init_noise_std", "action_scale"):
-    if not num(key, get(key), lo=0.0) > 0:
-      raise UserError(f"config {key}: must be > 0, got {cfg[key]}")
-  for key in ("discounting", "gae_lambda"):
-    num(key, get(key), lo=0.0, hi=1.0)
-  for key in ("entropy_cost", "train_action_noise", "train_push_scale", "eval_action_noise",
-              "eval_push_scale"):
-    num(key, get(key), lo=0.0)
-  for key in ("lag_limit", "reward_velocity", "reward_orientation", "reward_pose", "reward_velocity_width",
-              "reward_action_rate", "walk_reward_action_rate"):
-    if key in cfg:
-      num(key, cfg[key], lo=0.0)
-  if get("max_grad_norm") is not None and not num("max_grad_norm", cfg.max_grad_norm, lo=0.0) > 0:
-    raise UserError(f"config max_grad_norm: must be > 0 (or None), got {cfg.max_grad_norm}")
-  choice("backend", cfg.get("backend", "mjx"), ("native", "mjx"))
-  for key in ("normalize_observations", "mirror"):
-    if not isinstance(cfg.get(key, False), bool):
-      raise UserError(f"config {key}: expected true/false, got {cfg[key]!r}")
-  for key in ("policy_hidden", "value_hidden"):
-    layers = get(key)
-    if not isinstance(layers, (tuple, list)) or not layers:
-      raise UserError(f"config {key}: expected a tuple of layer widths, got {layers!r}")
-    for i, h in enumerate(layers):
-      num(f"{key}[{i}]", h, integer=True, lo=1, hi=65_536)
-  walk = num("walk_timesteps", cfg.get("walk_timesteps", 0), integer=True, lo=0, hi=10 ** 12)
-  if walk:
-    num("walk_num_evals", get("walk_num_evals"), integer=True, lo=1, hi=10 ** 6)
-  restore = cfg.get("restore_from", "")
-  if not isinstance(restore, str) or (restore and not (pathlib.Path(restore) / "checkpoint").is_dir()):
-    raise UserError(f"config restore_from: {restore!r} is no policy directory (no checkpoint/ in it)")
-  if restore and walk:
-    raise UserError("config restore_from and walk_timesteps exclude each other: the walking "
-                    "stage starts from fresh networks")
-  # brax's own asserts, said in the config's terms.
-  if (cfg.batch_size * cfg.num_minibatches) % cfg.num_envs:
-    raise UserError(f"config batch_size x num_minibatches ({cfg.batch_size} x {cfg.num_minibatches}) "
-                    f"must be a multiple of num_envs ({cfg.num_envs})")
-  devices = jax.device_count()
-  for key in ("num_envs", "num_eval_envs"):
-    if cfg[key] % devices:
-      raise UserError(f"config {key} ({cfg[key]}) must be a multiple of the device count ({devices})")
-
-
 def _train(args, extra):
   from l2cds_jax.policies import train  # brax: imported when a policy trains, not to build the CLI
 
@@ -90,7 +34,7 @@ def _train(args, extra):
   cfg = config_lib.apply_overrides(config_lib.load(str(config_path)), extra)
   if cfg.get("system") != args.system:
     raise UserError(f"{config_path} is a config for {cfg.get('system')!r}, not {args.system!r}")
-  validate(cfg)
+  train.validate(cfg)
   out = pathlib.Path(args.out)
   # Every check before --out is touched; --force removes only what a policy training wrote.
   paths.remove(paths.claim_dir(out, args.force, _ours, "policy train",
@@ -111,7 +55,32 @@ def _train(args, extra):
 
 
 def _evaluate(args):
-  result = evaluate.evaluate_cli(args)
+  if args.episodes < 1 or args.steps <= 2 * protocol.BURN_IN:
+    raise UserError(f"need --episodes >= 1 and --steps > {2 * protocol.BURN_IN}")
+  if args.push_every < 0:
+    raise UserError(f"--push-every must be at least 0 (0: no pushes), got {args.push_every}")
+  force = getattr(args, "force", False)
+  paths.refuse_existing([args.json, args.png, args.mp4], force)  # before minutes of rollouts
+  system = systems.get(args.system)
+  policy, name = resolve_policy(system, args.policy)
+  qp, qv, fl = evaluate.run_episodes(system, policy, jax.random.PRNGKey(args.seed), args.episodes,
+                                     args.steps, push_every=args.push_every)
+  plan = protocol.Protocol().resolved(system)  # the protocol's noise and push of the system
+  result = {"system": args.system, "policy": name, "seed": args.seed,
+            "action_noise": plan.action_noise, "push_scale": plan.push_scale,
+            "push_period": args.push_every, **evaluate.metrics(system, qp, qv, fl)}
+  if args.json:
+    with paths.atomic_path(args.json, force=force) as tmp:
+      pathlib.Path(tmp).write_text(json.dumps(result, indent=2) + "\n")
+  if args.png or args.mp4:
+    ep = int(np.argmin(fl.any(1)))  # first episode that never falls, else episode 0
+    if args.png:  # 10 snapshots 2 control steps apart (one cycle), after the burn-in
+      shown = protocol.BURN_IN + 2 * np.arange(10)
+      render.save_filmstrip(render.render_qpos(system, qp[ep, shown], 240, 320), args.png,
+                            labels=[f"t={t}" for t in shown], force=force)
+    if args.mp4:  # 15 s in real time (20 control steps per second)
+      render.save_video(render.render_qpos(system, qp[ep, : min(len(qp[ep]), 301)]), args.mp4,
+                        force=force)
   print(json.dumps(result, indent=2))
   return 0
 

@@ -1,6 +1,7 @@
-"""The `l2cds` command: one verb per job. Each verb lives beside its implementation, in a
-module that exposes `add_cli(subparsers)`; this file only dispatches and turns a UserError
-into one line on stderr and exit code 2."""
+"""The `l2cds` command: one verb per job, each in a module of this package that exposes
+`add_cli(subparsers)` and parses, checks and reports around the library function it calls
+(cli/train.py around train.train, ...); the library modules know nothing of argparse. This
+file only dispatches and turns a UserError into one line on stderr and exit code 2."""
 
 import argparse
 import importlib
@@ -13,12 +14,12 @@ from l2cds_jax.errors import UserError
 
 # Modules that define verbs, in the order `l2cds --help` lists them.
 VERB_MODULES = (
-    "l2cds_jax.collect",
-    "l2cds_jax.train",
-    "l2cds_jax.evaluate",
-    "l2cds_jax.correspond",
-    "l2cds_jax.export",
-    "l2cds_jax.policies.cli",
+    "l2cds_jax.cli.collect",
+    "l2cds_jax.cli.train",
+    "l2cds_jax.cli.evaluate",
+    "l2cds_jax.cli.correspond",
+    "l2cds_jax.cli.export",
+    "l2cds_jax.cli.policy",
 )
 
 
@@ -34,15 +35,7 @@ def build_parser():
   parser = Parser(prog="l2cds", description="Learning to Correspond Dynamical Systems, in JAX.")
   sub = parser.add_subparsers(dest="verb", required=True, parser_class=Parser)
   for name in VERB_MODULES:
-    try:
-      module = importlib.import_module(name)
-    except ModuleNotFoundError as e:
-      # Skip only the verb's own module (or its package) being absent, not a broken import
-      # inside it.
-      if not (name == e.name or name.startswith(f"{e.name}.")) or not e.name.startswith("l2cds_jax."):
-        raise
-      continue  # a verb whose module has not landed yet
-    module.add_cli(sub)
+    importlib.import_module(name).add_cli(sub)
   return parser
 
 
@@ -71,6 +64,3 @@ def main(argv=None):
                      "please report it with the command line and the traceback above\n")
     return 1
 
-
-if __name__ == "__main__":
-  sys.exit(main())

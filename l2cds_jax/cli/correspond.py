@@ -1,0 +1,80 @@
+"""`l2cds correspond`: map states of one system to another's, optionally scoring or dropping
+those without a counterpart (correspond.py, outliers.py)."""
+
+import json
+
+import numpy as np
+
+from l2cds_jax import correspond as correspond_lib
+from l2cds_jax import dataset, outliers, paths, rundir
+from l2cds_jax.cli import args as args_lib
+from l2cds_jax.errors import UserError
+
+
+def add_cli(subparsers):
+  p = args_lib.run_reader(subparsers, "correspond", "map states of one system to another's",
+                          "Map the `s` array of a file of SOURCE states to TARGET states (key `s`, "
+                          "same order) through the learned latent space.")
+  p.add_argument("--source", required=True, help="system of the input states")
+  p.add_argument("--target", required=True, help="system to map them to")
+  p.add_argument("--in", dest="inp", required=True, metavar="FILE.npz", help="npz with key `s`")
+  args_lib.output(p, ".npz", "npz to write (key `s`)")
+  args_lib.member(p)
+  p.add_argument("--outliers", choices=("report", "drop"),
+                 help="score each state by how far its code lies from TARGET's training codes "
+                      "(above 1: no counterpart); report: write the scores (keys outlier_score, "
+                      "outlier); drop: leave out states scoring above 1 (default: neither)")
+  p.add_argument("--outlier-calibration", choices=outliers.CALIBRATIONS,
+                 help="what scores 1: target (the default), a quantile of TARGET's own spread; pair, "
+                      "a quantile of SOURCE's training states' distances to TARGET's codes (for codes "
+                      "close to fused; outliers.py)")
+  p.add_argument("--outlier-quantile", type=float, metavar="Q",
+                 help=f"that quantile (default: {outliers.QUANTILE}; with pair, 1 - the run's "
+                      "loss.nn_trim when it trimmed)")
+  p.set_defaults(func=run)
+
+
+def run(args):
+  trained = args_lib.open_run(args, ".npz")
+  for flag, name in (("--source", args.source), ("--target", args.target)):
+    if name not in trained.spec.systems:
+      raise UserError(f"{flag} {name!r}: not in this run ({', '.join(trained.spec.systems)})")
+  if args.outliers is None and (args.outlier_quantile is not None or args.outlier_calibration is not None):
+    raise UserError("--outlier-quantile and --outlier-calibration need --outliers report or --outliers drop")
+  calibration = args.outlier_calibration or "target"
+  q = args.outlier_quantile
+  if q is not None and not 0.0 < q <= 1.0:  # NaN fails too
+    raise UserError(f"--outlier-quantile {q}: must be in (0, 1]")
+  index = rundir.member_index(trained, args.member)
+  s = dataset.load_named({args.source: args.inp}, trained.spec.dims, "--in", require_all=False, min_rows=1,
+                         states=True, bare=True)[args.source]
+  # The reference is read before --out is touched: a run without one writes nothing.
+  reference = outliers.read(trained) if args.outliers else None
+  with paths.atomic_path(args.out, force=args.force) as tmp:
+    out = correspond_lib.correspond(trained, args.source, args.target, s, member=index)
+    meta = {"source": args.source, "target": args.target, "member": trained.members[index].name,
+            "step": trained.step, "input": str(args.inp)}
+    extra, dropped = {}, 0
+    if reference is not None:
+      score = correspond_lib.outlier_scores(trained, args.source, args.target, s, member=index, quantile=q,
+                             reference=reference, calibration=calibration)
+      q, threshold = reference.calibrated(args.target, index, q, calibration, args.source)
+      meta["outliers"] = {"mode": args.outliers, "calibration": calibration, "quantile": q,
+                          "threshold": threshold}
+      if args.outliers == "drop":
+        keep = np.flatnonzero(score <= 1.0)
+        dropped = len(s) - len(keep)
+        out, extra = out[keep], {"index": keep, "outlier_score": score[keep]}
+      else:
+        extra = {"outlier_score": score, "outlier": score > 1.0}
+    names = trained.state_names.get(args.target, [])
+    with open(tmp, "wb") as f:
+      np.savez(f, s=out, state_names=np.asarray(names, dtype=str), meta=np.asarray(json.dumps(meta)), **extra)
+  if args.outliers == "drop":
+    print(f"left out {dropped} of {len(s)} {args.source} state(s) with an outlier score above 1 "
+          f"(no counterpart in {args.target})")
+  elif args.outliers == "report":
+    print(f"{int(np.sum(extra['outlier']))} of {len(s)} {args.source} state(s) score above 1 "
+          f"(no counterpart in {args.target})")
+  print(f"mapped {len(s) - dropped} {args.source} state(s) to {args.target}: {args.out}")
+  return 0

@@ -1,0 +1,33 @@
+"""`l2cds evaluate`: MSNN of every projection path of a trained run (evaluate.py)."""
+
+import json
+
+from l2cds_jax import dataset, paths
+from l2cds_jax import evaluate as evaluate_lib
+from l2cds_jax.cli import args as args_lib
+
+
+def add_cli(subparsers):
+  p = args_lib.run_reader(subparsers, "evaluate", "MSNN of every projection path of a trained run",
+                          evaluate_lib.__doc__.split("\n\n")[0])
+  args_lib.named_files(p, "--test", "test data of one system; once per system")
+  args_lib.named_files(p, "--reference", "other data of one system (e.g. its training set) for "
+                       "the sampling floor of the cross paths into it; once per system")
+  p.add_argument("--n", type=args_lib.at_least(2, " (the latent classifier leaves one out)"), default=1000,
+                 help="test states per system (default 1000)")
+  args_lib.output(p, ".json", "JSON file to write")
+  p.set_defaults(func=run)
+
+
+def run(args):
+  trained = args_lib.open_run(args, ".json")
+  tests = dataset.load_named(dataset.parse_named_files(args.test, "--test"), trained.spec.dims, "--test",
+                             what="test data", states=True)
+  refs = dataset.parse_named_files(args.reference, "--reference")
+  references = (dataset.load_named(refs, trained.spec.dims, "--reference", require_all=False, states=True)
+                if refs else None)
+  with paths.atomic_path(args.out, force=args.force) as tmp:
+    result = evaluate_lib.evaluate(trained, tests, n=args.n, references=references)
+    tmp.write_text(json.dumps(result, indent=1))
+  print(evaluate_lib.format_table(result))
+  return 0

@@ -1,0 +1,56 @@
+"""`l2cds export`: latent codes and a decoded latent rollout of a trained run, to npz (export.py)."""
+
+import json
+
+import numpy as np
+
+from l2cds_jax import dataset, paths, resources, rundir
+from l2cds_jax import export as export_lib
+from l2cds_jax.cli import args as args_lib
+from l2cds_jax.errors import UserError
+
+
+def add_cli(subparsers):
+  p = args_lib.run_reader(subparsers, "export", "latent codes and a decoded latent rollout, to npz",
+                          "Encode each --data file's states, and simulate the latent dynamics from "
+                          "one encoded start state, decoded into every system.")
+  args_lib.named_files(p, "--data", "states of one system to encode (any subset of the run's systems)")
+  p.add_argument("--steps", type=args_lib.at_least(0), required=True, help="latent rollout length T")
+  p.add_argument("--start", metavar="NAME[:INDEX]",
+                 help="start state of the rollout (default: the first --data system, row 0)")
+  args_lib.member(p)
+  args_lib.output(p, ".npz", "npz to write")
+  p.set_defaults(func=run)
+
+
+def run(args):
+  trained = args_lib.open_run(args, ".npz")
+  files = dataset.parse_named_files(args.data, "--data")
+  if not files:
+    raise UserError("--data: give at least one NAME=FILE.npz")
+  states = dataset.load_named(files, trained.spec.dims, "--data", require_all=False, min_rows=1,
+                              states=True, bare=True)
+  start, index = (args.start or next(iter(files))), 0
+  if ":" in start:
+    start, idx = start.split(":", 1)
+    try:
+      index = int(idx)
+    except ValueError:
+      raise UserError(f"--start {args.start!r}: INDEX must be an integer") from None
+  if start not in states:
+    raise UserError(f"--start {start!r}: no --data given for that system")
+  if not 0 <= index < len(states[start]):
+    raise UserError(f"--start {args.start!r}: index out of range (0..{len(states[start]) - 1})")
+  member = rundir.member_index(trained, args.member)
+  spec = trained.spec
+  per_step = 4 * (spec.latent_dim + sum(spec.state_dims)) * 3  # rollout, decoded, and copies
+  resources.check((args.steps + 1) * per_step + sum(s.nbytes for s in states.values()),
+                  f"export --steps {args.steps}", "ask for fewer --steps")
+  with paths.atomic_path(args.out, force=args.force) as tmp:
+    out = export_lib.export(trained, states, args.steps, start, index, member=member)
+    meta = {"member": trained.members[member].name, "step": trained.step, "start": start,
+            "start_index": index, "steps": args.steps, "systems": list(trained.spec.systems)}
+    with open(tmp, "wb") as f:
+      np.savez(f, **out, meta=np.asarray(json.dumps(meta)))
+  print(f"wrote {', '.join(sorted(out))} to {args.out}")
+  return 0
