@@ -1,6 +1,6 @@
 """The paper's Table 1 for walker2d <-> ostrich2d: full model, without FD+PV, without NN, each
-with and without decoder/dynamics noise, 5 seeds each: 30 members trained together in one
-vmapped program (`make ablation`)."""
+with the paper's decoder/dynamics noise (σ 5e-3, not the main job's 0.02) and without it, 5 seeds
+each: 30 members trained together in one vmapped program (`make ablation`)."""
 
 from l2cds_jax import config as config_lib
 

@@ -21,14 +21,19 @@ CPU = {"train.steps": 16000, "train.batch_size": 2048, "train.checkpoint_every":
        "loss.dynamics_start": 8000}
 
 
+# The paper's σ: its Table 1 compares the models with this noise and without it.
+PAPER_NOISE = 5e-3
+
+
 def ablation_members(seeds=(0, 1, 2, 3, 4)):
-  """The paper's ablations (full, no FD+PV, no NN; each with and without noise) × seeds."""
+  """The paper's ablations (full, no FD+PV, no NN; each with the paper's noise and without) ×
+  seeds."""
   variants = {
-      "full": dict(weights=FULL, noise=NOISE),
+      "full": dict(weights=FULL, noise=PAPER_NOISE),
       "full_nonoise": dict(weights=FULL, noise=0.0),
-      "no_fdpv": dict(weights=dict(FULL, fd=0.0, pv=0.0), noise=NOISE),
+      "no_fdpv": dict(weights=dict(FULL, fd=0.0, pv=0.0), noise=PAPER_NOISE),
       "no_fdpv_nonoise": dict(weights=dict(FULL, fd=0.0, pv=0.0), noise=0.0),
-      "no_nn": dict(weights=dict(FULL, nn=0.0), noise=NOISE),
+      "no_nn": dict(weights=dict(FULL, nn=0.0), noise=PAPER_NOISE),
       "no_nn_nonoise": dict(weights=dict(FULL, nn=0.0), noise=0.0),
   }
   return [dict(name=f"{v}/s{s}", group=v, seed=s, **cfg) for v, cfg in variants.items() for s in seeds]
