@@ -20,11 +20,10 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-# One worker per core (TEST_JOBS=0: no workers, in this process); a module's tests share a worker,
-# so its fixtures (a trained run, datasets) are built once.
-TEST_JOBS ?= auto
+# One process: two pytest-xdist workers on the 2 cores took as long (757 s against about 780 s)
+# and 40 % more CPU time (each compiles what the other does).
 test: $(STAMP)
-	$(PY) -m pytest -n $(TEST_JOBS) --dist loadfile
+	$(PY) -m pytest
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -m slow

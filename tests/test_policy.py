@@ -20,6 +20,9 @@ def walker_env():
   return BipedEnv("walker2d", action_noise=0.05, push_scale=1.0, push_prob=0.5)
 
 
+# Slow (28 s of MJX compiles on 2 cores): the PPO env's MJX backend; the shipped policies train
+# on the native one, whose check below stays in the fast suite.
+@pytest.mark.slow
 def test_env_builds_jits_and_steps(walker_env):
   env = walker_env
   assert env.observation_size == 17 + 20 and env.action_size == 6
