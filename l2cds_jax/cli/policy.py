@@ -59,7 +59,7 @@ def _evaluate(args):
     raise UserError(f"need --episodes >= 1 and --steps > {2 * protocol.BURN_IN}")
   if args.push_every < 0:
     raise UserError(f"--push-every must be at least 0 (0: no pushes), got {args.push_every}")
-  force = getattr(args, "force", False)
+  force = args.force
   paths.refuse_existing([args.json, args.png, args.mp4], force)  # before minutes of rollouts
   system = systems.get(args.system)
   policy, name = resolve_policy(system, args.policy)
