@@ -1,7 +1,7 @@
 """Matching that tolerates outliers (the paper's second limitation): the main pair trained on a
 walker sample of which a known fraction lies outside the walking regime, with the plain and
-the trimmed nearest-neighbour term (loss.nn_trim), and the outlier flags measured against the
-known contamination.
+the trimmed nearest-neighbour terms (loss.nn_trim, loss.nn_trim_factor), and the outlier flags
+measured against the known contamination.
 
   python experiments/outliers.py --data DIR [VARIANT ...] [--out runs/outliers] [--split val|test]
 
@@ -16,11 +16,13 @@ a mixed set: those clean walker states plus outside states from another seed, `-
 the mix. A walker state is flagged when its outlier score in the ostrich is above 1, under
 either calibration of outliers.py ("target": farther from the ostrich's codes than 99 % of the
 ostrich's own held-out codes; "pair": farther than 1 − nn_trim of the walker's training codes,
-99 % untrimmed); precision and recall count the outside states as positives.
+99 % untrimmed, or than C × their median for a run trained with nn_trim_factor C); precision and
+recall count the outside states as positives.
 
-Variants: `clean` (clean data, plain NN), `plain` (contaminated, plain NN) and `trimT`
-(contaminated, the farthest fraction T of each NN direction's rows left out). Choose T on the
-validation split, then report on `--split test`.
+Variants: `clean` (clean data, plain NN), `plain` (contaminated, plain NN), `trimT`
+(contaminated, the farthest fraction T of each NN direction's rows left out) and `medianC`
+(contaminated, the rows farther than C × the direction's median distance left out). Choose T
+and C on the validation split, then report on `--split test`.
 """
 
 import argparse
@@ -39,8 +41,18 @@ from l2cds_jax import config as config_lib  # noqa: E402
 
 SOURCE, TARGET = "walker2d", "ostrich2d"
 RECIPE = "original_warmup"
-VARIANTS = {"clean": (False, 0.0), "plain": (True, 0.0), "trim0.1": (True, 0.1),
-            "trim0.2": (True, 0.2)}
+# name: (contaminated, {loss key: value}).
+VARIANTS = {"clean": (False, {}), "plain": (True, {}), "trim0.1": (True, {"nn_trim": 0.1}),
+            "trim0.2": (True, {"nn_trim": 0.2}), "median2": (True, {"nn_trim_factor": 2.0}),
+            "median3": (True, {"nn_trim_factor": 3.0})}
+
+
+def robust_term(s):
+  """The table's words for a scored variant's NN term."""
+  if s.get("nn_trim_factor", 0.0) > 0:
+    return f"rows > {s['nn_trim_factor']:g} × median"
+  return f"farthest {s['nn_trim']:g}" if s["nn_trim"] > 0 else "plain"
+
 # Seeds of the outside states: training, and the mixed sets' (validation, test); none is a seed
 # of the clean splits (recipe_search.SPLITS).
 OUTSIDE_SEEDS = {"train": 5000, "val": 5001, "test": 5002}
@@ -91,7 +103,7 @@ def flag_scores(run_dir, clean_states, outside):
 
 
 def table(out_dir, split):
-  rows = ["| variant | data | nn_trim | WLO / floor | OLW / floor | R W→O | R O→W | 5-NN "
+  rows = ["| variant | data | NN rows left out | WLO / floor | OLW / floor | R W→O | R O→W | 5-NN "
           "| flags (target): precision / recall | flags (pair): precision / recall "
           "| median pair score clean / outside |", "|---|" + "---|" * 10]
   for name in VARIANTS:
@@ -103,7 +115,7 @@ def table(out_dir, split):
       continue
     s, fl = json.loads(f.read_text()), json.loads(flags.read_text())
     r, t, p = s["ratio"], fl["target"], fl["pair"]
-    rows.append(f"| {name} | {'contaminated' if s['contaminated'] else 'clean'} | {s['nn_trim']} "
+    rows.append(f"| {name} | {'contaminated' if s['contaminated'] else 'clean'} | {robust_term(s)} "
                 f"| {r['walker2d>ostrich2d']:.2f} | {r['ostrich2d>walker2d']:.2f} "
                 f"| {s['R']['walker2d>ostrich2d']:.2f} | {s['R']['ostrich2d>walker2d']:.2f} | {s['knn']:.2f} "
                 f"| {t['precision']:.2f} / {t['recall']:.2f} | {p['precision']:.2f} / {p['recall']:.2f} "
@@ -149,21 +161,22 @@ def main(argv=None):
   n_out = int(round(args.fraction / (1 - args.fraction) * len(test_clean)))
   test_outside = outside[args.split].s[:n_out]
   for name in args.variants:
-    contaminated, trim = VARIANTS[name]
+    contaminated, robust = VARIANTS[name]
+    loss = {"nn_trim": 0.0, "nn_trim_factor": 0.0, **robust}
     run_dir = args.out / name
     done = run_dir / f"score_{args.split}.json"
     if done.exists():
       print(f"{name}: scored already on {args.split}", flush=True)
     elif not (run_dir / "trained.txt").exists():
       config = recipe_search.variant_config(RECIPE, args.steps, args.batch)
-      config.loss.nn_trim = trim
+      config.loss.update(loss)
       config_lib.validate(config)
       data = {SOURCE: dirty if contaminated else clean[SOURCE], TARGET: clean[TARGET]}
       start = time.time()
       train.train(config, run_dir, data, force=True, progress=False)
       paths.write_text(run_dir / "trained.txt", f"{(time.time() - start) / 60:.2f} min\n")
     if not done.exists():
-      result = {"variant": name, "contaminated": contaminated, "nn_trim": trim, "fraction": args.fraction,
+      result = {"variant": name, "contaminated": contaminated, **loss, "fraction": args.fraction,
                 **recipe_search.score(run_dir, args.data, args.split)}
       paths.write_text(done, json.dumps(result, indent=1))
       print(f"{name}: {json.dumps({k: result[k] for k in ('ratio', 'R', 'knn')})}", flush=True)

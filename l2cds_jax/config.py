@@ -16,6 +16,9 @@ A config file defines `get_config()` returning an ml_collections ConfigDict with
                nn_trim (in [0, 1): in each direction of the NN term, that fraction of the batch's
                rows farthest from their nearest neighbour is left out of the mean, so states
                with no counterpart in the other system stop pulling the encoders; 0: the paper's),
+               nn_trim_factor (0, or >= 1: instead of a fixed fraction, the rows farther from their
+               neighbour than this factor x the direction's median distance are left out, as many
+               as the batch holds; 0: off),
                decoder_noise_scale ({system: factor}: that system's decoder sees σ x factor on its
                input, F still σ; {}: every factor 1, the paper's)
   train        steps, batch_size, lr, lr_schedule ("constant" | "cosine"), lr_final (the
@@ -68,7 +71,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.loss = ml_collections.ConfigDict(dict(
       weights=dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0), noise=0.0, nn_block=256,
       reduction="paper", dynamics_start=0, dynamics_ramp=0, speed_with_dynamics=False,
-      speed_target=1.0, nn_trim=0.0, decoder_noise_scale={}))
+      speed_target=1.0, nn_trim=0.0, nn_trim_factor=0.0, decoder_noise_scale={}))
   c.train = ml_collections.ConfigDict(dict(
       steps=10_000, batch_size=4096, lr=3e-4, lr_schedule="constant", lr_final=0.1, decoder_lr_scale=1.0,
       log_every=100, checkpoint_every=1000, holdout_episodes=5, eval_every=500, members_loop="vmap"))
@@ -411,6 +414,13 @@ def validate(config):
   _number("loss.speed_target", loss.speed_target, lo=0.0)
   if not 0.0 <= _number("loss.nn_trim", loss.nn_trim) < 1.0:
     raise UserError(f"config loss.nn_trim: must be in [0, 1), got {loss.nn_trim}")
+  factor = _number("loss.nn_trim_factor", loss.get("nn_trim_factor", 0.0), lo=0.0)
+  if 0.0 < factor < 1.0:
+    raise UserError(f"config loss.nn_trim_factor: must be 0 (off) or >= 1 (a factor on the median "
+                    f"distance), got {factor}")
+  if factor > 0 and loss.nn_trim > 0:
+    raise UserError(f"config loss: nn_trim ({loss.nn_trim}) and nn_trim_factor ({factor}) are two "
+                    "ways to leave rows out of the NN term; set one")
   if not isinstance(loss.speed_with_dynamics, bool):
     raise UserError(f"config loss.speed_with_dynamics: must be true or false, got {loss.speed_with_dynamics!r}")
   if "data" in config:

@@ -21,12 +21,16 @@ above 1, B has no counterpart for it. Two calibrations of the threshold:
             flags many of them. It needs codes that are close to fused: where all of A's codes
             lie far from B's, a state outside A's regime is little farther than A's own, and only
             "target" tells it apart (the default).
+            A run trained with loss.nn_trim_factor c left out of the NN term every state farther
+            from B than c × the median distance; its "pair" threshold is that same rule, c × the
+            median of A's reference codes' distances to B, unless a quantile is asked for.
 
 Keys of reference.npz (M members, R reference codes, C calibration distances):
   codes_<system>        (M, R, latent) float32
   calibration_<system>  (M, C) float32, each row sorted
   meta                  JSON: step, members, systems, calibration {system: "holdout" | "training"},
-                        nn_trim (the run's loss.nn_trim; the "pair" calibration's default)
+                        nn_trim, nn_trim_factor (the run's loss.nn_trim and loss.nn_trim_factor;
+                        the "pair" calibration's default)
 """
 
 import dataclasses
@@ -77,7 +81,7 @@ def member_encoder(spec, states):
 
 
 def build(spec, params, scalers, train_sets, held_sets, step, member_names, size=REFERENCE_SIZE,
-          nn_trim=0.0):
+          nn_trim=0.0, nn_trim_factor=0.0):
   """The arrays of reference.npz for stacked `params`. train_sets / held_sets: {system: Dataset
   (held-out: or None)}, the parts the run trained on and held out. Every process calls it (the
   codes come back to the host by an all-gather)."""
@@ -102,7 +106,7 @@ def build(spec, params, scalers, train_sets, held_sets, step, member_names, size
     out[f"calibration_{n}"] = np.sort(np.stack(cal), axis=1).astype(np.float32)
   out["meta"] = np.asarray(json.dumps({"step": int(step), "members": list(member_names),
                                        "systems": list(spec.systems), "calibration": source,
-                                       "nn_trim": float(nn_trim)}))
+                                       "nn_trim": float(nn_trim), "nn_trim_factor": float(nn_trim_factor)}))
   return out
 
 
@@ -133,24 +137,33 @@ class Reference:
     trim = float(self.meta.get("nn_trim", 0.0))
     return 1.0 - trim if trim > 0 else QUANTILE
 
+  def pair_factor(self):
+    """The run's loss.nn_trim_factor (0: it trimmed by a fraction or not at all)."""
+    return float(self.meta.get("nn_trim_factor", 0.0))
+
   def pair_threshold(self, source, target, member=0, quantile=None):
-    """The "pair" threshold (module doc): the `quantile` (None: pair_quantile()) of the
-    distances of `source`'s reference codes to `target`'s nearest reference code."""
+    """The "pair" threshold (module doc) from the distances of `source`'s reference codes to
+    `target`'s nearest reference code: their `quantile`, or with None, pair_factor() × their
+    median for a run trained with nn_trim_factor, else their pair_quantile()."""
     if source == target:
       raise UserError(f"the pair calibration needs two systems; source and target are both {source!r}")
     d = metrics.min_dists(self.codes[source][member], self.codes[target][member])
+    if quantile is None and self.pair_factor() > 0:
+      return max(self.pair_factor() * float(np.median(d)), MIN_THRESHOLD)
     q = self.pair_quantile() if quantile is None else quantile
     return max(float(np.quantile(d, q)), MIN_THRESHOLD)
 
   def calibrated(self, system, member=0, quantile=None, calibration="target", source=None):
     """(quantile, threshold) of `calibration` for scores in `system`: "target" at `quantile`
     (None: QUANTILE); "pair", for codes of system `source`, at `quantile` (None:
-    pair_quantile())."""
+    pair_quantile(), or None itself where the run's nn_trim_factor sets the threshold)."""
     if calibration not in CALIBRATIONS:
       raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {calibration!r}")
     if calibration == "target":
       q = QUANTILE if quantile is None else quantile
       return q, self.threshold(system, member, q)
+    if quantile is None and self.pair_factor() > 0:
+      return None, self.pair_threshold(source, system, member)
     q = self.pair_quantile() if quantile is None else quantile
     return q, self.pair_threshold(source, system, member, q)
 

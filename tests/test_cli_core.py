@@ -118,6 +118,9 @@ def test_bad_configs_refused(files, tmp_path, refused):
   refused([*base, "--config", "wedges", "--config.train.checkpoint_every=7"], "multiple")
   for bad in ("1.0", "-0.1", "nan"):
     refused([*base, "--config", "wedges", f"--config.loss.nn_trim={bad}"], "loss.nn_trim")
+  refused([*base, "--config", "wedges", "--config.loss.nn_trim_factor=0.5"], "loss.nn_trim_factor", ">= 1")
+  refused([*base, "--config", "wedges", "--config.loss.nn_trim=0.1", "--config.loss.nn_trim_factor=2.0"],
+          "nn_trim", "set one")
   refused([*base, "--config", "wedges", "--config.model.tempo=maybe"], "model.tempo")
   refused([*base, "--config", "wedges", "--config.loss.decoder_noise_scale={'pendulum':0.2}"],
           "loss.decoder_noise_scale", "'pendulum' is not one of the systems")

@@ -46,14 +46,23 @@ def test_subsample_is_deterministic_and_bounded():
   assert len(metrics.subsample(s[:10], 1000)) == 10
 
 
-def test_evaluate_run_over_members(tmp_path):
+@pytest.fixture(scope="module")
+def members_run(tmp_path_factory):
+  """A tiny three-member run (two of group "full", one without NN), its training data and test
+  states: shared, since every run trained costs a compile."""
   data = {n: core_helpers.wedges_dataset(n, seed=i) for i, n in enumerate(("wedges_a", "wedges_b"))}
   config = core_helpers.tiny_config(steps=10)
   config.members = [dict(name="s0", group="full", seed=0), dict(name="s1", group="full", seed=1),
                     dict(name="nonn", seed=0, weights=dict(nn=0.0))]
-  train.train(config, tmp_path / "run", data, progress=False)
-  run = rundir.load_run(tmp_path / "run")
+  workdir = tmp_path_factory.mktemp("members") / "run"
+  train.train(config, workdir, data, progress=False)
+  run = rundir.load_run(workdir)
   tests = {n: core_helpers.wedges_dataset(n, episodes=5, seed=50 + i).s for i, n in enumerate(run.spec.systems)}
+  return run, data, tests
+
+
+def test_evaluate_run_over_members(members_run):
+  run, _, tests = members_run
   result = evaluate.evaluate(run, tests, n=30)
   assert result["n"] == {"wedges_a": 30, "wedges_b": 30}
   assert set(result["paths"]) == {"wedges_a>wedges_a", "wedges_b>wedges_b", "wedges_a>wedges_b",
@@ -104,11 +113,8 @@ def test_knn_accuracy_matches_plain_loop_and_chance():
   assert abs(metrics.knn_accuracy(same) - 1 / 3) < 0.08
 
 
-def test_floors_and_ratios(tmp_path):
-  data = {n: core_helpers.wedges_dataset(n, seed=i) for i, n in enumerate(("wedges_a", "wedges_b"))}
-  train.train(core_helpers.tiny_config(steps=10), tmp_path / "run", data, progress=False)
-  run = rundir.load_run(tmp_path / "run")
-  tests = {n: core_helpers.wedges_dataset(n, episodes=5, seed=50 + i).s for i, n in enumerate(run.spec.systems)}
+def test_floors_and_ratios(members_run):
+  run, data, tests = members_run
   refs = {n: data[n].s for n in run.spec.systems}
   result = evaluate.evaluate(run, tests, n=30, references=refs)
   for n in run.spec.systems:
@@ -120,12 +126,15 @@ def test_floors_and_ratios(tmp_path):
   assert "ratio" not in result["paths"]["wedges_a>wedges_a"]
   assert "ratio" not in result["paths"]["wedges_a>wedges_b>wedges_a"]
   lo = result["latent_overlap"]
-  assert lo["chance"] == 0.5 and set(lo["members"]) == {"run"} and lo["std"] == 0.0
-  # the overlap is the k-NN accuracy of the (subsampled) test states' codes
-  params = rundir.member_params(run, 0)
-  codes = [np.asarray(model_lib.encode(run.spec, params, n, run.scalers[n].scale(metrics.subsample(tests[n], 30))))
-           for n in run.spec.systems]
-  assert lo["mean"] == lo["members"]["run"] == pytest.approx(metrics.knn_accuracy(codes, k=evaluate.KNN_K))
+  assert lo["chance"] == 0.5 and set(lo["members"]) == {"s0", "s1", "nonn"}
+  overlaps = np.array(list(lo["members"].values()))
+  assert lo["mean"] == pytest.approx(overlaps.mean()) and lo["std"] == pytest.approx(overlaps.std())
+  # each member's overlap is the k-NN accuracy of its (subsampled) test states' codes
+  for i, m in enumerate(run.members):
+    params = rundir.member_params(run, i)
+    codes = [np.asarray(model_lib.encode(run.spec, params, n, run.scalers[n].scale(metrics.subsample(tests[n], 30))))
+             for n in run.spec.systems]
+    assert lo["members"][m.name] == pytest.approx(metrics.knn_accuracy(codes, k=evaluate.KNN_K))
   # without references there are no floors, and the table still prints
   plain = evaluate.evaluate(run, tests, n=30)
   assert plain["floors"] == {} and "ratio" not in plain["paths"]["wedges_a>wedges_b"]
@@ -185,3 +194,10 @@ def test_pair_threshold_is_a_quantile_of_the_sources_distances():
   assert np.all(scores[:20] > 1) and np.all(scores[20:] <= 1)
   with pytest.raises(UserError, match="two systems"):
     plain.pair_threshold("a", "a")
+  # A run trained with nn_trim_factor c: the threshold is c × the median, the training rule itself.
+  median = outliers.Reference(codes={"a": source, "b": target}, calibration={}, meta={"nn_trim_factor": 3.0})
+  assert median.pair_threshold("a", "b") == pytest.approx(3.0 * np.median(d), rel=1e-6)
+  assert median.calibrated("b", calibration="pair", source="a") == (None, median.pair_threshold("a", "b"))
+  assert median.pair_threshold("a", "b", quantile=0.9) == pytest.approx(np.quantile(d, 0.9), rel=1e-6)
+  scores = median.scores("b", source[0], calibration="pair", source="a")
+  assert np.all(scores[:20] > 1) and np.all(scores[20:] <= 1)

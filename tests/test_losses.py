@@ -279,6 +279,24 @@ def test_nn_trim_gives_the_trimmed_rows_no_gradient():
   assert np.linalg.norm(g_a0[3]) > 0
 
 
+def test_nn_trim_factor_leaves_out_rows_beyond_the_factor_times_the_median():
+  """With trim_factor c, a direction leaves out its rows farther than c × its median distance,
+  as many as there are: a's outlier (far) in a -> b; none of b -> a's (1, 1, 1, 2), since
+  2 <= 2 × 1; and no row at all of a batch in which none stands out."""
+  z_a, z_b = _outlier_pair()
+  # a -> b keeps 1, 1, 1 (mean 1); b -> a keeps all four (mean 5/4)
+  assert float(losses.nn_loss(z_a, z_b, trim_factor=2.0)[0]) == pytest.approx(1.0 + 5 / 4)
+  assert float(jax.jit(lambda a, b: losses.nn_loss(a, b, trim_factor=2.0)[0])(z_a, z_b)) == pytest.approx(2.25)
+  # at c = 1.2 (squared 1.44 < 2), b's farthest row (squared distance 2) goes too
+  assert float(losses.nn_loss(z_a, z_b, trim_factor=1.2)[0]) == pytest.approx(2.0)
+  d = jnp.asarray(np.random.default_rng(5).uniform(1.0, 2.0, 64), jnp.float32)
+  assert float(losses.trimmed_mean(d, factor=1.5)) == pytest.approx(float(jnp.mean(d)))
+  g_a, g_b = jax.jit(jax.grad(lambda a, b: losses.nn_loss(a, b, trim_factor=2.0)[0], argnums=(0, 1)))(z_a, z_b)
+  assert np.all(np.asarray(g_a[3]) == 0.0)           # the outlier is not pulled
+  assert np.linalg.norm(g_b[3]) > 0                  # b's farthest row is, within 2 × the median
+  assert np.all(np.linalg.norm(g_a[:3], axis=1) > 0)
+
+
 def test_trimmed_mean_keeps_one_row_at_a_trim_just_below_one():
   d = jnp.arange(64, dtype=jnp.float32)
   assert float(losses.trimmed_mean(d, 1 - 1e-13)) == 0.0  # the smallest row alone, not 0/0

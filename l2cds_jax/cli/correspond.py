@@ -30,7 +30,8 @@ def add_cli(subparsers):
                       "close to fused; outliers.py)")
   p.add_argument("--outlier-quantile", type=float, metavar="Q",
                  help=f"that quantile (default: {outliers.QUANTILE}; with pair, 1 - the run's "
-                      "loss.nn_trim when it trimmed)")
+                      "loss.nn_trim when it trimmed; a run trained with loss.nn_trim_factor C "
+                      "scores 1 at C x the median of those distances unless Q is given)")
   p.set_defaults(func=run)
 
 
@@ -61,6 +62,8 @@ def run(args):
       q, threshold = reference.calibrated(args.target, index, q, calibration, args.source)
       meta["outliers"] = {"mode": args.outliers, "calibration": calibration, "quantile": q,
                           "threshold": threshold}
+      if q is None:  # the run's nn_trim_factor set the pair threshold
+        meta["outliers"]["median_factor"] = reference.pair_factor()
       if args.outliers == "drop":
         keep = np.flatnonzero(score <= 1.0)
         dropped = len(s) - len(keep)
