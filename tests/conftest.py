@@ -1,5 +1,13 @@
 import os
 
+# The fast tests are compile-bound on a CPU: most programs run for a few steps, and LLVM's
+# optimisation of the code XLA emits costs more time than it saves there (on 2 cores, level 0
+# took the training and evaluation tests from 322 s to 231 s). It changes how fast the code
+# runs, not what it computes (XLA's own passes run as before; no fast math). Set before the
+# backend starts; an XLA_FLAGS that names the level already is left as it is.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
 import l2cds_jax  # noqa: F401  (first: sets MUJOCO_GL and quiets XLA's log before jax loads)
 import jax
 import pytest

@@ -32,7 +32,9 @@ def test_same_seed_same_data_other_seed_differs():
 
 
 def test_chunking_does_not_change_the_data():
-  system = systems.get("pendulum")
+  # The chunk loop does not depend on the system: the wedges compile in a second, where every
+  # other chunk size of the pendulum would cost a program of its own.
+  system = systems.get("wedges_a")
   plan = protocol.Protocol(seed=4, **SMALL)
   # chunks of 2 do not divide the 5 episodes; one chunk padded past them (pad=True) must leave
   # the padding out
@@ -88,8 +90,9 @@ def test_vmapped_episodes_equal_each_episode_alone(name, small, atol):
 
 
 def test_pushes_change_the_pushed_velocity():
-  quiet = small_dataset(push_every=0, action_noise=0.0)
-  pushed = small_dataset(push_every=11, action_noise=0.0)
+  # Pushes of scale 0, not push_every 0: the two collections then share one compiled program.
+  quiet = small_dataset(push_scale=0.0, action_noise=0.0)
+  pushed = small_dataset(action_noise=0.0)
   diff = np.abs(quiet.s - pushed.s).max(axis=1)
   assert diff[: 11 - SMALL["burn_in"]].max() == 0.0  # identical before the first push (t = 11)
   assert diff.max() > 0.1

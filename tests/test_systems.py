@@ -22,8 +22,11 @@ def run_controller(system, rng, steps):
   return jax.jit(lambda k: jax.lax.scan(body, system.reset(k), None, length=steps))(rng)
 
 
-# The pendulum's variants of another tempo are built and stepped by the limit-cycle test.
-@pytest.mark.parametrize("name", [n for n in systems.NAMES if n not in ("pendulum16", "pendulum25")])
+# The pendulum's variants of another tempo are built and stepped by the limit-cycle test. The
+# walker's MJX program takes 20 s to compile on a CPU, and the fast suite's pipeline smoke test
+# builds, steps and collects the walker already: its own check runs with `make test-slow`.
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n == "walker2d" else n
+                                  for n in systems.NAMES if n not in ("pendulum16", "pendulum25")])
 def test_builds_jits_and_steps(name):
   system = systems.get(name)
   assert system.state_dim == STATE_DIMS[name] == len(set(system.state_names))

@@ -24,6 +24,13 @@ def _setup(config, datasets):
   return state, train_step.scale_data(datasets, scalers), hp, kw
 
 
+def _step(state, data, hp, kw):
+  """One jitted batched step. The state, data and hyperparameters enter as arguments, not as
+  constants of the program, so steps of the same static settings compile to the same program
+  and the persistent compilation cache serves every one after the first."""
+  return jax.jit(lambda st, d, h: train_step.batched_step(st, d, h, **kw))(state, data, hp)
+
+
 def _leaves(tree):
   return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
 
@@ -180,13 +187,13 @@ def test_warmup_runs_without_dynamics_terms_first(wedges):
   plain = core_helpers.tiny_config()
   plain.members = [dict(name="run", seed=0, weights=dict(fd=0.0, pv=0.0))]
   _, _, hp0, kw0 = _setup(plain, wedges)
-  warm = jax.jit(lambda st: train_step.batched_step(st, data, hp, **kw))(state)[0]
-  zero = jax.jit(lambda st: train_step.batched_step(st, data, hp0, **kw0))(state)[0]
+  warm = _step(state, data, hp, kw)[0]
+  zero = _step(state, data, hp0, kw0)[0]
   for a, b in zip(_leaves(warm.params), _leaves(zero.params)):
     np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
   later = state.replace(step=state.step + 5)
-  warm = jax.jit(lambda st: train_step.batched_step(st, data, hp, **kw))(later)[0]
-  zero = jax.jit(lambda st: train_step.batched_step(st, data, hp0, **kw0))(later)[0]
+  warm = _step(later, data, hp, kw)[0]
+  zero = _step(later, data, hp0, kw0)[0]
   assert not all(np.allclose(a, b) for a, b in zip(_leaves(warm.params), _leaves(zero.params)))
 
 
@@ -199,7 +206,7 @@ def test_speed_term_can_follow_the_dynamics_schedule(wedges):
     config.loss.speed_with_dynamics = scheduled
     config.members = [dict(name="run", seed=0, weights=dict(weights or {}, speed=speed_weight))]
     state, data, hp, kw = _setup(config, wedges)
-    return jax.jit(lambda st: train_step.batched_step(st, data, hp, **kw))(state)[0]
+    return _step(state, data, hp, kw)[0]
 
   scheduled = step(1.0, True)
   none = step(0.0, False, dict(fd=0.0, pv=0.0))
@@ -246,7 +253,7 @@ def test_decoder_lr_scale_scales_only_the_decoders_steps(wedges):
   deltas = []
   for config in (base, scaled):
     state, data, hp, kw = _setup(config, wedges)
-    after = jax.jit(lambda st: train_step.batched_step(st, data, hp, **kw))(state)[0]
+    after = _step(state, data, hp, kw)[0]
     deltas.append(jax.tree_util.tree_map(lambda a, b: np.asarray(a - b), after.params, state.params))
   for part in ("encoders", "dynamics"):
     for a, b in zip(jax.tree_util.tree_leaves(deltas[0][part]), jax.tree_util.tree_leaves(deltas[1][part])):
@@ -265,7 +272,7 @@ def test_nn_trim_reaches_the_step(wedges):
   config.loss.decoder_noise_scale = {"wedges_b": 0.5}
   assert train_step.step_kwargs(config)["nn_trim"] == 0.25
   assert train_step.step_kwargs(config)["decoder_noise_scale"] == (1.0, 0.5)
-  step = lambda trim: jax.jit(lambda st: train_step.batched_step(st, data, hp, **dict(kw, nn_trim=trim))[1])(state)
+  step = lambda trim: _step(state, data, hp, dict(kw, nn_trim=trim))[1]
   plain, trimmed = step(0.0), step(0.25)
   assert float(trimmed["nn"][0]) < float(plain["nn"][0])
   for k in ("ae", "fd", "pv"):
