@@ -20,9 +20,10 @@ ostrich's own held-out codes; "pair": farther than 1 − nn_trim of the walker's
 recall count the outside states as positives.
 
 Variants: `clean` (clean data, plain NN), `plain` (contaminated, plain NN), `trimT`
-(contaminated, the farthest fraction T of each NN direction's rows left out) and `medianC`
-(contaminated, the rows farther than C × the direction's median distance left out). Choose T
-and C on the validation split, then report on `--split test`.
+(contaminated, the farthest fraction T of each NN direction's rows left out), `medianC`
+(contaminated, the rows farther than C × the direction's median distance left out) and
+`median3_late` (median3 from the step FD/PV start, the plain term before it: the codes meet
+first). Choose on the validation split, then report on `--split test`.
 """
 
 import argparse
@@ -44,18 +45,22 @@ RECIPE = "original_warmup"
 # name: (contaminated, {loss key: value}).
 VARIANTS = {"clean": (False, {}), "plain": (True, {}), "trim0.1": (True, {"nn_trim": 0.1}),
             "trim0.2": (True, {"nn_trim": 0.2}), "median2": (True, {"nn_trim_factor": 2.0}),
-            "median3": (True, {"nn_trim_factor": 3.0})}
+            "median3": (True, {"nn_trim_factor": 3.0}),
+            "median3_late": (True, {"nn_trim_factor": 3.0, "nn_trim_start": "dynamics"})}
 
 
 def robust_term(s):
   """The table's words for a scored variant's NN term."""
   if s.get("nn_trim_factor", 0.0) > 0:
-    return f"rows > {s['nn_trim_factor']:g} × median"
-  return f"farthest {s['nn_trim']:g}" if s["nn_trim"] > 0 else "plain"
+    words = f"rows > {s['nn_trim_factor']:g} × median"
+  else:
+    words = f"farthest {s['nn_trim']:g}" if s["nn_trim"] > 0 else "plain"
+  return words + (f", from step {s['nn_trim_start']}" if s.get("nn_trim_start", 0) > 0 else "")
 
 # Seeds of the outside states: training, and the mixed sets' (validation, test); none is a seed
 # of the clean splits (recipe_search.SPLITS).
 OUTSIDE_SEEDS = {"train": 5000, "val": 5001, "test": 5002}
+MEDIAN_FACTORS = (3, 4, 5, 6, 7, 8, 10)  # the pair thresholds at C × the median that flag_scores tries
 
 
 def outside_states(name, episodes, seed):
@@ -99,6 +104,15 @@ def flag_scores(run_dir, clean_states, outside):
     out[calibration] = {"precision": tp / max(tp + fp, 1), "recall": tp / len(far), "flagged_clean": fp,
                         "clean": len(clean), "outside": len(far),
                         "median_score": {"clean": float(np.median(clean)), "outside": float(np.median(far))}}
+  # The pair threshold at other multiples of the median distance (quantile 0.5: score = distance
+  # / median): which factor C flags best, when the training rule's own C is not it.
+  clean, far = (correspond.outlier_scores(run, SOURCE, TARGET, s, calibration="pair", quantile=0.5)
+                for s in (clean_states, outside))
+  out["pair_median_factors"] = {}
+  for c in MEDIAN_FACTORS:
+    tp, fp = int(np.sum(far > c)), int(np.sum(clean > c))
+    out["pair_median_factors"][str(c)] = {"precision": tp / max(tp + fp, 1), "recall": tp / len(far),
+                                          "flagged_clean": fp}
   return out
 
 
@@ -162,13 +176,15 @@ def main(argv=None):
   test_outside = outside[args.split].s[:n_out]
   for name in args.variants:
     contaminated, robust = VARIANTS[name]
-    loss = {"nn_trim": 0.0, "nn_trim_factor": 0.0, **robust}
+    loss = {"nn_trim": 0.0, "nn_trim_factor": 0.0, "nn_trim_start": 0, **robust}
+    config = recipe_search.variant_config(RECIPE, args.steps, args.batch)
+    if loss["nn_trim_start"] == "dynamics":  # with the recipe's FD/PV, once the codes have met
+      loss["nn_trim_start"] = int(config.loss.dynamics_start)
     run_dir = args.out / name
     done = run_dir / f"score_{args.split}.json"
     if done.exists():
       print(f"{name}: scored already on {args.split}", flush=True)
     elif not (run_dir / "trained.txt").exists():
-      config = recipe_search.variant_config(RECIPE, args.steps, args.batch)
       config.loss.update(loss)
       config_lib.validate(config)
       data = {SOURCE: dirty if contaminated else clean[SOURCE], TARGET: clean[TARGET]}

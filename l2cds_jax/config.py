@@ -18,7 +18,9 @@ A config file defines `get_config()` returning an ml_collections ConfigDict with
                with no counterpart in the other system stop pulling the encoders; 0: the paper's),
                nn_trim_factor (0, or >= 1: instead of a fixed fraction, the rows farther from their
                neighbour than this factor x the direction's median distance are left out, as many
-               as the batch holds; 0: off),
+               as the batch holds; 0: off), nn_trim_start (the step from which either trim
+               applies; the NN term is the plain one before it, so the codes meet first; 0: from
+               the start),
                decoder_noise_scale ({system: factor}: that system's decoder sees σ x factor on its
                input, F still σ; {}: every factor 1, the paper's)
   train        steps, batch_size, lr, lr_schedule ("constant" | "cosine"), lr_final (the
@@ -71,7 +73,8 @@ def base_config() -> ml_collections.ConfigDict:
   c.loss = ml_collections.ConfigDict(dict(
       weights=dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0), noise=0.0, nn_block=256,
       reduction="paper", dynamics_start=0, dynamics_ramp=0, speed_with_dynamics=False,
-      speed_target=1.0, nn_trim=0.0, nn_trim_factor=0.0, decoder_noise_scale={}))
+      speed_target=1.0, nn_trim=0.0, nn_trim_factor=0.0, nn_trim_start=0,
+      decoder_noise_scale={}))
   c.train = ml_collections.ConfigDict(dict(
       steps=10_000, batch_size=4096, lr=3e-4, lr_schedule="constant", lr_final=0.1, decoder_lr_scale=1.0,
       log_every=100, checkpoint_every=1000, holdout_episodes=5, eval_every=500, members_loop="vmap"))
@@ -418,6 +421,7 @@ def validate(config):
   if 0.0 < factor < 1.0:
     raise UserError(f"config loss.nn_trim_factor: must be 0 (off) or >= 1 (a factor on the median "
                     f"distance), got {factor}")
+  _number("loss.nn_trim_start", loss.get("nn_trim_start", 0), integer=True, lo=0, hi=10 ** 9)
   if factor > 0 and loss.nn_trim > 0:
     raise UserError(f"config loss: nn_trim ({loss.nn_trim}) and nn_trim_factor ({factor}) are two "
                     "ways to leave rows out of the NN term; set one")

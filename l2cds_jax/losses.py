@@ -95,27 +95,30 @@ def nearest_indices(x, y, *, block=256):
   return row_idx.reshape(-1)[:n], col_idx
 
 
-def trimmed_mean(d, trim=0.0, factor=0.0):
+def trimmed_mean(d, trim=0.0, factor=0.0, on=None):
   """Mean of the rows of `d` (N,) squared distances, less those left out:
     trim    the floor(trim·N) largest. The count is static (from the static N) and the rows are
             chosen by top_k on stop-gradient values, so the shapes stay fixed under jit;
     factor  (> 0) every row whose distance exceeds `factor` × the median distance of the rows,
             a count that follows the batch: none where no row stands out.
-  A left-out row gets exactly zero gradient. trim 0 and factor 0 is jnp.mean(d) itself."""
+  A left-out row gets exactly zero gradient. trim 0 and factor 0 is jnp.mean(d) itself. `on`: a
+  traced boolean, False for a step that leaves nothing out (loss.nn_trim_start); None: always on."""
   n = d.shape[0]
   if factor > 0:
     # Compared on squared distances: √d > c·median(√d) ⟺ d > c²·median(d). The median row always stays.
     keep = (jax.lax.stop_gradient(d) <= factor ** 2 * jnp.median(jax.lax.stop_gradient(d))).astype(d.dtype)
-    return jnp.sum(d * keep) / jnp.sum(keep)
-  k = min(int(trim * n + 1e-9), n - 1)  # floor (0.29 · 100 = 28.999... leaves out 29); one row stays
-  if k == 0:
-    return jnp.mean(d)
-  _, worst = jax.lax.top_k(jax.lax.stop_gradient(d), k)
-  keep = jnp.ones((n,), d.dtype).at[worst].set(0.0)
-  return jnp.sum(d * keep) / (n - k)
+  else:
+    k = min(int(trim * n + 1e-9), n - 1)  # floor (0.29 · 100 = 28.999... leaves out 29); one row stays
+    if k == 0:
+      return jnp.mean(d)
+    _, worst = jax.lax.top_k(jax.lax.stop_gradient(d), k)
+    keep = jnp.ones((n,), d.dtype).at[worst].set(0.0)
+  if on is not None:
+    keep = jnp.where(on, keep, 1.0)
+  return jnp.sum(d * keep) / jnp.sum(keep)
 
 
-def nn_loss(z_a, z_b, *, block=256, trim=0.0, trim_factor=0.0):
+def nn_loss(z_a, z_b, *, block=256, trim=0.0, trim_factor=0.0, trim_on=None):
   """Symmetric nearest neighbour between two latent batches:
   E_a min_b ‖z_a − z_b‖² + E_b min_a ‖z_a − z_b‖².
 
@@ -124,12 +127,12 @@ def nn_loss(z_a, z_b, *, block=256, trim=0.0, trim_factor=0.0):
   everywhere. `trim` (loss.nn_trim) leaves the fraction of each direction's rows farthest from
   their neighbour out of that direction's mean, `trim_factor` (loss.nn_trim_factor) the rows
   farther than that factor × the direction's median distance: a state with no counterpart in
-  the other system then stops pulling the codes (trimmed_mean).
+  the other system then stops pulling the codes (trimmed_mean; `trim_on` its `on`).
   """
   a_to_b, b_to_a = nearest_indices(z_a, z_b, block=block)
   to_b, to_a = z_b[a_to_b], z_a[b_to_a]
-  loss = (trimmed_mean(jnp.sum((z_a - to_b) ** 2, axis=-1), trim, trim_factor)
-          + trimmed_mean(jnp.sum((z_b - to_a) ** 2, axis=-1), trim, trim_factor))
+  loss = (trimmed_mean(jnp.sum((z_a - to_b) ** 2, axis=-1), trim, trim_factor, trim_on)
+          + trimmed_mean(jnp.sum((z_b - to_a) ** 2, axis=-1), trim, trim_factor, trim_on))
   return loss, {"nn": loss}
 
 
@@ -163,7 +166,8 @@ def speed_loss(dz, target=1.0):
 
 
 def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduction="paper",
-               speed_target=1.0, nn_trim=0.0, nn_trim_factor=0.0, decoder_noise_scale=None):
+               speed_target=1.0, nn_trim=0.0, nn_trim_factor=0.0, nn_trim_on=None,
+               decoder_noise_scale=None):
   """The weighted total over all systems: λ_AE·AE + λ_NN·NN + λ_FD·FD + λ_PV·PV + λ_s·speed.
 
   batch: {system: (s, s_next)} in scaled space. weights: {term: scalar}; weights and noise
@@ -171,7 +175,8 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduct
   decoders and of F only; the encoders and the NN/PV terms see clean codes. Every term is
   summed over systems (the speed term too: one (mean‖F‖ − 1)² per system, as the original).
   nn_trim: the fraction of each NN direction's farthest rows left out (nn_loss; 0: none);
-  nn_trim_factor: or the rows farther than that factor × the direction's median (0: none).
+  nn_trim_factor: or the rows farther than that factor × the direction's median (0: none);
+  nn_trim_on: a traced boolean, whether this step trims (None: it does).
   decoder_noise_scale: per system (a tuple in spec.systems' order; None: all 1), the factor on
   σ for that system's decoder input (F's input keeps σ).
   """
@@ -194,7 +199,8 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduct
     terms["pv"] += pv_loss(z, z_next, over=over["pv"], rate=rate)[0] if spec.latent_dim % 2 == 0 else 0.0
     terms["speed"] += speed_loss(dz, speed_target)[0]
   for a, b in itertools.combinations(spec.systems, 2):
-    terms["nn"] += nn_loss(codes[a], codes[b], block=nn_block, trim=nn_trim, trim_factor=nn_trim_factor)[0]
+    terms["nn"] += nn_loss(codes[a], codes[b], block=nn_block, trim=nn_trim, trim_factor=nn_trim_factor,
+                           trim_on=nn_trim_on)[0]
   total = sum(weights[k] * terms[k] for k in terms)
   metrics = {"loss": total, **{k: jnp.asarray(v) for k, v in terms.items()}}
   return total, metrics

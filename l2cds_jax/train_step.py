@@ -68,7 +68,7 @@ def step_kwargs(config, opt=None, batch_size=None, mesh=None):
               reduction=str(loss.reduction), dynamics_start=int(loss.dynamics_start),
               dynamics_ramp=int(loss.dynamics_ramp), speed_with_dynamics=bool(loss.speed_with_dynamics),
               speed_target=float(loss.speed_target), nn_trim=float(loss.nn_trim),
-              nn_trim_factor=float(loss.get("nn_trim_factor", 0.0)),
+              nn_trim_factor=float(loss.get("nn_trim_factor", 0.0)), nn_trim_start=int(loss.get("nn_trim_start", 0)),
               decoder_noise_scale=config_lib.decoder_noise_scale(config),
               members_loop=str(config.train.members_loop),
               batch_sharding=None if mesh is None else sharding.batch_sharding(mesh))
@@ -149,7 +149,8 @@ def sample_batch(data, key, batch_size, systems, batch_sharding=None):
 
 def member_step(state, data, hp, *, spec, opt, batch_size, nn_block, reduction="paper",
                 dynamics_start=0, dynamics_ramp=0, speed_with_dynamics=False, speed_target=1.0,
-                nn_trim=0.0, nn_trim_factor=0.0, decoder_noise_scale=None, batch_sharding=None):
+                nn_trim=0.0, nn_trim_factor=0.0, nn_trim_start=0, decoder_noise_scale=None,
+                batch_sharding=None):
   """One optimiser step of one member (unbatched). Returns (state, metrics)."""
   k_sample, k_noise = jax.random.split(jax.random.fold_in(state.key, state.step))
   batch = sample_batch(data, k_sample, batch_size, spec.systems, batch_sharding)
@@ -160,6 +161,7 @@ def member_step(state, data, hp, *, spec, opt, batch_size, nn_block, reduction="
   loss_fn = functools.partial(losses.l2cds_loss, spec=spec, weights=weights, noise=hp.noise,
                               nn_block=nn_block, reduction=reduction, speed_target=speed_target,
                               nn_trim=nn_trim, nn_trim_factor=nn_trim_factor,
+                              nn_trim_on=None if nn_trim_start <= 0 else state.step >= nn_trim_start,
                               decoder_noise_scale=decoder_noise_scale)
   (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, k_noise)
   updates, opt_state = opt.update(grads, state.opt_state, state.params)

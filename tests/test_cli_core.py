@@ -121,6 +121,7 @@ def test_bad_configs_refused(files, tmp_path, refused):
   refused([*base, "--config", "wedges", "--config.loss.nn_trim_factor=0.5"], "loss.nn_trim_factor", ">= 1")
   refused([*base, "--config", "wedges", "--config.loss.nn_trim=0.1", "--config.loss.nn_trim_factor=2.0"],
           "nn_trim", "set one")
+  refused([*base, "--config", "wedges", "--config.loss.nn_trim_start=-1"], "loss.nn_trim_start")
   refused([*base, "--config", "wedges", "--config.model.tempo=maybe"], "model.tempo")
   refused([*base, "--config", "wedges", "--config.loss.decoder_noise_scale={'pendulum':0.2}"],
           "loss.decoder_noise_scale", "'pendulum' is not one of the systems")

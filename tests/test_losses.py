@@ -297,6 +297,16 @@ def test_nn_trim_factor_leaves_out_rows_beyond_the_factor_times_the_median():
   assert np.all(np.linalg.norm(g_a[:3], axis=1) > 0)
 
 
+def test_trimmed_mean_off_is_the_plain_mean():
+  """`on` (loss.nn_trim_start): a traced False leaves nothing out, True trims as always."""
+  d = jnp.asarray(np.random.default_rng(6).permutation(np.arange(1.0, 101.0)), jnp.float32)
+  f = jax.jit(lambda d, on: (losses.trimmed_mean(d, 0.1, on=on), losses.trimmed_mean(d, factor=1.2, on=on)))
+  off, on = f(d, jnp.asarray(False)), f(d, jnp.asarray(True))
+  assert float(off[0]) == pytest.approx(50.5) and float(off[1]) == pytest.approx(50.5)
+  assert float(on[0]) == pytest.approx(np.mean(np.arange(1.0, 91.0)))
+  assert float(on[1]) == pytest.approx(np.mean(np.arange(1.0, 73.0)))  # d <= 1.2² × median 50.5
+
+
 def test_trimmed_mean_keeps_one_row_at_a_trim_just_below_one():
   d = jnp.arange(64, dtype=jnp.float32)
   assert float(losses.trimmed_mean(d, 1 - 1e-13)) == 0.0  # the smallest row alone, not 0/0

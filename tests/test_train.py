@@ -61,6 +61,9 @@ def test_tensorboard_shows_the_loss_curves(wedges, tmp_path):
                                [l["members"]["run"][term] for l in logged], rtol=1e-6)
 
 
+# Op by op, each primitive compiles on its own: 15 s on a CPU, for what is mostly a check of jit
+# itself. Every other test here compares jitted programs with each other.
+@pytest.mark.slow
 def test_jitted_step_equals_unjitted(wedges):
   state, data, hp, kw = _setup(core_helpers.tiny_config(), wedges)
   step = lambda st: train_step.batched_step(st, data, hp, **kw)
@@ -277,6 +280,11 @@ def test_nn_trim_reaches_the_step(wedges):
   assert float(trimmed["nn"][0]) < float(plain["nn"][0])
   for k in ("ae", "fd", "pv"):
     assert float(trimmed[k][0]) == float(plain[k][0]), k
+  # loss.nn_trim_start: before it the step's NN term is the plain one
+  config.loss.nn_trim_start = 1
+  assert train_step.step_kwargs(config)["nn_trim_start"] == 1
+  late = _step(state, data, hp, dict(kw, nn_trim=0.25, nn_trim_start=1))[1]
+  assert float(late["nn"][0]) == pytest.approx(float(plain["nn"][0]), rel=1e-6)
 
 
 def test_a_run_with_the_per_system_tempo_learns_its_rate_and_reads_back(wedges, tmp_path):
