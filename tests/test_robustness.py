@@ -245,11 +245,13 @@ def _corrupt_npz(rng, src, out):
     np.savez(out, **arrays)
 
 
-def test_fuzz_every_verb_ends_in_0_or_2(files, trained, tmp_path, run_cli):
-  rng = np.random.default_rng(0)
+# Half the rounds in the fast suite, all of them (other draws too) with `make test-slow`.
+@pytest.mark.parametrize("rounds", [1, pytest.param(2, marks=pytest.mark.slow)])
+def test_fuzz_every_verb_ends_in_0_or_2(files, trained, tmp_path, run_cli, rounds):
+  rng = np.random.default_rng(rounds)
   test_a, test_b = files["wedges_a"][1], files["wedges_b"][1]
   before = _snapshot(trained)
-  for i in range(6):
+  for i in range(3 * rounds):
     bad = tmp_path / f"bad{i}.npz"
     _corrupt_npz(rng, test_a, bad)
     for argv in (["evaluate", "--workdir", trained, "--test", f"wedges_a={bad}", "--test", f"wedges_b={test_b}",
@@ -264,7 +266,7 @@ def test_fuzz_every_verb_ends_in_0_or_2(files, trained, tmp_path, run_cli):
       assert rc in (0, 2), (argv, err)
       if rc == 2 and argv[0] != "train":  # a refused verb leaves no output behind
         assert not pathlib.Path(argv[argv.index("--out") + 1]).exists(), (argv, err)
-  for i in range(4):  # damaged run directories
+  for i in range(2 * rounds):  # damaged run directories
     run = _copy(trained, tmp_path, f"run{i}")
     victims = [p for p in run.rglob("*") if p.is_file()]
     for victim in rng.choice(victims, size=3, replace=False):
@@ -278,7 +280,7 @@ def test_fuzz_every_verb_ends_in_0_or_2(files, trained, tmp_path, run_cli):
                  ["train", "--workdir", run, "--resume", "--no-progress", *data_args(files)]):
       rc, _, err = run_cli(argv)
       assert rc in (0, 2), (argv, err)
-  for i in range(12):  # overrides
+  for i in range(6 * rounds):  # overrides
     key, value = KEYS[int(rng.integers(len(KEYS)))], NASTY[int(rng.integers(len(NASTY)))]
     rc, _, err = run_cli(["train", "--config", "wedges", "--workdir", tmp_path / f"o{i}", "--no-progress",
                           *data_args(files), *TINY, f"--config.{key}={value}"])

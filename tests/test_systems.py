@@ -22,7 +22,7 @@ def run_controller(system, rng, steps):
   return jax.jit(lambda k: jax.lax.scan(body, system.reset(k), None, length=steps))(rng)
 
 
-# The pendulum's variants of another tempo are built and stepped by the limit-cycle test. The
+# The pendulum's variants of another tempo are built and stepped by the limit-cycle test (slow). The
 # walker's MJX program takes 20 s to compile on a CPU, and the fast suite's pipeline smoke test
 # builds, steps and collects the walker already: its own check runs with `make test-slow`.
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n == "walker2d" else n
@@ -46,8 +46,10 @@ def test_biped_joint_layout():
   assert systems.get("pendulum").state_names == ("q_theta", "v_theta")
 
 
+# The variants of another tempo differ from the pendulum by one parameter (cycle_steps); each
+# costs a program of its own, so they run with `make test-slow`.
 @pytest.mark.parametrize("name, period", [("pendulum", CYCLE_STEPS), pytest.param("pendulum16", 16, marks=pytest.mark.slow),
-                                          ("pendulum25", 25)])
+                                          pytest.param("pendulum25", 25, marks=pytest.mark.slow)])
 def test_pendulum_limit_cycle_period_is_its_cycle(name, period):
   """The pendulum settles on a cycle of its cycle_steps (20, the bipeds'; 16 and 25 for the
   variants of another tempo), and its phase clock counts in that cycle."""
