@@ -72,7 +72,8 @@ train-walker-pendulum-tempo: $(STAMP)
 	  tempo16_plain tempo16 tempo25_plain tempo25
 
 # Matching that tolerates outliers: the main pair on walker data with 10 % open-loop states, plain
-# against trimmed NN, and the outlier flags' precision/recall; collects what runs/outliers/data
+# against trimmed NN (six variants, about 20 min each on 2 cores), and the outlier flags'
+# precision/recall; collects what runs/outliers/data
 # lacks, scores on the test states, writes the table to runs/outliers/table_test.md (ours, with the
 # validation table and what they show: experiments/results/outliers.md).
 outliers: $(STAMP)
