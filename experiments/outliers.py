@@ -20,8 +20,8 @@ ostrich's own held-out codes; "pair": farther than 1 − nn_trim of the walker's
 recall count the outside states as positives.
 
 Variants: `clean` (clean data, plain NN), `plain` (contaminated, plain NN), `trimT`
-(contaminated, the farthest fraction T of each NN direction's rows left out), `medianC`
-(contaminated, the rows farther than C × the direction's median distance left out) and
+(contaminated, the farthest fraction T of each NN direction's rows left out), `median3`
+(contaminated, the rows farther than 3 × the direction's median distance left out) and
 `median3_late` (median3 from the step FD/PV start, the plain term before it: the codes meet
 first). Choose on the validation split, then report on `--split test`.
 """
@@ -44,8 +44,7 @@ SOURCE, TARGET = "walker2d", "ostrich2d"
 RECIPE = "original_warmup"
 # name: (contaminated, {loss key: value}).
 VARIANTS = {"clean": (False, {}), "plain": (True, {}), "trim0.1": (True, {"nn_trim": 0.1}),
-            "trim0.2": (True, {"nn_trim": 0.2}), "median2": (True, {"nn_trim_factor": 2.0}),
-            "median3": (True, {"nn_trim_factor": 3.0}),
+            "trim0.2": (True, {"nn_trim": 0.2}), "median3": (True, {"nn_trim_factor": 3.0}),
             "median3_late": (True, {"nn_trim_factor": 3.0, "nn_trim_start": "dynamics"})}
 
 

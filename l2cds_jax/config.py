@@ -417,11 +417,14 @@ def validate(config):
   _number("loss.speed_target", loss.speed_target, lo=0.0)
   if not 0.0 <= _number("loss.nn_trim", loss.nn_trim) < 1.0:
     raise UserError(f"config loss.nn_trim: must be in [0, 1), got {loss.nn_trim}")
-  factor = _number("loss.nn_trim_factor", loss.get("nn_trim_factor", 0.0), lo=0.0)
+  factor = _number("loss.nn_trim_factor", loss.nn_trim_factor, lo=0.0)
   if 0.0 < factor < 1.0:
     raise UserError(f"config loss.nn_trim_factor: must be 0 (off) or >= 1 (a factor on the median "
                     f"distance), got {factor}")
-  _number("loss.nn_trim_start", loss.get("nn_trim_start", 0), integer=True, lo=0, hi=10 ** 9)
+  start = _number("loss.nn_trim_start", loss.nn_trim_start, integer=True, lo=0, hi=10 ** 9)
+  if start and not (factor or loss.nn_trim):
+    raise UserError(f"config loss.nn_trim_start ({loss.nn_trim_start}): it starts a trim, but neither "
+                    "loss.nn_trim nor loss.nn_trim_factor is set")
   if factor > 0 and loss.nn_trim > 0:
     raise UserError(f"config loss: nn_trim ({loss.nn_trim}) and nn_trim_factor ({factor}) are two "
                     "ways to leave rows out of the NN term; set one")

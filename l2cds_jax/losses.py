@@ -105,8 +105,10 @@ def trimmed_mean(d, trim=0.0, factor=0.0, on=None):
   traced boolean, False for a step that leaves nothing out (loss.nn_trim_start); None: always on."""
   n = d.shape[0]
   if factor > 0:
-    # Compared on squared distances: √d > c·median(√d) ⟺ d > c²·median(d). The median row always stays.
-    keep = (jax.lax.stop_gradient(d) <= factor ** 2 * jnp.median(jax.lax.stop_gradient(d))).astype(d.dtype)
+    # On squared distances: √d > c·median(√d) ⟺ d > c²·median(d) (exact for odd N; for even N
+    # jnp.median averages the middle two). The median row always stays.
+    sq = jax.lax.stop_gradient(d)
+    keep = (sq <= factor ** 2 * jnp.median(sq)).astype(d.dtype)
   else:
     k = min(int(trim * n + 1e-9), n - 1)  # floor (0.29 · 100 = 28.999... leaves out 29); one row stays
     if k == 0:

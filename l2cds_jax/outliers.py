@@ -199,6 +199,10 @@ def read(run):
     if "nn_trim" not in meta:  # written before the reference recorded it: the run's config has it
       meta["nn_trim"] = float(rundir.read_json(pathlib.Path(run.workdir) / "config.json",
                                                "the run's config").get("loss", {}).get("nn_trim", 0.0))
+    for key in ("nn_trim", "nn_trim_factor"):  # the pair calibration divides by what they give
+      meta[key] = float(meta.get(key, 0.0))
+      if not np.isfinite(meta[key]) or meta[key] < 0:
+        raise ValueError(f"meta {key} is {meta[key]}")
   except Exception as e:  # np.load raises many types for a damaged file
     raise UserError(f"{path}: damaged or from another run ({type(e).__name__}: {e})") from None
   if step != run.step:

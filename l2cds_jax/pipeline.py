@@ -137,7 +137,8 @@ class Plan:
 
 # Config keys added after workdirs were first fingerprinted, with their defaults: at the default
 # they are left out of the fingerprint, so a workdir made before they existed is still its own.
-LATER_KEYS = {("loss", "speed_with_dynamics"): False, ("loss", "speed_target"): 1.0, ("loss", "nn_trim"): 0.0, ("loss", "nn_trim_factor"): 0.0, ("loss", "nn_trim_start"): 0,
+LATER_KEYS = {("loss", "speed_with_dynamics"): False, ("loss", "speed_target"): 1.0,
+              ("loss", "nn_trim"): 0.0, ("loss", "nn_trim_factor"): 0.0, ("loss", "nn_trim_start"): 0,
               ("train", "members_loop"): "vmap", ("outputs", "video_frames"): 200,
               ("model", "tempo"): False, ("loss", "decoder_noise_scale"): {}}
 

@@ -205,7 +205,7 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   # that matches its last checkpoint.
   reference = outliers.build(spec, state.params, scalers, datasets, held, int(config.train.steps),
                              [m.name for m in mems], nn_trim=float(config.loss.nn_trim),
-                             nn_trim_factor=float(config.loss.get("nn_trim_factor", 0.0)))
+                             nn_trim_factor=float(config.loss.nn_trim_factor))
   if writer:
     outliers.write(workdir, reference)
   return state

@@ -68,7 +68,7 @@ def step_kwargs(config, opt=None, batch_size=None, mesh=None):
               reduction=str(loss.reduction), dynamics_start=int(loss.dynamics_start),
               dynamics_ramp=int(loss.dynamics_ramp), speed_with_dynamics=bool(loss.speed_with_dynamics),
               speed_target=float(loss.speed_target), nn_trim=float(loss.nn_trim),
-              nn_trim_factor=float(loss.get("nn_trim_factor", 0.0)), nn_trim_start=int(loss.get("nn_trim_start", 0)),
+              nn_trim_factor=float(loss.nn_trim_factor), nn_trim_start=int(loss.nn_trim_start),
               decoder_noise_scale=config_lib.decoder_noise_scale(config),
               members_loop=str(config.train.members_loop),
               batch_sharding=None if mesh is None else sharding.batch_sharding(mesh))

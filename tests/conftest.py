@@ -3,9 +3,10 @@ import os
 # The fast tests are compile-bound on a CPU: most programs run for a few steps, and LLVM's
 # optimisation of the code XLA emits costs more time than it saves there (alone on 2 cores, the
 # ostrich's MJX build test and the pendulum's collection test took 50.5 s at level 0 against
-# 57.9 s at the default, cold caches). It changes how fast the code runs, not what it computes
-# (XLA's own passes run as before; no fast math). Set before the backend starts; an XLA_FLAGS
-# that names the level already is left as it is.
+# 57.9 s at the default, cold caches). XLA's own passes run as before and there is no fast
+# math; results may differ in the last bit (LLVM fuses multiply-adds only when optimising), which
+# no test depends on. Set before the backend starts; an XLA_FLAGS that names the level already is
+# left as it is.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 

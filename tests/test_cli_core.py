@@ -9,7 +9,7 @@ import pytest
 
 import core_helpers
 from core_helpers import TINY, data_args, evaluate_args
-from l2cds_jax import cli, dataset, outliers, paths, rundir
+from l2cds_jax import cli, dataset, metrics, outliers, paths, rundir
 
 
 def _imports(path):
@@ -122,6 +122,7 @@ def test_bad_configs_refused(files, tmp_path, refused):
   refused([*base, "--config", "wedges", "--config.loss.nn_trim=0.1", "--config.loss.nn_trim_factor=2.0"],
           "nn_trim", "set one")
   refused([*base, "--config", "wedges", "--config.loss.nn_trim_start=-1"], "loss.nn_trim_start")
+  refused([*base, "--config", "wedges", "--config.loss.nn_trim_start=5"], "loss.nn_trim_start", "neither")
   refused([*base, "--config", "wedges", "--config.model.tempo=maybe"], "model.tempo")
   refused([*base, "--config", "wedges", "--config.loss.decoder_noise_scale={'pendulum':0.2}"],
           "loss.decoder_noise_scale", "'pendulum' is not one of the systems")
@@ -203,6 +204,32 @@ def test_correspond_outlier_scores(trained, files, tmp_path, run_cli, refused):
   refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-quantile", "1.5"],
            "--outlier-quantile", "(0, 1]")
   assert not (tmp_path / "q.npz").exists()
+
+
+def test_correspond_pair_flags_of_a_median_trimmed_run(trained, files, tmp_path, run_cli):
+  """A run trained with loss.nn_trim_factor C: the pair threshold is C × the median of the
+  source's reference distances, and the meta says so (quantile null, median_factor C)."""
+  run_dir = tmp_path / "median"
+  shutil.copytree(trained, run_dir)
+  ref = run_dir / "reference.npz"
+  with np.load(ref) as z:
+    arrays = dict(z)
+  meta = json.loads(str(arrays["meta"]))
+  arrays["meta"] = np.asarray(json.dumps({**meta, "nn_trim_factor": 3.0}))  # as such a run stores it
+  with open(ref, "wb") as f:
+    np.savez(f, **arrays)
+  states = tmp_path / "states.npz"
+  np.savez(states, s=dataset.load(files["wedges_a"][1]).s[:20])
+  rc, _, err = run_cli(["correspond", "--workdir", run_dir, "--source", "wedges_a", "--target", "wedges_b",
+                        "--in", states, "--out", tmp_path / "pair.npz", "--outliers", "report",
+                        "--outlier-calibration", "pair"])
+  assert rc == 0, err
+  reference = outliers.read(rundir.load_run(run_dir))
+  d = np.median(metrics.min_dists(reference.codes["wedges_a"][0], reference.codes["wedges_b"][0]))
+  with np.load(tmp_path / "pair.npz") as pair:
+    got = json.loads(str(pair["meta"]))["outliers"]
+  assert got["quantile"] is None and got["median_factor"] == 3.0
+  assert got["threshold"] == pytest.approx(3.0 * d, rel=1e-6)
 
 
 def test_correspond_outliers_refused_for_a_run_without_reference(trained, files, tmp_path, run_cli, refused):

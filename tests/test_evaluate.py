@@ -132,7 +132,8 @@ def test_floors_and_ratios(members_run):
   # each member's overlap is the k-NN accuracy of its (subsampled) test states' codes
   for i, m in enumerate(run.members):
     params = rundir.member_params(run, i)
-    codes = [np.asarray(model_lib.encode(run.spec, params, n, run.scalers[n].scale(metrics.subsample(tests[n], 30))))
+    codes = [np.asarray(model_lib.encode(run.spec, params, n,
+                                         run.scalers[n].scale(metrics.subsample(tests[n], 30))))
              for n in run.spec.systems]
     assert lo["members"][m.name] == pytest.approx(metrics.knn_accuracy(codes, k=evaluate.KNN_K))
   # without references there are no floors, and the table still prints

@@ -281,8 +281,8 @@ def test_nn_trim_gives_the_trimmed_rows_no_gradient():
 
 def test_nn_trim_factor_leaves_out_rows_beyond_the_factor_times_the_median():
   """With trim_factor c, a direction leaves out its rows farther than c × its median distance,
-  as many as there are: a's outlier (far) in a -> b; none of b -> a's (1, 1, 1, 2), since
-  2 <= 2 × 1; and no row at all of a batch in which none stands out."""
+  as many as there are: a's outlier (far) in a -> b; none of b -> a's squared distances (1, 1, 1,
+  2), since √2 <= 2 × 1; and no row at all of a batch in which none stands out."""
   z_a, z_b = _outlier_pair()
   # a -> b keeps 1, 1, 1 (mean 1); b -> a keeps all four (mean 5/4)
   assert float(losses.nn_loss(z_a, z_b, trim_factor=2.0)[0]) == pytest.approx(1.0 + 5 / 4)

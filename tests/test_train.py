@@ -285,6 +285,12 @@ def test_nn_trim_reaches_the_step(wedges):
   assert train_step.step_kwargs(config)["nn_trim_start"] == 1
   late = _step(state, data, hp, dict(kw, nn_trim=0.25, nn_trim_start=1))[1]
   assert float(late["nn"][0]) == pytest.approx(float(plain["nn"][0]), rel=1e-6)
+  # ... and from it on, the trimmed one (the same step: its batch follows the step counter)
+  later = state.replace(step=state.step + 1)
+  on = _step(later, data, hp, dict(kw, nn_trim=0.25, nn_trim_start=1))[1]
+  always = _step(later, data, hp, dict(kw, nn_trim=0.25))[1]
+  assert float(on["nn"][0]) == pytest.approx(float(always["nn"][0]), rel=1e-6)
+  assert float(on["nn"][0]) < float(_step(later, data, hp, kw)[1]["nn"][0])
 
 
 def test_a_run_with_the_per_system_tempo_learns_its_rate_and_reads_back(wedges, tmp_path):
