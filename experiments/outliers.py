@@ -95,18 +95,21 @@ def flag_scores(run_dir, clean_states, outside):
   """Per calibration (outliers.CALIBRATIONS), the precision and recall of the outlier flags
   (score in TARGET > 1) on clean + outside states, the outside states the positives."""
   run = rundir.load_run(run_dir)
-  out = {}
+  reference = outliers.read(run)
+  out, scores = {}, {}
   for calibration in outliers.CALIBRATIONS:
-    clean, far = (correspond.outlier_scores(run, SOURCE, TARGET, s, calibration=calibration)
-                  for s in (clean_states, outside))
+    clean, far = scores[calibration] = [
+        correspond.outlier_scores(run, SOURCE, TARGET, s, calibration=calibration, reference=reference)
+        for s in (clean_states, outside)]
     tp, fp = int(np.sum(far > 1)), int(np.sum(clean > 1))
     out[calibration] = {"precision": tp / max(tp + fp, 1), "recall": tp / len(far), "flagged_clean": fp,
                         "clean": len(clean), "outside": len(far),
                         "median_score": {"clean": float(np.median(clean)), "outside": float(np.median(far))}}
-  # The pair threshold at other multiples of the median distance (quantile 0.5: score = distance
-  # / median): which factor C flags best, when the training rule's own C is not it.
-  clean, far = (correspond.outlier_scores(run, SOURCE, TARGET, s, calibration="pair", quantile=0.5)
-                for s in (clean_states, outside))
+  # The pair threshold at other multiples C of the median distance: which C flags best, when the
+  # training rule's own C is not it. The pair scores rescaled to distance / median.
+  _, threshold = reference.calibrated(TARGET, calibration="pair", source=SOURCE)
+  rescale = threshold / reference.pair_threshold(SOURCE, TARGET, quantile=0.5)
+  clean, far = (x * rescale for x in scores["pair"])
   out["pair_median_factors"] = {}
   for c in MEDIAN_FACTORS:
     tp, fp = int(np.sum(far > c)), int(np.sum(clean > c))

@@ -115,8 +115,9 @@ VARIANTS = {
 
 # The main pair's variants ran at the paper's σ 5e-3, the experiment's default until round 8
 # chose 0.02 (original_warmup_noise0.02): those that name no σ keep the one they ran at.
+_PAPER_NOISE = config_lib.load_module("walker_ostrich").PAPER_NOISE
 for _overrides in VARIANTS.values():
-  _overrides.setdefault("loss.noise", config_lib.load_module("walker_ostrich").PAPER_NOISE)
+  _overrides.setdefault("loss.noise", _PAPER_NOISE)
 
 # walker2d <-> pendulum (experiments/walker_pendulum.py, FD/PV weights 1, σ 0.1; round 7 ran on
 # the paper's objective at latent 2, which the experiment held then: every variant states it).

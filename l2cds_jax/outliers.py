@@ -162,9 +162,7 @@ class Reference:
     if calibration == "target":
       q = QUANTILE if quantile is None else quantile
       return q, self.threshold(system, member, q)
-    if quantile is None and self.pair_factor() > 0:
-      return None, self.pair_threshold(source, system, member)
-    q = self.pair_quantile() if quantile is None else quantile
+    q = quantile if quantile is not None or self.pair_factor() > 0 else self.pair_quantile()
     return q, self.pair_threshold(source, system, member, q)
 
   def scores(self, system, z, member=0, quantile=None, calibration="target", source=None):
