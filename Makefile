@@ -74,11 +74,13 @@ train-walker-pendulum-tempo: $(STAMP)
 # Matching that tolerates outliers: the main pair on walker data with 10 % open-loop states, plain
 # against trimmed NN (six variants, about 20 min each on 2 cores), and the outlier flags'
 # precision/recall; collects what runs/outliers/data
-# lacks, scores on the test states, writes the table to runs/outliers/table_test.md (ours, with the
-# validation table and what they show: experiments/results/outliers.md).
+# lacks, scores on the validation states (where the flags' factor is chosen) and then on the test
+# states, and writes both tables to runs/outliers/table_{val,test}.md (ours, and what they show:
+# experiments/results/outliers.md).
 outliers: $(STAMP)
-	$(PY) experiments/outliers.py --data $(or $(WORKDIR),runs/outliers)/data --out $(or $(WORKDIR),runs/outliers) \
-	  --split test --table-out $(or $(WORKDIR),runs/outliers)/table_test.md
+	for split in val test; do $(PY) experiments/outliers.py --data $(or $(WORKDIR),runs/outliers)/data \
+	  --out $(or $(WORKDIR),runs/outliers) --split $$split --table-out $(or $(WORKDIR),runs/outliers)/table_$$split.md \
+	  || exit 1; done
 
 train-walker-ostrich-pendulum: $(STAMP)
 	$(PY) -m l2cds_jax.pipeline walker_ostrich_pendulum --workdir $(or $(WORKDIR),runs/walker_ostrich_pendulum) $(SCALE) --publish

@@ -14,10 +14,13 @@ ostrich's data are unchanged. Every variant trains the recipe of recipe_search's
 on clean `--split` states (the cross paths, their floors and R, as recipe_search scores) and on
 a mixed set: those clean walker states plus outside states from another seed, `--fraction` of
 the mix. A walker state is flagged when its outlier score in the ostrich is above 1, under
-either calibration of outliers.py ("target": farther from the ostrich's codes than 99 % of the
+each calibration of outliers.py ("target": farther from the ostrich's codes than 99 % of the
 ostrich's own held-out codes; "pair": farther than 1 − nn_trim of the walker's training codes,
-99 % untrimmed, or than C × their median for a run trained with nn_trim_factor C); precision and
-recall count the outside states as positives.
+99 % untrimmed, or than C × their median for a run trained with nn_trim_factor C; "neighbour":
+the walker's training state nearest to it is flagged by "pair"); precision and recall count the
+outside states as positives. "pair" and "neighbour" are also scored at other multiples C of the
+median (MEDIAN_FACTORS); the table's neighbour column takes the C that the validation flags
+choose (chosen_factor), on either split.
 
 Variants: `clean` (clean data, plain NN), `plain` (contaminated, plain NN), `trimT`
 (contaminated, the farthest fraction T of each NN direction's rows left out), `median3`
@@ -91,37 +94,54 @@ def contaminate(clean, outside, fraction, seed=0):
                          state_names=clean.state_names, meta=meta), mask
 
 
+def flag_counts(clean, far, above=1.0):
+  """Precision and recall of flagging scores above `above`, the `far` states the positives."""
+  tp, fp = int(np.sum(far > above)), int(np.sum(clean > above))
+  return {"precision": tp / max(tp + fp, 1), "recall": tp / len(far), "flagged_clean": fp}
+
+
 def flag_scores(run_dir, clean_states, outside):
   """Per calibration (outliers.CALIBRATIONS), the precision and recall of the outlier flags
-  (score in TARGET > 1) on clean + outside states, the outside states the positives."""
+  (score in TARGET > 1) on clean + outside states, the outside states the positives; and those
+  of "pair" and "neighbour" at each multiple C of MEDIAN_FACTORS."""
   run = rundir.load_run(run_dir)
   reference = outliers.read(run)
-  out, scores = {}, {}
+
+  def scores(calibration, factor=None):
+    return [correspond.outlier_scores(run, SOURCE, TARGET, s, calibration=calibration, reference=reference,
+                                      factor=factor) for s in (clean_states, outside)]
+
+  out = {}
   for calibration in outliers.CALIBRATIONS:
-    clean, far = scores[calibration] = [
-        correspond.outlier_scores(run, SOURCE, TARGET, s, calibration=calibration, reference=reference)
-        for s in (clean_states, outside)]
-    tp, fp = int(np.sum(far > 1)), int(np.sum(clean > 1))
-    out[calibration] = {"precision": tp / max(tp + fp, 1), "recall": tp / len(far), "flagged_clean": fp,
-                        "clean": len(clean), "outside": len(far),
+    clean, far = scores(calibration)
+    out[calibration] = {**flag_counts(clean, far), "clean": len(clean), "outside": len(far),
                         "median_score": {"clean": float(np.median(clean)), "outside": float(np.median(far))}}
-  # The pair threshold at other multiples C of the median distance: which C flags best, when the
-  # training rule's own C is not it. The pair scores rescaled to distance / median.
-  _, threshold = reference.calibrated(TARGET, calibration="pair", source=SOURCE)
-  rescale = threshold / reference.pair_threshold(SOURCE, TARGET, quantile=0.5)
-  clean, far = (x * rescale for x in scores["pair"])
-  out["pair_median_factors"] = {}
-  for c in MEDIAN_FACTORS:
-    tp, fp = int(np.sum(far > c)), int(np.sum(clean > c))
-    out["pair_median_factors"][str(c)] = {"precision": tp / max(tp + fp, 1), "recall": tp / len(far),
-                                          "flagged_clean": fp}
+  # The thresholds at other multiples C of the median distance: which C flags best, when the
+  # training rule's own C is not it. At factor 1 a score is a distance / the median.
+  for calibration in ("pair", "neighbour"):
+    clean, far = scores(calibration, factor=1.0)
+    out[f"{calibration}_median_factors"] = {str(c): flag_counts(clean, far, c) for c in MEDIAN_FACTORS}
   return out
+
+
+def chosen_factor(flags_val, calibration):
+  """The multiple of the median that validation chooses for `calibration`: of the factors with
+  the best F1 on the validation flags, the middle one (the lower of two middles), or None when
+  the grid was not scored."""
+  grid = flags_val.get(f"{calibration}_median_factors")
+  if not grid:
+    return None
+  f1 = {float(c): 2 * g["precision"] * g["recall"] / max(g["precision"] + g["recall"], 1e-12)
+        for c, g in grid.items()}
+  best = sorted(c for c, v in f1.items() if v == max(f1.values()))
+  return best[(len(best) - 1) // 2]
 
 
 def table(out_dir, split):
   rows = ["| variant | data | NN rows left out | WLO / floor | OLW / floor | R W→O | R O→W | 5-NN "
           "| flags (target): precision / recall | flags (pair): precision / recall "
-          "| median pair score clean / outside |", "|---|" + "---|" * 10]
+          "| median pair score clean / outside | flags (pair), C chosen on validation: C, precision / recall "
+          "| flags (neighbour), C chosen on validation |", "|---|" + "---|" * 12]
   for name in VARIANTS:
     f = pathlib.Path(out_dir) / name / f"score_{split}.json"
     if not f.exists():
@@ -131,11 +151,19 @@ def table(out_dir, split):
       continue
     s, fl = json.loads(f.read_text()), json.loads(flags.read_text())
     r, t, p = s["ratio"], fl["target"], fl["pair"]
+    val = f.parent / "flags_val.json"
+    val = json.loads(val.read_text()) if val.exists() else {}
+    at_chosen = []
+    for calibration in ("pair", "neighbour"):
+      c, grid = chosen_factor(val, calibration), fl.get(f"{calibration}_median_factors", {})
+      at_chosen.append(f"{c:g}: {grid[f'{c:g}']['precision']:.2f} / {grid[f'{c:g}']['recall']:.2f}"
+                       if c is not None and f"{c:g}" in grid else "not scored")
     rows.append(f"| {name} | {'contaminated' if s['contaminated'] else 'clean'} | {robust_term(s)} "
                 f"| {r['walker2d>ostrich2d']:.2f} | {r['ostrich2d>walker2d']:.2f} "
                 f"| {s['R']['walker2d>ostrich2d']:.2f} | {s['R']['ostrich2d>walker2d']:.2f} | {s['knn']:.2f} "
                 f"| {t['precision']:.2f} / {t['recall']:.2f} | {p['precision']:.2f} / {p['recall']:.2f} "
-                f"| {p['median_score']['clean']:.2f} / {p['median_score']['outside']:.2f} |")
+                f"| {p['median_score']['clean']:.2f} / {p['median_score']['outside']:.2f} "
+                f"| {at_chosen[0]} | {at_chosen[1]} |")
   return "\n".join(rows)
 
 

@@ -5,8 +5,8 @@ or a bare npz with just `s`), in the same order, including states the model neve
 
 With --outliers, each state also gets an outlier score (outliers.py): the distance of its code
 E_A(s_A) to the nearest of B's training codes, over B's own spread (the "target" calibration;
-"pair": over A's own training states' typical distance to them). Above 1, B has no counterpart
-for it. "report" writes the scores beside every mapped state (keys `outlier_score`
+"pair": over A's own training states' typical distance to them; "neighbour": the "pair" score of
+A's training state nearest to it). Above 1, B has no counterpart for it. "report" writes the scores beside every mapped state (keys `outlier_score`
 and `outlier`, score > 1); "drop" leaves those states out of `s` and writes the kept ones'
 rows of the input under `index` (and their scores).
 """
@@ -25,14 +25,15 @@ def correspond(run, source, target, s, member=0):
 
 
 def outlier_scores(run, source, target, s, member=0, quantile=None, reference=None,
-                   calibration="target"):
+                   calibration="target", factor=None):
   """Per raw `source` state of s (N, d): its code's distance to the nearest reference code of
   `target`, over the threshold of `calibration` at `quantile` (outliers.py: "target", of
-  target's own spread; "pair", of source's training states' distances to target; None: each
-  one's default; reference: outliers.read(run), read here when None). Above 1: no
-  counterpart in `target`."""
+  target's own spread; "pair", of source's training states' distances to target, and
+  "neighbour", the pair score of source's nearest training state; None: each one's default;
+  `factor`: pair and neighbour at factor × the median instead; reference: outliers.read(run),
+  read here when None). Above 1: no counterpart in `target`."""
   reference = outliers.read(run) if reference is None else reference
   params = rundir.member_params(run, member)
   fn = jax.jit(lambda p, x: model_lib.encode(run.spec, p, source, run.scalers[source].scale(x)))
   return reference.scores(target, np.asarray(fn(params, s)), member=member, quantile=quantile,
-                          calibration=calibration, source=source)
+                          calibration=calibration, source=source, factor=factor)

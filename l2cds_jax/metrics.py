@@ -14,16 +14,23 @@ how well the systems' latent codes can be told apart.
 import numpy as np
 
 
-def min_dists(a, b, block=1024):
-  """For each row of a, the Euclidean distance to its nearest row of b (float64, blockwise)."""
+def nearest(a, b, block=1024):
+  """For each row of a, (the Euclidean distance to its nearest row of b (float64), that row's
+  index), blockwise."""
   a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
   b_sq = np.sum(b ** 2, axis=1)
-  out = np.empty(len(a))
+  dist, index = np.empty(len(a)), np.empty(len(a), np.int64)
   for i in range(0, len(a), block):
     ab = a[i:i + block]
     d2 = np.sum(ab ** 2, axis=1, keepdims=True) - 2.0 * ab @ b.T + b_sq[None]
-    out[i:i + block] = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
-  return out
+    index[i:i + block] = np.argmin(d2, axis=1)
+    dist[i:i + block] = np.sqrt(np.maximum(np.take_along_axis(d2, index[i:i + block, None], 1)[:, 0], 0.0))
+  return dist, index
+
+
+def min_dists(a, b, block=1024):
+  """For each row of a, the Euclidean distance to its nearest row of b (float64, blockwise)."""
+  return nearest(a, b, block)[0]
 
 
 def msnn(real, recon):

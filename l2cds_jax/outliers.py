@@ -24,6 +24,18 @@ above 1, B has no counterpart for it. Two calibrations of the threshold:
             A run trained with loss.nn_trim_factor c left out of the NN term every state farther
             from B than c × the median distance; its "pair" threshold is that same rule, c × the
             median of A's reference codes' distances to B, unless a quantile is asked for.
+  "neighbour" for codes of a source A: a code scores what its nearest reference code of A scores
+            under "pair" (the same threshold), not what its own distance to B gives. The
+            question becomes whether the training states of A most like it have a counterpart
+            in B: a state of a regime A's training data held, but B's did not, scores high; a
+            state new to A itself (far from all of A's training codes, and so from B's too)
+            takes the verdict of the training state nearest to it, where "pair" would flag it.
+            That is what makes it hold on new samples of A: its scores take the values of A's
+            reference codes, so a held-out set that strays farther from the training data than
+            the one the threshold was chosen on does not shift them. "target" is the one to use
+            for novelties.
+  Both "pair" and "neighbour" take a `factor` instead of a quantile: the threshold is then
+  factor × the median of A's reference codes' distances to B.
 
 Keys of reference.npz (M members, R reference codes, C calibration distances):
   codes_<system>        (M, R, latent) float32
@@ -48,7 +60,7 @@ from l2cds_jax.errors import UserError
 REFERENCE = rundir.REFERENCE
 REFERENCE_SIZE = 2048   # codes per system: the file stays well under 1 MB per member
 QUANTILE = 0.99
-CALIBRATIONS = ("target", "pair")
+CALIBRATIONS = ("target", "pair", "neighbour")
 MIN_THRESHOLD = 1e-6    # codes collapsed to a point still give finite scores
 
 
@@ -141,34 +153,50 @@ class Reference:
     """The run's loss.nn_trim_factor (0: it trimmed by a fraction or not at all)."""
     return float(self.meta.get("nn_trim_factor", 0.0))
 
-  def pair_threshold(self, source, target, member=0, quantile=None):
-    """The "pair" threshold (module doc) from the distances of `source`'s reference codes to
-    `target`'s nearest reference code: their `quantile`, or with None, pair_factor() × their
-    median for a run trained with nn_trim_factor, else their pair_quantile()."""
+  def pair_distances(self, source, target, member=0):
+    """Each of `source`'s reference codes' distance to `target`'s nearest reference code."""
     if source == target:
       raise UserError(f"the pair calibration needs two systems; source and target are both {source!r}")
-    d = metrics.min_dists(self.codes[source][member], self.codes[target][member])
-    if quantile is None and self.pair_factor() > 0:
-      return max(self.pair_factor() * float(np.median(d)), MIN_THRESHOLD)
+    return metrics.min_dists(self.codes[source][member], self.codes[target][member])
+
+  def pair_threshold(self, source, target, member=0, quantile=None, factor=None):
+    """The "pair" threshold (module doc) from pair_distances: `factor` × their median, or their
+    `quantile`; with neither, pair_factor() × their median for a run trained with
+    nn_trim_factor, else their pair_quantile()."""
+    if quantile is not None and factor is not None:
+      raise ValueError("give a quantile or a factor, not both")
+    d = self.pair_distances(source, target, member)
+    if factor is None and quantile is None and self.pair_factor() > 0:
+      factor = self.pair_factor()
+    if factor is not None:
+      return max(factor * float(np.median(d)), MIN_THRESHOLD)
     q = self.pair_quantile() if quantile is None else quantile
     return max(float(np.quantile(d, q)), MIN_THRESHOLD)
 
-  def calibrated(self, system, member=0, quantile=None, calibration="target", source=None):
+  def calibrated(self, system, member=0, quantile=None, calibration="target", source=None, factor=None):
     """(quantile, threshold) of `calibration` for scores in `system`: "target" at `quantile`
-    (None: QUANTILE); "pair", for codes of system `source`, at `quantile` (None:
-    pair_quantile(), or None itself where the run's nn_trim_factor sets the threshold)."""
+    (None: QUANTILE); "pair" and "neighbour", for codes of system `source`, at `factor` ×
+    the median (quantile None) or at `quantile` (None: pair_quantile(), or None itself where
+    the run's nn_trim_factor sets the threshold)."""
     if calibration not in CALIBRATIONS:
       raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {calibration!r}")
     if calibration == "target":
+      if factor is not None:
+        raise ValueError("the target calibration takes a quantile, not a factor")
       q = QUANTILE if quantile is None else quantile
       return q, self.threshold(system, member, q)
-    q = quantile if quantile is not None or self.pair_factor() > 0 else self.pair_quantile()
-    return q, self.pair_threshold(source, system, member, q)
+    if quantile is None and factor is None and self.pair_factor() == 0:
+      quantile = self.pair_quantile()
+    return quantile, self.pair_threshold(source, system, member, quantile, factor)
 
-  def scores(self, system, z, member=0, quantile=None, calibration="target", source=None):
-    """Per code of z (N, latent): distance to `system`'s nearest reference code / the
-    threshold of `calibrated`."""
-    _, threshold = self.calibrated(system, member, quantile, calibration, source)
+  def scores(self, system, z, member=0, quantile=None, calibration="target", source=None, factor=None):
+    """Per code of z (N, latent) over the threshold of `calibrated`: its distance to `system`'s
+    nearest reference code, or with "neighbour" that of its nearest reference code of
+    `source`."""
+    _, threshold = self.calibrated(system, member, quantile, calibration, source, factor)
+    if calibration == "neighbour":
+      _, index = metrics.nearest(z, self.codes[source][member])
+      return self.pair_distances(source, system, member)[index] / threshold
     return metrics.min_dists(z, self.codes[system][member]) / threshold
 
 

@@ -203,6 +203,12 @@ def test_correspond_outlier_scores(trained, files, tmp_path, run_cli, refused):
   refused([*base, "--out", tmp_path / "q.npz", "--outlier-quantile", "0.9"], "--outlier-quantile", "--outliers")
   refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-quantile", "1.5"],
            "--outlier-quantile", "(0, 1]")
+  refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-factor", "3"],
+           "--outlier-factor", "pair or neighbour")
+  refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-calibration", "pair",
+           "--outlier-factor", "3", "--outlier-quantile", "0.9"], "--outlier-factor", "--outlier-quantile")
+  refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-calibration", "neighbour",
+           "--outlier-factor", "nan"], "--outlier-factor nan", "positive")
   assert not (tmp_path / "q.npz").exists()
 
 
@@ -230,6 +236,19 @@ def test_correspond_pair_flags_of_a_median_trimmed_run(trained, files, tmp_path,
     got = json.loads(str(pair["meta"]))["outliers"]
   assert got["quantile"] is None and got["median_factor"] == 3.0
   assert got["threshold"] == pytest.approx(3.0 * d, rel=1e-6)
+  # --outlier-factor overrides the run's factor, for pair and neighbour alike.
+  rc, _, err = run_cli(["correspond", "--workdir", run_dir, "--source", "wedges_a", "--target", "wedges_b",
+                        "--in", states, "--out", tmp_path / "neighbour.npz", "--outliers", "report",
+                        "--outlier-calibration", "neighbour", "--outlier-factor", "7"])
+  assert rc == 0, err
+  with np.load(tmp_path / "neighbour.npz") as got:
+    meta = json.loads(str(got["meta"]))["outliers"]
+    assert meta["calibration"] == "neighbour" and meta["median_factor"] == 7.0
+    assert meta["threshold"] == pytest.approx(7.0 * d, rel=1e-6)
+    # Each state scores one of the source's reference codes' distances to the target, over it.
+    pair = metrics.min_dists(reference.codes["wedges_a"][0], reference.codes["wedges_b"][0])
+    gaps = np.abs(got["outlier_score"][:, None] * meta["threshold"] - pair[None])
+    assert np.all(gaps.min(axis=1) < 1e-5 * max(pair.max(), 1.0))
 
 
 def test_correspond_outliers_refused_for_a_run_without_reference(trained, files, tmp_path, run_cli, refused):

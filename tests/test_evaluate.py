@@ -202,3 +202,26 @@ def test_pair_threshold_is_a_quantile_of_the_sources_distances():
   assert median.pair_threshold("a", "b", quantile=0.9) == pytest.approx(np.quantile(d, 0.9), rel=1e-6)
   scores = median.scores("b", source[0], calibration="pair", source="a")
   assert np.all(scores[:20] > 1) and np.all(scores[20:] <= 1)
+
+
+def test_neighbour_scores_take_the_pair_score_of_the_nearest_source_code():
+  """"neighbour": a code scores what the source's nearest reference code scores under "pair".
+  Source codes at 0, 1 and 10 on a line, one target code at 0.5: pair distances 0.5, 0.5 and
+  9.5, median 0.5, so at factor 2 the threshold is 1.0."""
+  source = np.asarray([[[0.0], [1.0], [10.0]]], np.float32)
+  target = np.asarray([[[0.5]]], np.float32)
+  ref = outliers.Reference(codes={"a": source, "b": target}, calibration={}, meta={})
+  z = np.asarray([[0.9], [9.0], [20.0]])
+  assert ref.calibrated("b", calibration="neighbour", source="a", factor=2.0) == (None, pytest.approx(1.0))
+  np.testing.assert_allclose(ref.scores("b", z, calibration="neighbour", source="a", factor=2.0), [0.5, 9.5, 9.5])
+  # "pair" scores each code's own distance: 0.4, 8.5, 19.5.
+  np.testing.assert_allclose(ref.scores("b", z, calibration="pair", source="a", factor=2.0), [0.4, 8.5, 19.5])
+  # Without a factor both take the pair quantile (0.99 for an untrimmed run).
+  assert ref.calibrated("b", calibration="neighbour", source="a")[0] == 0.99
+  with pytest.raises(ValueError, match="not both"):
+    ref.pair_threshold("a", "b", quantile=0.5, factor=2.0)
+  with pytest.raises(ValueError, match="factor"):
+    ref.calibrated("b", calibration="target", factor=2.0)
+  dist, index = metrics.nearest(z, source[0])
+  np.testing.assert_allclose(dist, [0.1, 1.0, 10.0], rtol=1e-6)
+  assert index.tolist() == [1, 2, 2]

@@ -1,11 +1,15 @@
-"""Every experiment of experiments/ loads and validates at every scale it offers (no training)."""
+"""Every experiment of experiments/ loads and validates at every scale it offers (no training);
+the choice rule of the outlier experiment's script."""
 
+import importlib.util
 import inspect
+import sys
 
+import numpy as np
 import pytest
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import systems
+from l2cds_jax import paths, systems
 
 
 def _cases():
@@ -58,3 +62,33 @@ def test_experiment_loads_and_validates(name, scale):
   seeds = {split: {base + i * d.seed_stride for i in range(len(c.systems))}
            for split, base in (("train", d.train_seed), ("test", d.test_seed))}
   assert d.train_episodes >= 1 and d.test_episodes >= 1 and not seeds["train"] & seeds["test"]
+
+
+def _script(name):
+  """The module of a script of experiments/ (not a config: for its own helpers)."""
+  folder = str(paths.EXPERIMENTS_DIR)
+  sys.path.insert(0, folder)  # the script imports its siblings
+  try:
+    spec = importlib.util.spec_from_file_location(f"_script_{name}", paths.EXPERIMENTS_DIR / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+  finally:
+    sys.path.remove(folder)
+  return module
+
+
+def test_outlier_flags_factor_chosen_on_validation():
+  """experiments/outliers.py's choice of the flags' factor: of the factors with the best
+  validation F1, the middle one (the lower of two middles); precision and recall by hand."""
+  outliers_script = _script("outliers")
+  clean, far = np.asarray([0.5, 2.5, 6.5]), np.asarray([5.0, 9.0, 12.0])
+  assert outliers_script.flag_counts(clean, far, 4.0) == {"precision": 0.75, "recall": 1.0, "flagged_clean": 1}
+  assert outliers_script.flag_counts(clean, far, 6.0) == {"precision": 2 / 3, "recall": 2 / 3, "flagged_clean": 1}
+  assert outliers_script.flag_counts(clean, far, 20.0) == {"precision": 0.0, "recall": 0.0, "flagged_clean": 0}
+  perfect, half = {"precision": 1.0, "recall": 1.0}, {"precision": 1.0, "recall": 0.5}
+  grid = lambda fs: {"neighbour_median_factors": fs}
+  assert outliers_script.chosen_factor(grid({"3": half, "6": perfect, "7": perfect, "8": perfect}), "neighbour") == 7.0
+  assert outliers_script.chosen_factor(grid({"5": perfect, "6": perfect, "7": perfect, "8": perfect, "10": half}),
+                                       "neighbour") == 6.0
+  assert outliers_script.chosen_factor(grid({"3": half, "4": perfect}), "neighbour") == 4.0
+  assert outliers_script.chosen_factor({}, "neighbour") is None

@@ -27,11 +27,15 @@ def add_cli(subparsers):
   p.add_argument("--outlier-calibration", choices=outliers.CALIBRATIONS,
                  help="what scores 1: target (the default), a quantile of TARGET's own spread; pair, "
                       "a quantile of SOURCE's training states' distances to TARGET's codes (for codes "
-                      "close to fused; outliers.py)")
+                      "close to fused); neighbour, a state scores what SOURCE's training state nearest "
+                      "to it scores under pair (outliers.py)")
   p.add_argument("--outlier-quantile", type=float, metavar="Q",
                  help=f"that quantile (default: {outliers.QUANTILE}; with pair, 1 - the run's "
                       "loss.nn_trim when it trimmed; a run trained with loss.nn_trim_factor C "
                       "scores 1 at C x the median of those distances unless Q is given)")
+  p.add_argument("--outlier-factor", type=float, metavar="C",
+                 help="with pair or neighbour: score 1 at C x the median of SOURCE's training states' "
+                      "distances to TARGET's codes, instead of a quantile")
   p.set_defaults(func=run)
 
 
@@ -40,12 +44,21 @@ def run(args):
   for flag, name in (("--source", args.source), ("--target", args.target)):
     if name not in trained.spec.systems:
       raise UserError(f"{flag} {name!r}: not in this run ({', '.join(trained.spec.systems)})")
-  if args.outliers is None and (args.outlier_quantile is not None or args.outlier_calibration is not None):
-    raise UserError("--outlier-quantile and --outlier-calibration need --outliers report or --outliers drop")
+  if args.outliers is None and any(x is not None for x in (args.outlier_quantile, args.outlier_calibration,
+                                                            args.outlier_factor)):
+    raise UserError("--outlier-quantile, --outlier-factor and --outlier-calibration need --outliers report "
+                    "or --outliers drop")
   calibration = args.outlier_calibration or "target"
-  q = args.outlier_quantile
+  q, factor = args.outlier_quantile, args.outlier_factor
   if q is not None and not 0.0 < q <= 1.0:  # NaN fails too
     raise UserError(f"--outlier-quantile {q}: must be in (0, 1]")
+  if factor is not None:
+    if calibration == "target":
+      raise UserError("--outlier-factor: for --outlier-calibration pair or neighbour (target takes a quantile)")
+    if q is not None:
+      raise UserError("--outlier-factor and --outlier-quantile: give one of them")
+    if not 0.0 < factor < float("inf"):  # NaN fails too
+      raise UserError(f"--outlier-factor {factor}: must be a positive number")
   index = rundir.member_index(trained, args.member)
   s = dataset.load_named({args.source: args.inp}, trained.spec.dims, "--in", require_all=False, min_rows=1,
                          states=True, bare=True)[args.source]
@@ -58,12 +71,12 @@ def run(args):
     extra, dropped = {}, 0
     if reference is not None:
       score = correspond_lib.outlier_scores(trained, args.source, args.target, s, member=index, quantile=q,
-                             reference=reference, calibration=calibration)
-      q, threshold = reference.calibrated(args.target, index, q, calibration, args.source)
+                                            reference=reference, calibration=calibration, factor=factor)
+      q, threshold = reference.calibrated(args.target, index, q, calibration, args.source, factor)
       meta["outliers"] = {"mode": args.outliers, "calibration": calibration, "quantile": q,
                           "threshold": threshold}
-      if q is None:  # the run's nn_trim_factor set the pair threshold
-        meta["outliers"]["median_factor"] = reference.pair_factor()
+      if q is None:  # --outlier-factor or the run's nn_trim_factor set the pair threshold
+        meta["outliers"]["median_factor"] = reference.pair_factor() if factor is None else factor
       if args.outliers == "drop":
         keep = np.flatnonzero(score <= 1.0)
         dropped = len(s) - len(keep)
