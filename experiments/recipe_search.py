@@ -112,6 +112,12 @@ VARIANTS = {
     "original_warmup_noise0.02": {"loss.reduction": "original", "loss.weights.speed": 1.0,
                                   "loss.dynamics_start": 4000, "loss.noise": 0.02},
 }
+# Round 9: the per-system tempo (model.tempo) at equal tempo (both bipeds step a 20-step cycle)
+# must leave the chosen recipe's figures within their seed spread: the recipe with the option
+# on, and the recipe at two more seeds for the spread.
+VARIANTS["original_warmup_noise0.02_tempo"] = {**VARIANTS["original_warmup_noise0.02"], "model.tempo": True}
+for _seed in (1, 2):
+  VARIANTS[f"original_warmup_noise0.02_seed{_seed}"] = {**VARIANTS["original_warmup_noise0.02"], "seed": _seed}
 
 # The main pair's variants ran at the paper's σ 5e-3, the experiment's default until round 8
 # chose 0.02 (original_warmup_noise0.02): those that name no σ keep the one they ran at.
@@ -156,6 +162,9 @@ for _period in (16, 25):
   # comes out as the pendulum's step over ‖F‖ (0.89). Without the speed term F may take the
   # walker's step length, and τ the ratio of the steps.
   VARIANTS[f"tempo{_period}_speed0"] = {**_pair, "model.tempo": True, "loss.weights.speed": 0.0}
+  # Round 9: the walker's τ, fixed at 1 until then, pulled F's scale towards the walker's steps
+  # against the speed term, which pins ‖F‖ at 1. Every system's τ is learnt since, and the
+  # tables report τ over the walker's (the tempo and tempo*_speed0 rows of round 8 ran before).
 # Keys of a variant that are not config overrides.
 SPECIAL = ("experiment", "steps", "systems")
 
@@ -199,7 +208,8 @@ def score(run_dir, data_dir, split="val"):
          "floors": ev["floors"], "knn": ev["latent_overlap"]["mean"], "R": {}, "slope": {}}
   if run.spec.tempo:
     params = rundir.member_params(run, 0)
-    out["tempo"] = {n: float(model_lib.tempo(run.spec, params, n)) for n in names}
+    out["tempo"] = {n: float(model_lib.tempo_ratio(run.spec, params, n)) for n in names}
+    out["tempo_own"] = {n: float(model_lib.tempo(run.spec, params, n)) for n in names}
     out["true_tempo"] = {n: systems.cycle_steps(names[0]) / systems.cycle_steps(n) for n in names}
   for src, dst in analysis.ordered_pairs(names):
     off = analysis.phase_offsets(run, src, dst, val[src].s, val[src].phase, val[dst].s, val[dst].phase)

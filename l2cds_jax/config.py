@@ -5,8 +5,8 @@ A config file defines `get_config()` returning an ml_collections ConfigDict with
   systems      tuple of system names, in the order the model lists them (>= 2)
   state_dims   {name: state size}; every dataset for `name` must have this many columns
   model        latent_dim, hidden, activation, encoder_out, decoder_out, dynamics_out,
-               tempo (each system but the first advances along the shared F at its own learnt
-               rate: s'_{t+1} = s'_t + τ_k F(s'_t), τ of the first system 1; false: the paper's)
+               tempo (each system advances along the shared F at its own learnt rate:
+               s'_{t+1} = s'_t + τ_k F(s'_t); false: the paper's, every τ 1)
   loss         weights {ae, nn, fd, pv, speed}, noise (σ), nn_block, reduction ("paper":
                sums over coordinates; "original": AE/FD/PV means, as the paper's code),
                dynamics_start / dynamics_ramp (FD and PV weigh 0 before step dynamics_start,

@@ -6,9 +6,10 @@ or a bare npz with just `s`), in the same order, including states the model neve
 With --outliers, each state also gets an outlier score (outliers.py): the distance of its code
 E_A(s_A) to the nearest of B's training codes, over B's own spread (the "target" calibration;
 "pair": over A's own training states' typical distance to them; "neighbour": the "pair" score of
-A's training state nearest to it). Above 1, B has no counterpart for it. "report" writes the scores beside every mapped state (keys `outlier_score`
-and `outlier`, score > 1); "drop" leaves those states out of `s` and writes the kept ones'
-rows of the input under `index` (and their scores).
+A's training state nearest to it). Above 1, B has no counterpart for it. "report" writes the
+scores beside every mapped state (keys `outlier_score` and `outlier`, score > 1); "drop" leaves
+those states out of `s` and writes the kept ones' rows of the input under `index` (and their
+scores).
 """
 
 import jax

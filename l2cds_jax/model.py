@@ -81,7 +81,7 @@ class Spec:
   encoder_out: str = "tanh"
   decoder_out: str = "none"
   dynamics_out: str = "tanh"
-  tempo: bool = False  # a learnt step size on F per system but the first (`tempo`)
+  tempo: bool = False  # a learnt step size on F per system (`tempo`)
 
   @classmethod
   def from_config(cls, config):
@@ -122,9 +122,11 @@ def init(spec: Spec, key) -> dict:
   params["dynamics"] = spec.dynamics().init(
       jax.random.fold_in(key, 2 * len(spec.systems)), jnp.zeros((1, spec.latent_dim)))["params"]
   if spec.tempo:
-    # log τ of every system but the first, whose τ is 1: F's scale is free, so one system
-    # fixes it and the others' rates are relative to it. 0 = equal tempo at the start.
-    params["tempo"] = {name: jnp.zeros(()) for name in spec.systems[1:]}
+    # log τ of every system, 0 (equal tempo) at the start. The speed term asks ‖F‖ = its target
+    # on every code, which fixes F's scale, so each system's τ is its own latent step over it;
+    # fixing one system's τ at 1 instead would pull F's scale two ways there. Without the
+    # speed term τ·F has a free scale and only the ratios (tempo_ratio) mean something.
+    params["tempo"] = {name: jnp.zeros(()) for name in spec.systems}
   return params
 
 
@@ -144,12 +146,16 @@ def dynamics(spec, params, z):
 
 
 def tempo(spec, params, system):
-  """τ of `system`: how far it advances along F in one control step (1 without `spec.tempo`,
-  and for the first system). A system whose cycle takes fewer steps than the first's has
-  τ > 1; for cycles of T_1 and T_k steps the right value is T_1 / T_k."""
-  if not spec.tempo or system == spec.systems[0]:
+  """τ of `system`: how far it advances along F in one control step (1 without `spec.tempo`)."""
+  if not spec.tempo:
     return jnp.asarray(1.0)
   return jnp.exp(params["tempo"][system])
+
+
+def tempo_ratio(spec, params, system):
+  """τ of `system` over the first system's: for cycles of T_1 and T_k steps the right value is
+  T_1 / T_k (> 1 for a system whose cycle takes fewer steps than the first's)."""
+  return tempo(spec, params, system) / tempo(spec, params, spec.systems[0])
 
 
 def correspond(spec, params, scalers, path, s):
@@ -166,7 +172,7 @@ def correspond(spec, params, scalers, path, s):
 
 def latent_rollout(spec, params, z0, steps, system=None):
   """Latent trajectory of `steps` steps from z0: (steps + 1, latent), at the tempo of `system`
-  (default: the first system's, τ = 1)."""
+  (default: the first system's)."""
   rate = tempo(spec, params, system or spec.systems[0])
 
   def body(z, _):

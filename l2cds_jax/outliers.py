@@ -9,7 +9,7 @@ the spread look smaller than a new episode's). Either way a calibration distance
 state of that system shows.
 
 A code's score in system B is its distance to B's nearest reference code over a threshold;
-above 1, B has no counterpart for it. Two calibrations of the threshold:
+above 1, B has no counterpart for it. Three calibrations of the threshold:
   "target"  the `quantile` (QUANTILE) of B's calibration distances: the code lies farther from
             B's codes than that fraction of B's own states' codes do;
   "pair"    for codes of a source system A: the `quantile` of the distances of A's reference
@@ -156,7 +156,8 @@ class Reference:
   def pair_distances(self, source, target, member=0):
     """Each of `source`'s reference codes' distance to `target`'s nearest reference code."""
     if source == target:
-      raise UserError(f"the pair calibration needs two systems; source and target are both {source!r}")
+      raise UserError(f"the pair and neighbour calibrations need two systems; source and target are "
+                      f"both {source!r}")
     return metrics.min_dists(self.codes[source][member], self.codes[target][member])
 
   def pair_threshold(self, source, target, member=0, quantile=None, factor=None):

@@ -321,11 +321,11 @@ def test_pv_with_a_tempo_advances_the_pose_by_rate_times_velocity():
 
 def test_tempo_at_equal_rates_is_the_plain_model_and_its_rate_gets_a_gradient():
   """model.tempo with every log τ at 0 gives today's loss to the bit; the rates are learnt
-  (a gradient on each log τ but the first system's, which has none)."""
+  (a gradient on every system's log τ)."""
   spec, params = _spec_params(latent=4, systems=("p", "q", "r"))
   tspec = model_lib.Spec(**{**spec.__dict__, "tempo": True})
   tparams = model_lib.init(tspec, jax.random.PRNGKey(0))
-  assert set(tparams["tempo"]) == {"q", "r"}
+  assert set(tparams["tempo"]) == {"p", "q", "r"}
   batch = _batch(spec)
   w = dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=1.0)
   f = lambda sp, p: losses.l2cds_loss(p, batch, jax.random.PRNGKey(2), spec=sp, weights=w, noise=0.1)
@@ -344,10 +344,14 @@ def test_fd_with_a_tempo_fits_a_system_that_steps_faster():
   z = jnp.array([[0.1, 0.2], [-0.3, 0.4]])
   dz = model_lib.dynamics(spec, params, z)
   fd = lambda log_tau: losses.fd_loss(
-      z, model_lib.tempo(spec, {**params, "tempo": {"q": log_tau}}, "q") * dz, z + 1.25 * dz)[0]
+      z, model_lib.tempo(spec, {**params, "tempo": {"p": 0.0, "q": log_tau}}, "q") * dz, z + 1.25 * dz)[0]
   assert float(fd(jnp.log(1.25))) == pytest.approx(0.0, abs=1e-10)
   assert float(fd(0.0)) > 0 and float(jax.grad(fd)(0.0)) < 0  # τ = 1 is too slow: raise it
-  assert float(model_lib.tempo(spec, params, "p")) == 1.0
+  assert float(model_lib.tempo(spec, params, "p")) == 1.0  # log τ 0 at the start
+  # The ratio to the first system's τ is what the tables report: it ignores a common scale.
+  both = {**params, "tempo": {"p": jnp.log(0.5), "q": jnp.log(0.625)}}
+  assert float(model_lib.tempo_ratio(spec, both, "q")) == pytest.approx(1.25, rel=1e-6)
+  assert float(model_lib.tempo_ratio(spec, both, "p")) == pytest.approx(1.0)
 
 
 def test_decoder_noise_scale_changes_only_the_decoders_noise():

@@ -63,11 +63,12 @@ def test_correspond_round_trip_path():
 def test_latent_rollout_runs_at_the_systems_tempo():
   spec = model_lib.Spec(systems=("a", "b"), state_dims=(2, 2), latent_dim=2, hidden=(8,), tempo=True)
   params = model_lib.init(spec, jax.random.PRNGKey(1))
-  params["tempo"]["b"] = jnp.log(0.8)
+  params["tempo"]["a"], params["tempo"]["b"] = jnp.log(1.1), jnp.log(0.8)
   z0 = jnp.array([0.3, -0.2])
   np.testing.assert_allclose(model_lib.latent_rollout(spec, params, z0, 3, "a"),
                              model_lib.latent_rollout(spec, params, z0, 3), rtol=1e-6)
-  zs, z = model_lib.latent_rollout(spec, params, z0, 3, "b"), z0
-  for t in range(3):
-    z = z + 0.8 * model_lib.dynamics(spec, params, z)
-    np.testing.assert_allclose(zs[t + 1], z, rtol=1e-5, atol=1e-6)
+  for name, rate in (("a", 1.1), ("b", 0.8)):
+    zs, z = model_lib.latent_rollout(spec, params, z0, 3, name), z0
+    for t in range(3):
+      z = z + rate * model_lib.dynamics(spec, params, z)
+      np.testing.assert_allclose(zs[t + 1], z, rtol=1e-5, atol=1e-6)

@@ -294,8 +294,8 @@ def test_nn_trim_reaches_the_step(wedges):
 
 
 def test_a_run_with_the_per_system_tempo_learns_its_rate_and_reads_back(wedges, tmp_path):
-  """model.tempo through training, the checkpoint and the reader: the second system's log τ
-  is a trained parameter (it moves from 0), and the export's rollouts run at each tempo."""
+  """model.tempo through training, the checkpoint and the reader: each system's log τ is a
+  trained parameter (it moves from 0), and the export's rollouts run at each tempo."""
   from l2cds_jax import export
 
   config = core_helpers.tiny_config(steps=20)
@@ -303,8 +303,8 @@ def test_a_run_with_the_per_system_tempo_learns_its_rate_and_reads_back(wedges, 
   train.train(config_lib.validate(config), tmp_path / "run", wedges, progress=False)
   run = rundir.load_run(tmp_path / "run")
   assert run.spec.tempo
-  log_tau = float(rundir.member_params(run, 0)["tempo"]["wedges_b"])
-  assert log_tau != 0.0
+  log_tau = rundir.member_params(run, 0)["tempo"]
+  assert float(log_tau["wedges_a"]) != 0.0 and float(log_tau["wedges_b"]) != 0.0
   out = export.export(run, {n: d.s[:4] for n, d in wedges.items()}, 3, "wedges_a")
   params = rundir.member_params(run, 0)
   want_b = model_lib.latent_rollout(run.spec, params, out["z_wedges_a"][0], 3, "wedges_b")
