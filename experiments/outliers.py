@@ -106,10 +106,10 @@ def flag_scores(run_dir, clean_states, outside):
   of "pair" and "neighbour" at each multiple C of MEDIAN_FACTORS."""
   run = rundir.load_run(run_dir)
   reference = outliers.read(run)
+  codes = [correspond.encode(run, SOURCE, s) for s in (clean_states, outside)]  # once, for every score
 
   def scores(calibration, factor=None):
-    return [correspond.outlier_scores(run, SOURCE, TARGET, s, calibration=calibration, reference=reference,
-                                      factor=factor) for s in (clean_states, outside)]
+    return [reference.scores(TARGET, z, calibration=calibration, source=SOURCE, factor=factor) for z in codes]
 
   out = {}
   for calibration in outliers.CALIBRATIONS:

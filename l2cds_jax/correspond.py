@@ -34,7 +34,12 @@ def outlier_scores(run, source, target, s, member=0, quantile=None, reference=No
   `factor`: pair and neighbour at factor × the median instead; reference: outliers.read(run),
   read here when None). Above 1: no counterpart in `target`."""
   reference = outliers.read(run) if reference is None else reference
+  return reference.scores(target, encode(run, source, s, member), member=member, quantile=quantile,
+                          calibration=calibration, source=source, factor=factor)
+
+
+def encode(run, source, s, member=0):
+  """The latent codes (N, latent) of raw `source` states s under member `member`'s encoder."""
   params = rundir.member_params(run, member)
   fn = jax.jit(lambda p, x: model_lib.encode(run.spec, p, source, run.scalers[source].scale(x)))
-  return reference.scores(target, np.asarray(fn(params, s)), member=member, quantile=quantile,
-                          calibration=calibration, source=source, factor=factor)
+  return np.asarray(fn(params, s))
