@@ -111,3 +111,9 @@ evaluate-policy: $(STAMP)
 results: train-walker-ostrich train-walker-pendulum train-walker-ostrich-pendulum ablation wedges
 
 .PHONY: evaluate-policy results
+
+# The bipeds' reference gaits and servo feedforward, measured (docs/systems.md), and their filmstrips.
+reference-gaits: $(STAMP)
+	$(PY) experiments/reference_gaits.py --png-dir docs
+
+.PHONY: reference-gaits

@@ -63,10 +63,10 @@ def time_native(system, episodes, steps, repeats, nthread):
     data.qpos[:], data.qvel[:] = qpos, qvel
     mujoco.mj_forward(model, data)
     mujoco.mj_getState(model, data, initial[e], spec)
-  # The same open-loop controller: reference targets of the next phase, plus noise, held for
+  # The same open-loop controller: the reference's targets of each step, plus noise, held for
   # `substeps` physics steps.
-  phases = (np.arange(steps) + 1) % 20
-  targets = np.asarray(system.ref_qpos)[phases, 3:]
+  phases = np.arange(steps) % 20
+  targets = np.asarray(system.ref_ctrl)[phases]
   rng = np.random.default_rng(0)
   ctrl = targets[None] + action_noise(system) * rng.standard_normal((episodes, steps, system.action_dim))
   ctrl = np.repeat(ctrl, system.substeps, axis=1)

@@ -11,7 +11,12 @@
   <default>
     <joint damping="0.1" armature="0.01" limited="true"/>
     <geom contype="0" conaffinity="0" friction="0.9 0.1 0.1" rgba="0.8 0.6 0.4 1"/>
-    <position kp="75" kv="7.5" forcerange="-300 300"/>
+    <!-- kp 300 / kv 30, not the original's 75 / 7.5: at 75 the leg's natural frequency (about
+         4 rad/s) lies below the gait's 6.3 rad/s and the swing needs offsets past the policy's
+         bound. timeconst: each command passes a first-order filter of one control step
+         (0.05 s), so step-to-step chatter reaches the joint at under half its size. The
+         reference's commands are a feedforward table (l2cds_jax/systems/servo.py). -->
+    <position kp="300" kv="30" forcerange="-300 300" timeconst="0.05"/>
   </default>
   <asset>
     <texture name="sky" type="skybox" builtin="gradient" rgb1="0.55 0.7 0.9" rgb2="0.95 0.97 1" width="32" height="32"/>

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import pytest
+from flax import struct
 
 from l2cds_jax import systems
 from l2cds_jax.errors import UserError
@@ -51,24 +52,38 @@ def test_native_env_trains_inside_brax_wrappers():
   step = jax.jit(env.step)
   for _ in range(30):
     state = step(state, jnp.zeros((8, env.action_size)))
-  assert state.obs.shape == (8, 17 + 20) and np.isfinite(np.asarray(state.obs)).all()
+  assert state.obs.shape == (8, 17 + 20 + 6) and np.isfinite(np.asarray(state.obs)).all()
   assert np.asarray(state.info["steps"]).max() <= 50
   with pytest.raises(ValueError, match="backend"):
     BipedEnv("walker2d", backend="warp")
 
 
-def _state(phase, dim=17):
-  """A State without physics data: observation and targets read only s and phase."""
-  return systems.State(data=None, s=jax.random.normal(jax.random.PRNGKey(phase), (dim,)),
+@struct.dataclass
+class _Filter:
+  act: jax.Array  # the servos' filter state: all that observation reads of the physics data
+
+
+def _state(phase, dim=17, nu=6):
+  """A State whose physics data is only the filter state: observation and targets read s,
+  the phase and data.act."""
+  key = jax.random.PRNGKey(phase)
+  return systems.State(data=_Filter(act=jax.random.normal(jax.random.fold_in(key, 1), (nu,))),
+                       s=jax.random.normal(key, (dim,)),
                        phase=jnp.asarray(phase, jnp.int32), t=jnp.asarray(0, jnp.int32))
 
 
-def test_observation_is_state_then_phase_one_hot():
+def test_observation_is_state_then_phase_one_hot_then_filter_state():
   system = systems.get("walker2d")
   st = _state(7)
   o = np.asarray(obs.observe(system, st))
+  assert o.shape == (obs.observation_size(system),) == (17 + 20 + 6,)
   np.testing.assert_array_equal(o[:17], np.asarray(st.s))
-  assert o[17:].argmax() == 7 and o[17:].sum() == 1.0
+  assert o[17:37].argmax() == 7 and o[17:37].sum() == 1.0
+  np.testing.assert_array_equal(o[37:], np.asarray(st.data.act))
+  # Mirrored in the second half cycle: the filter state's legs swap with the state's.
+  late = st.replace(phase=jnp.asarray(13, jnp.int32))
+  o = np.asarray(obs.observe(system, late, mirror=True))
+  np.testing.assert_array_equal(o[-6:], np.asarray(obs.mirror_action(system, st.data.act)))
 
 
 def test_pd_targets_offset_scaled_and_clipped():
@@ -113,7 +128,7 @@ def test_symmetric_policy_acts_as_the_mirror_of_itself_half_a_cycle_later():
   targets at phase p: whatever the network (here a random linear map, in the action's range)."""
   system = systems.get("walker2d")
   n_obs = obs.observation_size(system, mirror=True)
-  assert n_obs == 17 + 10
+  assert n_obs == 17 + 10 + 6
   w = 0.3 * jax.random.normal(jax.random.PRNGKey(4), (n_obs, system.action_dim))
   net = lambda o: jnp.tanh(o @ w)
 
@@ -122,14 +137,15 @@ def test_symmetric_policy_acts_as_the_mirror_of_itself_half_a_cycle_later():
 
   for p in (0, 3, 9):
     st = _state(p)
-    flipped = st.replace(s=obs.mirror_state(system, st.s), phase=jnp.asarray(p + 10, jnp.int32))
+    flipped = st.replace(s=obs.mirror_state(system, st.s), phase=jnp.asarray(p + 10, jnp.int32),
+                         data=_Filter(act=obs.mirror_action(system, st.data.act)))
     np.testing.assert_allclose(np.asarray(targets(flipped)),
                                np.asarray(obs.mirror_action(system, targets(st))), atol=1e-6)
     # The network sees the same input in both: the folded phase and the reflected state.
     np.testing.assert_array_equal(np.asarray(obs.observe(system, flipped, mirror=True)),
                                   np.asarray(obs.observe(system, st, mirror=True)))
   # Without the mirror, phase p + 10 is a phase of its own.
-  assert obs.observation_size(system) == 17 + 20
+  assert obs.observation_size(system) == 17 + 20 + 6
 
 
 def test_reward_is_highest_at_the_reference_pose():
@@ -185,8 +201,10 @@ def test_inference_round_trip(tmp_path):
   params = (norm, nets.policy_network.init(k1), nets.value_network.init(k2))
   checkpoint.save(tmp_path, params, 7, n_obs, n_act, cfg)
   policy = inference.load("walker2d", tmp_path)
-  # The policy reads only s and phase: a State without physics data keeps this test fast.
-  states = systems.State(data=None, s=jax.random.normal(jax.random.PRNGKey(2), (3, 17)),
+  # The policy reads only s, the phase and the filter state: a State without the rest of the
+  # physics data keeps this test fast.
+  states = systems.State(data=_Filter(act=jax.random.normal(jax.random.PRNGKey(3), (3, 6))),
+                         s=jax.random.normal(jax.random.PRNGKey(2), (3, 17)),
                          phase=jnp.array([0, 9, 19], jnp.int32), t=jnp.zeros(3, jnp.int32))
   got = jax.jit(jax.vmap(policy))(states)
   # The same thing by hand from the in-memory params.
@@ -208,6 +226,15 @@ def test_gait_period_of_a_clean_cycle():
   t = np.arange(400)
   angles = np.stack([np.sin(2 * np.pi * t / 20), np.cos(2 * np.pi * t / 20 + 1.0)], 1)
   assert gait_period(angles + 0.05 * np.random.default_rng(0).normal(size=angles.shape)) == 20
+
+
+def test_lag1_autocorrelation_of_a_sinusoid_its_harmonic_and_chatter():
+  from l2cds_jax.policies import evaluate
+
+  t = np.arange(400)
+  x = np.stack([np.sin(2 * np.pi * t / 20), np.sin(4 * np.pi * t / 20), (-1.0) ** t], axis=-1)
+  ac = evaluate.lag1_autocorrelation(np.stack([x, 3 * x + 1]))  # two episodes, own means
+  np.testing.assert_allclose(ac, [np.cos(2 * np.pi / 20), np.cos(4 * np.pi / 20), -1.0], atol=3e-3)
 
 
 def test_cli_rejects_bad_overrides(tmp_path):
@@ -237,13 +264,15 @@ def test_shipped_policy_meets_the_quality_bar(name):
   system = systems.get(name)
   policy = inference.load(name, inference.default_policy_dir(name))
   # Walking: the protocol's action noise, no pushes.
-  qp, qv, fl = evaluate.run_episodes(system, policy, jax.random.PRNGKey(1), 64, 1000, push_every=0)
-  m = evaluate.metrics(system, qp, qv, fl)
+  qp, qv, fl, off = evaluate.run_episodes(system, policy, jax.random.PRNGKey(1), 64, 1000, push_every=0)
+  m = evaluate.metrics(system, qp, qv, fl, off, policy.action_scale)
   assert 1.0 - m["fall_rate"] >= 0.95, m
   assert abs(m["mean_speed"] - 1.0) <= 0.2, m
   assert m["gait_period"] == 20, m
+  # The reference carries the gait: small offsets, seldom at the bound.
+  assert m["offset_mean_abs"] <= 0.3 and m["offset_at_bound"] < 0.02, m
   # Under the protocol's pushes, every 61 steps.
-  qp, qv, fl = evaluate.run_episodes(system, policy, jax.random.PRNGKey(1), 64, 1000)
+  qp, qv, fl, _ = evaluate.run_episodes(system, policy, jax.random.PRNGKey(1), 64, 1000)
   m = evaluate.metrics(system, qp, qv, fl)
   assert 1.0 - m["fall_rate"] >= 0.80, m
   assert m["mean_speed"] >= 0.7, m
@@ -317,7 +346,10 @@ def test_stages_walk_without_the_action_rate_penalty_then_push_with_it(tmp_path)
   from l2cds_jax import config
   from l2cds_jax.policies import train
 
+  # The shipped configs charge no action rate; a user's may, in the pushed stage only.
   cfg = config.load(str(train.default_config_path("walker2d")))
+  assert cfg.reward_action_rate == cfg.walk_reward_action_rate == 0.0
+  cfg.reward_action_rate = 2.0
   (walk, walk_dir), (push, push_dir) = train.stages(cfg, tmp_path)
   assert walk_dir == tmp_path / train.WALK_STAGE and push_dir == tmp_path
   assert (walk.reward_action_rate, push.reward_action_rate) == (0.0, 2.0)

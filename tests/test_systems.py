@@ -1,5 +1,5 @@
 """Every system builds, jits and steps; the pendulum settles on a 20-step limit cycle;
-the reference gaits are periodic and mirrored."""
+the reference gaits are periodic, mirrored and plant their feet; the servos follow them."""
 
 import jax
 import jax.numpy as jnp
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from l2cds_jax import systems
-from l2cds_jax.systems import gaits
+from l2cds_jax.systems import gaits, servo
 from l2cds_jax.systems.base import CYCLE_STEPS
 
 STATE_DIMS = {"walker2d": 17, "ostrich2d": 21, "pendulum": 2, "wedges_a": 2, "wedges_b": 2}
@@ -71,18 +71,74 @@ def test_gait_is_closed_and_mirrored(name):
   gait = gaits.load(name)
   half = CYCLE_STEPS // 2
   names = gait.joint_names
+  assert gait.qpos.shape == (CYCLE_STEPS, len(names))
   for i, n in enumerate(names):
     if n.endswith("_r"):
       j = names.index(n[:-2] + "_l")
-      np.testing.assert_allclose(gait.qpos[half:, i], gait.qpos[:half, j])
-  # Root x: the walker's keyframes advance 1 m per cycle, so its central differences are 1 m/s
-  # everywhere (wrap included); the ostrich's do not advance and get the commanded 1 m/s.
-  np.testing.assert_allclose(gait.qvel[:, 0], 1.0, atol=1e-5)
-  assert gait.qpos.shape == (CYCLE_STEPS, len(names))
-  # Closed cycle: the velocity at the wrap is the central difference across it.
-  dt = 0.05
-  wrap = (gait.qpos[0, 3:] - gait.qpos[-2, 3:]) / (2 * dt)
-  np.testing.assert_allclose(gait.qvel[-1, 3:], wrap, rtol=1e-4, atol=1e-4)
+      np.testing.assert_allclose(gait.qpos[half:, i], gait.qpos[:half, j], atol=1e-6)
+      np.testing.assert_allclose(gait.qvel[half:, i], gait.qvel[:half, j], atol=1e-4)
+  np.testing.assert_array_equal(gait.planted[half:, 0], gait.planted[:half, 1])
+  # Closed: one step past the last phase is the first phase, one cycle ahead.
+  fine = gait.fine_qpos
+  np.testing.assert_allclose(fine[-1, 3:] + (fine[-1, 3:] - fine[-2, 3:]), fine[0, 3:], atol=2e-3)
+
+
+@pytest.mark.parametrize("name", ["walker2d", "ostrich2d"])
+def test_reference_plants_the_stance_foot_and_advances_at_the_target_speed(name):
+  """Measured on the MJCF by MuJoCo's forward kinematics, not by the gait's own construction."""
+  model = systems.get(name).mj_model
+  gait = gaits.load(name)
+  speed = gaits.stance_foot_speed(model, gait)
+  assert speed[gait.planted].max() < 0.05, f"{name}: a planted foot moves at {speed[gait.planted].max():.3f} m/s"
+  # A foot is planted on every phase, both feet at each switch (double support), and the
+  # planted foot is the lower one, resting on its sole; the swing foot clears the floor.
+  assert gait.planted.any(axis=1).all() and gait.planted.all(axis=1).sum() >= 2
+  z = np.stack([gaits.foot_positions(model, gait.qpos, gait.foot_body, side)[:, 1] for side in "rl"], axis=1)
+  sole = model.geom(gait.foot_body).size[0]
+  np.testing.assert_allclose(z[gait.planted], sole, atol=1e-3)
+  assert z.max() > sole + 0.05
+  # The root at v* +- 5 %, from the poses alone (x travelled per control step).
+  step = np.diff(gait.qpos[:, 0]) / 0.05
+  assert np.all(np.abs(step - gaits.TARGET_SPEED) < 0.05 * gaits.TARGET_SPEED)
+  assert abs(gait.advance - gaits.TARGET_SPEED * CYCLE_STEPS * 0.05) < 1e-6
+
+
+@pytest.mark.parametrize("name", ["walker2d", "ostrich2d"])
+def test_servo_targets_pass_a_first_order_filter(name):
+  """data.act follows a held target as exp(-t / timeconst): one control step (5 physics steps
+  of 0.01 s at timeconst 0.05) closes 1 - e^-1 of the gap. A reset starts the filter where the
+  railed reference cycle has it at that phase."""
+  system = systems.get(name)
+  assert system.filter_dim == system.action_dim
+  np.testing.assert_allclose(system.mj_model.actuator_dynprm[:, 0], 0.05)
+  state = system.reset(jax.random.PRNGKey(0), 4)
+  np.testing.assert_allclose(np.asarray(state.data.act), np.asarray(system.ref_act[4]))
+  target = state.data.act + 0.3
+  nxt = jax.jit(system.step)(state, target)
+  want = target + (state.data.act - target) * np.exp(-1.0)
+  np.testing.assert_allclose(np.asarray(nxt.data.act), np.asarray(want), atol=1e-5)
+
+
+def test_keyframe_reference_fails_the_planted_foot_check():
+  # The check above can fail: the original's keyframes slide the walker's lower foot at about
+  # 0.66 m/s on average, and the ostrich's root does not advance.
+  model = systems.get("walker2d").mj_model
+  walker = gaits.keyframe_gait("walker2d")
+  speed = gaits.stance_foot_speed(model, walker)
+  assert speed[walker.planted].mean() > 0.3
+  assert gaits.keyframe_gait("ostrich2d").advance == 0.0
+
+
+@pytest.mark.parametrize("name", ["walker2d", "ostrich2d"])
+def test_servos_track_the_reference_on_a_rail(name):
+  """The root carried along the reference, no offsets: the feedforward targets reproduce the
+  reference's joint angles; the reference pose itself as target does not (the check can fail)."""
+  system = systems.get(name)
+  gait, rail = system.gait, servo.floorless(system.mj_model)
+  rms, _ = servo.rail_tracking(rail, gait, np.asarray(system.ref_ctrl))
+  plain, _ = servo.rail_tracking(rail, gait, np.roll(gait.qpos[:, 3:], -1, axis=0))
+  assert rms < 0.1, f"{name}: feedforward leaves {rms:.3f} rad RMS"
+  assert plain > 0.1
 
 
 def test_wedges_are_mirror_images():
@@ -109,9 +165,10 @@ def _contact_slip_speeds(system, steps=10):
     data.qpos[:] = ref_qpos[start]
     data.qpos[0] = 0.0
     data.qvel[:] = ref_qvel[start]
+    data.act[:] = np.asarray(system.ref_act[start])
     mujoco.mj_forward(model, data)
     for t in range(steps):
-      data.ctrl[:] = ref_qpos[(start + t + 1) % CYCLE_STEPS, 3:]
+      data.ctrl[:] = np.asarray(system.reference_action((start + t) % CYCLE_STEPS))
       for _ in range(system.substeps):
         mujoco.mj_step(model, data)
         for c in data.contact[: data.ncon]:

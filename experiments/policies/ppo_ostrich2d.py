@@ -15,12 +15,7 @@ def get_config():
   c.reward_velocity = 0.35
   c.reward_orientation = 0.15
   c.reward_pose = 0.5
-  # Its keyframes carry no forward travel, so tracking them pays as well in place: at the
-  # walker's 0.5 m/s width the speed term is flat at v = 0 (0.35 exp(-4) = 0.006) and a
-  # first walking stage here stood still (v_x -0.04 m/s at 3.4M steps). The original's
-  # width of 1 m/s gives a slope at v = 0.
+  # The original's width of 1 m/s: on the old keyframes, which did not advance, the walker's
+  # 0.5 m/s made the speed term flat at v = 0 and a walking stage stood still.
   c.reward_velocity_width = 1.0
-  # Its 11 DoF step at about 0.76x the walker's rate: fewer steps for the same budget.
-  c.walk_timesteps = 12_000_000
-  c.num_timesteps = 8_000_000
   return c

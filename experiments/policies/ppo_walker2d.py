@@ -13,10 +13,10 @@ def get_config():
   # Physics of training: "native" MuJoCo (systems/native.py: the same MJCF and solver, 2.3x the
   # PPO env steps/s of MJX on this CPU, updates included) or "mjx". Evaluation runs on MJX.
   c.backend = "native"
-  # Env: PD-target offsets of up to action_scale rad around the reference of the next phase.
-  # 0.75: at 0.5 a calm walker's foot offsets sat at the limit 16-26 % of the time (kp 75 needs
-  # 0.67 rad of offset for 50 N m of stance torque).
-  c.action_scale = 0.75
+  # Env: PD-target offsets of up to action_scale rad around the reference's feedforward targets
+  # (systems/servo.py). With kp 300 and the feedforward carrying the gait, 0.5 rad is 150 N m of
+  # correction; the probe that first walked at 1 m/s used the same range.
+  c.action_scale = 0.5
   # A symmetric policy (policies/obs.py), as the original's experts: it sees the state
   # reflected in the second half cycle and learns one half cycle. A probe here reached at 4M
   # steps the reward that the plain policy reached at 6M.
@@ -30,17 +30,14 @@ def get_config():
   c.reward_velocity_width = 0.5
   c.reward_orientation = 0.05
   c.reward_pose = 0.55
-  # Action-rate penalty (policies/env.py) on the pushed stage. Without it the policies chatter:
-  # their PD targets alternate from step to step (joint-velocity lag-1 autocorrelation down
-  # to -0.21), and no correspondence recipe fused such data. 2, in a 4M-step probe
-  # warm-started from the walking stage, made the gait smooth enough for the correspondence to
-  # hold (experiments/results/recipe_search.md, round 6). The walking stage runs without it:
-  # from fresh networks it would tax the exploration noise before there is a gait to smooth.
-  c.reward_action_rate = 2.0
+  # No action-rate penalty: on the keyframe reference it cost more than the reward (0.85 against
+  # 0.68 per step at the start of the pushed stage) and cost speed and push robustness; the
+  # planted reference and its feedforward carry the gait instead (docs/policies.md).
+  c.reward_action_rate = 0.0
   c.walk_reward_action_rate = 0.0
   # Walking first: a stage without pushes (the original never trained with any); a probe
-  # here walked whole calm episodes after 3M steps, its speed still rising at 6M.
-  c.walk_timesteps = 12_000_000
+  # with kp 300 servos walked 1 m/s calm after 6M steps; 8M here, for the filtered servos.
+  c.walk_timesteps = 8_000_000
   c.walk_num_evals = 8
   # Then the collection's pushes (p = 1 m/s at a 1/61 rate) and a little target noise, from
   # the walking stage's policy, so it learns to recover from what collection will do to it.
@@ -49,7 +46,7 @@ def get_config():
   c.eval_action_noise = 0.05
   c.eval_push_scale = 1.0
   # PPO: 41k env steps per iteration, 64 minibatch updates of 2,560 samples each.
-  c.num_timesteps = 8_000_000  # the pushed stage, after walk_timesteps (15k env steps/s alone)
+  c.num_timesteps = 6_000_000  # the pushed stage, after walk_timesteps
   c.episode_length = 1000
   c.num_envs = 512
   c.unroll_length = 20

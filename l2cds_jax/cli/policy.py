@@ -63,12 +63,13 @@ def _evaluate(args):
   paths.refuse_existing([args.json, args.png, args.mp4], force)  # before minutes of rollouts
   system = systems.get(args.system)
   policy, name = resolve_policy(system, args.policy)
-  qp, qv, fl = evaluate.run_episodes(system, policy, jax.random.PRNGKey(args.seed), args.episodes,
-                                     args.steps, push_every=args.push_every)
+  qp, qv, fl, off = evaluate.run_episodes(system, policy, jax.random.PRNGKey(args.seed), args.episodes,
+                                          args.steps, push_every=args.push_every)
   plan = protocol.Protocol().resolved(system)  # the protocol's noise and push of the system
   result = {"system": args.system, "policy": name, "seed": args.seed,
             "action_noise": plan.action_noise, "push_scale": plan.push_scale,
-            "push_period": args.push_every, **evaluate.metrics(system, qp, qv, fl)}
+            "push_period": args.push_every,
+            **evaluate.metrics(system, qp, qv, fl, off, getattr(policy, "action_scale", None))}
   if args.json:
     with paths.atomic_path(args.json, force=force) as tmp:
       pathlib.Path(tmp).write_text(json.dumps(result, indent=2) + "\n")

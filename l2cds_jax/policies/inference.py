@@ -41,7 +41,8 @@ def load_raw(system_name: str, policy_dir) -> Callable[[jax.Array], jax.Array]:
 
 
 def load(system_name: str, policy_dir) -> Callable:
-  """State -> absolute PD targets (reference + scaled offset, clipped to the ctrl range)."""
+  """State -> absolute PD targets (reference + scaled offset, clipped to the ctrl range); the
+  function's `action_scale` is the offset at |action| = 1 (rad)."""
   system = systems.get(system_name)
   act, train_cfg = load_raw(system_name, policy_dir)
   scale = float(train_cfg.get("action_scale", obs_lib.ACTION_SCALE))
@@ -51,4 +52,5 @@ def load(system_name: str, policy_dir) -> Callable:
     observation = obs_lib.observe(system, state, mirror)
     return obs_lib.pd_targets(system, state, act(observation), scale, mirror)
 
+  policy.action_scale = scale  # read by `l2cds policy evaluate` for the share of offsets at the bound
   return policy

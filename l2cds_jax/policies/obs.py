@@ -1,14 +1,15 @@
 """The one place where a policy's input and output are defined, shared by training, inference
 and evaluation so they cannot drift apart.
 
-Input: the L2CDS state vector `s` followed by a one-hot of the phase. The phase is a discrete
-clock with CYCLE_STEPS values and the reference the policy tracks is a table indexed by it, so a
-one-hot lets the network carry an exact per-phase correction (sin/cos would force neighbouring
+Input: the L2CDS state vector `s`, a one-hot of the phase, then the servos' filter state (the
+PD targets as the actuators' first-order filter has smoothed them, `data.act`: systems/biped.py).
+The phase is a discrete clock with CYCLE_STEPS values and the reference the policy tracks is a
+table indexed by it, so a one-hot lets the network carry an exact per-phase correction (sin/cos would force neighbouring
 phases to share one smooth feature and make phase 0 vs 19 hard to tell apart near the wrap).
 
 Output: an action, clipped to [-1, 1]^nu (the policy is a Gaussian whose mean is the
-deterministic action), scaled by ACTION_SCALE radians and added to the reference PD targets of
-the next phase, then clipped to the joint ranges.
+deterministic action), scaled by ACTION_SCALE radians and added to the reference's PD targets
+for the control step (its servo feedforward, systems/servo.py), then clipped to the joint ranges.
 
 Symmetric policies (`mirror=True`, as the original's experts): in the second half of the cycle
 (phase >= CYCLE_STEPS // 2) the state is reflected, every right-leg entry swapped with its
@@ -25,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from l2cds_jax.systems import gaits
 from l2cds_jax.systems.base import CYCLE_STEPS
 
 ACTION_SCALE = 0.5  # radians of PD-target offset at |action| = 1
@@ -33,16 +35,7 @@ HALF_CYCLE = CYCLE_STEPS // 2
 
 def swap_legs(names) -> np.ndarray:
   """The permutation that swaps every name ending in `_r` with its `_l` partner."""
-  names = list(names)
-  perm = np.arange(len(names))
-  for i, n in enumerate(names):
-    for a, b in (("_r", "_l"), ("_l", "_r")):
-      if n.endswith(a):
-        partner = n[: -len(a)] + b
-        if partner not in names:
-          raise ValueError(f"{n!r} has no mirror partner {partner!r} among {names}")
-        perm[i] = names.index(partner)
-  return perm
+  return gaits.leg_swap(names)
 
 
 @functools.cache
@@ -66,16 +59,19 @@ def is_mirrored(phase, mirror):
 
 
 def observation_size(system, mirror=False) -> int:
-  return system.state_dim + (HALF_CYCLE if mirror else CYCLE_STEPS)
+  return system.state_dim + (HALF_CYCLE if mirror else CYCLE_STEPS) + system.filter_dim
 
 
 def observe(system, state, mirror=False) -> jax.Array:
-  """Policy input for one system State."""
+  """Policy input for one system State: s, the phase one-hot, and the servos' filtered PD
+  targets (the actuators' filter state, `data.act`), which the next targets move from."""
+  act = state.data.act.astype(state.s.dtype) if system.filter_dim else jnp.zeros((0,), state.s.dtype)
   if not mirror:
-    return jnp.concatenate([state.s, jax.nn.one_hot(state.phase, CYCLE_STEPS, dtype=state.s.dtype)])
+    return jnp.concatenate([state.s, jax.nn.one_hot(state.phase, CYCLE_STEPS, dtype=state.s.dtype), act])
   flip = is_mirrored(state.phase, mirror)
   s = jnp.where(flip, mirror_state(system, state.s), state.s)
-  return jnp.concatenate([s, jax.nn.one_hot(state.phase % HALF_CYCLE, HALF_CYCLE, dtype=s.dtype)])
+  act = jnp.where(flip, mirror_action(system, act), act) if system.filter_dim else act
+  return jnp.concatenate([s, jax.nn.one_hot(state.phase % HALF_CYCLE, HALF_CYCLE, dtype=s.dtype), act])
 
 
 def body_offset(system, state, action, scale=ACTION_SCALE, mirror=False) -> jax.Array:
@@ -88,6 +84,6 @@ def body_offset(system, state, action, scale=ACTION_SCALE, mirror=False) -> jax.
 
 
 def pd_targets(system, state, action, scale=ACTION_SCALE, mirror=False) -> jax.Array:
-  """Absolute PD targets for an action in [-1, 1]: reference of the next phase + offset."""
+  """Absolute PD targets for an action in [-1, 1]: the reference's targets of the step + offset."""
   target = system.reference_action(state.phase) + body_offset(system, state, action, scale, mirror)
   return jnp.clip(target, system.ctrl_low, system.ctrl_high)

@@ -39,6 +39,8 @@ class System(abc.ABC):
   push_scale: float = 0.0
   # Index into `s` of the velocity that a push changes (root x-velocity, or θ̇).
   push_index: int = 0
+  # Size of the actuators' filter state (State.data.act): the bipeds' low-passed PD targets.
+  filter_dim: int = 0
 
   @property
   def state_dim(self) -> int:

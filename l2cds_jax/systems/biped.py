@@ -1,13 +1,18 @@
 """A planar biped driven by PD servos that track a reference walking cycle.
 
-The default controller sends the reference pose of the next phase as PD targets (open-loop
-tracking: it falls after a few steps; a trained policy adds offsets to these targets)."""
+The default controller sends the reference's feedforward targets (systems/servo.py: the PD
+targets under which the servos reproduce the reference when the root is carried along it).
+Open loop, with nothing to balance it, it falls within a few steps; a trained policy adds
+offsets to these targets."""
+
+import functools
 
 import jax
 import jax.numpy as jnp
+import mujoco
 
-from l2cds_jax.systems import gaits
-from l2cds_jax.systems.base import State, next_phase
+from l2cds_jax.systems import gaits, servo
+from l2cds_jax.systems.base import State
 from l2cds_jax.systems.mjx_system import MjxSystem
 
 RESET_NOISE = 0.02   # uniform noise on the reference pose and velocity at reset
@@ -21,19 +26,24 @@ class Biped(MjxSystem):
 
   def __init__(self, xml_path=None):
     super().__init__(xml_path)
-    gait = gaits.load(self.name)
+    gait = gaits.build(self.name, self.mj_model)
     if gait.joint_names != self.joint_names:
       raise ValueError(f"gait joints {gait.joint_names} != model joints {self.joint_names}")
     self.gait = gait
     self.ref_qpos = jnp.asarray(gait.qpos)
     self.ref_qvel = jnp.asarray(gait.qvel)
+    ctrl, act = _feedforward(self.name, str(self.xml_path))
+    self.ref_ctrl, self.ref_act = jnp.asarray(ctrl), jnp.asarray(act)
+    # The servos' first-order filter on their targets (MJCF `timeconst`): its state is
+    # part of the physics state (data.act), so collection and resets carry it like qpos.
+    self.filter_dim = int(self.mj_model.na)
     self.actuated = jnp.arange(3, self.nq)  # every joint after the root's three
     lo, hi = self.mj_model.jnt_range[3:].T
     self.ctrl_low, self.ctrl_high = jnp.asarray(lo), jnp.asarray(hi)
 
   def reference_action(self, phase):
-    """PD targets: the reference joint angles of the next phase."""
-    return self.ref_qpos[next_phase(phase), 3:]
+    """PD targets of the control step that starts at `phase`: the reference's feedforward."""
+    return self.ref_ctrl[phase]
 
   def reset(self, rng, phase=0):
     phase = jnp.asarray(phase, jnp.int32)
@@ -42,7 +52,8 @@ class Biped(MjxSystem):
     qpos = qpos + jax.random.uniform(k_pos, qpos.shape, minval=-RESET_NOISE, maxval=RESET_NOISE)
     qvel = self.ref_qvel[phase]
     qvel = qvel + jax.random.uniform(k_vel, qvel.shape, minval=-RESET_NOISE, maxval=RESET_NOISE)
-    return self.make_state(qpos, qvel, phase)
+    act = self.ref_act[phase] if self.filter_dim else None
+    return self.make_state(qpos, qvel, phase, act)
 
   def controller(self, state: State):
     return self.reference_action(state.phase)
@@ -50,3 +61,13 @@ class Biped(MjxSystem):
   def fallen(self, state):
     qpos = state.data.qpos
     return (qpos[1] < FALL_HEIGHT) | (jnp.abs(qpos[2]) > FALL_TILT)
+
+
+@functools.cache
+def _feedforward(name, xml_path):
+  """The servo target table of a biped's reference on its MJCF and the filter states of its
+  railed cycle (built once per process)."""
+  model = mujoco.MjModel.from_xml_path(xml_path)
+  gait = gaits.build(name, model)
+  table = servo.learn_targets(model, gait)
+  return table, servo.rail_activations(model, gait, table)

@@ -64,8 +64,10 @@ class MjxSystem(System):
     return State(data=data, s=self.state_vector(data), phase=jnp.asarray(phase, jnp.int32),
                  t=jnp.asarray(t, jnp.int32))
 
-  def make_state(self, qpos, qvel, phase=0):
+  def make_state(self, qpos, qvel, phase=0, act=None):
     data = mjx.make_data(self.mjx_model).replace(qpos=qpos, qvel=qvel)
+    if act is not None:
+      data = data.replace(act=jnp.asarray(act, data.act.dtype))
     return self._state(mjx.forward(self.mjx_model, data), phase, 0)
 
   def step(self, state, action):

@@ -13,7 +13,7 @@ from l2cds_jax import paths
 from l2cds_jax.systems.base import CYCLE_STEPS, State, next_phase
 from l2cds_jax.systems.mjx_system import MjxSystem
 
-# The bipeds' servo gains (kp 75, kd 7.5, the original's) put the pendulum's resonance
+# The original's servo gains (kp 75, kd 7.5) put the pendulum's resonance
 # (6.1 rad/s) right on the 1 Hz forcing: it swung +-1.79 rad instead of tracking +-1.05. These
 # gains keep the swing near the target (measured +-1.14 rad) and keep the 20-step limit cycle.
 KP, KD, TORQUE_LIMIT = 300.0, 30.0, 300.0
