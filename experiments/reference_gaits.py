@@ -16,6 +16,7 @@ import pathlib
 import numpy as np
 
 from l2cds_jax import render, systems
+from l2cds_jax.policies import evaluate
 from l2cds_jax.systems import gaits, servo
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 
@@ -28,6 +29,13 @@ def measure(name):
   plain = np.roll(gait.qpos[:, 3:], -1, axis=0)
   table = np.asarray(system.ref_ctrl)
   rail = servo.floorless(model)
+  ac = evaluate.lag1_autocorrelation(np.tile(gait.qvel, (10, 1))[None])
+  joints = gait.joint_names
+
+  def smooth(part):
+    vals = [a for n, a in zip(joints, ac) if n.startswith(part)]
+    return f"{min(vals):.2f}"
+
   return {
       "planted foot, max / mean (m/s)": f"{speed[gait.planted].max():.3f} / {speed[gait.planted].mean():.3f}",
       "keyframes' lower foot, max / mean (m/s)": f"{key_speed[keys.planted].max():.2f} / {key_speed[keys.planted].mean():.2f}",
@@ -37,6 +45,7 @@ def measure(name):
       "same on the floor: pose / feedforward (rad)": f"{servo.rail_tracking(model, gait, plain)[0]:.3f} / "
                                                       f"{servo.rail_tracking(model, gait, table)[0]:.3f}",
       "feedforward - pose target, mean / max (rad)": f"{np.abs(table - plain).mean():.2f} / {np.abs(table - plain).max():.2f}",
+      "reference lag-1 autocorrelation: hips / knees / ankles (feet)": f"{smooth('thigh')} / {smooth('shin')} / {smooth('foot')}",
   }
 
 
