@@ -271,6 +271,11 @@ def test_shipped_policy_meets_the_quality_bar(name):
   assert m["gait_period"] == 20, m
   # The reference carries the gait: small offsets, seldom at the bound.
   assert m["offset_mean_abs"] <= 0.3 and m["offset_at_bound"] < 0.02, m
+  # Smooth: lag-1 autocorrelation of every hip and knee velocity >= 0.8, of the root pitch rate
+  # >= 0.7, of every other joint velocity >= 0.5 (a period-20 sinusoid: 0.95).
+  for joint, ac in m["smoothness"].items():
+    bar = 0.8 if joint.startswith(("v_thigh", "v_shin")) else 0.7 if joint == "v_root_rot" else 0.5
+    assert ac >= bar, (joint, ac, m["smoothness"])
   # Under the protocol's pushes, every 61 steps.
   qp, qv, fl, _ = evaluate.run_episodes(system, policy, jax.random.PRNGKey(1), 64, 1000)
   m = evaluate.metrics(system, qp, qv, fl)
@@ -282,7 +287,7 @@ def test_shipped_policy_meets_the_quality_bar(name):
 @pytest.mark.parametrize("name", ["walker2d", "ostrich2d"])
 def test_shipped_policy_collects_walking_data(name):
   """The collection itself (500 episodes of 40 + 200 steps, seed 0): at most 3 % of the episodes
-  need a reset after a fall, none is dropped, and the recorded states move at >= 0.75 m/s."""
+  need a reset after a fall, none is dropped, and the recorded states move at 0.8-1.2 m/s."""
   from l2cds_jax import collect
 
   system = systems.get(name)
@@ -290,7 +295,7 @@ def test_shipped_policy_collects_walking_data(name):
                          protocol.Protocol(seed=0), progress=False)
   assert data.meta["fallen_episodes"] <= 0.03 * 500, data.meta
   assert data.meta["dropped_episodes"] == []
-  assert data.s[:, system.state_names.index("v_root_x")].mean() >= 0.75
+  assert 0.8 <= data.s[:, system.state_names.index("v_root_x")].mean() <= 1.2
 
 
 def test_lag_grows_standing_still_stays_zero_at_speed_and_restarts():
