@@ -113,7 +113,7 @@ def metrics(system, qpos, qvel, fallen, offsets=None, action_scale=None):
   out["mean_vx_alive"] = float((qvel[:, 1:, 0] * alive).sum() / max(alive.sum(), 1))
   out["mean_steps_before_fall"] = float(alive.sum(1).mean())
   if offsets is not None:
-    live = alive[:, :, None] & np.ones(offsets.shape, bool)  # the steps before any fall
+    live = np.broadcast_to(alive[:, :, None], offsets.shape)  # the steps before any fall
     mag = np.abs(offsets)[live]
     out["offset_mean_abs"] = float(mag.mean()) if mag.size else float("nan")
     if action_scale is not None and mag.size:

@@ -24,7 +24,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from l2cds_jax.systems import gaits
 from l2cds_jax.systems.base import CYCLE_STEPS
@@ -33,14 +32,9 @@ ACTION_SCALE = 0.5  # radians of PD-target offset at |action| = 1
 HALF_CYCLE = CYCLE_STEPS // 2
 
 
-def swap_legs(names) -> np.ndarray:
-  """The permutation that swaps every name ending in `_r` with its `_l` partner."""
-  return gaits.leg_swap(names)
-
-
 @functools.cache
 def _perms(system):
-  return swap_legs(system.state_names), swap_legs(system.joint_names[3:])
+  return gaits.leg_swap(system.state_names), gaits.leg_swap(system.joint_names[3:])
 
 
 def mirror_state(system, s):

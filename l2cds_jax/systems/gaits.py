@@ -80,10 +80,8 @@ def _mirror(q, names):
 def _leg_geometry(model, system):
   """(hip height at root_z = 0, upper length, lower length, sole radius) from the MJCF."""
   spec = _LEGS[system]
-  body = lambda n: model.body(n)  # noqa: E731
-  pelvis_z = body("pelvis").pos[2]
-  hip_z = pelvis_z + body("thigh_r").pos[2]
-  seg = [abs(body(f"{n}_r").pos[2]) for n in spec["links"][1:]]  # knee, ankle, (toe) offsets
+  hip_z = model.body("pelvis").pos[2] + model.body("thigh_r").pos[2]
+  seg = [abs(model.body(f"{n}_r").pos[2]) for n in spec["links"][1:]]  # knee, ankle, (toe) offsets
   if system == "walker2d":
     upper, lower = seg[0], seg[1]            # thigh, shin
   else:
