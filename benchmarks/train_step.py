@@ -14,7 +14,10 @@ Measures, in one run on this machine:
      and the GEMM limit: the step's own matrix products (every dot_general of its lowered
      program, forward and backward, at their shapes) timed alone in one program, interleaved
      with the step: their time over the step's time is the fraction of the limit it reaches;
-  4. 5 seeds in one vmapped program against 5 lone runs one after another.
+  4. 5 seeds in one vmapped program against 5 lone runs one after another;
+  5. the match term (loss.weights.match, Sinkhorn and MMD at the default loss.match_points): the
+     step with it on against the plain step, and each term alone (value and gradient on random
+     codes of the batch's size) beside the NN term alone.
 Every figure is the median of `--repeats` timed rounds after a warm-up, the runners interleaved
 round-robin so that load from other processes falls on all alike; ratios are of medians.
 """
@@ -31,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import train_step
+from l2cds_jax import losses, train_step
 from timing import chunk_runner, round_robin, warm
 
 SIZES = {"walker2d": 17, "ostrich2d": 21}
@@ -50,17 +53,34 @@ def synthetic_data(seed=0):
   return out
 
 
-def jax_setup(batch, seeds):
+def jax_setup(batch, seeds, match=None):
   config = config_lib.load("walker_ostrich")
   config.train.batch_size = batch
-  config.members = [dict(name=f"s{s}", seed=s, weights=WEIGHTS, noise=NOISE) for s in seeds]
+  weights = WEIGHTS if match is None else dict(WEIGHTS, match=1.0)
+  if match is not None:
+    config.loss.match = match
+  config.members = [dict(name=f"s{s}", seed=s, weights=weights, noise=NOISE) for s in seeds]
   return train_step.setup(config_lib.validate(config))
 
 
-def jax_runner(data, batch, steps, seeds):
-  """A callable running `steps` steps of the members `seeds` in one jitted, donating call."""
-  state, hp, kw = jax_setup(batch, seeds)
+def jax_runner(data, batch, steps, seeds, match=None):
+  """A callable running `steps` steps of the members `seeds` in one jitted, donating call
+  (with the match term of that kind when `match` is given)."""
+  state, hp, kw = jax_setup(batch, seeds, match)
   return chunk_runner(train_step.make_chunk(steps, **kw), state, data, hp)
+
+
+def term_runner(term, batch):
+  """A callable computing one cross-system term and its gradient on random codes of `batch`
+  rows per system (latent LATENT, inside the encoder's (-1, 1) box)."""
+  k1, k2 = jax.random.split(jax.random.PRNGKey(0))
+  za = jnp.tanh(jax.random.normal(k1, (batch, LATENT)))
+  zb = jnp.tanh(0.5 * jax.random.normal(k2, (batch, LATENT)) + 0.2)
+  grad = jax.jit(jax.value_and_grad(lambda a, b: term(a, b)[0], argnums=(0, 1)))
+
+  def go():
+    jax.block_until_ready(grad(za, zb))
+  return go
 
 
 def step_flops(data, batch):
@@ -190,6 +210,12 @@ def main(argv=None):
   lone = [jax_runner(data, args.batch, args.steps, (s,)) for s in seeds]
   runners["sequential"] = lambda: [go() for go in lone]
   runners["vmapped"] = jax_runner(data, args.batch, args.steps, seeds)
+  defaults = config_lib.base_config().loss
+  for kind in config_lib.MATCHES:
+    runners[f"step_{kind}"] = jax_runner(data, args.batch, args.steps, (0,), match=kind)
+    runners[f"term_{kind}"] = term_runner(functools.partial(
+        losses.match_loss, kind=kind, blur=defaults.match_blur, points=defaults.match_points), args.batch)
+  runners["term_nn"] = term_runner(functools.partial(losses.nn_loss, block=int(defaults.nn_block)), args.batch)
   # PyTorch at 1 thread and at all cores: OpenMP threads on cores shared with other jobs can
   # be slower than one; the faster of the two is the peer.
   for threads in sorted({1, os.cpu_count() or 1}):
@@ -225,6 +251,13 @@ def main(argv=None):
   print(f"{args.seeds} seeds vmapped in one program: {1e3 * t['vmapped'] / args.steps:.0f} ms/step; "
         f"{args.seeds} lone runs in sequence: {1e3 * t['sequential'] / args.steps:.0f} ms/step "
         f"-> vmapped/sequential speed-up {t['sequential'] / t['vmapped']:.2f}x")
+  print(f"NN term alone (value and gradient, {args.batch} codes per system): {1e3 * t['term_nn']:.1f} ms")
+  for kind in config_lib.MATCHES:
+    extra = t[f"step_{kind}"] / args.steps - t["jax"] / args.steps
+    print(f"match term {kind} (loss.match_points {defaults.match_points}, blur {defaults.match_blur}): "
+          f"alone {1e3 * t[f'term_{kind}']:.1f} ms = {t[f'term_{kind}'] / t['term_nn']:.2f}x the NN term's; "
+          f"step with it {1e3 * t[f'step_{kind}'] / args.steps:.0f} ms/step, +{1e3 * extra:.0f} ms "
+          f"({t[f'step_{kind}'] / t['jax']:.2f}x the plain step)")
   return 0
 
 

@@ -165,6 +165,13 @@ for _period in (16, 25):
   # Round 9: the walker's τ, fixed at 1 until then, pulled F's scale towards the walker's steps
   # against the speed term, which pins ‖F‖ at 1. Every system's τ is learnt since, and the
   # tables report τ over the walker's (the tempo and tempo*_speed0 rows of round 8 ran before).
+# Round 10, on the planted-foot walks: the main pair's recipe with the match term beside NN
+# (loss.weights.match; Sinkhorn, or MMD, on 512 codes per system), which weighs where each
+# system's codes sit and not only that each has a neighbour in the other.
+_MAIN = VARIANTS["original_warmup_noise0.02"]
+for _kind in ("sinkhorn", "mmd"):
+  for _w in (1.0, 10.0):
+    VARIANTS[f"match_{_kind}_w{_w:g}"] = {**_MAIN, "loss.match": _kind, "loss.weights.match": _w}
 # Keys of a variant that are not config overrides.
 SPECIAL = ("experiment", "steps", "systems")
 

@@ -44,7 +44,7 @@ def get_config(scale="full"):
   c.systems = ("walker2d", "ostrich2d")
   c.state_dims = {"walker2d": 17, "ostrich2d": 21}
   c.model.latent_dim = 8
-  c.loss.weights = dict(FULL)
+  c.loss.weights.update(FULL)  # update, not replace: the optional match weight stays settable
   c.loss.noise = NOISE
   c.loss.reduction = "original"
   c.loss.dynamics_start = 36_000  # half of training, as in the CPU runs the recipe was chosen by

@@ -12,7 +12,7 @@ def get_config(scale="full"):
   # A first-order system: no pose/velocity split in its state, so no PV term. FD weight 100:
   # in a trial run (docs/results.md) FD weight 10 settled on a wrong map (mirror error 0.23
   # vs 0.03).
-  c.loss.weights = dict(ae=1.0, nn=1.0, fd=100.0, pv=0.0, speed=0.0)
+  c.loss.weights.update(ae=1.0, nn=1.0, fd=100.0, pv=0.0, speed=0.0)
   c.loss.noise = 0.01
   # Three seeds of that model, and one with the original code's (mean |F| - 1)^2 term.
   c.members = [dict(name=f"full/s{s}", group="full", seed=s) for s in range(3)]

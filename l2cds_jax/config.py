@@ -7,7 +7,7 @@ A config file defines `get_config()` returning an ml_collections ConfigDict with
   model        latent_dim, hidden, activation, encoder_out, decoder_out, dynamics_out,
                tempo (each system advances along the shared F at its own learnt rate:
                s'_{t+1} = s'_t + τ_k F(s'_t); false: the paper's, every τ 1)
-  loss         weights {ae, nn, fd, pv, speed}, noise (σ), nn_block, reduction ("paper":
+  loss         weights {ae, nn, fd, pv, speed, match (optional, 0: off)}, noise (σ), nn_block, reduction ("paper":
                sums over coordinates; "original": AE/FD/PV means, as the paper's code),
                dynamics_start / dynamics_ramp (FD and PV weigh 0 before step dynamics_start,
                then ramp linearly to their weights over dynamics_ramp steps),
@@ -22,7 +22,13 @@ A config file defines `get_config()` returning an ml_collections ConfigDict with
                applies; the NN term is the plain one before it, so the codes meet first; 0: from
                the start),
                decoder_noise_scale ({system: factor}: that system's decoder sees σ x factor on its
-               input, F still σ; {}: every factor 1, the paper's)
+               input, F still σ; {}: every factor 1, the paper's),
+               match ("sinkhorn" | "mmd": the divergence of the match term between each pair of
+               systems' batches of codes, which weighs where their mass sits, not only that every
+               code has a neighbour; not in the paper), match_blur (its length scale in latent
+               units: Sinkhorn's ε = blur², MMD's kernels of widths blur x (1/2, 1, 2)),
+               match_points (the codes per system it compares, a random subset of the batch;
+               0: the whole batch; Sinkhorn's cost grows with its square)
   train        steps, batch_size, lr, lr_schedule ("constant" | "cosine"), lr_final (the
                cosine's final fraction of lr), decoder_lr_scale (the decoders' step size
                relative to lr), log_every, checkpoint_every, holdout_episodes
@@ -51,7 +57,9 @@ from l2cds_jax import paths, protocol
 from l2cds_jax import systems as systems_lib
 from l2cds_jax.errors import UserError
 
-LOSS_TERMS = ("ae", "nn", "fd", "pv", "speed")
+LOSS_TERMS = ("ae", "nn", "fd", "pv", "speed", "match")
+OPTIONAL_TERMS = ("match",)  # a full weights dict may leave these out: they weigh 0
+MATCHES = ("sinkhorn", "mmd")  # the match term's divergences (losses.match_loss)
 ACTIVATIONS = ("relu", "leaky_relu", "tanh", "elu", "gelu", "silu")
 SQUASHES = ("tanh", "none")
 LR_SCHEDULES = ("constant", "cosine")
@@ -71,10 +79,10 @@ def base_config() -> ml_collections.ConfigDict:
       # the decoder emits standard-scaled states, which leave (-1, 1) routinely, so linear.
       encoder_out="tanh", decoder_out="none", dynamics_out="tanh", tempo=False))
   c.loss = ml_collections.ConfigDict(dict(
-      weights=dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0), noise=0.0, nn_block=256,
+      weights=dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0, match=0.0), noise=0.0, nn_block=256,
       reduction="paper", dynamics_start=0, dynamics_ramp=0, speed_with_dynamics=False,
       speed_target=1.0, nn_trim=0.0, nn_trim_factor=0.0, nn_trim_start=0,
-      decoder_noise_scale={}))
+      decoder_noise_scale={}, match="sinkhorn", match_blur=0.3, match_points=512))
   c.train = ml_collections.ConfigDict(dict(
       steps=10_000, batch_size=4096, lr=3e-4, lr_schedule="constant", lr_final=0.1, decoder_lr_scale=1.0,
       log_every=100, checkpoint_every=1000, holdout_episodes=5, eval_every=500, members_loop="vmap"))
@@ -291,9 +299,10 @@ def _weights(key, value, base=None):
   unknown = sorted(set(value) - set(LOSS_TERMS))
   if unknown:
     raise UserError(f"config {key}: unknown term {unknown[0]!r} (terms: {', '.join(LOSS_TERMS)})")
-  if base is None and set(value) != set(LOSS_TERMS):
-    raise UserError(f"config {key}: needs a weight for each of {', '.join(LOSS_TERMS)}")
-  out = dict(base or {})
+  required = [k for k in LOSS_TERMS if k not in OPTIONAL_TERMS]
+  if base is None and not set(required) <= set(value):
+    raise UserError(f"config {key}: needs a weight for each of {', '.join(required)}")
+  out = dict(base or {k: 0.0 for k in OPTIONAL_TERMS})
   for k, v in value.items():
     out[k] = _number(f"{key}.{k}", v, lo=0.0)
   return out
@@ -428,6 +437,9 @@ def validate(config):
   if factor > 0 and loss.nn_trim > 0:
     raise UserError(f"config loss: nn_trim ({loss.nn_trim}) and nn_trim_factor ({factor}) are two "
                     "ways to leave rows out of the NN term; set one")
+  _choice("loss.match", loss.match, MATCHES)
+  _number("loss.match_blur", loss.match_blur, lo=1e-3, hi=1e3)
+  _number("loss.match_points", loss.match_points, integer=True, lo=0, hi=2 ** 20)
   if not isinstance(loss.speed_with_dynamics, bool):
     raise UserError(f"config loss.speed_with_dynamics: must be true or false, got {loss.speed_with_dynamics!r}")
   if "data" in config:

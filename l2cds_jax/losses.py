@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from l2cds_jax import model as model_lib
-from l2cds_jax.config import REDUCTIONS
+from l2cds_jax.config import MATCHES, REDUCTIONS
 
 
 def squared_error(diff, over="sum"):
@@ -138,6 +138,40 @@ def nn_loss(z_a, z_b, *, block=256, trim=0.0, trim_factor=0.0, trim_on=None):
   return loss, {"nn": loss}
 
 
+def sinkhorn(x, y, *, blur):
+  """The debiased Sinkhorn divergence OT_ε(x, y) − ½ OT_ε(x, x) − ½ OT_ε(y, y) between two
+  uniform point clouds, squared Euclidean cost, ε = blur² (ott-jax; gradients by implicit
+  differentiation of the converged potentials). Zero when the clouds are equal, positive
+  otherwise, and it weighs where the mass sits: unlike the NN term, two clouds that interleave
+  with different densities are still apart."""
+  # Imported here: ott-jax (with lineax and equinox) adds seconds to every CLI start otherwise.
+  from ott.tools import sinkhorn_divergence as ott_divergence
+  value, _ = ott_divergence.sinkdiv(x, y, epsilon=blur ** 2, solve_kwargs=dict(max_iterations=500))
+  return value
+
+
+def mmd(x, y, *, blur):
+  """The squared maximum mean discrepancy between two point clouds (the biased V-statistic)
+  under a sum of Gaussian kernels of widths blur × (1/2, 1, 2): zero when the clouds are
+  equal, positive otherwise. One pass over the pairwise distances, cheaper than Sinkhorn."""
+  def mean_kernel(a, b):
+    d = jnp.sum((a[:, None, :] - b[None, :, :]) ** 2, axis=-1)
+    return sum(jnp.mean(jnp.exp(-d / (2 * (blur * w) ** 2))) for w in (0.5, 1.0, 2.0))
+  return mean_kernel(x, x) + mean_kernel(y, y) - 2 * mean_kernel(x, y)
+
+
+def match_loss(z_a, z_b, *, kind="sinkhorn", blur=0.3, points=0):
+  """The distribution-matching term between two systems' codes (loss.weights.match): `kind`
+  "sinkhorn" or "mmd", on the first `points` rows of each batch (rows are sampled at random,
+  so these are a random subset; 0: every row)."""
+  if kind not in MATCHES:
+    raise ValueError(f"match must be one of {MATCHES}, got {kind!r}")
+  if points:
+    z_a, z_b = z_a[:points], z_b[:points]
+  loss = (sinkhorn if kind == "sinkhorn" else mmd)(z_a, z_b, blur=blur)
+  return loss, {"match": loss}
+
+
 def fd_loss(z, dz, z_next, *, over="sum"):
   """Latent forward dynamics: E‖(s'_t + F(s'_t)) − s'_{t+1}‖², with dz = F(s'_t) (τ·F(s'_t)
   with the per-system tempo)."""
@@ -169,8 +203,9 @@ def speed_loss(dz, target=1.0):
 
 def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduction="paper",
                speed_target=1.0, nn_trim=0.0, nn_trim_factor=0.0, nn_trim_on=None,
-               decoder_noise_scale=None):
-  """The weighted total over all systems: λ_AE·AE + λ_NN·NN + λ_FD·FD + λ_PV·PV + λ_s·speed.
+               decoder_noise_scale=None, match=None, match_blur=0.3, match_points=0):
+  """The weighted total over all systems: λ_AE·AE + λ_NN·NN + λ_FD·FD + λ_PV·PV + λ_s·speed
+  + λ_match·match.
 
   batch: {system: (s, s_next)} in scaled space. weights: {term: scalar}; weights and noise
   may be traced (one value per vmapped member). Gaussian noise σ goes on the inputs of the
@@ -181,9 +216,11 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduct
   nn_trim_on: a traced boolean, whether this step trims (None: it does).
   decoder_noise_scale: per system (a tuple in spec.systems' order; None: all 1), the factor on
   σ for that system's decoder input (F's input keeps σ).
+  match: match_loss's kind, or None: the term is not computed (its weight may be traced, so
+  whether to compute it is decided here, statically); match_blur, match_points: its blur, points.
   """
   over = {k: coordinate_reduction(reduction, k) for k in ("ae", "fd", "pv")}
-  terms = {"ae": 0.0, "nn": 0.0, "fd": 0.0, "pv": 0.0, "speed": 0.0}
+  terms = {"ae": 0.0, "nn": 0.0, "fd": 0.0, "pv": 0.0, "speed": 0.0, "match": 0.0}
   codes = {}
   for i, name in enumerate(spec.systems):
     s, s_next = batch[name]
@@ -203,6 +240,8 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduct
   for a, b in itertools.combinations(spec.systems, 2):
     terms["nn"] += nn_loss(codes[a], codes[b], block=nn_block, trim=nn_trim, trim_factor=nn_trim_factor,
                            trim_on=nn_trim_on)[0]
-  total = sum(weights[k] * terms[k] for k in terms)
+    if match is not None:
+      terms["match"] += match_loss(codes[a], codes[b], kind=match, blur=match_blur, points=match_points)[0]
+  total = sum(w * terms[k] for k, w in weights.items())
   metrics = {"loss": total, **{k: jnp.asarray(v) for k, v in terms.items()}}
   return total, metrics

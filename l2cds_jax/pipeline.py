@@ -140,7 +140,8 @@ class Plan:
 LATER_KEYS = {("loss", "speed_with_dynamics"): False, ("loss", "speed_target"): 1.0,
               ("loss", "nn_trim"): 0.0, ("loss", "nn_trim_factor"): 0.0, ("loss", "nn_trim_start"): 0,
               ("train", "members_loop"): "vmap", ("outputs", "video_frames"): 200,
-              ("model", "tempo"): False, ("loss", "decoder_noise_scale"): {}}
+              ("model", "tempo"): False, ("loss", "decoder_noise_scale"): {},
+              ("loss", "match"): "sinkhorn", ("loss", "match_blur"): 0.3, ("loss", "match_points"): 512}
 
 
 def fingerprint(config):
@@ -149,6 +150,8 @@ def fingerprint(config):
   for (section, key), default in LATER_KEYS.items():
     if section in d and d[section].get(key, default) == default:
       d[section].pop(key, None)
+  if d.get("loss", {}).get("weights", {}).get("match", 0.0) == 0.0:  # the match term, added later
+    d["loss"]["weights"].pop("match", None)
   return hashlib.sha1(config_lib.dict_to_json(d).encode()).hexdigest()[:12]
 
 

@@ -93,7 +93,8 @@ def _check_resume(workdir, config, spec, prints, params):
   """The scalers of the run to resume, after checking it is the same run on the same data,
   with an optimiser whose state has the structure of the saved one."""
   stored = config_lib.from_json(json.dumps(rundir.read_json(workdir / "config.json", "the run's config")))
-  a, b = dict(stored.to_dict()), dict(config.to_dict())
+  current = config_lib.from_json(config_lib.to_json(config))  # keys left out take defaults, as stored's
+  a, b = dict(stored.to_dict()), dict(current.to_dict())
   a.pop("train"), b.pop("train")
   if json.dumps(a, sort_keys=True, default=list) != json.dumps(b, sort_keys=True, default=list):
     raise UserError(f"{workdir}: config differs from the run's config.json outside train.*; "

@@ -122,6 +122,10 @@ def test_bad_configs_refused(files, tmp_path, refused):
   refused([*base, "--config", "wedges", "--config.loss.nn_trim=0.1", "--config.loss.nn_trim_factor=2.0"],
           "nn_trim", "set one")
   refused([*base, "--config", "wedges", "--config.loss.nn_trim_start=-1"], "loss.nn_trim_start")
+  refused([*base, "--config", "wedges", "--config.loss.match=wasserstein"], "loss.match", "sinkhorn")
+  refused([*base, "--config", "wedges", "--config.loss.match_blur=0"], "loss.match_blur")
+  refused([*base, "--config", "wedges", "--config.loss.match_points=-4"], "loss.match_points")
+  refused([*base, "--config", "wedges", "--config.loss.weights.match=-1"], "loss.weights.match")
   refused([*base, "--config", "wedges", "--config.loss.nn_trim_start=5"], "loss.nn_trim_start", "neither")
   refused([*base, "--config", "wedges", "--config.model.tempo=maybe"], "model.tempo")
   refused([*base, "--config", "wedges", "--config.loss.decoder_noise_scale={'pendulum':0.2}"],

@@ -370,3 +370,72 @@ def test_decoder_noise_scale_changes_only_the_decoders_noise():
   ones = f(0.3, decoder_noise_scale=(1.0, 1.0))
   for k in noisy:
     assert float(ones[k]) == float(noisy[k]), k
+
+
+MATCH_KINDS = ("sinkhorn", "mmd")
+
+
+def _clouds(n=64, dim=3, seed=0):
+  k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
+  return 0.3 * jax.random.normal(k1, (n, dim)), 0.3 * jax.random.normal(k2, (n, dim))
+
+
+@pytest.mark.parametrize("kind", MATCH_KINDS)
+def test_match_is_zero_for_equal_batches(kind):
+  x, _ = _clouds()
+  assert abs(float(losses.match_loss(x, x, kind=kind)[0])) < 1e-4
+
+
+@pytest.mark.parametrize("kind", MATCH_KINDS)
+def test_match_is_positive_and_falls_as_two_clouds_are_moved_together(kind):
+  x, y = _clouds()
+  values = [float(losses.match_loss(x, y + shift, kind=kind)[0]) for shift in (1.5, 1.0, 0.5, 0.0)]
+  assert all(v > 1e-3 for v in values[:-1]), values
+  assert values == sorted(values, reverse=True), values
+  assert values[-1] >= -1e-4  # the two draws differ a little; the divergence stays nonnegative
+
+
+@pytest.mark.parametrize("kind", MATCH_KINDS)
+def test_match_gradient_moves_codes_towards_the_other_cloud(kind):
+  x, y = _clouds()
+  y = y + jnp.array([1.0, 0.0, 0.0])
+  grad = jax.grad(lambda a: losses.match_loss(a, y, kind=kind)[0])(x)
+  step = -grad.mean(axis=0)  # a descent step moves the cloud's centre this way
+  assert float(step[0]) > 0 and float(step[0]) > 5 * float(jnp.abs(step[1:]).max())
+
+
+def test_sinkhorn_of_two_single_points_is_their_squared_distance():
+  # One point each: the only coupling is the point mass, its entropy term is 0 and the self
+  # terms are 0, so S_ε = ‖x − y‖² for every ε.
+  x, y = jnp.array([[0.0, 0.0]]), jnp.array([[0.3, 0.4]])
+  assert float(losses.sinkhorn(x, y, blur=0.3)) == pytest.approx(0.25, rel=1e-4)
+
+
+def test_mmd_hand_value():
+  # x = {0}, y = {d} on a line: Σ_w [k_w(0) + k_w(0) − 2 k_w(d)], k_w(d) = exp(−d² / 2(w·blur)²).
+  d, blur = 0.5, 0.3
+  want = sum(2 - 2 * np.exp(-d ** 2 / (2 * (w * blur) ** 2)) for w in (0.5, 1.0, 2.0))
+  value = losses.mmd(jnp.array([[0.0]]), jnp.array([[d]]), blur=blur)
+  assert float(value) == pytest.approx(want, rel=1e-5)
+
+
+def test_match_points_compares_only_the_first_rows():
+  x, y = _clouds()
+  far = y.at[16:].add(5.0)  # rows past the first 16 moved away: unseen at points=16
+  assert float(losses.match_loss(x, far, kind="mmd", points=16)[0]) == pytest.approx(
+      float(losses.match_loss(x[:16], y[:16], kind="mmd")[0]), rel=1e-6)
+
+
+def test_match_term_is_in_the_total_only_when_asked():
+  spec, params = _spec_params()
+  batch = _batch(spec)
+  w = dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0, match=2.0)
+  off = losses.l2cds_loss(params, batch, jax.random.PRNGKey(1), spec=spec, weights=w, noise=0.0)
+  on = losses.l2cds_loss(params, batch, jax.random.PRNGKey(1), spec=spec, weights=w, noise=0.0,
+                         match="mmd", match_blur=0.3)
+  assert float(off[1]["match"]) == 0.0
+  z = {n: model_lib.encode(spec, params, n, batch[n][0]) for n in spec.systems}
+  pairs = (("p", "q"), ("p", "r"), ("q", "r"))
+  want = sum(float(losses.mmd(z[a], z[b], blur=0.3)) for a, b in pairs)
+  assert float(on[1]["match"]) == pytest.approx(want, rel=1e-5)
+  assert float(on[0]) == pytest.approx(float(off[0]) + 2.0 * want, rel=1e-5)

@@ -84,7 +84,7 @@ def test_same_seed_same_result_and_loss_falls(wedges, tmp_path):
   lines = [json.loads(l) for l in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
   assert [l["step"] for l in lines] == [10, 20, 30, 40]
   first, last = lines[0]["members"]["run"], lines[-1]["members"]["run"]
-  assert set(first) == {"loss", "ae", "nn", "fd", "pv", "speed"}
+  assert set(first) == {"loss", "ae", "nn", "fd", "pv", "speed", "match"}
   assert last["loss"] < first["loss"]
   stored = config_lib.from_json((tmp_path / "a" / "config.json").read_text())
   assert stored.train.steps == 40 and tuple(stored.systems) == ("wedges_a", "wedges_b")
