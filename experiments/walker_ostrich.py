@@ -14,11 +14,16 @@ trains them all at once). By default one full-model run.
 
 from l2cds_jax import config as config_lib
 
-FULL = dict(ae=1.0, nn=1.0, fd=1e3, pv=1e3, speed=1.0)
+FULL = dict(ae=1.0, nn=1.0, fd=1e3, pv=1e3, speed=1.0, match=0.0)  # the paper's terms
+# The full model with the match term beside NN (Sinkhorn, the default loss.match), weight
+# chosen on validation in round 10 of the search: the main job's objective.
+WITH_MATCH = dict(FULL, match=1.0)
 NOISE = 0.02
-# The CPU default: sized to end to end in about 20 minutes on a 2-core CPU.
-CPU = {"train.steps": 16000, "train.batch_size": 2048, "train.checkpoint_every": 2000,
-       "loss.dynamics_start": 8000}
+# The CPU default: the length the recipe was chosen at on validation (round 10 of the search:
+# 8,000 steps at batch 2048, FD/PV from step 4,000), about 15 minutes of training on 2 cores.
+# The previous default, 16,000 steps, was not chosen on validation and scored worse on test.
+CPU = {"train.steps": 8000, "train.batch_size": 2048, "train.checkpoint_every": 2000,
+       "loss.dynamics_start": 4000}
 
 
 # The paper's σ: its Table 1 compares the models with this noise and without it.
@@ -26,11 +31,12 @@ PAPER_NOISE = 5e-3
 
 
 def ablation_members(seeds=(0, 1, 2, 3, 4)):
-  """The paper's ablations (full, no FD+PV, no NN; each with the paper's noise and without) ×
-  seeds."""
+  """The paper's ablations (full, no FD+PV, no NN; each with the paper's noise and without) and
+  one row more, the full model with the match term at the paper's noise, × seeds."""
   variants = {
       "full": dict(weights=FULL, noise=PAPER_NOISE),
       "full_nonoise": dict(weights=FULL, noise=0.0),
+      "full_match": dict(weights=WITH_MATCH, noise=PAPER_NOISE),
       "no_fdpv": dict(weights=dict(FULL, fd=0.0, pv=0.0), noise=PAPER_NOISE),
       "no_fdpv_nonoise": dict(weights=dict(FULL, fd=0.0, pv=0.0), noise=0.0),
       "no_nn": dict(weights=dict(FULL, nn=0.0), noise=PAPER_NOISE),
@@ -44,7 +50,7 @@ def get_config(scale="full"):
   c.systems = ("walker2d", "ostrich2d")
   c.state_dims = {"walker2d": 17, "ostrich2d": 21}
   c.model.latent_dim = 8
-  c.loss.weights.update(FULL)  # update, not replace: the optional match weight stays settable
+  c.loss.weights.update(WITH_MATCH)
   c.loss.noise = NOISE
   c.loss.reduction = "original"
   c.loss.dynamics_start = 36_000  # half of training, as in the CPU runs the recipe was chosen by

@@ -24,6 +24,6 @@ def get_config(scale="full"):
   c.systems = ("walker2d", "pendulum")
   c.state_dims = {"walker2d": 17, "pendulum": 2}
   c.model.latent_dim = 4
-  c.loss.weights.update(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=1.0)
+  c.loss.weights.update(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=1.0, match=0.0)  # chosen without the match term
   c.loss.noise = 0.1
   return config_lib.at_scale(c, scale, CPU)

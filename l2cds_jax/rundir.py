@@ -138,7 +138,7 @@ def save(mngr, state, step):
     if jax.process_index() != 0:  # every process saves its shards; process 0 the checksums
       return
     root = pathlib.Path(mngr.directory)
-    paths.write_text(root / CHECKSUMS / f"{step}.json", json.dumps(_digest(root / str(step))))
+    record_checksums(root, step)
     for old in (root / CHECKSUMS).glob("*.json"):  # orbax keeps the newest two steps
       if not (root / old.stem).is_dir():
         old.unlink()
@@ -146,6 +146,11 @@ def save(mngr, state, step):
     reason = getattr(e, "strerror", None) or (str(e).splitlines() or [type(e).__name__])[0][:160]
     raise UserError(f"{mngr.directory}: cannot write checkpoint step {step} ({reason}); free "
                     "disk space (then --resume) or choose another --workdir") from None
+
+
+def record_checksums(root, step):
+  """Writes the checksums of checkpoint `step` under the checkpoints directory `root`."""
+  paths.write_text(pathlib.Path(root) / CHECKSUMS / f"{step}.json", json.dumps(_digest(pathlib.Path(root) / str(step))))
 
 
 def checkpoint_steps(workdir):

@@ -12,8 +12,10 @@ PAPER = {
     "no_fdpv_nonoise": (0.30, 0.29, 0.58, 0.52, 2.32, 1.88),
     "no_nn_nonoise": (0.54, 0.52, 28.90, 44.52, 43.48, 46.89),
 }
-ROWS = (("full", "with noise", "full model"), ("no_fdpv", "with noise", "without FD, PV"),
-        ("no_nn", "with noise", "without NN"), ("full_nonoise", "without noise", "full model"),
+# "full_match" is not in the paper: the full model with the match term beside NN (loss.weights.match).
+ROWS = (("full", "with noise", "full model"), ("full_match", "with noise", "full + match"),
+        ("no_fdpv", "with noise", "without FD, PV"), ("no_nn", "with noise", "without NN"),
+        ("full_nonoise", "without noise", "full model"),
         ("no_fdpv_nonoise", "without noise", "without FD, PV"),
         ("no_nn_nonoise", "without noise", "without NN"))
 W, O = "walker2d", "ostrich2d"
@@ -44,7 +46,8 @@ def ablation_markdown(evaluation, analysis, note=""):
             "| noise | model | " + " | ".join(c for c, _ in COLUMNS) + " |",
             "|" + "---|" * (len(COLUMNS) + 2)]
   for group, noise, label in ROWS:
-    lines.append(f"| {noise} | {label} | " + " | ".join(f"{v:.2f}" for v in PAPER[group]) + " |")
+    if group in PAPER:
+      lines.append(f"| {noise} | {label} | " + " | ".join(f"{v:.2f}" for v in PAPER[group]) + " |")
   return "\n".join(([note, ""] if note else []) + lines) + "\n"
 
 

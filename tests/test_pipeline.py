@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from l2cds_jax import analysis, paths, pipeline, tables
+from l2cds_jax import analysis, correspond, paths, pipeline, rundir, tables
 from l2cds_jax.errors import UserError
 
 
@@ -21,6 +21,16 @@ def test_pipeline_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
   assert set(evaluation["paths"]) >= {"walker2d>pendulum", "pendulum>walker2d>pendulum"}
   first = capsys.readouterr().out
   assert "MSNN" in first and "phase consistency" in first
+  # What --publish ships of a main job's model: what correspond reads, one checkpoint, examples.
+  shipped = tmp_path / "models" / "wp"
+  pipeline.ship_model(pipeline.Files(workdir), shipped)
+  assert not (shipped / "metrics.jsonl").exists() and (shipped / "README.md").is_file()
+  assert rundir.checkpoint_steps(shipped) == rundir.checkpoint_steps(workdir / "model")[:1]
+  example = np.load(shipped / "example_walker2d.npz")["s"]
+  assert example.shape == (pipeline.EXAMPLE_STATES, 17)
+  mapped = correspond.correspond(rundir.load_run(shipped), "walker2d", "pendulum", example)
+  assert mapped.shape == (pipeline.EXAMPLE_STATES, 2) and np.isfinite(mapped).all()
+  capsys.readouterr()
   assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "smoke"]) == 0
   second = capsys.readouterr().out
   assert "reusing" in second and "collecting" not in second
@@ -79,7 +89,8 @@ def test_ablation_table_layout():
            for key in ("walker2d>ostrich2d", "ostrich2d>walker2d")}
   text = tables.ablation_markdown({"groups": groups}, {"phase": phase}, note="note")
   rows = [line for line in text.splitlines() if line.startswith("| with")]
-  assert len(rows) == 12  # ours and the paper's, 6 each
+  assert len(rows) == 7 + 6  # ours (the paper's six and full + match), the paper's six
+  assert sum("full + match" in r for r in rows) == 1
   assert rows[0].count("1.00 ± 0.10") == 6 and "0.50 ± 0.00" in rows[0]
 
 

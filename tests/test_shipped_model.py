@@ -1,0 +1,49 @@
+"""The trained model shipped in experiments/models/ (the main job's, `make train-walker-ostrich`
+remakes it) maps held-out states from a fresh clone, through the command line."""
+
+import json
+
+import numpy as np
+import pytest
+
+from l2cds_jax import cli, paths, rundir
+
+SHIPPED = paths.EXPERIMENTS_DIR / "models" / "walker_ostrich"
+SOURCE, TARGET = "walker2d", "ostrich2d"
+
+
+@pytest.fixture(scope="module")
+def run():
+  return rundir.load_run(SHIPPED)
+
+
+def _correspond(tmp_path, source, target):
+  out = tmp_path / f"{source}_to_{target}.npz"
+  assert cli.main(["correspond", "--workdir", str(SHIPPED), "--source", source, "--target", target,
+                   "--in", str(SHIPPED / f"example_{source}.npz"), "--out", str(out)]) == 0
+  return np.load(out)["s"]
+
+
+def test_shipped_model_maps_held_out_states_into_the_other_body(run, tmp_path):
+  states = np.load(SHIPPED / f"example_{SOURCE}.npz")["s"]
+  mapped = _correspond(tmp_path, SOURCE, TARGET)
+  assert mapped.shape == (len(states), run.spec.dims[TARGET]) and np.isfinite(mapped).all()
+  # Inside the target's own training range (its scaler's mean ± 6 std) in every coordinate.
+  z = run.scalers[TARGET].scale(mapped)
+  assert np.abs(z).max() < 6.0, np.abs(z).max()
+  # The mapped states differ from one another as the source states do (not one constant pose).
+  assert np.std(z, axis=0).mean() > 0.2
+
+
+def test_shipped_model_reconstructs_its_own_states(run, tmp_path):
+  states = np.load(SHIPPED / f"example_{SOURCE}.npz")["s"]
+  back = _correspond(tmp_path, SOURCE, SOURCE)
+  scaler = run.scalers[SOURCE]
+  err = np.mean((scaler.scale(back) - scaler.scale(states)) ** 2)
+  assert err < 0.25, err  # per coordinate, in the scaler's units (1 = a state's own spread)
+
+
+def test_shipped_model_records_its_provenance(run):
+  config = json.loads((SHIPPED / "config.json").read_text())
+  assert tuple(config["systems"]) == (SOURCE, TARGET) == tuple(run.spec.systems)
+  assert run.step == config["train"]["steps"]  # the final checkpoint, not an earlier one
