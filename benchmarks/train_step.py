@@ -39,7 +39,7 @@ from timing import chunk_runner, round_robin, warm
 
 SIZES = {"walker2d": 17, "ostrich2d": 21}
 LATENT, HIDDEN = 8, (256, 256)
-WEIGHTS = dict(ae=1.0, nn=1.0, fd=1e3, pv=1e3, speed=0.0)
+WEIGHTS = dict(ae=1.0, nn=1.0, fd=1e3, pv=1e3, speed=0.0, match=0.0)  # match 0: the experiment weighs it
 NOISE = 5e-3
 N_DATA = 100_000
 

@@ -1,9 +1,15 @@
 """The paper's Table 1 for walker2d <-> ostrich2d: full model, without FD+PV, without NN, each
 with the paper's decoder/dynamics noise (σ 5e-3, not the main job's 0.02) and without it, 5 seeds
-each: 30 members trained together in one vmapped program (`make ablation`)."""
+each: 30 members trained together in one vmapped program (`make ablation`).
+
+WITH_MATCH_ROW adds a row, the full model with the match term (5 members more). It is off: in one
+vmapped program every member then runs the Sinkhorn iterations, and a try of the 35 members
+(sharing the CPU with a benchmark) ran at 1.3 s or more a step, against about 0.25 s for the
+30 (docs/benchmarks.md): past an hour on 2 cores."""
 
 from l2cds_jax import config as config_lib
 
+WITH_MATCH_ROW = False
 CPU = {"train.steps": 4500, "train.batch_size": 256, "train.checkpoint_every": 500,
        "train.eval_every": 500, "loss.dynamics_start": 2250}
 
@@ -11,7 +17,7 @@ CPU = {"train.steps": 4500, "train.batch_size": 256, "train.checkpoint_every": 5
 def get_config(scale="full"):
   walker_ostrich = config_lib.load_module("walker_ostrich")
   c = walker_ostrich.get_config()  # the full-scale model and objective of the main job
-  c.members = walker_ostrich.ablation_members(seeds=(0, 1, 2, 3, 4))
+  c.members = walker_ostrich.ablation_members(seeds=(0, 1, 2, 3, 4), with_match=WITH_MATCH_ROW)
   c.outputs.figures = False
   c.outputs.ablation_table = True
   return config_lib.at_scale(c, scale, CPU)

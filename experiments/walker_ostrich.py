@@ -30,18 +30,19 @@ CPU = {"train.steps": 8000, "train.batch_size": 2048, "train.checkpoint_every": 
 PAPER_NOISE = 5e-3
 
 
-def ablation_members(seeds=(0, 1, 2, 3, 4)):
-  """The paper's ablations (full, no FD+PV, no NN; each with the paper's noise and without) and
-  one row more, the full model with the match term at the paper's noise, × seeds."""
+def ablation_members(seeds=(0, 1, 2, 3, 4), with_match=False):
+  """The paper's ablations (full, no FD+PV, no NN; each with the paper's noise and without) ×
+  seeds; `with_match`: one row more, the full model with the match term at the paper's noise."""
   variants = {
       "full": dict(weights=FULL, noise=PAPER_NOISE),
       "full_nonoise": dict(weights=FULL, noise=0.0),
-      "full_match": dict(weights=WITH_MATCH, noise=PAPER_NOISE),
       "no_fdpv": dict(weights=dict(FULL, fd=0.0, pv=0.0), noise=PAPER_NOISE),
       "no_fdpv_nonoise": dict(weights=dict(FULL, fd=0.0, pv=0.0), noise=0.0),
       "no_nn": dict(weights=dict(FULL, nn=0.0), noise=PAPER_NOISE),
       "no_nn_nonoise": dict(weights=dict(FULL, nn=0.0), noise=0.0),
   }
+  if with_match:
+    variants["full_match"] = dict(weights=WITH_MATCH, noise=PAPER_NOISE)
   return [dict(name=f"{v}/s{s}", group=v, seed=s, **cfg) for v, cfg in variants.items() for s in seeds]
 
 

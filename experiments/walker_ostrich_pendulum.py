@@ -14,4 +14,7 @@ def get_config(scale="full"):
   c = walker_ostrich.get_config()  # the walker-ostrich model and objective
   c.systems = ("walker2d", "ostrich2d", "pendulum")
   c.state_dims = {"walker2d": 17, "ostrich2d": 21, "pendulum": 2}
+  # Not yet run with the main pair's match term: over three pairs it costs three times the main
+  # job's, and the published three-system results were made without it.
+  c.loss.weights.match = 0.0
   return config_lib.at_scale(c, scale, CPU)
