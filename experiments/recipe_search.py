@@ -172,6 +172,10 @@ _MAIN = VARIANTS["original_warmup_noise0.02"]
 for _kind in ("sinkhorn", "mmd"):
   for _w in (1.0, 10.0):
     VARIANTS[f"match_{_kind}_w{_w:g}"] = {**_MAIN, "loss.match": _kind, "loss.weights.match": _w}
+# walker2d <-> pendulum on the planted-foot walks: its experiment as it stands, and with the
+# main pair's match term (Sinkhorn, weight 1).
+VARIANTS["wp_r10"] = {"experiment": "walker_pendulum", "loss.dynamics_start": 4000}
+VARIANTS["wp_r10_match_sinkhorn_w1"] = {**VARIANTS["wp_r10"], "loss.weights.match": 1.0}
 # Keys of a variant that are not config overrides.
 SPECIAL = ("experiment", "steps", "systems")
 
