@@ -56,9 +56,9 @@ def synthetic_data(seed=0):
 def jax_setup(batch, seeds, match=None):
   config = config_lib.load("walker_ostrich")
   config.train.batch_size = batch
-  weights = WEIGHTS if match is None else dict(WEIGHTS, match=1.0)
+  weights = WEIGHTS
   if match is not None:
-    config.loss.match = match
+    weights, config.loss.match = dict(WEIGHTS, match=1.0), match
   config.members = [dict(name=f"s{s}", seed=s, weights=weights, noise=NOISE) for s in seeds]
   return train_step.setup(config_lib.validate(config))
 

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from l2cds_jax import model as model_lib
-from l2cds_jax.config import MATCHES, REDUCTIONS
+from l2cds_jax.config import LOSS_TERMS, MATCHES, REDUCTIONS
 
 
 def squared_error(diff, over="sum"):
@@ -220,7 +220,7 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduct
   whether to compute it is decided here, statically); match_blur, match_points: its blur, points.
   """
   over = {k: coordinate_reduction(reduction, k) for k in ("ae", "fd", "pv")}
-  terms = {"ae": 0.0, "nn": 0.0, "fd": 0.0, "pv": 0.0, "speed": 0.0, "match": 0.0}
+  terms = dict.fromkeys(LOSS_TERMS, 0.0)
   codes = {}
   for i, name in enumerate(spec.systems):
     s, s_next = batch[name]

@@ -139,10 +139,11 @@ class Plan:
     return False
 
 
-# Config keys added after workdirs were first fingerprinted, with their defaults: at the default
-# they are left out of the fingerprint, so a workdir made before they existed is still its own.
+# Config keys (paths into the config) added after workdirs were first fingerprinted, with their
+# defaults: at the default they are left out of the fingerprint, so a workdir made before they
+# existed is still its own.
 LATER_KEYS = {("loss", "speed_with_dynamics"): False, ("loss", "speed_target"): 1.0,
-              ("loss", "nn_trim"): 0.0, ("loss", "nn_trim_factor"): 0.0, ("loss", "nn_trim_start"): 0,
+              ("loss", "weights", "match"): 0.0, ("loss", "nn_trim"): 0.0, ("loss", "nn_trim_factor"): 0.0, ("loss", "nn_trim_start"): 0,
               ("train", "members_loop"): "vmap", ("outputs", "video_frames"): 200,
               ("model", "tempo"): False, ("loss", "decoder_noise_scale"): {},
               ("loss", "match"): "sinkhorn", ("loss", "match_blur"): 0.3, ("loss", "match_points"): 512}
@@ -151,11 +152,12 @@ LATER_KEYS = {("loss", "speed_with_dynamics"): False, ("loss", "speed_target"): 
 def fingerprint(config):
   """The config's digest, as `pipeline.json` records it."""
   d = config.to_dict()
-  for (section, key), default in LATER_KEYS.items():
-    if section in d and d[section].get(key, default) == default:
-      d[section].pop(key, None)
-  if d.get("loss", {}).get("weights", {}).get("match", 0.0) == 0.0:  # the match term, added later
-    d["loss"]["weights"].pop("match", None)
+  for (*parents, key), default in LATER_KEYS.items():
+    node = d
+    for part in parents:
+      node = node.get(part, {})
+    if node.get(key, default) == default:
+      node.pop(key, None)
   return hashlib.sha1(config_lib.dict_to_json(d).encode()).hexdigest()[:12]
 
 

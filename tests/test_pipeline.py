@@ -123,8 +123,12 @@ def test_a_workdir_made_before_later_config_keys_is_still_recognised():
   from l2cds_jax import config as config_lib
   config = config_lib.load("walker_ostrich", "cpu")
   older = config_lib.load("walker_ostrich", "cpu")  # as a config from before those keys
-  for section, key in pipeline.LATER_KEYS:
-    del older[section][key]
+  for (*parents, key), default in pipeline.LATER_KEYS.items():
+    node = older
+    for part in parents:
+      node = node[part]
+    if node[key] == default:  # a key the experiment sets away from its default was never absent
+      del node[key]
   assert pipeline.fingerprint(config) == pipeline.fingerprint(older)
   config.loss.nn_trim = 0.1  # a later key away from its default does change the fingerprint
   assert pipeline.fingerprint(config) != pipeline.fingerprint(older)
