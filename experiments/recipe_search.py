@@ -176,6 +176,11 @@ for _kind in ("sinkhorn", "mmd"):
 # main pair's match term (Sinkhorn, weight 1).
 VARIANTS["wp_r10"] = {"experiment": "walker_pendulum", "loss.dynamics_start": 4000}
 VARIANTS["wp_r10_match_sinkhorn_w1"] = {**VARIANTS["wp_r10"], "loss.weights.match": 1.0}
+# Round 11: the chosen Sinkhorn term on a quarter of its pairwise cost (256 codes per system),
+# for the main job's 20 minutes; and the same at three quarters of the length.
+VARIANTS["match_sinkhorn_w1_p256"] = {**VARIANTS["match_sinkhorn_w1"], "loss.match_points": 256}
+VARIANTS["match_sinkhorn_w1_p256_6k"] = {**VARIANTS["match_sinkhorn_w1_p256"], "steps": 6000,
+                                         "loss.dynamics_start": 3000}
 # Keys of a variant that are not config overrides.
 SPECIAL = ("experiment", "steps", "systems")
 

@@ -3,13 +3,15 @@
 s_B = unscale_B(D_B(E_A(scale_A(s_A)))): any file holding A's states under key `s` (a dataset,
 or a bare npz with just `s`), in the same order, including states the model never saw.
 
-With --outliers, each state also gets an outlier score (outliers.py): the distance of its code
-E_A(s_A) to the nearest of B's training codes, over B's own spread (the "target" calibration;
-"pair": over A's own training states' typical distance to them; "neighbour": the "pair" score of
-A's training state nearest to it). Above 1, B has no counterpart for it. "report" writes the
-scores beside every mapped state (keys `outlier_score` and `outlier`, score > 1); "drop" leaves
-those states out of `s` and writes the kept ones' rows of the input under `index` (and their
-scores).
+With --outliers, each state also gets an outlier score (outliers.py). The default ("combined")
+is the larger of two: its code E_A(s_A) over A's own spread (a state new to the model) and the
+"neighbour" score (A's training state nearest to it lies far from B's codes: a regime A's data
+held and B's did not). The others are "target" (the distance to the nearest of B's training
+codes, over B's own spread), "pair" (that distance over A's own training states' typical
+distance to B's codes) and "neighbour" alone. Above 1, B has no counterpart for it. "report"
+writes the scores beside every mapped state (keys `outlier_score` and `outlier`, score > 1);
+"drop" leaves those states out of `s` and writes the kept ones' rows of the input under
+`index` (and their scores).
 """
 
 import jax
@@ -26,12 +28,9 @@ def correspond(run, source, target, s, member=0):
 
 
 def outlier_scores(run, source, target, s, member=0, quantile=None, reference=None,
-                   calibration="target", factor=None):
-  """Per raw `source` state of s (N, d): its code's distance to the nearest reference code of
-  `target`, over the threshold of `calibration` at `quantile` (outliers.py: "target", of
-  target's own spread; "pair", of source's training states' distances to target, and
-  "neighbour", the pair score of source's nearest training state; None: each one's default;
-  `factor`: pair and neighbour at factor × the median instead; reference: outliers.read(run),
+                   calibration=outliers.DEFAULT_CALIBRATION, factor=None):
+  """Per raw `source` state of s (N, d): its outlier score in `target` under `calibration` at
+  `quantile` or `factor` (outliers.py; None: each one's default; reference: outliers.read(run),
   read here when None). Above 1: no counterpart in `target`."""
   reference = outliers.read(run) if reference is None else reference
   return reference.scores(target, encode(run, source, s, member), member=member, quantile=quantile,

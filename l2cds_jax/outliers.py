@@ -9,7 +9,14 @@ the spread look smaller than a new episode's). Either way a calibration distance
 state of that system shows.
 
 A code's score in system B is its distance to B's nearest reference code over a threshold;
-above 1, B has no counterpart for it. Three calibrations of the threshold:
+above 1, B has no counterpart for it. Four calibrations of the threshold:
+  "combined" (the default), for codes of a source system A: the larger of two scores, so a
+            state is flagged when either holds. Novelty: its distance to A's own nearest
+            reference code over the `quantile` (QUANTILE) of A's calibration distances (a state
+            new to the model, farther from A's codes than that fraction of A's held-out states).
+            No counterpart: the "neighbour" score below at `factor` × the median (default
+            NEIGHBOUR_FACTOR; the state is like A's training states, but those lie far from B).
+            Where A is B it is "target".
   "target"  the `quantile` (QUANTILE) of B's calibration distances: the code lies farther from
             B's codes than that fraction of B's own states' codes do;
   "pair"    for codes of a source system A: the `quantile` of the distances of A's reference
@@ -36,6 +43,10 @@ above 1, B has no counterpart for it. Three calibrations of the threshold:
             for novelties.
   Both "pair" and "neighbour" take a `factor` instead of a quantile: the threshold is then
   factor × the median of A's reference codes' distances to B.
+Which to pick: "combined" needs no knowledge of which kind of outlier a set holds, and is right
+on both kinds measured (experiments/results/outliers.md); "neighbour" or "pair" alone when only
+states without a counterpart matter and the model may meet states new to it that still map well,
+and "target" for a model whose codes are fused, where nearness to B's own codes is what counts.
 
 Keys of reference.npz (M members, R reference codes, C calibration distances):
   codes_<system>        (M, R, latent) float32
@@ -60,7 +71,12 @@ from l2cds_jax.errors import UserError
 REFERENCE = rundir.REFERENCE
 REFERENCE_SIZE = 2048   # codes per system: the file stays well under 1 MB per member
 QUANTILE = 0.99
-CALIBRATIONS = ("target", "pair", "neighbour")
+CALIBRATIONS = ("combined", "target", "pair", "neighbour")
+DEFAULT_CALIBRATION = "combined"
+# The neighbour part of "combined": the multiple of the median that the validation flags of
+# experiments/outliers.py's median3_late run chose (every factor from 6 to 8 was perfect on its
+# validation and test states); the training rule's own factor (3) flags many clean states.
+NEIGHBOUR_FACTOR = 7.0
 MIN_THRESHOLD = 1e-6    # codes collapsed to a point still give finite scores
 
 
@@ -174,11 +190,15 @@ class Reference:
     q = self.pair_quantile() if quantile is None else quantile
     return max(float(np.quantile(d, q)), MIN_THRESHOLD)
 
-  def calibrated(self, system, member=0, quantile=None, calibration="target", source=None, factor=None):
+  def calibrated(self, system, member=0, quantile=None, calibration=DEFAULT_CALIBRATION, source=None,
+                 factor=None):
     """(quantile, threshold) of `calibration` for scores in `system`: "target" at `quantile`
     (None: QUANTILE); "pair" and "neighbour", for codes of system `source`, at `factor` ×
     the median (quantile None) or at `quantile` (None: pair_quantile(), or None itself where
-    the run's nn_trim_factor sets the threshold)."""
+    the run's nn_trim_factor sets the threshold); "combined", for codes of `source`, a dict of
+    its two thresholds: "novelty" (of `source`'s spread at `quantile`, None: QUANTILE) and,
+    where `source` is not `system`, "neighbour" (at `factor`, None: NEIGHBOUR_FACTOR, × the
+    median)."""
     if calibration not in CALIBRATIONS:
       raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {calibration!r}")
     if calibration == "target":
@@ -186,17 +206,33 @@ class Reference:
         raise ValueError("the target calibration takes a quantile, not a factor")
       q = QUANTILE if quantile is None else quantile
       return q, self.threshold(system, member, q)
+    if source is None:
+      raise ValueError(f"the {calibration} calibration scores codes of a source system: give source")
+    if calibration == "combined":
+      q = QUANTILE if quantile is None else quantile
+      thresholds = {"novelty": self.threshold(source, member, q)}
+      if source != system:
+        thresholds["neighbour"] = self.pair_threshold(source, system, member,
+                                                      factor=NEIGHBOUR_FACTOR if factor is None else factor)
+      return q, thresholds
     if quantile is None and factor is None and self.pair_factor() == 0:
       quantile = self.pair_quantile()
     return quantile, self.pair_threshold(source, system, member, quantile, factor)
 
-  def scores(self, system, z, member=0, quantile=None, calibration="target", source=None, factor=None):
+  def scores(self, system, z, member=0, quantile=None, calibration=DEFAULT_CALIBRATION, source=None,
+             factor=None):
     """Per code of z (N, latent) over the threshold of `calibrated`: its distance to `system`'s
     nearest reference code, or with "neighbour" that of its nearest reference code of
-    `source`."""
+    `source`; with "combined", the larger of its novelty score (its distance to `source`'s
+    nearest reference code) and its neighbour score."""
     _, threshold = self.calibrated(system, member, quantile, calibration, source, factor)
-    if calibration == "neighbour":
-      _, index = metrics.nearest(z, self.codes[source][member])
+    if calibration in ("neighbour", "combined"):
+      dist, index = metrics.nearest(z, self.codes[source][member])
+      if calibration == "combined":
+        novelty = np.asarray(dist, np.float64) / threshold["novelty"]
+        if "neighbour" not in threshold:
+          return novelty
+        return np.maximum(novelty, self.pair_distances(source, system, member)[index] / threshold["neighbour"])
       return self.pair_distances(source, system, member)[index] / threshold
     return metrics.min_dists(z, self.codes[system][member]) / threshold
 

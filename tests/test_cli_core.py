@@ -9,7 +9,7 @@ import pytest
 
 import core_helpers
 from core_helpers import TINY, data_args, evaluate_args
-from l2cds_jax import cli, dataset, metrics, outliers, paths, rundir
+from l2cds_jax import cli, correspond, dataset, metrics, outliers, paths, rundir
 
 
 def _imports(path):
@@ -182,8 +182,9 @@ def test_correspond_outlier_scores(trained, files, tmp_path, run_cli, refused):
     assert score.shape == (23,) and np.isfinite(score).all() and (score >= 0).all()
     np.testing.assert_array_equal(flagged, score > 1)
     assert flagged[-3:].any() and score[-3:].max() > score[:20].max()  # the far states stand out
-    assert json.loads(str(report["meta"]))["outliers"]["quantile"] == 0.99
-    report_meta = report["meta"]
+    meta = json.loads(str(report["meta"]))["outliers"]
+    assert meta["calibration"] == "combined" and meta["quantile"] == 0.99 and meta["median_factor"] == 7.0
+    assert set(meta["threshold"]) == {"novelty", "neighbour"}
     mapped = report["s"]
   assert f"{int(flagged.sum())} of 23 wedges_a state(s) score above 1" in out
   rc, out, err = run_cli([*base, "--out", tmp_path / "drop.npz", "--outliers", "drop"])
@@ -194,21 +195,31 @@ def test_correspond_outlier_scores(trained, files, tmp_path, run_cli, refused):
     np.testing.assert_array_equal(drop["s"], mapped[keep])
     np.testing.assert_allclose(drop["outlier_score"], score[keep])
   assert f"left out {23 - len(keep)} of 23 wedges_a state(s)" in out.splitlines()[0]
-  rc, out, err = run_cli([*base, "--out", tmp_path / "pair.npz", "--outliers", "report",
-                          "--outlier-calibration", "pair"])
-  assert rc == 0, err
+  for calibration in ("target", "pair"):
+    rc, out, err = run_cli([*base, "--out", tmp_path / f"{calibration}.npz", "--outliers", "report",
+                            "--outlier-calibration", calibration])
+    assert rc == 0, err
   run = rundir.load_run(trained)
-  with np.load(tmp_path / "pair.npz") as pair:
+  reference = outliers.read(run)
+  with np.load(tmp_path / "pair.npz") as pair, np.load(tmp_path / "target.npz") as target:
     meta = json.loads(str(pair["meta"]))["outliers"]
     assert meta["calibration"] == "pair" and meta["quantile"] == 0.99  # an untrimmed run
-    assert meta["threshold"] == pytest.approx(outliers.read(run).pair_threshold("wedges_a", "wedges_b"))
+    assert meta["threshold"] == pytest.approx(reference.pair_threshold("wedges_a", "wedges_b"))
+    target_meta = json.loads(str(target["meta"]))["outliers"]
+    assert target_meta["threshold"] == pytest.approx(reference.threshold("wedges_b"))
+    # Both divide the same distance (to the target's nearest code) by their own thresholds.
     np.testing.assert_allclose(pair["outlier_score"] * meta["threshold"],
-                               score * json.loads(str(report_meta))["outliers"]["threshold"], rtol=1e-5)
+                               target["outlier_score"] * target_meta["threshold"], rtol=1e-5)
+  # The default is the larger of the novelty and neighbour scores, each over its threshold.
+  codes = correspond.encode(run, "wedges_a", np.concatenate([src.s[:20], far]))
+  novelty = reference.scores("wedges_a", codes, calibration="target")  # A's own spread, at 0.99
+  neighbour = reference.scores("wedges_b", codes, calibration="neighbour", source="wedges_a", factor=7.0)
+  np.testing.assert_allclose(score, np.maximum(novelty, neighbour), rtol=1e-5)
   refused([*base, "--out", tmp_path / "q.npz", "--outlier-quantile", "0.9"], "--outlier-quantile", "--outliers")
   refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-quantile", "1.5"],
            "--outlier-quantile", "(0, 1]")
-  refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-factor", "3"],
-           "--outlier-factor", "pair or neighbour")
+  refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-calibration", "target",
+           "--outlier-factor", "3"], "--outlier-factor", "pair, neighbour or combined")
   refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-calibration", "pair",
            "--outlier-factor", "3", "--outlier-quantile", "0.9"], "--outlier-factor", "--outlier-quantile")
   refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-calibration", "neighbour",

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import core_helpers
-from l2cds_jax import correspond, evaluate, metrics, outliers, rundir, train
+from l2cds_jax import correspond, dataset, evaluate, metrics, outliers, rundir, train
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
 
@@ -174,6 +174,58 @@ def test_outlier_scores_flag_states_far_from_the_training_data(tmp_path):
   # a lower quantile divides by a smaller spread: larger scores
   assert np.all(correspond.outlier_scores(run, "wedges_b", "wedges_b", tests["wedges_b"], member=1,
                                           reference=ref, quantile=0.5) >= own)  # own: member 1's
+  # The default (combined) on this clean model: as many far states as clean ones (the issue's
+  # check: five clean episodes against five fallen), new to A; of the clean ones, a few lie where
+  # this small model's codes of A are farthest from B's (its neighbour part).
+  angles = np.linspace(2.0, 6.0, 100)
+  far = (np.stack([np.cos(angles), np.sin(angles)], 1) * np.linspace(5.0, 10.0, 100)[:, None]).astype(np.float32)
+  for member in (0, 1):
+    clean, outside = (correspond.outlier_scores(run, "wedges_a", "wedges_b", x, member=member, reference=ref)
+                      for x in (tests["wedges_a"], far))
+    assert np.mean(clean > 1) <= 0.1 and _precision_recall(clean, outside) >= (0.9, 0.9), (clean, outside)
+
+
+def _precision_recall(clean, outside):
+  """Precision and recall of the flags (score > 1), the `outside` states the positives."""
+  tp, fp = int(np.sum(outside > 1)), int(np.sum(clean > 1))
+  return tp / max(tp + fp, 1), tp / len(outside)
+
+
+def _stationary_blob(n, seed):
+  """n states of wedges_a held still (s_next = s) in a small blob of the third quadrant, where
+  wedges_b has no state: the wedges' "fallen walker"."""
+  return (np.array([-2.0, -2.0]) + 0.05 * np.random.default_rng(seed).normal(size=(n, 2))).astype(np.float32)
+
+
+def test_combined_outlier_flags_find_a_regime_the_training_data_held_without_counterpart(tmp_path):
+  """A contaminated training set: 4 of wedges_a's 40 episodes replaced by states held still in a
+  blob that wedges_b never visits, trained with the NN term trimmed by the median once the codes
+  have met (the median3_late recipe). New states of that blob lie close to A's training codes
+  (not novel) but those codes lie far from B's: the default flags them by its neighbour part."""
+  clean = core_helpers.wedges_dataset("wedges_a", episodes=40, seed=0)
+  s, s_next = clean.s.copy(), clean.s_next.copy()
+  held = np.isin(clean.episode, np.arange(4))
+  s[held] = s_next[held] = _stationary_blob(int(held.sum()), seed=1)
+  dirty = dataset.Dataset(s=s, s_next=s_next, phase=clean.phase, episode=clean.episode,
+                          state_names=clean.state_names, meta=clean.meta)
+  data = {"wedges_a": dirty, "wedges_b": core_helpers.wedges_dataset("wedges_b", episodes=40, seed=1)}
+  config = core_helpers.tiny_config(steps=300, holdout_episodes=5)
+  config.loss.nn_trim_factor, config.loss.nn_trim_start = 3.0, 150
+  train.train(config, tmp_path / "run", data, progress=False)
+  run = rundir.load_run(tmp_path / "run")
+  ref = outliers.read(run)
+  test_clean = core_helpers.wedges_dataset("wedges_a", episodes=10, seed=50).s
+  test_blob = _stationary_blob(30, seed=2)
+  clean_scores, blob_scores = (correspond.outlier_scores(run, "wedges_a", "wedges_b", x, reference=ref)
+                               for x in (test_clean, test_blob))
+  assert _precision_recall(clean_scores, blob_scores) >= (0.9, 0.9), (clean_scores, blob_scores)
+  # The novelty part alone misses them (they are like A's training states); "target" flags a
+  # large share of the clean states (A's codes are not fused with B's).
+  novelty = ref.scores("wedges_a", correspond.encode(run, "wedges_a", test_blob), calibration="target")
+  assert np.mean(novelty > 1) < 0.5, novelty
+  target = [correspond.outlier_scores(run, "wedges_a", "wedges_b", x, reference=ref, calibration="target")
+            for x in (test_clean, test_blob)]
+  assert _precision_recall(*target)[0] < 0.9
 
 
 def test_pair_threshold_is_a_quantile_of_the_sources_distances():
@@ -202,6 +254,33 @@ def test_pair_threshold_is_a_quantile_of_the_sources_distances():
   assert median.pair_threshold("a", "b", quantile=0.9) == pytest.approx(np.quantile(d, 0.9), rel=1e-6)
   scores = median.scores("b", source[0], calibration="pair", source="a")
   assert np.all(scores[:20] > 1) and np.all(scores[20:] <= 1)
+
+
+def test_combined_scores_are_the_larger_of_novelty_and_neighbour():
+  """Source codes at 0, 1 and 10 on a line (A's own calibration distances 0.1 ... 0.2), one
+  target code at 0.5: pair distances 0.5, 0.5 and 9.5, median 0.5. A code at 0.9 is neither new
+  nor without counterpart; one at 10.05 is like A's code at 10, which lies far from B; one at 30
+  is new to A."""
+  source = np.asarray([[[0.0], [1.0], [10.0]]], np.float32)
+  target = np.asarray([[[0.5]]], np.float32)
+  cal = {"a": np.linspace(0.1, 0.2, 11, dtype=np.float32)[None], "b": np.ones((1, 3), np.float32)}
+  ref = outliers.Reference(codes={"a": source, "b": target}, calibration=cal, meta={})
+  z = np.asarray([[0.9], [10.05], [30.0]])
+  q, thresholds = ref.calibrated("b", source="a")  # the default
+  assert q == 0.99 and thresholds["neighbour"] == pytest.approx(7 * 0.5)
+  assert thresholds["novelty"] == pytest.approx(np.quantile(np.linspace(0.1, 0.2, 11), 0.99), rel=1e-5)
+  novelty = np.asarray([0.1, 0.05, 20.0]) / thresholds["novelty"]
+  neighbour = np.asarray([0.5, 9.5, 9.5]) / 3.5
+  scores = ref.scores("b", z, source="a")
+  np.testing.assert_allclose(scores, np.maximum(novelty, neighbour), rtol=1e-5)
+  assert (scores > 1).tolist() == [False, True, True]
+  # A factor sets the neighbour part, a quantile the novelty part.
+  assert ref.calibrated("b", source="a", factor=20.0)[1]["neighbour"] == pytest.approx(10.0)
+  assert ref.calibrated("b", source="a", quantile=0.0)[1]["novelty"] == pytest.approx(0.1)
+  # Within one system it is the novelty score alone; it needs a source.
+  np.testing.assert_allclose(ref.scores("a", z, source="a"), novelty, rtol=1e-5)
+  with pytest.raises(ValueError, match="source"):
+    ref.scores("b", z)
 
 
 def test_neighbour_scores_take_the_pair_score_of_the_nearest_source_code():

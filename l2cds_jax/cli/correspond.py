@@ -25,17 +25,19 @@ def add_cli(subparsers):
                       "(above 1: no counterpart); report: write the scores (keys outlier_score, "
                       "outlier); drop: leave out states scoring above 1 (default: neither)")
   p.add_argument("--outlier-calibration", choices=outliers.CALIBRATIONS,
-                 help="what scores 1: target (the default), a quantile of TARGET's own spread; pair, "
-                      "a quantile of SOURCE's training states' distances to TARGET's codes (for codes "
-                      "close to fused); neighbour, a state scores what SOURCE's training state nearest "
+                 help="what scores 1: combined (the default), the larger of SOURCE's novelty (a quantile "
+                      "of SOURCE's own spread) and the neighbour score; target, a quantile of TARGET's own "
+                      "spread; pair, a quantile of SOURCE's training states' distances to TARGET's codes (for "
+                      "codes close to fused); neighbour, a state scores what SOURCE's training state nearest "
                       "to it scores under pair (outliers.py)")
   p.add_argument("--outlier-quantile", type=float, metavar="Q",
                  help=f"that quantile (default: {outliers.QUANTILE}; with pair, 1 - the run's "
                       "loss.nn_trim when it trimmed; a run trained with loss.nn_trim_factor C "
                       "scores 1 at C x the median of those distances unless Q is given)")
   p.add_argument("--outlier-factor", type=float, metavar="C",
-                 help="with pair or neighbour: score 1 at C x the median of SOURCE's training states' "
-                      "distances to TARGET's codes, instead of a quantile")
+                 help="with pair, neighbour or combined: score 1 at C x the median of SOURCE's training "
+                      "states' distances to TARGET's codes, instead of a quantile (combined: its neighbour "
+                      f"part, default {outliers.NEIGHBOUR_FACTOR:g})")
   p.set_defaults(func=run)
 
 
@@ -48,14 +50,15 @@ def run(args):
                                                             args.outlier_factor)):
     raise UserError("--outlier-quantile, --outlier-factor and --outlier-calibration need --outliers report "
                     "or --outliers drop")
-  calibration = args.outlier_calibration or "target"
+  calibration = args.outlier_calibration or outliers.DEFAULT_CALIBRATION
   q, factor = args.outlier_quantile, args.outlier_factor
   if q is not None and not 0.0 < q <= 1.0:  # NaN fails too
     raise UserError(f"--outlier-quantile {q}: must be in (0, 1]")
   if factor is not None:
     if calibration == "target":
-      raise UserError("--outlier-factor: for --outlier-calibration pair or neighbour (target takes a quantile)")
-    if q is not None:
+      raise UserError("--outlier-factor: for --outlier-calibration pair, neighbour or combined (target takes "
+                      "a quantile)")
+    if q is not None and calibration != "combined":  # combined: the quantile is its novelty part's
       raise UserError("--outlier-factor and --outlier-quantile: give one of them")
     if not 0.0 < factor < float("inf"):  # NaN fails too
       raise UserError(f"--outlier-factor {factor}: must be a positive number")
@@ -75,7 +78,9 @@ def run(args):
       q, threshold = reference.calibrated(args.target, index, q, calibration, args.source, factor)
       meta["outliers"] = {"mode": args.outliers, "calibration": calibration, "quantile": q,
                           "threshold": threshold}
-      if q is None:  # --outlier-factor or the run's nn_trim_factor set the pair threshold
+      if calibration == "combined" and "neighbour" in threshold:  # threshold: its two parts' dict
+        meta["outliers"]["median_factor"] = outliers.NEIGHBOUR_FACTOR if factor is None else factor
+      elif q is None:  # --outlier-factor or the run's nn_trim_factor set the pair threshold
         meta["outliers"]["median_factor"] = reference.pair_factor() if factor is None else factor
       if args.outliers == "drop":
         keep = np.flatnonzero(score <= 1.0)
