@@ -14,7 +14,8 @@ ostrich's data are unchanged. Every variant trains the recipe of recipe_search's
 on clean `--split` states (the cross paths, their floors and R, as recipe_search scores) and on
 a mixed set: those clean walker states plus outside states from another seed, `--fraction` of
 the mix. A walker state is flagged when its outlier score in the ostrich is above 1, under
-each calibration of outliers.py ("target": farther from the ostrich's codes than 99 % of the
+each calibration of outliers.py ("combined", the default: new to the walker, farther from its
+own codes than 99 % of its held-out codes, or "neighbour" at 7 × the median; "target": farther from the ostrich's codes than 99 % of the
 ostrich's own held-out codes; "pair": farther than 1 − nn_trim of the walker's training codes,
 99 % untrimmed, or than C × their median for a run trained with nn_trim_factor C; "neighbour":
 the walker's training state nearest to it is flagged by "pair"); precision and recall count the
@@ -139,9 +140,10 @@ def chosen_factor(flags_val, calibration):
 
 def table(out_dir, split):
   rows = ["| variant | data | NN rows left out | WLO / floor | OLW / floor | R W→O | R O→W | 5-NN "
+          "| flags (combined, the default): precision / recall "
           "| flags (target): precision / recall | flags (pair): precision / recall "
           "| median pair score clean / outside | flags (pair), C chosen on validation: C, precision / recall "
-          "| flags (neighbour), C chosen on validation |", "|---|" + "---|" * 12]
+          "| flags (neighbour), C chosen on validation |", "|---|" + "---|" * 13]
   for name in VARIANTS:
     f = pathlib.Path(out_dir) / name / f"score_{split}.json"
     if not f.exists():
@@ -151,6 +153,8 @@ def table(out_dir, split):
       continue
     s, fl = json.loads(f.read_text()), json.loads(flags.read_text())
     r, t, p = s["ratio"], fl["target"], fl["pair"]
+    combined = (f"{fl['combined']['precision']:.2f} / {fl['combined']['recall']:.2f}" if "combined" in fl
+                else "not scored")
     val = f.parent / "flags_val.json"
     val = json.loads(val.read_text()) if val.exists() else {}
     at_chosen = []
@@ -161,7 +165,7 @@ def table(out_dir, split):
     rows.append(f"| {name} | {'contaminated' if s['contaminated'] else 'clean'} | {robust_term(s)} "
                 f"| {r['walker2d>ostrich2d']:.2f} | {r['ostrich2d>walker2d']:.2f} "
                 f"| {s['R']['walker2d>ostrich2d']:.2f} | {s['R']['ostrich2d>walker2d']:.2f} | {s['knn']:.2f} "
-                f"| {t['precision']:.2f} / {t['recall']:.2f} | {p['precision']:.2f} / {p['recall']:.2f} "
+                f"| {combined} | {t['precision']:.2f} / {t['recall']:.2f} | {p['precision']:.2f} / {p['recall']:.2f} "
                 f"| {p['median_score']['clean']:.2f} / {p['median_score']['outside']:.2f} "
                 f"| {at_chosen[0]} | {at_chosen[1]} |")
   return "\n".join(rows)

@@ -65,7 +65,7 @@ def load(path, expect_dim=None, require_finite=True, expect_system=None, min_row
   transitions that are of use to the caller (training needs two to fit a scaler)."""
   path = pathlib.Path(path)
   if not path.is_file():
-    raise UserError(f"{path}: no such dataset file")
+    raise UserError(f"{path}: {'a directory, not a' if path.is_dir() else 'no such'} dataset file")
   try:
     with np.load(path, allow_pickle=False) as z:
       missing = [k for k in KEYS if k not in z.files]

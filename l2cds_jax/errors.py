@@ -10,25 +10,33 @@ class UserError(Exception):
 
 
 class Interrupted(KeyboardInterrupt):
-  """A SIGTERM, raised where the program was: every `finally` runs (temporary files go)."""
+  """A SIGTERM or SIGHUP, raised where the program was: every `finally` runs (temporary files
+  go). args[0] is the signal's number."""
+
+
+RAISED_SIGNALS = (signal.SIGTERM, signal.SIGHUP)  # a closed terminal ends a verb as a kill does
 
 
 def exit_code(interrupt):
   """The shell's code for a process ended by the signal behind `interrupt`."""
-  return 128 + (signal.SIGTERM if isinstance(interrupt, Interrupted) else signal.SIGINT)
+  if isinstance(interrupt, Interrupted):
+    return 128 + int(interrupt.args[0] if interrupt.args else signal.SIGTERM)
+  return 128 + signal.SIGINT
 
 
 @contextlib.contextmanager
 def sigterm_raises():
-  """While the body runs, SIGTERM raises Interrupted (SIGINT raises KeyboardInterrupt already)."""
+  """While the body runs, SIGTERM and SIGHUP raise Interrupted (SIGINT raises KeyboardInterrupt
+  already)."""
   def handler(signum, frame):
     raise Interrupted(signum)
   try:
-    previous = signal.signal(signal.SIGTERM, handler)
+    previous = {s: signal.signal(s, handler) for s in RAISED_SIGNALS}
   except ValueError:  # not the main thread: leave signals as they are
     yield
     return
   try:
     yield
   finally:
-    signal.signal(signal.SIGTERM, previous)
+    for s, h in previous.items():
+      signal.signal(s, h)

@@ -16,7 +16,8 @@ import numpy as np
 
 from l2cds_jax import rundir
 from l2cds_jax import model as model_lib
-from l2cds_jax.metrics import knn_accuracy, msnn, subsample
+from l2cds_jax.errors import UserError
+from l2cds_jax.metrics import KNN_K, knn_accuracy, msnn, subsample
 
 
 def all_paths(systems):
@@ -33,10 +34,9 @@ def path_key(path):
 
 def _stats(values):
   v = np.asarray(values, np.float64)
+  if not v.size:
+    return {"mean": None, "std": None, "n": 0}
   return {"mean": float(v.mean()), "std": float(v.std()), "n": int(v.size)}
-
-
-KNN_K = 5  # neighbours of the latent classifier (metrics.knn_accuracy)
 
 
 def evaluate(run, tests, n=1000, references=None):
@@ -51,17 +51,29 @@ def evaluate(run, tests, n=1000, references=None):
   floors = {}
   for name, ref in (references or {}).items():
     floors[name] = msnn(tests[name], subsample(np.asarray(ref, np.float32), len(tests[name]), seed=1))
+    # Rounding leaves a floor of about 1e-8 where the reference states are the test states.
+    if not floors[name] > 1e-6 * float(np.std(tests[name])):  # NaN too
+      raise UserError(f"the sampling floor of {name} is {floors[name]:.3g}: its reference states "
+                      f"{'are not finite' if not np.isfinite(floors[name]) else 'are its test states'} "
+                      "(the floor needs other data of the system, e.g. its training set)")
   fn = jax.jit(lambda params, s, path: model_lib.correspond(spec, params, run.scalers, path, s),
                static_argnums=2)
   enc = jax.jit(lambda params, s, name: model_lib.encode(spec, params, name, run.scalers[name].scale(s)),
                 static_argnums=2)
   per_member, overlap = {}, {}
+  knn_defined = min(len(v) for v in tests.values()) > KNN_K
   for i, m in enumerate(run.members):
     params = rundir.member_params(run, i)
     for path in all_paths(spec.systems):
       recon = np.asarray(fn(params, tests[path[0]], path))
+      if not np.isfinite(recon).all():
+        bad = np.flatnonzero(~np.isfinite(recon).all(axis=1))
+        raise UserError(f"member {m.name} maps {len(bad)} of {len(recon)} {path[0]} test states to "
+                        f"non-finite values along {path_key(path)} (first: row {bad[0]} of the "
+                        f"subsample); they lie far outside the data the model was trained on")
       per_member.setdefault(path_key(path), {})[m.name] = msnn(tests[path[-1]], recon)
-    overlap[m.name] = knn_accuracy([np.asarray(enc(params, tests[s], s)) for s in spec.systems], k=KNN_K)
+    if knn_defined:
+      overlap[m.name] = knn_accuracy([np.asarray(enc(params, tests[s], s)) for s in spec.systems], k=KNN_K)
 
   def with_floor(key, st):
     path = key.split(">")
@@ -73,13 +85,16 @@ def evaluate(run, tests, n=1000, references=None):
          "paths": {}, "groups": {},
          "latent_overlap": {**_stats(list(overlap.values())), "members": overlap, "k": KNN_K,
                             "chance": 1.0 / len(spec.systems)}}
+  if not knn_defined:  # each code's votes would have to include other systems': below chance
+    out["latent_overlap"]["undefined"] = (f"fewer than {KNN_K + 1} test states of a system "
+                                          f"({', '.join(f'{k}: {len(v)}' for k, v in tests.items())})")
   for key, vals in per_member.items():
     out["paths"][key] = with_floor(key, {**_stats(list(vals.values())), "members": vals})
   for group in dict.fromkeys(m.group for m in run.members):
     names = [m.name for m in run.members if m.group == group]
     out["groups"][group] = {key: with_floor(key, _stats([vals[nm] for nm in names]))
                             for key, vals in per_member.items()}
-    out["groups"][group]["latent_overlap"] = _stats([overlap[nm] for nm in names])
+    out["groups"][group]["latent_overlap"] = _stats([overlap[nm] for nm in names if nm in overlap])
   return out
 
 
@@ -91,6 +106,6 @@ def format_table(result):
     tail = f"   {st['floor']:6.3f} {st['ratio']:6.2f}" if "ratio" in st else ""
     lines.append(f"{key:40s} {st['mean']:9.4f} ± {st['std']:.4f}{tail}")
   lo = result["latent_overlap"]
-  lines.append(f"latent {lo['k']}-NN accuracy (chance {lo['chance']:.2f} = fused, 1 = disjoint): "
-               f"{lo['mean']:.3f} ± {lo['std']:.3f}")
+  value = f"undefined, {lo['undefined']}" if "undefined" in lo else f"{lo['mean']:.3f} ± {lo['std']:.3f}"
+  lines.append(f"latent {lo['k']}-NN accuracy (chance {lo['chance']:.2f} = fused, 1 = disjoint): {value}")
   return "\n".join(lines)

@@ -46,7 +46,10 @@ def subsample(s, n, seed=0):
   return s[idx]
 
 
-def knn_accuracy(codes, k=5, block=1024):
+KNN_K = 5  # neighbours of the latent classifier
+
+
+def knn_accuracy(codes, k=KNN_K, block=1024):
   """Leave-one-out k-NN accuracy of telling the systems apart from their codes.
 
   codes: list of (n_i, latent) arrays, one per system. Each system is cut to the smallest n_i
@@ -57,9 +60,10 @@ def knn_accuracy(codes, k=5, block=1024):
   if len(codes) < 2:
     raise ValueError("knn_accuracy needs codes of at least two systems")
   n = min(len(c) for c in codes)
-  if n < 2 or k < 1:
-    raise ValueError(f"knn_accuracy needs >= 2 codes per system and k >= 1 (n={n}, k={k})")
-  k = min(k, len(codes) * n - 1)
+  if k < 1 or n <= k:
+    # With k or fewer codes of its own system left, a code's k votes must include other systems':
+    # the accuracy would fall below chance by construction.
+    raise ValueError(f"knn_accuracy needs k >= 1 and more than k codes per system (n={n}, k={k})")
   x = np.concatenate([subsample(np.asarray(c, np.float64), n) for c in codes])
   labels = np.repeat(np.arange(len(codes)), n)
   sq = np.sum(x ** 2, axis=1)

@@ -224,7 +224,12 @@ class Reference:
     """Per code of z (N, latent) over the threshold of `calibrated`: its distance to `system`'s
     nearest reference code, or with "neighbour" that of its nearest reference code of
     `source`; with "combined", the larger of its novelty score (its distance to `source`'s
-    nearest reference code) and its neighbour score."""
+    nearest reference code) and its neighbour score. A code that is not finite scores inf."""
+    finite = np.isfinite(np.asarray(z)).all(axis=1)
+    return np.where(finite, self._scores(system, z, member, quantile, calibration, source, factor), np.inf)
+
+  def _scores(self, system, z, member, quantile, calibration, source, factor):
+    """`scores` of every code, finite or not."""
     _, threshold = self.calibrated(system, member, quantile, calibration, source, factor)
     if calibration in ("neighbour", "combined"):
       dist, index = metrics.nearest(z, self.codes[source][member])

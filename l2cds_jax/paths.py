@@ -52,7 +52,10 @@ def atomic_path(path, force=False):
   tmp = None
   try:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    # The temporary's name holds the target's where it fits in a name's 255 bytes, with the
+    # random part and the suffix (a legal long --out name must not be refused for its temporary).
+    prefix = f".{path.name}." if len(os.fsencode(path.name)) <= 200 else ".l2cds-tmp."
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=path.suffix)
     os.close(fd)
     yield pathlib.Path(tmp)
     os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual mode

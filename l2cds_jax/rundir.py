@@ -188,7 +188,8 @@ def restore_intact(workdir, abstract=None):
   root = (pathlib.Path(workdir) / CHECKPOINT_DIR).absolute()
   steps = checkpoint_steps(workdir)
   if not steps:
-    raise UserError(f"{workdir}: no checkpoint yet")
+    raise UserError(f"{workdir}: no checkpoint yet (a run stopped before its first one: train again with "
+                    "--force, or --resume to start it over from step 0)")
   problems, misfits = [], 0
   for step in steps:
     problem = _check_intact(root, step)
@@ -288,6 +289,9 @@ def read_model_json(workdir):
     for n in spec.systems:
       if scalers[n].mean.shape != (spec.dim(n),) or scalers[n].std.shape != (spec.dim(n),):
         raise ValueError(f"scaler of {n} has the wrong size")
+      if not (np.isfinite(scalers[n].mean).all() and np.isfinite(scalers[n].std).all()
+              and (scalers[n].std > 0).all()):
+        raise ValueError(f"scaler of {n} holds a std that is not a positive number or a mean that is not finite")
   except (KeyError, TypeError, ValueError) as e:
     raise UserError(f"{workdir / 'model.json'}: damaged or from another version "
                     f"({type(e).__name__}: {e})") from None

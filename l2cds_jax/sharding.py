@@ -35,6 +35,8 @@ def initialize(coordinator=None, num_processes=None, process_id=None):
   if explicit and None in (coordinator, num_processes, process_id):
     raise UserError("--coordinator, --num-processes and --process-id go together")
   if explicit:
+    if num_processes < 1:
+      raise UserError(f"--num-processes {num_processes}: must be at least 1")
     if not 0 <= process_id < num_processes:
       raise UserError(f"--process-id {process_id}: must lie in [0, --num-processes={num_processes})")
   elif not any(k in os.environ for k in ("SLURM_JOB_ID", "OMPI_COMM_WORLD_SIZE", "JAX_COORDINATOR_ADDRESS")):

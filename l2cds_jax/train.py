@@ -57,8 +57,9 @@ def split_holdout(data, episodes):
 
 def _holdout_monitor(spec, scalers, held):
   """A function of the stacked params giving, per member, the k-NN accuracy of telling the
-  systems apart from the codes of their held-out states (None when any system has none)."""
-  if any(h is None for h in held.values()):
+  systems apart from the codes of their held-out states (None when any system has none, or no
+  more than the classifier's k)."""
+  if any(h is None or len(h) <= metrics_lib.KNN_K for h in held.values()):
     return None
   encode = outliers.member_encoder(spec, {n: scalers[n].scale(held[n].s) for n in spec.systems})
 

@@ -434,15 +434,16 @@ def test_a_stage_is_done_only_when_all_its_outputs_are(tmp_path):
   assert not pipeline.intact([tmp_path / "analysis.json"])
 
 
-def test_sigterm_removes_temporaries_and_says_interrupted(tmp_path, run_cli, monkeypatch):
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
+def test_sigterm_removes_temporaries_and_says_interrupted(tmp_path, run_cli, monkeypatch, signum):
 
   def killed(*_, **__):
-    os.kill(os.getpid(), signal.SIGTERM)
+    os.kill(os.getpid(), signum)
   monkeypatch.setattr(dataset.np, "savez", killed)
   rc, _, err = run_cli(["collect", "--system", "wedges_a", "--episodes", 2, "--horizon", 5,
                         "--out", tmp_path / "a.npz"])
   monkeypatch.undo()
-  assert rc == 128 + signal.SIGTERM and err.strip() == "l2cds collect: interrupted", err
+  assert rc == 128 + signum and err.strip() == "l2cds collect: interrupted", err
   assert list(tmp_path.iterdir()) == []  # no hidden temporary left
 
 
@@ -520,3 +521,88 @@ def test_fuzz_policy_train_and_the_pipeline_end_in_2(tmp_path, run_cli, capsys):
     assert rc == 2 and "Traceback" not in err and err.count("\n") == 1, (argv, err)
   assert blocker.read_text() == "keep" and (mine / "notes.txt").read_text() == "mine"
   assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "mine"]
+
+
+def test_evaluate_never_writes_nan_or_a_meaningless_classifier(files, trained, tmp_path, run_cli, refused):
+  """Issue-32 cases: --reference equal to --test (a floor of 0), states near the float32 limit
+  (non-finite maps), and a test set too small for the 5-NN classifier."""
+  test_args = ["--test", f"wedges_a={files['wedges_a'][1]}", "--test", f"wedges_b={files['wedges_b'][1]}"]
+  base = ["evaluate", "--workdir", trained, *test_args]
+  refused([*base, "--reference", f"wedges_b={files['wedges_b'][1]}", "--out", tmp_path / "same.json"],
+          "sampling floor of wedges_b is", "are its test states")
+  huge = tmp_path / "huge.npz"
+  with np.load(files["wedges_a"][1]) as z:
+    _variant(files["wedges_a"][1], huge, s=np.full_like(z["s"], 3e38))
+  refused(["evaluate", "--workdir", trained, "--test", f"wedges_a={huge}", "--test",
+           f"wedges_b={files['wedges_b'][1]}", "--out", tmp_path / "huge.json"], "non-finite", "wedges_a")
+  assert not (tmp_path / "same.json").exists() and not (tmp_path / "huge.json").exists()
+  rc, out, err = run_cli([*base, "--n", "3", "--out", tmp_path / "small.json"])
+  assert rc == 0, err
+  result = _strict_json(tmp_path / "small.json")
+  lo = result["latent_overlap"]
+  assert lo["mean"] is None and lo["members"] == {} and "fewer than 6 test states" in lo["undefined"]
+  assert "undefined" in out
+  rc, _, err = run_cli([*base, "--n", "6", "--out", tmp_path / "six.json"])
+  assert rc == 0, err
+  assert 0.0 <= _strict_json(tmp_path / "six.json")["latent_overlap"]["mean"] <= 1.0
+
+
+def _strict_json(path):
+  """The JSON in `path`, refusing NaN and Infinity (which json.loads takes by default)."""
+  def refuse(name):
+    raise AssertionError(f"{path} holds {name}: not strict JSON")
+  return json.loads(pathlib.Path(path).read_text(), parse_constant=refuse)
+
+
+def test_non_finite_maps_are_refused_or_flagged(files, trained, tmp_path, run_cli, refused):
+  """States near the float32 limit: correspond refuses them in one line, or with --outliers
+  flags them (score inf); export refuses a non-finite rollout; a model.json whose scaler has a
+  zero std is damaged."""
+  states = tmp_path / "states.npz"
+  good = dataset.load(files["wedges_a"][1]).s[:5]
+  np.savez(states, s=np.concatenate([good, np.full((2, 2), 3e38, np.float32)]))
+  base = ["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b", "--in", states]
+  refused([*base, "--out", tmp_path / "m.npz"], "2 of 7 wedges_a state(s) map to non-finite", "row 5")
+  assert not (tmp_path / "m.npz").exists()
+  rc, _, err = run_cli([*base, "--out", tmp_path / "r.npz", "--outliers", "report"])
+  assert rc == 0, err
+  with np.load(tmp_path / "r.npz") as z:
+    assert z["outlier"][5:].all() and np.isinf(z["outlier_score"][5:]).all()
+    assert np.isfinite(z["outlier_score"][:5]).all()
+  rc, _, err = run_cli([*base, "--out", tmp_path / "d.npz", "--outliers", "drop"])
+  assert rc == 0, err
+  with np.load(tmp_path / "d.npz") as z:
+    assert set(z["index"].tolist()) <= set(range(5))  # the two huge states are left out
+    assert np.isfinite(z["s"]).all()
+  refused(["export", "--workdir", trained, "--data", f"wedges_a={states}", "--start", "wedges_a:5",
+           "--steps", "5", "--out", tmp_path / "e.npz"], "non-finite", "nothing written")
+  assert not (tmp_path / "e.npz").exists()
+  broken = _copy(trained, tmp_path, "zero_std")
+  model = json.loads((broken / "model.json").read_text())
+  model["scalers"]["wedges_a"]["std"] = [0.0, 1.0]
+  (broken / "model.json").write_text(json.dumps(model))
+  refused(["correspond", "--workdir", broken, "--source", "wedges_a", "--target", "wedges_b", "--in", states,
+           "--out", tmp_path / "z.npz"], "model.json", "std that is not a positive number")
+
+
+def test_evaluate_out_never_overwrites_the_run_it_reads(files, trained, tmp_path, refused):
+  run = _copy(trained, tmp_path)
+  before = (run / "model.json").read_bytes()
+  refused(["evaluate", "--workdir", run, *evaluate_args(files), "--out", run / "model.json", "--force"],
+          "a file of the run it reads")
+  assert (run / "model.json").read_bytes() == before
+
+
+def test_small_input_mistakes_are_one_line(files, tmp_path, run_cli, refused):
+  """Issue-32's smaller items: a directory as data, --num-processes 0, a legal 254-byte --out."""
+  (tmp_path / "adir.npz").mkdir()
+  refused(["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress", "--data",
+           f"wedges_a={tmp_path / 'adir.npz'}", "--data", f"wedges_b={files['wedges_b'][0]}", *TINY],
+          "adir.npz: a directory, not a dataset file")
+  refused(["collect", "--system", "wedges_a", "--episodes", "2", "--out", tmp_path / "c.npz",
+           "--coordinator", "localhost:1234", "--num-processes", "0", "--process-id", "0"],
+          "--num-processes 0", "at least 1")
+  long_name = tmp_path / ("x" * 250 + ".npz")  # 254 bytes: legal
+  rc, _, err = run_cli(["collect", "--system", "wedges_a", "--episodes", "2", "--horizon", "5", "--out", long_name])
+  assert rc == 0, err
+  assert long_name.is_file() and [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []

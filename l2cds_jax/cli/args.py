@@ -2,6 +2,7 @@
 reads a trained run, the file it writes, the member of a batched run, files of named systems."""
 
 import argparse
+import pathlib
 
 from l2cds_jax import rundir
 from l2cds_jax.errors import UserError
@@ -46,4 +47,9 @@ def open_run(args, suffix):
   """The trained run of `--workdir`, once `--out` is checked to end in `suffix`."""
   if not str(args.out).endswith(suffix):
     raise UserError(f"--out {args.out}: must end in {suffix}")
-  return rundir.load_run(args.workdir)
+  run = rundir.load_run(args.workdir)
+  out, workdir = pathlib.Path(args.out).resolve(), pathlib.Path(args.workdir).resolve()
+  if out.exists() and workdir in out.parents and rundir.is_ours(workdir / out.relative_to(workdir).parts[0]):
+    raise UserError(f"--out {args.out}: is a file of the run it reads (--workdir {args.workdir}); "
+                    "write it elsewhere (--force does not overwrite a run's own files)")
+  return run

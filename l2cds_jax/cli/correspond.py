@@ -69,6 +69,11 @@ def run(args):
   reference = outliers.read(trained) if args.outliers else None
   with paths.atomic_path(args.out, force=args.force) as tmp:
     out = correspond_lib.correspond(trained, args.source, args.target, s, member=index)
+    lost = np.flatnonzero(~np.isfinite(out).all(axis=1))
+    if len(lost) and reference is None:  # with --outliers, such states score inf and are flagged
+      raise UserError(f"{len(lost)} of {len(s)} {args.source} state(s) map to non-finite values (first: row "
+                      f"{lost[0]} of --in): they lie far outside the data the model was trained on; "
+                      "--outliers report or drop marks them")
     meta = {"source": args.source, "target": args.target, "member": trained.members[index].name,
             "step": trained.step, "input": str(args.inp)}
     extra, dropped = {}, 0

@@ -13,7 +13,7 @@ def add_cli(subparsers):
   args_lib.named_files(p, "--test", "test data of one system; once per system")
   args_lib.named_files(p, "--reference", "other data of one system (e.g. its training set) for "
                        "the sampling floor of the cross paths into it; once per system")
-  p.add_argument("--n", type=args_lib.at_least(2, " (the latent classifier leaves one out)"), default=1000,
+  p.add_argument("--n", type=args_lib.at_least(2, ""), default=1000,
                  help="test states per system (default 1000)")
   args_lib.output(p, ".json", "JSON file to write")
   p.set_defaults(func=run)
@@ -28,6 +28,6 @@ def run(args):
                 if refs else None)
   with paths.atomic_path(args.out, force=args.force) as tmp:
     result = evaluate_lib.evaluate(trained, tests, n=args.n, references=references)
-    tmp.write_text(json.dumps(result, indent=1))
+    tmp.write_text(json.dumps(result, indent=1, allow_nan=False))  # strict JSON: evaluate refuses NaN
   print(evaluate_lib.format_table(result))
   return 0

@@ -48,6 +48,10 @@ def run(args):
                   f"export --steps {args.steps}", "ask for fewer --steps")
   with paths.atomic_path(args.out, force=args.force) as tmp:
     out = export_lib.export(trained, states, args.steps, start, index, member=member)
+    bad = sorted(k for k, v in out.items() if not np.isfinite(v).all())
+    if bad:
+      raise UserError(f"export: {', '.join(bad)} hold non-finite values (the --data states, or the "
+                      "latent rollout from them, lie far outside what the model was trained on); nothing written")
     meta = {"member": trained.members[member].name, "step": trained.step, "start": start,
             "start_index": index, "steps": args.steps, "systems": list(trained.spec.systems)}
     with open(tmp, "wb") as f:
