@@ -181,6 +181,9 @@ VARIANTS["wp_r10_match_sinkhorn_w1"] = {**VARIANTS["wp_r10"], "loss.weights.matc
 VARIANTS["match_sinkhorn_w1_p256"] = {**VARIANTS["match_sinkhorn_w1"], "loss.match_points": 256}
 VARIANTS["match_sinkhorn_w1_p256_6k"] = {**VARIANTS["match_sinkhorn_w1_p256"], "steps": 6000,
                                          "loss.dynamics_start": 3000}
+# The term's cost late in training is Sinkhorn's iterations (150 at the shipped model's codes,
+# 157 of a step's ~220 ms): capped at 50, its value there moves 2 %.
+VARIANTS["match_sinkhorn_w1_it50"] = {**VARIANTS["match_sinkhorn_w1"], "loss.match_iterations": 50}
 # Keys of a variant that are not config overrides.
 SPECIAL = ("experiment", "steps", "systems")
 

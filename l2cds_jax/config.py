@@ -28,7 +28,8 @@ A config file defines `get_config()` returning an ml_collections ConfigDict with
                code has a neighbour; not in the paper), match_blur (its length scale in latent
                units: Sinkhorn's ε = blur², MMD's kernels of widths blur x (1/2, 1, 2)),
                match_points (the codes per system it compares, a random subset of the batch;
-               0: the whole batch; Sinkhorn's cost grows with its square)
+               0: the whole batch; Sinkhorn's cost grows with its square), match_iterations
+               (Sinkhorn's most iterations: its cost per step once the codes spread)
   train        steps, batch_size, lr, lr_schedule ("constant" | "cosine"), lr_final (the
                cosine's final fraction of lr), decoder_lr_scale (the decoders' step size
                relative to lr), log_every, checkpoint_every, holdout_episodes
@@ -82,7 +83,8 @@ def base_config() -> ml_collections.ConfigDict:
       weights=dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0, match=0.0), noise=0.0, nn_block=256,
       reduction="paper", dynamics_start=0, dynamics_ramp=0, speed_with_dynamics=False,
       speed_target=1.0, nn_trim=0.0, nn_trim_factor=0.0, nn_trim_start=0,
-      decoder_noise_scale={}, match="sinkhorn", match_blur=0.3, match_points=512))
+      decoder_noise_scale={}, match="sinkhorn", match_blur=0.3, match_points=512,
+      match_iterations=500))
   c.train = ml_collections.ConfigDict(dict(
       steps=10_000, batch_size=4096, lr=3e-4, lr_schedule="constant", lr_final=0.1, decoder_lr_scale=1.0,
       log_every=100, checkpoint_every=1000, holdout_episodes=5, eval_every=500, members_loop="vmap"))
@@ -440,6 +442,7 @@ def validate(config):
   _choice("loss.match", loss.match, MATCHES)
   _number("loss.match_blur", loss.match_blur, lo=1e-3, hi=1e3)
   _number("loss.match_points", loss.match_points, integer=True, lo=0, hi=2 ** 20)
+  _number("loss.match_iterations", loss.match_iterations, integer=True, lo=1, hi=10 ** 6)
   if not isinstance(loss.speed_with_dynamics, bool):
     raise UserError(f"config loss.speed_with_dynamics: must be true or false, got {loss.speed_with_dynamics!r}")
   if "data" in config:

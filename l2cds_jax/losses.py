@@ -138,15 +138,15 @@ def nn_loss(z_a, z_b, *, block=256, trim=0.0, trim_factor=0.0, trim_on=None):
   return loss, {"nn": loss}
 
 
-def sinkhorn(x, y, *, blur):
+def sinkhorn(x, y, *, blur, iterations=500):
   """The debiased Sinkhorn divergence OT_ε(x, y) − ½ OT_ε(x, x) − ½ OT_ε(y, y) between two
   uniform point clouds, squared Euclidean cost, ε = blur² (ott-jax; gradients by implicit
-  differentiation of the converged potentials). Zero when the clouds are equal, positive
+  differentiation of the potentials, after at most `iterations`). Zero when the clouds are equal, positive
   otherwise, and it weighs where the mass sits: unlike the NN term, two clouds that interleave
   with different densities are still apart."""
   # Imported here: ott-jax (with lineax and equinox) adds seconds to every CLI start otherwise.
   from ott.tools import sinkhorn_divergence as ott_divergence
-  value, _ = ott_divergence.sinkdiv(x, y, epsilon=blur ** 2, solve_kwargs=dict(max_iterations=500))
+  value, _ = ott_divergence.sinkdiv(x, y, epsilon=blur ** 2, solve_kwargs=dict(max_iterations=iterations))
   return value
 
 
@@ -160,15 +160,15 @@ def mmd(x, y, *, blur):
   return mean_kernel(x, x) + mean_kernel(y, y) - 2 * mean_kernel(x, y)
 
 
-def match_loss(z_a, z_b, *, kind="sinkhorn", blur=0.3, points=0):
+def match_loss(z_a, z_b, *, kind="sinkhorn", blur=0.3, points=0, iterations=500):
   """The distribution-matching term between two systems' codes (loss.weights.match): `kind`
-  "sinkhorn" or "mmd", on the first `points` rows of each batch (rows are sampled at random,
-  so these are a random subset; 0: every row)."""
+  "sinkhorn" (at most `iterations`) or "mmd", on the first `points` rows of each batch (rows
+  are sampled at random, so these are a random subset; 0: every row)."""
   if kind not in MATCHES:
     raise ValueError(f"match must be one of {MATCHES}, got {kind!r}")
   if points:
     z_a, z_b = z_a[:points], z_b[:points]
-  loss = (sinkhorn if kind == "sinkhorn" else mmd)(z_a, z_b, blur=blur)
+  loss = sinkhorn(z_a, z_b, blur=blur, iterations=iterations) if kind == "sinkhorn" else mmd(z_a, z_b, blur=blur)
   return loss, {"match": loss}
 
 
@@ -203,7 +203,8 @@ def speed_loss(dz, target=1.0):
 
 def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduction="paper",
                speed_target=1.0, nn_trim=0.0, nn_trim_factor=0.0, nn_trim_on=None,
-               decoder_noise_scale=None, match=None, match_blur=0.3, match_points=0):
+               decoder_noise_scale=None, match=None, match_blur=0.3, match_points=0,
+               match_iterations=500):
   """The weighted total over all systems: λ_AE·AE + λ_NN·NN + λ_FD·FD + λ_PV·PV + λ_s·speed
   + λ_match·match.
 
@@ -217,7 +218,8 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduct
   decoder_noise_scale: per system (a tuple in spec.systems' order; None: all 1), the factor on
   σ for that system's decoder input (F's input keeps σ).
   match: match_loss's kind, or None: the term is not computed (its weight may be traced, so
-  whether to compute it is decided here, statically); match_blur, match_points: its blur, points.
+  whether to compute it is decided here, statically); match_blur, match_points, match_iterations:
+  its blur, points and Sinkhorn's most iterations.
   """
   over = {k: coordinate_reduction(reduction, k) for k in ("ae", "fd", "pv")}
   terms = dict.fromkeys(LOSS_TERMS, 0.0)
@@ -241,7 +243,8 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduct
     terms["nn"] += nn_loss(codes[a], codes[b], block=nn_block, trim=nn_trim, trim_factor=nn_trim_factor,
                            trim_on=nn_trim_on)[0]
     if match is not None:
-      terms["match"] += match_loss(codes[a], codes[b], kind=match, blur=match_blur, points=match_points)[0]
+      terms["match"] += match_loss(codes[a], codes[b], kind=match, blur=match_blur, points=match_points,
+                                   iterations=match_iterations)[0]
   total = sum(w * terms[k] for k, w in weights.items())
   metrics = {"loss": total, **{k: jnp.asarray(v) for k, v in terms.items()}}
   return total, metrics

@@ -146,7 +146,8 @@ LATER_KEYS = {("loss", "speed_with_dynamics"): False, ("loss", "speed_target"): 
               ("loss", "weights", "match"): 0.0, ("loss", "nn_trim"): 0.0, ("loss", "nn_trim_factor"): 0.0, ("loss", "nn_trim_start"): 0,
               ("train", "members_loop"): "vmap", ("outputs", "video_frames"): 200,
               ("model", "tempo"): False, ("loss", "decoder_noise_scale"): {},
-              ("loss", "match"): "sinkhorn", ("loss", "match_blur"): 0.3, ("loss", "match_points"): 512}
+              ("loss", "match"): "sinkhorn", ("loss", "match_blur"): 0.3, ("loss", "match_points"): 512,
+              ("loss", "match_iterations"): 500}
 
 
 def fingerprint(config):

@@ -73,6 +73,7 @@ def step_kwargs(config, opt=None, batch_size=None, mesh=None):
               # The match term is built into the step only when a member weighs it.
               match=str(loss.match) if any(m.weights["match"] > 0 for m in config_lib.members(config)) else None,
               match_blur=float(loss.match_blur), match_points=int(loss.match_points),
+              match_iterations=int(loss.match_iterations),
               members_loop=str(config.train.members_loop),
               batch_sharding=None if mesh is None else sharding.batch_sharding(mesh))
 
@@ -153,7 +154,7 @@ def sample_batch(data, key, batch_size, systems, batch_sharding=None):
 def member_step(state, data, hp, *, spec, opt, batch_size, nn_block, reduction="paper",
                 dynamics_start=0, dynamics_ramp=0, speed_with_dynamics=False, speed_target=1.0,
                 nn_trim=0.0, nn_trim_factor=0.0, nn_trim_start=0, decoder_noise_scale=None,
-                match=None, match_blur=0.3, match_points=0, batch_sharding=None):
+                match=None, match_blur=0.3, match_points=0, match_iterations=500, batch_sharding=None):
   """One optimiser step of one member (unbatched). Returns (state, metrics)."""
   k_sample, k_noise = jax.random.split(jax.random.fold_in(state.key, state.step))
   batch = sample_batch(data, k_sample, batch_size, spec.systems, batch_sharding)
@@ -166,7 +167,8 @@ def member_step(state, data, hp, *, spec, opt, batch_size, nn_block, reduction="
                               nn_trim=nn_trim, nn_trim_factor=nn_trim_factor,
                               nn_trim_on=None if nn_trim_start <= 0 else state.step >= nn_trim_start,
                               decoder_noise_scale=decoder_noise_scale, match=match,
-                              match_blur=match_blur, match_points=match_points)
+                              match_blur=match_blur, match_points=match_points,
+                              match_iterations=match_iterations)
   (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, k_noise)
   updates, opt_state = opt.update(grads, state.opt_state, state.params)
   params = optax.apply_updates(state.params, updates)

@@ -125,6 +125,7 @@ def test_bad_configs_refused(files, tmp_path, refused):
   refused([*base, "--config", "wedges", "--config.loss.match=wasserstein"], "loss.match", "sinkhorn")
   refused([*base, "--config", "wedges", "--config.loss.match_blur=0"], "loss.match_blur")
   refused([*base, "--config", "wedges", "--config.loss.match_points=-4"], "loss.match_points")
+  refused([*base, "--config", "wedges", "--config.loss.match_iterations=0"], "loss.match_iterations")
   refused([*base, "--config", "wedges", "--config.loss.weights.match=-1"], "loss.weights.match")
   refused([*base, "--config", "wedges", "--config.loss.nn_trim_start=5"], "loss.nn_trim_start", "neither")
   refused([*base, "--config", "wedges", "--config.model.tempo=maybe"], "model.tempo")

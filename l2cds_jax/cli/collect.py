@@ -58,7 +58,9 @@ def run(args):
     return 0
   dataset.save(out, data, force=args.force)
   fell, falls = data.meta["fallen_episodes"], data.meta["fall_resets"]
+  # Recorded through falls, an episode is never reset, so falls are not counted.
+  falls_said = ("recorded through falls (not counted)" if args.record_falls
+                else f"{fell} fell ({falls} reset(s) after a fall)")
   print(f"wrote {out}: {len(data)} transitions of {system.name} (state size {system.state_dim}), "
-        f"{plan.episodes} episodes, {fell} fell ({falls} reset(s) after a fall), "
-        f"{time.time() - start:.1f} s")
+        f"{plan.episodes} episodes, {falls_said}, {time.time() - start:.1f} s")
   return 0
