@@ -50,6 +50,7 @@ import inspect
 import json
 import math
 import pathlib
+import traceback
 
 import ml_collections
 from ml_collections.config_flags import config_path
@@ -207,11 +208,22 @@ def load(spec: str, scale: str = "full") -> ml_collections.ConfigDict:
   """A config from a file path, or from the name of a file in experiments/ ("wedges"), at
   `scale` (a config file's get_config(scale); one without the argument has only "full")."""
   module = load_module(spec)
-  if "scale" in inspect.signature(module.get_config).parameters:
-    return module.get_config(scale=scale)
-  if scale != "full":
+  takes_scale = "scale" in inspect.signature(module.get_config).parameters
+  if not takes_scale and scale != "full":
     raise UserError(f"config {module.path}: get_config() takes no scale, so only scale 'full' exists")
-  return module.get_config()
+  try:
+    config = module.get_config(scale=scale) if takes_scale else module.get_config()
+  except UserError:
+    raise
+  except Exception as e:  # the user's code failed: say where, in its own file
+    frames = [f for f in traceback.extract_tb(e.__traceback__)
+              if pathlib.Path(f.filename).resolve() == pathlib.Path(module.path).resolve()]
+    where = f", line {frames[-1].lineno}" if frames else ""
+    raise UserError(f"config {module.path}{where}: get_config() raised {type(e).__name__}: {e}") from None
+  if not isinstance(config, ml_collections.ConfigDict):
+    raise UserError(f"config {module.path}: get_config() must return an ml_collections.ConfigDict, "
+                    f"not {type(config).__name__}")
+  return config
 
 
 def _coerce(key, old, text):

@@ -58,6 +58,13 @@ def save(path, data: Dataset, force=False):
       )
 
 
+def _refuse_raw_members(path, arrays):
+  """np.load hands back the raw bytes of an npz member that is not an npy array."""
+  raw = [k for k, v in arrays.items() if not isinstance(v, np.ndarray)]
+  if raw:
+    raise UserError(f"{path}: key(s) {', '.join(raw)} are not npy arrays (a zip of other files?)")
+
+
 def load(path, expect_dim=None, require_finite=True, expect_system=None, min_rows=1) -> Dataset:
   """Reads and validates a dataset; every problem is a UserError naming file and key.
 
@@ -72,6 +79,7 @@ def load(path, expect_dim=None, require_finite=True, expect_system=None, min_row
       if missing:
         raise UserError(f"{path}: missing key(s) {', '.join(missing)} (expected {', '.join(KEYS)})")
       arrays = {k: z[k] for k in KEYS}
+    _refuse_raw_members(path, arrays)
   except UserError:
     raise
   except Exception as e:  # a truncated or foreign file
@@ -192,6 +200,8 @@ def _states_or_dataset(path, dim, system, min_rows):
       s = z["s"] if "s" in keys else None
   except Exception as e:
     raise UserError(f"{path}: not a readable npz file ({type(e).__name__}: {e})") from None
+  if s is not None:
+    _refuse_raw_members(path, {"s": s})
   if set(KEYS) <= keys:
     return load(path, expect_dim=dim, expect_system=system, min_rows=min_rows).s
   if s is None:

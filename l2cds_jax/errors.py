@@ -2,6 +2,7 @@
 SIGTERM made into an exception, so that a killed verb cleans up as a Ctrl-C does."""
 
 import contextlib
+import os
 import signal
 
 
@@ -15,6 +16,17 @@ class Interrupted(KeyboardInterrupt):
 
 
 RAISED_SIGNALS = (signal.SIGTERM, signal.SIGHUP)  # a closed terminal ends a verb as a kill does
+
+
+def environment_problem(exc):
+  """One line for an exception that comes from the machine or the user's paths, not from a bug:
+  an OSError naming a file (a name too long, a permission, a full disk), or a JAX backend
+  (JAX_PLATFORMS) that this machine lacks. None for anything else."""
+  if isinstance(exc, OSError) and exc.filename is not None:
+    return f"{exc.filename}: {exc.strerror or exc}"
+  if isinstance(exc, RuntimeError) and "Unable to initialize backend" in str(exc):
+    return f"JAX could not start the backend asked for (JAX_PLATFORMS={os.environ.get('JAX_PLATFORMS', '')!r}): {exc}"
+  return None
 
 
 def exit_code(interrupt):

@@ -557,6 +557,12 @@ def main(argv=None):
   except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: what is finished stays, temporaries go
     sys.stderr.write(f"pipeline {args.experiment}: interrupted; run it again to continue\n")
     return errors.exit_code(e)
+  except Exception as e:  # the machine or a path at fault is one line; a bug keeps its traceback
+    problem = errors.environment_problem(e)
+    if problem is None:
+      raise
+    sys.stderr.write(f"pipeline {args.experiment}: error: {problem}\n")
+    return 2
   return 0
 
 

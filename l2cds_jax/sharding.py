@@ -35,6 +35,9 @@ def initialize(coordinator=None, num_processes=None, process_id=None):
   if explicit and None in (coordinator, num_processes, process_id):
     raise UserError("--coordinator, --num-processes and --process-id go together")
   if explicit:
+    host, _, port = str(coordinator).rpartition(":")
+    if not host or not port.isdigit():
+      raise UserError(f"--coordinator {coordinator}: expected HOST:PORT (e.g. localhost:1234)")
     if num_processes < 1:
       raise UserError(f"--num-processes {num_processes}: must be at least 1")
     if not 0 <= process_id < num_processes:

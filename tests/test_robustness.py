@@ -17,6 +17,7 @@ import l2cds_jax
 from core_helpers import TINY, data_args, evaluate_args
 from l2cds_jax import config as config_lib
 from l2cds_jax import dataset, paths, pipeline, render
+from l2cds_jax import errors
 from l2cds_jax.errors import UserError
 
 def _copy(trained, tmp_path, name="copy"):
@@ -606,3 +607,28 @@ def test_small_input_mistakes_are_one_line(files, tmp_path, run_cli, refused):
   rc, _, err = run_cli(["collect", "--system", "wedges_a", "--episodes", "2", "--horizon", "5", "--out", long_name])
   assert rc == 0, err
   assert long_name.is_file() and [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_user_configs_paths_and_backends_at_fault_are_one_line(files, trained, tmp_path, refused):
+  """Issue-32 tracebacks that blamed the tool: a user config that raises or returns a plain
+  dict, --coordinator without a port, an npz member that is not an npy array, a path component
+  over 255 bytes, and a JAX backend the machine lacks."""
+  raising = tmp_path / "raising.py"
+  raising.write_text("def get_config():\n  x = 1\n  raise RuntimeError('boom')\n")
+  plain = tmp_path / "plain.py"
+  plain.write_text("def get_config():\n  return {'a': 1}\n")
+  train = ["train", "--workdir", tmp_path / "w", *data_args(files)]
+  refused([*train, "--config", raising], "raising.py, line 3", "get_config() raised RuntimeError: boom")
+  refused([*train, "--config", plain], "plain.py", "must return an ml_collections.ConfigDict, not dict")
+  refused(["collect", "--system", "wedges_a", "--episodes", "2", "--out", tmp_path / "c.npz",
+           "--coordinator", "localhost", "--num-processes", "1", "--process-id", "0"], "expected HOST:PORT")
+  import zipfile
+  with zipfile.ZipFile(tmp_path / "raw.npz", "w") as z:
+    z.writestr("s.npy", b"not an npy array")
+  refused(["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b",
+           "--in", tmp_path / "raw.npz", "--out", tmp_path / "o.npz"], "raw.npz", "not npy arrays")
+  refused(["collect", "--system", "wedges_a", "--episodes", "2", "--out", tmp_path / ("a" * 300) / "c.npz"],
+          "File name too long")
+  problem = errors.environment_problem(RuntimeError("Unable to initialize backend 'cuda': no GPU"))
+  assert problem.startswith("JAX could not start the backend") and "no GPU" in problem
+  assert errors.environment_problem(RuntimeError("a bug")) is None

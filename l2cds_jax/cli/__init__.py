@@ -58,7 +58,11 @@ def main(argv=None):
     sys.stderr.write(f"l2cds {args.verb}: error: out of memory; ask for less (fewer steps, "
                      "episodes or states)\n")
     return 2
-  except Exception:  # a bug, not bad input: show where, and ask for a report
+  except Exception as e:  # a bug, not bad input (unless the machine or a path is at fault)
+    problem = errors.environment_problem(e)
+    if problem is not None:
+      sys.stderr.write(f"l2cds {args.verb}: error: {problem}\n")
+      return 2
     traceback.print_exc()
     sys.stderr.write(f"l2cds {args.verb}: internal error (a bug in l2cds-jax, not in your input); "
                      "please report it with the command line and the traceback above\n")
