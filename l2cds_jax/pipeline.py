@@ -73,10 +73,21 @@ class Manifest:
     return {p.name for p in self.workdir.iterdir()} - {MANIFEST, paths.LOCK}
 
   def ours(self, path):
-    return path.name in self.names or path.name == MANIFEST
+    name = path.name
+    # A temporary of one of ours (paths.atomic_path's ".NAME.xxxx") that a killed run left.
+    temporary = name.startswith(".") and any(name.startswith(f".{n}.") for n in self.names)
+    return name in self.names or name == MANIFEST or temporary
 
   def record(self):
-    names = self.names | (self._names() - self.found)
+    self._update(self._names() - self.found)
+
+  def expect(self, *entries):
+    """Records the top-level names of `entries` (paths in the workdir) before a stage writes
+    them, so that a run killed mid-stage (kill -9) still owns what it began."""
+    self._update({pathlib.Path(e).relative_to(self.workdir).parts[0] for e in entries} - self.found)
+
+  def _update(self, new):
+    names = self.names | new
     if names != self.names or not self.path.is_file():
       self.names = names
       paths.write_text(self.path, "".join(f"{n}\n" for n in sorted(names)))
@@ -489,19 +500,24 @@ def _claim(workdir, force):
 
 
 def _stages(config, files, policies, manifest):
-  def record():
+  def record(*ahead):
+    """What appeared since, or with `ahead`, what a stage is about to write."""
     if manifest is not None:
-      manifest.record()
+      manifest.expect(*ahead) if ahead else manifest.record()
 
   start = time.time()
+  record(files.data(config.systems[0], "train"))
   data = stage_data(config, files, policies)
   record()
+  record(files.model)
   model_dir, retrained = stage_train(config, files, data)
   record()
   if not sharding.is_writer():  # the other processes' share ends with training
     return None, None
   run = rundir.load_run(model_dir)
-  plan = Plan(stage_outputs(config, files), retrained)
+  outputs = stage_outputs(config, files)
+  record(*(f for stage in outputs.values() for f in stage), files.summary)
+  plan = Plan(outputs, retrained)
   evaluation = stage_evaluate(config, files, run, data, plan)
   result = None
   if config.outputs.figures or config.outputs.ablation_table:

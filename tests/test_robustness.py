@@ -632,3 +632,25 @@ def test_user_configs_paths_and_backends_at_fault_are_one_line(files, trained, t
   problem = errors.environment_problem(RuntimeError("Unable to initialize backend 'cuda': no GPU"))
   assert problem.startswith("JAX could not start the backend") and "no GPU" in problem
   assert errors.environment_problem(RuntimeError("a bug")) is None
+
+
+def test_a_pipeline_killed_mid_stage_still_owns_what_it_began(tmp_path, capsys, monkeypatch):
+  """kill -9 during the train stage: no `finally` runs, so only what the manifest held before
+  the stage is known. The stage's outputs are recorded before it starts, so --force may remove
+  them; a temporary that an atomic write of one of ours left is ours too, and nothing else."""
+  work = tmp_path / "w"
+
+  def killed_in_training(config, files, data):
+    monkeypatch.setattr(pipeline.Manifest, "record", lambda self: None)  # kill -9: nothing after
+    (files.model / "checkpoints").mkdir(parents=True)
+    raise KeyboardInterrupt
+  monkeypatch.setattr(pipeline, "stage_train", killed_in_training)
+  assert pipeline.main(["wedges", "--workdir", str(work), "--scale", "smoke"]) == 130
+  monkeypatch.undo()
+  assert "model" in (work / pipeline.MANIFEST).read_text().split()
+  assert {p.name for p in pipeline._claim(work, force=True)} == {"model", "data", "pipeline.json", pipeline.MANIFEST}
+  manifest = pipeline.Manifest(work)
+  (work / "eval.json").write_text("{}")
+  manifest.record()
+  assert manifest.ours(work / ".eval.json.abc123.json") and not manifest.ours(work / ".notes.txt.abc123")
+  capsys.readouterr()
