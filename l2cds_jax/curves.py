@@ -1,6 +1,11 @@
 """TensorBoard curves (tensorboardX) beside a run's JSON log: the L2CDS trainer's metrics.jsonl
 and the walking policies' progress.jsonl."""
 
+import sys
+import threading
+
+CLOSE_TIMEOUT_S = 10.0  # the curves are a convenience: never wait on them for ever
+
 
 class Curves:
   """TensorBoard event files beside metrics.jsonl: one scalar per member and term, tagged
@@ -16,4 +21,11 @@ class Curves:
         self._writer.add_scalar(f"{member}/{term}", value, step)
 
   def close(self):
-    self._writer.close()
+    """Flushes and closes the event file, waiting at most CLOSE_TIMEOUT_S for the writer's
+    thread (metrics.jsonl, written beside it, holds the same figures)."""
+    closer = threading.Thread(target=self._writer.close, daemon=True)
+    closer.start()
+    closer.join(CLOSE_TIMEOUT_S)
+    if closer.is_alive():
+      sys.stderr.write(f"TensorBoard curves: closing took over {CLOSE_TIMEOUT_S:g} s; left it "
+                       "(metrics.jsonl holds the same figures)\n")

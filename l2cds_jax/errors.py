@@ -52,3 +52,39 @@ def sigterm_raises():
   finally:
     for s, h in previous.items():
       signal.signal(s, h)
+
+
+_pending = []  # signals that arrived while deferred_signals held them
+
+
+@contextlib.contextmanager
+def deferred_signals():
+  """While the body runs, SIGINT, SIGTERM and SIGHUP only mark that they came: the body calls
+  raise_if_signalled() where stopping is safe (between training chunks), so shutdown never runs
+  inside a library's thread or queue. A second signal raises at once (the user insists); one
+  that came during the body is raised when it ends."""
+  def handler(signum, frame):
+    if _pending:
+      raise Interrupted(signum) if signum != signal.SIGINT else KeyboardInterrupt
+    _pending.append(signum)
+  watched = (signal.SIGINT, *RAISED_SIGNALS)
+  try:
+    previous = {s: signal.signal(s, handler) for s in watched}
+  except ValueError:  # not the main thread: leave signals as they are
+    yield
+    return
+  _pending.clear()
+  try:
+    yield
+  finally:
+    for s, h in previous.items():
+      signal.signal(s, h)
+  raise_if_signalled()
+
+
+def raise_if_signalled():
+  """Raises the interrupt of a signal that deferred_signals held, if one came."""
+  if _pending:
+    signum = _pending.pop()
+    _pending.clear()
+    raise KeyboardInterrupt if signum == signal.SIGINT else Interrupted(signum)

@@ -16,7 +16,7 @@ from flax import serialization
 from tqdm import tqdm
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import curves, dataset, outliers, paths, resources, rundir, sharding, train_step
+from l2cds_jax import curves, dataset, errors, outliers, paths, resources, rundir, sharding, train_step
 from l2cds_jax import metrics as metrics_lib
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
@@ -154,7 +154,10 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
   # One writer per run directory: a second `train` there is refused, not interleaved.
   with paths.locked(workdir, "l2cds train") if writer else contextlib.nullcontext():
     paths.remove(stale)
-    return _train(config, workdir, datasets, spec, mems, mesh, resume, progress)
+    # A signal stops the run between chunks (errors.deferred_signals), never inside a library's
+    # threads (orbax's, TensorBoard's), where raising could leave one that never ends.
+    with errors.deferred_signals():
+      return _train(config, workdir, datasets, spec, mems, mesh, resume, progress)
 
 
 def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
@@ -197,6 +200,7 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
     log = MetricsLog(workdir, mems, _holdout_monitor(spec, scalers, held), int(t.eval_every), int(t.steps), writer)
     callbacks = (FiniteCheck(mems, workdir, checkpoints), log, checkpoints,
                  lambda step, *_: _on_chunk(step))
+    errors.raise_if_signalled()  # one that came while the run was set up
     state = loop(state, data, hp, kw, steps=int(t.steps), log_every=int(t.log_every), done=done,
                  callbacks=callbacks, progress=progress)
   finally:
@@ -230,6 +234,7 @@ def loop(state, data, hp, kw, *, steps, log_every, done=0, callbacks=(), progres
       done += n
       for callback in callbacks:
         callback(done, state, metrics)
+      errors.raise_if_signalled()  # a deferred SIGTERM / Ctrl-C stops here, after a whole chunk
       bar.update(n)
       bar.set_postfix(loss=f"{float(np.mean(metrics['loss'])):.4g}")
   finally:

@@ -654,3 +654,30 @@ def test_a_pipeline_killed_mid_stage_still_owns_what_it_began(tmp_path, capsys, 
   manifest.record()
   assert manifest.ours(work / ".eval.json.abc123.json") and not manifest.ours(work / ".notes.txt.abc123")
   capsys.readouterr()
+
+
+@pytest.mark.slow
+def test_sigterm_at_many_points_of_training_exits_cleanly(files, tmp_path):
+  """SIGTERM sent to `l2cds train` at 20 moments, from start-up through compilation to the
+  middle of training: every process exits within seconds, with 143 (or 0 if it had finished),
+  no traceback, and the workdir's lock released. About 3 minutes."""
+  for i, delay in enumerate(np.linspace(0.5, 12.0, 20)):
+    workdir = tmp_path / f"w{i}"
+    argv = [sys.executable, "-m", "l2cds_jax.cli", "train", "--config", "wedges", "--workdir", str(workdir),
+            "--no-progress", *map(str, data_args(files)), *TINY, "--config.train.steps=100000",
+            "--config.train.checkpoint_every=50", "--config.train.log_every=5"]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+      proc.wait(timeout=delay)
+    except subprocess.TimeoutExpired:
+      proc.send_signal(signal.SIGTERM)
+    try:
+      _, err = proc.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+      proc.kill()
+      raise AssertionError(f"l2cds train hung after SIGTERM at {delay:.1f} s")
+    # -SIGTERM: killed by the default action, before Python's handler was installed (the
+    # shell shows 143 for both).
+    assert proc.returncode in (128 + signal.SIGTERM, -signal.SIGTERM, 0), (delay, proc.returncode, err)
+    assert "Traceback" not in err, (delay, err)
+    assert not (workdir / paths.LOCK).exists(), delay
