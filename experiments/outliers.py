@@ -15,7 +15,7 @@ on clean `--split` states (the cross paths, their floors and R, as recipe_search
 a mixed set: those clean walker states plus outside states from another seed, `--fraction` of
 the mix. A walker state is flagged when its outlier score in the ostrich is above 1, under
 each calibration of outliers.py ("combined", the default: new to the walker, farther from its
-own codes than 99 % of its held-out codes, or "neighbour" at 7 × the median; "target": farther from the ostrich's codes than 99 % of the
+own codes than all of its held-out codes, or "neighbour" at 3 × the median; "target": farther from the ostrich's codes than 99 % of the
 ostrich's own held-out codes; "pair": farther than 1 − nn_trim of the walker's training codes,
 99 % untrimmed, or than C × their median for a run trained with nn_trim_factor C; "neighbour":
 the walker's training state nearest to it is flagged by "pair"); precision and recall count the

@@ -12,8 +12,9 @@ A code's score in system B is its distance to B's nearest reference code over a 
 above 1, B has no counterpart for it. Four calibrations of the threshold:
   "combined" (the default), for codes of a source system A: the larger of two scores, so a
             state is flagged when either holds. Novelty: its distance to A's own nearest
-            reference code over the `quantile` (QUANTILE) of A's calibration distances (a state
-            new to the model, farther from A's codes than that fraction of A's held-out states).
+            reference code over the `quantile` (NOVELTY_QUANTILE) of A's calibration distances (a
+            state new to the model, farther from A's codes than that fraction of A's held-out
+            states: by default all of them).
             No counterpart: the "neighbour" score below at `factor` × the median (default
             NEIGHBOUR_FACTOR; the state is like A's training states, but those lie far from B).
             Where A is B it is "target".
@@ -73,10 +74,12 @@ REFERENCE_SIZE = 2048   # codes per system: the file stays well under 1 MB per m
 QUANTILE = 0.99
 CALIBRATIONS = ("combined", "target", "pair", "neighbour")
 DEFAULT_CALIBRATION = "combined"
-# The neighbour part of "combined": the multiple of the median that the validation flags of
-# experiments/outliers.py's median3_late run chose (every factor from 6 to 8 was perfect on its
-# validation and test states); the training rule's own factor (3) flags many clean states.
-NEIGHBOUR_FACTOR = 7.0
+# The parts of "combined": novelty beyond the largest of the source's own calibration distances
+# (quantile 1), no counterpart beyond 3 x the median. Chosen on validation states of two runs
+# (experiments/results/outliers.md): the main job's clean model with fallen walker states, and
+# make outliers' median3_late run, trained on walker data 10 % fallen.
+NOVELTY_QUANTILE = 1.0
+NEIGHBOUR_FACTOR = 3.0
 MIN_THRESHOLD = 1e-6    # codes collapsed to a point still give finite scores
 
 
@@ -196,7 +199,7 @@ class Reference:
     (None: QUANTILE); "pair" and "neighbour", for codes of system `source`, at `factor` ×
     the median (quantile None) or at `quantile` (None: pair_quantile(), or None itself where
     the run's nn_trim_factor sets the threshold); "combined", for codes of `source`, a dict of
-    its two thresholds: "novelty" (of `source`'s spread at `quantile`, None: QUANTILE) and,
+    its two thresholds: "novelty" (of `source`'s spread at `quantile`, None: NOVELTY_QUANTILE) and,
     where `source` is not `system`, "neighbour" (at `factor`, None: NEIGHBOUR_FACTOR, × the
     median)."""
     if calibration not in CALIBRATIONS:
@@ -209,7 +212,7 @@ class Reference:
     if source is None:
       raise ValueError(f"the {calibration} calibration scores codes of a source system: give source")
     if calibration == "combined":
-      q = QUANTILE if quantile is None else quantile
+      q = NOVELTY_QUANTILE if quantile is None else quantile
       thresholds = {"novelty": self.threshold(source, member, q)}
       if source != system:
         thresholds["neighbour"] = self.pair_threshold(source, system, member,

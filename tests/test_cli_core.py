@@ -184,7 +184,7 @@ def test_correspond_outlier_scores(trained, files, tmp_path, run_cli, refused):
     np.testing.assert_array_equal(flagged, score > 1)
     assert flagged[-3:].any() and score[-3:].max() > score[:20].max()  # the far states stand out
     meta = json.loads(str(report["meta"]))["outliers"]
-    assert meta["calibration"] == "combined" and meta["quantile"] == 0.99 and meta["median_factor"] == 7.0
+    assert meta["calibration"] == "combined" and meta["quantile"] == 1.0 and meta["median_factor"] == 3.0
     assert set(meta["threshold"]) == {"novelty", "neighbour"}
     mapped = report["s"]
   assert f"{int(flagged.sum())} of 23 wedges_a state(s) score above 1" in out
@@ -213,8 +213,8 @@ def test_correspond_outlier_scores(trained, files, tmp_path, run_cli, refused):
                                target["outlier_score"] * target_meta["threshold"], rtol=1e-5)
   # The default is the larger of the novelty and neighbour scores, each over its threshold.
   codes = correspond.encode(run, "wedges_a", np.concatenate([src.s[:20], far]))
-  novelty = reference.scores("wedges_a", codes, calibration="target")  # A's own spread, at 0.99
-  neighbour = reference.scores("wedges_b", codes, calibration="neighbour", source="wedges_a", factor=7.0)
+  novelty = reference.scores("wedges_a", codes, calibration="target", quantile=1.0)  # A's own spread
+  neighbour = reference.scores("wedges_b", codes, calibration="neighbour", source="wedges_a", factor=3.0)
   np.testing.assert_allclose(score, np.maximum(novelty, neighbour), rtol=1e-5)
   refused([*base, "--out", tmp_path / "q.npz", "--outlier-quantile", "0.9"], "--outlier-quantile", "--outliers")
   refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-quantile", "1.5"],

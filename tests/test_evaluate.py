@@ -174,15 +174,16 @@ def test_outlier_scores_flag_states_far_from_the_training_data(tmp_path):
   # a lower quantile divides by a smaller spread: larger scores
   assert np.all(correspond.outlier_scores(run, "wedges_b", "wedges_b", tests["wedges_b"], member=1,
                                           reference=ref, quantile=0.5) >= own)  # own: member 1's
-  # The default (combined) on this clean model: as many far states as clean ones (the issue's
-  # check: five clean episodes against five fallen), new to A; of the clean ones, a few lie where
-  # this small model's codes of A are farthest from B's (its neighbour part).
+  # The default (combined) on this clean model flags every far state (new to A). A model this
+  # small and short-trained leaves a fifth to a third of A's codes beyond 3 x the median
+  # distance to B's, so its neighbour part flags 12-16 % of the clean states too (the shipped
+  # model's test, test_shipped_model.py, checks the precision on a trained model).
   angles = np.linspace(2.0, 6.0, 100)
   far = (np.stack([np.cos(angles), np.sin(angles)], 1) * np.linspace(5.0, 10.0, 100)[:, None]).astype(np.float32)
   for member in (0, 1):
     clean, outside = (correspond.outlier_scores(run, "wedges_a", "wedges_b", x, member=member, reference=ref)
                       for x in (tests["wedges_a"], far))
-    assert np.mean(clean > 1) <= 0.1 and _precision_recall(clean, outside) >= (0.9, 0.9), (clean, outside)
+    assert np.mean(outside > 1) >= 0.9 and np.mean(clean > 1) <= 0.25, (clean, outside)
 
 
 def _precision_recall(clean, outside):
@@ -267,10 +268,10 @@ def test_combined_scores_are_the_larger_of_novelty_and_neighbour():
   ref = outliers.Reference(codes={"a": source, "b": target}, calibration=cal, meta={})
   z = np.asarray([[0.9], [10.05], [30.0]])
   q, thresholds = ref.calibrated("b", source="a")  # the default
-  assert q == 0.99 and thresholds["neighbour"] == pytest.approx(7 * 0.5)
-  assert thresholds["novelty"] == pytest.approx(np.quantile(np.linspace(0.1, 0.2, 11), 0.99), rel=1e-5)
-  novelty = np.asarray([0.1, 0.05, 20.0]) / thresholds["novelty"]
-  neighbour = np.asarray([0.5, 9.5, 9.5]) / 3.5
+  assert q == 1.0 and thresholds["neighbour"] == pytest.approx(3 * 0.5)
+  assert thresholds["novelty"] == pytest.approx(0.2, rel=1e-5)  # the largest calibration distance
+  novelty = np.asarray([0.1, 0.05, 20.0]) / 0.2
+  neighbour = np.asarray([0.5, 9.5, 9.5]) / 1.5
   scores = ref.scores("b", z, source="a")
   np.testing.assert_allclose(scores, np.maximum(novelty, neighbour), rtol=1e-5)
   assert (scores > 1).tolist() == [False, True, True]

@@ -47,3 +47,24 @@ def test_shipped_model_records_its_provenance(run):
   config = json.loads((SHIPPED / "config.json").read_text())
   assert tuple(config["systems"]) == (SOURCE, TARGET) == tuple(run.spec.systems)
   assert run.step == config["train"]["steps"]  # the final checkpoint, not an earlier one
+
+
+def test_shipped_model_flags_hand_made_fallen_states_by_default(tmp_path):
+  """The default outlier flags on the clean main-job model: its 20 held-out walker states, and
+  the same states made fallen by hand (pelvis a metre lower, on its back or front, lying
+  still), which no training set held. "neighbour" alone would flag none of them."""
+  states = np.load(SHIPPED / f"example_{SOURCE}.npz")["s"]
+  fallen = states.copy()
+  fallen[:, 0] -= 1.0                                                       # q_root_z
+  fallen[:, 1] = np.where(np.arange(len(states)) % 2, 1.0, -1.0) * np.pi / 2  # q_root_rot
+  fallen[:, 8:] = 0.0                                                        # every velocity
+  mixed = tmp_path / "mixed.npz"
+  np.savez(mixed, s=np.concatenate([states, fallen]))
+  out = tmp_path / "flags.npz"
+  assert cli.main(["correspond", "--workdir", str(SHIPPED), "--source", SOURCE, "--target", TARGET,
+                   "--in", str(mixed), "--out", str(out), "--outliers", "report"]) == 0
+  with np.load(out) as z:
+    flagged = z["outlier"]
+    assert json.loads(str(z["meta"]))["outliers"]["calibration"] == "combined"
+  tp, fp = int(flagged[len(states):].sum()), int(flagged[:len(states)].sum())
+  assert tp / max(tp + fp, 1) >= 0.9 and tp / len(states) >= 0.9, (tp, fp)

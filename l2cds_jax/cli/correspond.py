@@ -31,7 +31,8 @@ def add_cli(subparsers):
                       "codes close to fused); neighbour, a state scores what SOURCE's training state nearest "
                       "to it scores under pair (outliers.py)")
   p.add_argument("--outlier-quantile", type=float, metavar="Q",
-                 help=f"that quantile (default: {outliers.QUANTILE}; with pair, 1 - the run's "
+                 help=f"that quantile (default: {outliers.QUANTILE}; combined, of its novelty part: "
+                      f"{outliers.NOVELTY_QUANTILE:g}; with pair, 1 - the run's "
                       "loss.nn_trim when it trimmed; a run trained with loss.nn_trim_factor C "
                       "scores 1 at C x the median of those distances unless Q is given)")
   p.add_argument("--outlier-factor", type=float, metavar="C",
