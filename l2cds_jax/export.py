@@ -18,6 +18,20 @@ from l2cds_jax import rundir
 from l2cds_jax import model as model_lib
 
 
+DECODE_BLOCK = 65536  # rollout steps decoded at a time: the decoder's activations stay small
+
+
+def memory_bytes(spec, n_states, steps):
+  """What export() holds in host memory at its peak, in bytes (float32): the codes of the given
+  states, each rollout (on a CPU the device's array is the host's), each decoded rollout, and
+  one block's activations of the widest network. Checked against the measured peak by a slow
+  test (tests/test_robustness.py)."""
+  rollouts = len(spec.systems) if spec.tempo else 1
+  per_step = 4 * (spec.latent_dim * rollouts + sum(spec.state_dims))
+  block = 4 * DECODE_BLOCK * (len(spec.hidden) + 2) * max(*spec.hidden, *spec.state_dims, spec.latent_dim)
+  return (steps + 1) * per_step + 4 * n_states * spec.latent_dim + block
+
+
 def export(run, states, steps, start_system, start_index=0, member=0):
   """{key: array} as described in the module docstring. states: {system: raw (N, d)}."""
   spec, params = run.spec, rundir.member_params(run, member)
@@ -30,7 +44,12 @@ def export(run, states, steps, start_system, start_index=0, member=0):
   # One rollout per tempo: without model.tempo every system decodes the first system's.
   rollouts = {n: np.asarray(rollout(params, z0, n)) for n in (spec.systems if spec.tempo else spec.systems[:1])}
   out["rollout_z"] = rollouts[spec.systems[0]]
+  decode = jax.jit(lambda p, z, name: run.scalers[name].unscale(model_lib.decode(spec, p, name, z)),
+                   static_argnums=2)
   for name in spec.systems:
     zs = rollouts.get(name, out["rollout_z"])
-    out[f"rollout_{name}"] = np.asarray(run.scalers[name].unscale(model_lib.decode(spec, params, name, zs)))
+    decoded = np.empty((len(zs), spec.dim(name)), np.float32)
+    for i in range(0, len(zs), DECODE_BLOCK):  # a block at a time (memory_bytes)
+      decoded[i:i + DECODE_BLOCK] = np.asarray(decode(params, zs[i:i + DECODE_BLOCK], name))
+    out[f"rollout_{name}"] = decoded
   return out

@@ -74,18 +74,30 @@ def _on_chunk(step):
   """Called after every chunk; tests replace it to simulate a killed run."""
 
 
+def _parameter_count(spec):
+  """The parameters of one member: an encoder and a decoder per system, and F (dense layers)."""
+  def mlp(d_in, d_out):
+    widths = (d_in, *spec.hidden, d_out)
+    return sum((a + 1) * b for a, b in zip(widths[:-1], widths[1:]))
+  latent = spec.latent_dim
+  return sum(mlp(d, latent) + mlp(latent, d) for d in spec.state_dims) + mlp(latent, latent)
+
+
 def _check_memory(config, spec, n_members, datasets):
-  """Refuses a batch size (or a member count) this machine cannot hold, before any work. The
-  figure is rough: activations of every network for the batch, kept for the backward pass, and
-  the NN search's distance blocks."""
+  """Refuses a batch size, a model size or a member count this machine cannot hold, before any
+  work. The figure is rough: every member's parameters four times over (themselves, their
+  gradients and Adam's two moments) and once more in the checkpoint being written, the
+  activations of every network for the batch, kept for the backward pass, and the NN search's
+  distance blocks."""
   batch = int(config.train.batch_size)
+  params = 5 * n_members * _parameter_count(spec)
   widths = sum(spec.hidden) + spec.latent_dim
   per_system = 2 * batch * (max(spec.state_dims) + widths) * 3 * 3  # E on s and s', D, F; fwd + bwd
   nn = min(int(config.loss.nn_block), batch) * batch * 3
   data = sum(2 * d.s.nbytes for d in datasets.values())
   # vmapped members hold their temporaries side by side; mapped ones one member at a time
   at_once = 1 if config.train.members_loop == "map" else n_members
-  resources.check(4 * at_once * (len(spec.systems) * per_system + nn) + data,
+  resources.check(4 * (at_once * (len(spec.systems) * per_system + nn) + params) + data,
                   f"training {n_members} member(s) at batch {batch}",
                   "ask for a smaller train.batch_size or fewer members")
 

@@ -140,6 +140,9 @@ def test_requests_too_large_are_refused_with_the_figure(files, trained, tmp_path
   refused(["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress",
            *data_args(files), *TINY, "--config.train.batch_size=1000000",
            "--config.model.hidden=(4096,4096)"], "GiB", "batch_size")
+  # A model too large at a small batch: its parameters and Adam's state alone (issue 32).
+  refused(["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress",
+           *data_args(files), *TINY, "--config.model.hidden=(16384,16384)"], "GiB")
   assert not (tmp_path / "x.npz").exists() and not (tmp_path / "w").exists()
 
 
@@ -681,3 +684,30 @@ def test_sigterm_at_many_points_of_training_exits_cleanly(files, tmp_path):
     assert proc.returncode in (128 + signal.SIGTERM, -signal.SIGTERM, 0), (delay, proc.returncode, err)
     assert "Traceback" not in err, (delay, err)
     assert not (workdir / paths.LOCK).exists(), delay
+
+
+def _status_bytes(key):
+  """A figure of /proc/self/status (VmRSS:, VmHWM:) in bytes."""
+  for line in pathlib.Path("/proc/self/status").read_text().splitlines():
+    if line.startswith(key):
+      return int(line.split()[1]) * 1024
+  raise KeyError(key)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.access("/proc/self/clear_refs", os.W_OK), reason="needs Linux's peak-RSS reset")
+def test_export_memory_estimate_holds_against_measured_peak(files, trained):
+  """What export() adds to the process's resident memory at its peak (VmHWM, reset just before
+  the call) lies within 2x of export.memory_bytes, at 2e6 and 8e6 steps. About a minute."""
+  from l2cds_jax import export, rundir
+  run = rundir.load_run(trained)
+  states = {"wedges_a": dataset.load(files["wedges_a"][1]).s}
+  export.export(run, states, 1000, "wedges_a")  # the first call's imports and set-up
+  for steps in (2_000_000, 8_000_000):
+    before = _status_bytes("VmRSS:")
+    pathlib.Path("/proc/self/clear_refs").write_text("5")  # VmHWM := VmRSS
+    out = export.export(run, states, steps, "wedges_a")
+    grown = _status_bytes("VmHWM:") - before
+    del out
+    estimated = export.memory_bytes(run.spec, len(states["wedges_a"]), steps)
+    assert estimated / 2 <= grown <= 2 * estimated, (steps, grown, estimated)

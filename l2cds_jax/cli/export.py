@@ -42,9 +42,8 @@ def run(args):
   if not 0 <= index < len(states[start]):
     raise UserError(f"--start {args.start!r}: index out of range (0..{len(states[start]) - 1})")
   member = rundir.member_index(trained, args.member)
-  spec = trained.spec
-  per_step = 4 * (spec.latent_dim + sum(spec.state_dims)) * 3  # rollout, decoded, and copies
-  resources.check((args.steps + 1) * per_step + sum(s.nbytes for s in states.values()),
+  n_states = sum(len(s) for s in states.values())
+  resources.check(export_lib.memory_bytes(trained.spec, n_states, args.steps) + sum(s.nbytes for s in states.values()),
                   f"export --steps {args.steps}", "ask for fewer --steps")
   with paths.atomic_path(args.out, force=args.force) as tmp:
     out = export_lib.export(trained, states, args.steps, start, index, member=member)
