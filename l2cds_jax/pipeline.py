@@ -567,6 +567,7 @@ def main(argv=None):
         raise UserError("--publish: a smoke run is a test of the pipeline, not a result to publish")
       run_experiment(args.experiment, args.workdir, scale=args.scale, force=args.force,
                      policies=policies, publish_results=args.publish)
+      sharding.finish()
   except UserError as e:
     sys.stderr.write(f"pipeline {args.experiment}: error: {e}\n")
     return 2

@@ -27,6 +27,9 @@ from jax.sharding import PartitionSpec as P
 from l2cds_jax.errors import UserError
 
 
+JOIN_TIMEOUT_S = 120  # how long a process waits for its peers to join (jax's default: 300)
+
+
 def initialize(coordinator=None, num_processes=None, process_id=None):
   """Joins a multi-process run (jax.distributed) before any other JAX work. With no
   arguments it does nothing unless a cluster environment jax detects by itself (SLURM, ...)
@@ -47,9 +50,19 @@ def initialize(coordinator=None, num_processes=None, process_id=None):
   jax.config.update("jax_cpu_collectives_implementation", "gloo")
   try:
     jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
-                               process_id=process_id)
+                               process_id=process_id, initialization_timeout=JOIN_TIMEOUT_S)
   except (RuntimeError, ValueError) as e:
     raise UserError(f"could not join the multi-process run at {coordinator}: {e}") from None
+
+
+def finish():
+  """Leaves a multi-process run in order once this process's work is done: every process waits
+  for the others' last writes, then all leave the coordination service together (without it,
+  one that reaches the service's shutdown barrier while another still writes ends in an abort).
+  A no-op in a single-process run."""
+  if jax.process_count() > 1:
+    barrier("finished")
+    jax.distributed.shutdown()
 
 
 def add_cli_flags(parser):

@@ -94,3 +94,21 @@ def test_initialize_checks_its_arguments():
     sharding.initialize("localhost:1", None, 0)
   with pytest.raises(UserError, match="process-id"):
     sharding.initialize("localhost:1", 2, 5)
+
+
+@pytest.mark.slow
+def test_two_process_cli_training_exits_0_in_both(tmp_path):
+  """`l2cds train` over two localhost processes (the wedges experiment's model, 300 steps): both
+  leave the coordination service in order (sharding.finish) and exit 0. Before, both aborted
+  (exit 134): process 0 gathered the final step alone after process 1 had left. About a minute."""
+  files = core_helpers.write_wedges(tmp_path)
+  port = _free_port()
+  argv = [sys.executable, "-m", "l2cds_jax.cli", "train", "--config", "wedges", "--workdir", str(tmp_path / "w"),
+          "--no-progress", *map(str, core_helpers.data_args(files)), "--config.train.steps=300",
+          "--config.train.checkpoint_every=100", "--coordinator", f"localhost:{port}", "--num-processes", "2"]
+  procs = [subprocess.Popen([*argv, "--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=_env()) for i in range(2)]
+  outs = [p.communicate(timeout=600) for p in procs]
+  for p, (_, err) in zip(procs, outs):
+    assert p.returncode == 0 and "DEADLINE_EXCEEDED" not in err, err[-3000:]
+  assert rundir.load_run(tmp_path / "w").step == 300

@@ -8,7 +8,7 @@ import importlib
 import sys
 import traceback
 
-from l2cds_jax import cache
+from l2cds_jax import cache, sharding
 from l2cds_jax import errors
 from l2cds_jax.errors import UserError
 
@@ -47,7 +47,10 @@ def main(argv=None):
     parser.error(f"unrecognized arguments: {' '.join(extra)}")
   try:
     with errors.sigterm_raises():
-      return args.func(args, extra) if getattr(args, "accepts_overrides", False) else args.func(args)
+      rc = args.func(args, extra) if getattr(args, "accepts_overrides", False) else args.func(args)
+      if rc == 0:
+        sharding.finish()
+      return rc
   except UserError as e:
     sys.stderr.write(f"l2cds {args.verb}: error: {e}\n")
     return 2

@@ -44,7 +44,7 @@ def run(args, extra):
   datasets = dataset.load_named(files, {n: config.state_dims[n] for n in config.systems}, "--data")
   state = train_lib.train(config, args.workdir, datasets, force=args.force, resume=args.resume,
                 progress=not args.no_progress)
+  step = int(np.asarray(sharding.to_host(state.step))[0])  # a collective: every process gathers
   if sharding.is_writer():
-    print(f"trained {len(config_lib.members(config))} member(s) to step "
-          f"{int(np.asarray(sharding.to_host(state.step))[0])} in {args.workdir}")
+    print(f"trained {len(config_lib.members(config))} member(s) to step {step} in {args.workdir}")
   return 0
