@@ -72,7 +72,9 @@ def load(path, expect_dim=None, require_finite=True, expect_system=None, min_row
   transitions that are of use to the caller (training needs two to fit a scaler)."""
   path = pathlib.Path(path)
   if not path.is_file():
-    raise UserError(f"{path}: {'a directory, not a' if path.is_dir() else 'no such'} dataset file")
+    kind = ("a directory, not a" if path.is_dir() else
+            "a broken or looping symbolic link, not a" if path.is_symlink() else "no such")
+    raise UserError(f"{path}: {kind} dataset file")
   try:
     with np.load(path, allow_pickle=False) as z:
       missing = [k for k in KEYS if k not in z.files]

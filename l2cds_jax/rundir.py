@@ -81,17 +81,23 @@ def read_metrics(workdir):
   path = pathlib.Path(workdir) / METRICS
   if not path.exists():
     return []
-  lines = path.read_text().splitlines()
+  try:
+    lines = path.read_text(encoding="utf-8").splitlines()
+  except UnicodeDecodeError as e:
+    raise UserError(f"{path}: not UTF-8 text (byte {e.start}); the file was damaged") from None
   out = []
   for i, line in enumerate(lines):
     if not line.strip():
       continue
     try:
-      out.append(json.loads(line))
+      entry = json.loads(line)
     except json.JSONDecodeError:
       if i == len(lines) - 1:
         break
       raise UserError(f"{path}: line {i + 1} is not JSON") from None
+    if not isinstance(entry, dict) or not isinstance(entry.get("step"), int) or isinstance(entry["step"], bool):
+      raise UserError(f"{path}: line {i + 1} has no integer \"step\" (the file was edited or damaged)")
+    out.append(entry)
   return out
 
 

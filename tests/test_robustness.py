@@ -711,3 +711,22 @@ def test_export_memory_estimate_holds_against_measured_peak(files, trained):
     del out
     estimated = export.memory_bytes(run.spec, len(states["wedges_a"]), steps)
     assert estimated / 2 <= grown <= 2 * estimated, (steps, grown, estimated)
+
+
+@pytest.mark.parametrize("line, needle", [('{"members": {}}', 'no integer "step"'), ('[1, 2]', 'no integer "step"'),
+                                          (b"\xff\xfe", "not UTF-8")])
+def test_a_damaged_metrics_log_refuses_resume_in_one_line(files, trained, tmp_path, refused, line, needle):
+  run = _copy(trained, tmp_path)
+  log = run / "metrics.jsonl"
+  good = log.read_bytes()
+  damage = line if isinstance(line, bytes) else line.encode()
+  log.write_bytes(damage + b"\n" + good)  # not the last line: no torn write
+  refused(["train", "--config", "wedges", "--workdir", run, "--no-progress", "--resume", *data_args(files),
+           *TINY, "--config.train.steps=20"], "metrics.jsonl", needle)
+
+
+def test_a_looping_symlink_as_data_is_named(files, tmp_path, refused):
+  loop = tmp_path / "loop.npz"
+  loop.symlink_to(loop)
+  refused(["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress", "--data",
+           f"wedges_a={loop}", "--data", f"wedges_b={files['wedges_b'][0]}", *TINY], "looping symbolic link")
