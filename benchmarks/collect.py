@@ -33,7 +33,7 @@ def action_noise(system):
 def time_mjx(system, episodes, steps, repeats):
   keys = jax.vmap(lambda e: jax.random.fold_in(jax.random.PRNGKey(0), e))(jnp.arange(episodes))
   # Every step recorded (no burn-in), no pushes and no resets: `steps` steps of each episode.
-  run = lambda: jax.block_until_ready(collect._run_chunk(
+  run = lambda: jax.block_until_ready(collect.run_chunk(
       keys, jnp.float32(action_noise(system)), jnp.float32(0.0), system=system,
       policy=system.controller, burn_in=0, horizon=steps, push_every=0, reset_on_fall=False))
   start = time.perf_counter()

@@ -94,7 +94,9 @@ def episode(system, policy, rng, *, burn_in, horizon, action_noise, push_every, 
 
 @functools.partial(jax.jit, static_argnames=("system", "policy", "burn_in", "horizon", "push_every",
                                              "noise_shape", "reset_on_fall", "max_resets"))
-def _run_chunk(keys, action_noise, push_scale, *, system, policy, **static):
+def run_chunk(keys, action_noise, push_scale, *, system, policy, **static):
+  """The episodes of `keys` (one per episode), vmapped and compiled once per shape and
+  protocol; collect() runs the chunks, benchmarks/collect.py times one."""
   run = functools.partial(episode, system, policy, action_noise=action_noise,
                           push_scale=push_scale, **static)
   return jax.vmap(run)(keys)
@@ -121,7 +123,7 @@ def collect(system, policy, plan: protocol.Protocol, chunk=CHUNK, policy_name="c
     keys = jax.vmap(lambda e: jax.random.fold_in(base, e))(jnp.asarray(ids))
     if placement is not None:
       keys = sharding.put(np.asarray(keys), placement)
-    s, s_next, phase, n_resets, ok = sharding.to_host(_run_chunk(
+    s, s_next, phase, n_resets, ok = sharding.to_host(run_chunk(
         keys, jnp.float32(p.action_noise), jnp.float32(p.push_scale), system=system,
         policy=policy, burn_in=p.burn_in, horizon=p.horizon, push_every=p.push_every,
         noise_shape=p.noise_shape, reset_on_fall=p.reset_on_fall, max_resets=p.max_resets))

@@ -281,7 +281,7 @@ class Member:
 SEED_RANGE = (0, 2 ** 32 - 1)  # jax.random.PRNGKey keeps 32 bits: 2^32 would act as 0
 
 
-def _number(key, value, *, integer=False, lo=None, hi=None):
+def check_number(key, value, *, integer=False, lo=None, hi=None):
   """value as an int/float, checked: the right type, finite, within [lo, hi]."""
   ok = isinstance(value, (int, float)) and not isinstance(value, bool)
   if integer:
@@ -295,7 +295,7 @@ def _number(key, value, *, integer=False, lo=None, hi=None):
   return value
 
 
-def _choice(key, value, choices):
+def check_choice(key, value, choices):
   if not isinstance(value, str) or value not in choices:
     raise UserError(f"config {key}: {value!r} is not one of {', '.join(choices)}")
   return value
@@ -318,7 +318,7 @@ def _weights(key, value, base=None):
     raise UserError(f"config {key}: needs a weight for each of {', '.join(required)}")
   out = dict(base or {k: 0.0 for k in OPTIONAL_TERMS})
   for k, v in value.items():
-    out[k] = _number(f"{key}.{k}", v, lo=0.0)
+    out[k] = check_number(f"{key}.{k}", v, lo=0.0)
   return out
 
 
@@ -333,8 +333,8 @@ def decoder_noise_scale(config):
 def members(config) -> list[Member]:
   """The runs a config asks for; one named "run" when `config.members` is empty."""
   base_w = _weights("loss.weights", config.loss.weights)
-  base_noise = _number("loss.noise", config.loss.noise, lo=0.0)
-  seed = _number("seed", config.seed, integer=True, lo=SEED_RANGE[0], hi=SEED_RANGE[1])
+  base_noise = check_number("loss.noise", config.loss.noise, lo=0.0)
+  seed = check_number("seed", config.seed, integer=True, lo=SEED_RANGE[0], hi=SEED_RANGE[1])
   raw = config.members
   if not isinstance(raw, (list, tuple)):
     raise UserError(f"config members: expected a list of dicts, got {raw!r}")
@@ -351,9 +351,9 @@ def members(config) -> list[Member]:
     name = m.get("name", f"member{i}")
     out.append(Member(
         name=name, group=m.get("group", name),
-        seed=_number(f"members[{i}].seed", m.get("seed", seed), integer=True, lo=SEED_RANGE[0], hi=SEED_RANGE[1]),
+        seed=check_number(f"members[{i}].seed", m.get("seed", seed), integer=True, lo=SEED_RANGE[0], hi=SEED_RANGE[1]),
         weights=_weights(f"members[{i}].weights", m.get("weights", {}), base=base_w),
-        noise=_number(f"members[{i}].noise", m.get("noise", base_noise), lo=0.0)))
+        noise=check_number(f"members[{i}].noise", m.get("noise", base_noise), lo=0.0)))
   names = [m.name for m in out]
   if len(set(names)) != len(names):
     raise UserError(f"config members: names must be unique, got {names}")
@@ -400,74 +400,74 @@ def validate(config):
       raise UserError(f"config systems: unknown system {name!r}; known systems: {', '.join(systems_lib.NAMES)}")
     if name not in state_dims:
       raise UserError(f"config state_dims: no state size for system {name!r}")
-    _number(f"state_dims.{name}", state_dims[name], integer=True, lo=1, hi=10_000)
+    check_number(f"state_dims.{name}", state_dims[name], integer=True, lo=1, hi=10_000)
   m = config.model
-  _number("model.latent_dim", m.latent_dim, integer=True, lo=1, hi=4096)
-  _choice("model.activation", m.activation, ACTIVATIONS)
+  check_number("model.latent_dim", m.latent_dim, integer=True, lo=1, hi=4096)
+  check_choice("model.activation", m.activation, ACTIVATIONS)
   for k in ("encoder_out", "decoder_out", "dynamics_out"):
-    _choice(f"model.{k}", m[k], SQUASHES)
+    check_choice(f"model.{k}", m[k], SQUASHES)
   if not isinstance(m.tempo, bool):
     raise UserError(f"config model.tempo: expected true/false, got {m.tempo!r}")
   if not isinstance(m.hidden, (tuple, list)) or not m.hidden:
     raise UserError(f"config model.hidden: expected a tuple of layer widths, got {m.hidden!r}")
   for i, h in enumerate(m.hidden):
-    _number(f"model.hidden[{i}]", h, integer=True, lo=1, hi=65_536)
+    check_number(f"model.hidden[{i}]", h, integer=True, lo=1, hi=65_536)
   t = config.train
-  _number("train.steps", t.steps, integer=True, lo=1, hi=10 ** 9)
-  _number("train.batch_size", t.batch_size, integer=True, lo=1, hi=2 ** 20)
-  _number("train.log_every", t.log_every, integer=True, lo=1, hi=10 ** 9)
-  _number("train.holdout_episodes", t.holdout_episodes, integer=True, lo=0, hi=10 ** 6)
+  check_number("train.steps", t.steps, integer=True, lo=1, hi=10 ** 9)
+  check_number("train.batch_size", t.batch_size, integer=True, lo=1, hi=2 ** 20)
+  check_number("train.log_every", t.log_every, integer=True, lo=1, hi=10 ** 9)
+  check_number("train.holdout_episodes", t.holdout_episodes, integer=True, lo=0, hi=10 ** 6)
   for k in ("checkpoint_every", "eval_every"):
-    if _number(f"train.{k}", t[k], integer=True, lo=1, hi=10 ** 9) % t.log_every:
+    if check_number(f"train.{k}", t[k], integer=True, lo=1, hi=10 ** 9) % t.log_every:
       raise UserError(f"config train.{k} ({t[k]}) must be a positive multiple of "
                       f"train.log_every ({t.log_every})")
-  if not _number("train.lr", t.lr, lo=0.0) > 0:
+  if not check_number("train.lr", t.lr, lo=0.0) > 0:
     raise UserError(f"config train.lr: must be > 0, got {t.lr}")
-  _choice("train.lr_schedule", t.lr_schedule, LR_SCHEDULES)
-  _choice("train.members_loop", t.members_loop, MEMBERS_LOOPS)
-  _number("train.lr_final", t.lr_final, lo=0.0, hi=1.0)
-  _number("train.decoder_lr_scale", t.decoder_lr_scale, lo=1e-6, hi=1e3)
+  check_choice("train.lr_schedule", t.lr_schedule, LR_SCHEDULES)
+  check_choice("train.members_loop", t.members_loop, MEMBERS_LOOPS)
+  check_number("train.lr_final", t.lr_final, lo=0.0, hi=1.0)
+  check_number("train.decoder_lr_scale", t.decoder_lr_scale, lo=1e-6, hi=1e3)
   loss = config.loss
-  _choice("loss.reduction", loss.reduction, REDUCTIONS)
+  check_choice("loss.reduction", loss.reduction, REDUCTIONS)
   scales = _mapping("loss.decoder_noise_scale", loss.get("decoder_noise_scale", {}))
   for name, factor in scales.items():
     if name not in systems:
       raise UserError(f"config loss.decoder_noise_scale: {name!r} is not one of the systems ({', '.join(systems)})")
-    _number(f"loss.decoder_noise_scale.{name}", factor, lo=0.0, hi=1e3)
+    check_number(f"loss.decoder_noise_scale.{name}", factor, lo=0.0, hi=1e3)
   for k in ("dynamics_start", "dynamics_ramp"):
-    _number(f"loss.{k}", loss[k], integer=True, lo=0, hi=10 ** 9)
-  _number("loss.nn_block", loss.nn_block, integer=True, lo=1, hi=2 ** 20)
-  _number("loss.speed_target", loss.speed_target, lo=0.0)
-  if not 0.0 <= _number("loss.nn_trim", loss.nn_trim) < 1.0:
+    check_number(f"loss.{k}", loss[k], integer=True, lo=0, hi=10 ** 9)
+  check_number("loss.nn_block", loss.nn_block, integer=True, lo=1, hi=2 ** 20)
+  check_number("loss.speed_target", loss.speed_target, lo=0.0)
+  if not 0.0 <= check_number("loss.nn_trim", loss.nn_trim) < 1.0:
     raise UserError(f"config loss.nn_trim: must be in [0, 1), got {loss.nn_trim}")
-  factor = _number("loss.nn_trim_factor", loss.nn_trim_factor, lo=0.0)
+  factor = check_number("loss.nn_trim_factor", loss.nn_trim_factor, lo=0.0)
   if 0.0 < factor < 1.0:
     raise UserError(f"config loss.nn_trim_factor: must be 0 (off) or >= 1 (a factor on the median "
                     f"distance), got {factor}")
-  start = _number("loss.nn_trim_start", loss.nn_trim_start, integer=True, lo=0, hi=10 ** 9)
+  start = check_number("loss.nn_trim_start", loss.nn_trim_start, integer=True, lo=0, hi=10 ** 9)
   if start and not (factor or loss.nn_trim):
     raise UserError(f"config loss.nn_trim_start ({loss.nn_trim_start}): it starts a trim, but neither "
                     "loss.nn_trim nor loss.nn_trim_factor is set")
   if factor > 0 and loss.nn_trim > 0:
     raise UserError(f"config loss: nn_trim ({loss.nn_trim}) and nn_trim_factor ({factor}) are two "
                     "ways to leave rows out of the NN term; set one")
-  _choice("loss.match", loss.match, MATCHES)
-  _number("loss.match_blur", loss.match_blur, lo=1e-3, hi=1e3)
-  _number("loss.match_points", loss.match_points, integer=True, lo=0, hi=2 ** 20)
-  _number("loss.match_iterations", loss.match_iterations, integer=True, lo=1, hi=10 ** 6)
+  check_choice("loss.match", loss.match, MATCHES)
+  check_number("loss.match_blur", loss.match_blur, lo=1e-3, hi=1e3)
+  check_number("loss.match_points", loss.match_points, integer=True, lo=0, hi=2 ** 20)
+  check_number("loss.match_iterations", loss.match_iterations, integer=True, lo=1, hi=10 ** 6)
   if not isinstance(loss.speed_with_dynamics, bool):
     raise UserError(f"config loss.speed_with_dynamics: must be true or false, got {loss.speed_with_dynamics!r}")
   if "data" in config:
     d = config.data
     for k in ("train_episodes", "horizon", "test_episodes"):
-      _number(f"data.{k}", d[k], integer=True, lo=1, hi=10 ** 7)
+      check_number(f"data.{k}", d[k], integer=True, lo=1, hi=10 ** 7)
     for k in ("burn_in", "push_every", "seed_stride"):
-      _number(f"data.{k}", d[k], integer=True, lo=0, hi=10 ** 7)
+      check_number(f"data.{k}", d[k], integer=True, lo=0, hi=10 ** 7)
     for k in ("train_seed", "test_seed"):
-      _number(f"data.{k}", d[k], integer=True, lo=SEED_RANGE[0],
+      check_number(f"data.{k}", d[k], integer=True, lo=SEED_RANGE[0],
               hi=SEED_RANGE[1] - d.seed_stride * len(systems))
   if "outputs" in config and "video_frames" in config.outputs:
-    _number("outputs.video_frames", config.outputs.video_frames, integer=True, lo=1, hi=10 ** 6)
+    check_number("outputs.video_frames", config.outputs.video_frames, integer=True, lo=1, hi=10 ** 6)
   for mem in members(config):
     if mem.weights["pv"] > 0 and m.latent_dim % 2:
       raise UserError(f"config model.latent_dim={m.latent_dim} is odd, but the PV loss (member "

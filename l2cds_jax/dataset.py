@@ -11,6 +11,7 @@ An npz file with
 """
 
 import dataclasses
+import hashlib
 import json
 import pathlib
 
@@ -56,6 +57,14 @@ def save(path, data: Dataset, force=False):
           state_names=np.asarray(data.state_names, dtype=str),
           meta=np.asarray(json.dumps(data.meta, sort_keys=True)),
       )
+
+
+def fingerprint(data):
+  """A hash of a dataset's transitions (s, s_next): what a run records of the data it trained on."""
+  h = hashlib.sha1()
+  h.update(np.ascontiguousarray(data.s).tobytes())
+  h.update(np.ascontiguousarray(data.s_next).tobytes())
+  return h.hexdigest()
 
 
 def _refuse_raw_members(path, arrays):

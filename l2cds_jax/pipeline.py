@@ -262,7 +262,7 @@ def _trained_on(model_dir, datasets):
     saved = rundir.read_json(model_dir / "model.json", "the run's model description").get("data", {})
   except (UserError, AttributeError):
     return False
-  return all(saved.get(n) == train._fingerprint(d) for n, d in datasets.items())
+  return all(saved.get(n) == dataset.fingerprint(d) for n, d in datasets.items())
 
 
 def stage_evaluate(config, files, run, data, plan):

@@ -4,7 +4,6 @@ The `l2cds train` command is cli/train.py.
 """
 
 import contextlib
-import hashlib
 import json
 import pathlib
 import time
@@ -24,13 +23,6 @@ from l2cds_jax.errors import UserError
 
 # ---------------------------------------------------------------------------------------------
 # Data and the run directory
-
-
-def _fingerprint(data):
-  h = hashlib.sha1()
-  h.update(np.ascontiguousarray(data.s).tobytes())
-  h.update(np.ascontiguousarray(data.s_next).tobytes())
-  return h.hexdigest()
 
 
 @jax.jit
@@ -176,7 +168,7 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   """train(), in a checked run directory that this process holds."""
   writer = sharding.is_writer()
   sharding.barrier("prepare")
-  prints = {name: _fingerprint(datasets[name]) for name in spec.systems}
+  prints = {name: dataset.fingerprint(datasets[name]) for name in spec.systems}
   split = {n: split_holdout(datasets[n], int(config.train.holdout_episodes)) for n in spec.systems}
   held = {n: split[n][1] for n in spec.systems}
   datasets = {n: split[n][0] for n in spec.systems}

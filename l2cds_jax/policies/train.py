@@ -165,7 +165,7 @@ def train_stage(cfg, out_dir, log=print):
 def validate(cfg):
   """Refuses a PPO config that brax cannot train, in one line naming the key: every value
   typed and in range, and the batch arithmetic brax asserts (checked before any work)."""
-  num, choice = config_lib._number, config_lib._choice
+  num, choice = config_lib.check_number, config_lib.check_choice
 
   def get(key):
     if key not in cfg:
