@@ -17,6 +17,11 @@ hosts form the mesh and every process runs the same program; process 0 writes th
 """
 
 import os
+import select
+import signal
+import sys
+import threading
+import time
 
 import jax
 import numpy as np
@@ -28,6 +33,46 @@ from l2cds_jax.errors import UserError
 
 
 JOIN_TIMEOUT_S = 120  # how long a process waits for its peers to join (jax's default: 300)
+_JOIN_SIGNALS = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
+
+
+def _join_watched(join, what):
+  """Runs join(), jax's rendezvous, which blocks in C++ (where Python's signal handlers never
+  run) and aborts the process with a stack dump when its peers do not come. A watcher thread
+  ends the process instead with one line: exit 128 + the signal's number on SIGINT, SIGTERM or
+  SIGHUP (Python's C-level handler writes each signal's number to a wakeup pipe, from whatever
+  thread takes it), exit 2 after JOIN_TIMEOUT_S. Nothing is written before the join."""
+  read_end, write_end = os.pipe()
+  os.set_blocking(write_end, False)
+  try:
+    previous = signal.set_wakeup_fd(write_end)
+  except ValueError:  # not the main thread
+    os.close(read_end), os.close(write_end)
+    return join()
+  done = threading.Event()
+  deadline = time.monotonic() + JOIN_TIMEOUT_S
+
+  def watch():
+    while not done.is_set():
+      ready, _, _ = select.select([read_end], [], [], 0.5)
+      came = [s for s in os.read(read_end, 64) if s in _JOIN_SIGNALS] if ready else []
+      if came and not done.is_set():
+        sys.stderr.write(f"l2cds: interrupted while waiting for {what}\n")
+        os._exit(128 + came[0])
+      if time.monotonic() > deadline and not done.is_set():
+        sys.stderr.write(f"l2cds: error: {what}: not every process joined within {JOIN_TIMEOUT_S} s "
+                         "(start the same command with each --process-id)\n")
+        os._exit(2)
+
+  watcher = threading.Thread(target=watch, daemon=True)
+  watcher.start()
+  try:
+    return join()
+  finally:
+    done.set()
+    watcher.join()
+    signal.set_wakeup_fd(previous)
+    os.close(read_end), os.close(write_end)
 
 
 def initialize(coordinator=None, num_processes=None, process_id=None):
@@ -49,8 +94,10 @@ def initialize(coordinator=None, num_processes=None, process_id=None):
     return
   jax.config.update("jax_cpu_collectives_implementation", "gloo")
   try:
-    jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
-                               process_id=process_id, initialization_timeout=JOIN_TIMEOUT_S)
+    # jax's own limit lies past the watcher's, which ends the wait with one line first.
+    _join_watched(lambda: jax.distributed.initialize(
+        coordinator_address=coordinator, num_processes=num_processes, process_id=process_id,
+        initialization_timeout=JOIN_TIMEOUT_S + 30), f"the multi-process run at {coordinator}")
   except (RuntimeError, ValueError) as e:
     raise UserError(f"could not join the multi-process run at {coordinator}: {e}") from None
 

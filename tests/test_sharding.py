@@ -4,9 +4,11 @@ batch split over them, and a 2-process run on localhost (gloo) all end where one
 import json
 import os
 import pathlib
+import signal
 import socket
 import subprocess
 import sys
+import time
 
 import jax
 import numpy as np
@@ -112,3 +114,21 @@ def test_two_process_cli_training_exits_0_in_both(tmp_path):
   for p, (_, err) in zip(procs, outs):
     assert p.returncode == 0 and "DEADLINE_EXCEEDED" not in err, err[-3000:]
   assert rundir.load_run(tmp_path / "w").step == 300
+
+
+@pytest.mark.slow
+def test_a_process_waiting_for_a_missing_peer_honours_sigterm(tmp_path):
+  """`l2cds collect` told to join two processes, the other never started: jax's rendezvous
+  blocks in C++, yet SIGTERM ends it within seconds with one line and exit 143 (before, it was
+  ignored for 5 minutes and the wait ended in an abort)."""
+  argv = [sys.executable, "-m", "l2cds_jax.cli", "collect", "--system", "wedges_a", "--episodes", "2",
+          "--out", str(tmp_path / "c.npz"), "--coordinator", f"localhost:{_free_port()}", "--num-processes", "2",
+          "--process-id", "0"]
+  proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+  time.sleep(15)  # imports, then the wait
+  proc.send_signal(signal.SIGTERM)
+  _, err = proc.communicate(timeout=20)
+  assert proc.returncode == 128 + signal.SIGTERM, err
+  assert err.strip().splitlines() == ["l2cds: interrupted while waiting for the multi-process run at "
+                                      f"{argv[argv.index('--coordinator') + 1]}"], err
+  assert not (tmp_path / "c.npz").exists()
