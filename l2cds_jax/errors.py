@@ -37,21 +37,29 @@ def exit_code(interrupt):
 
 
 @contextlib.contextmanager
+def _handling(signals, handler):
+  """While the body runs, `handler` handles `signals`; the previous handlers come back after.
+  Yields whether it took them (signals can be set from the main thread only)."""
+  try:
+    previous = {s: signal.signal(s, handler) for s in signals}
+  except ValueError:  # not the main thread: leave signals as they are
+    yield False
+    return
+  try:
+    yield True
+  finally:
+    for s, h in previous.items():
+      signal.signal(s, h)
+
+
+@contextlib.contextmanager
 def sigterm_raises():
   """While the body runs, SIGTERM and SIGHUP raise Interrupted (SIGINT raises KeyboardInterrupt
   already)."""
   def handler(signum, frame):
     raise Interrupted(signum)
-  try:
-    previous = {s: signal.signal(s, handler) for s in RAISED_SIGNALS}
-  except ValueError:  # not the main thread: leave signals as they are
+  with _handling(RAISED_SIGNALS, handler):
     yield
-    return
-  try:
-    yield
-  finally:
-    for s, h in previous.items():
-      signal.signal(s, h)
 
 
 _pending = []  # signals that arrived while deferred_signals held them
@@ -67,18 +75,9 @@ def deferred_signals():
     if _pending:
       raise Interrupted(signum) if signum != signal.SIGINT else KeyboardInterrupt
     _pending.append(signum)
-  watched = (signal.SIGINT, *RAISED_SIGNALS)
-  try:
-    previous = {s: signal.signal(s, handler) for s in watched}
-  except ValueError:  # not the main thread: leave signals as they are
-    yield
-    return
   _pending.clear()
-  try:
+  with _handling((signal.SIGINT, *RAISED_SIGNALS), handler):
     yield
-  finally:
-    for s, h in previous.items():
-      signal.signal(s, h)
   raise_if_signalled()
 
 

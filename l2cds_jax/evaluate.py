@@ -17,7 +17,7 @@ import numpy as np
 from l2cds_jax import rundir
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
-from l2cds_jax.metrics import KNN_K, knn_accuracy, msnn, subsample
+from l2cds_jax.metrics import KNN_K, knn_accuracy, knn_defined, msnn, subsample
 
 
 def all_paths(systems):
@@ -61,7 +61,7 @@ def evaluate(run, tests, n=1000, references=None):
   enc = jax.jit(lambda params, s, name: model_lib.encode(spec, params, name, run.scalers[name].scale(s)),
                 static_argnums=2)
   per_member, overlap = {}, {}
-  knn_defined = min(len(v) for v in tests.values()) > KNN_K
+  overlap_defined = knn_defined([len(v) for v in tests.values()])
   for i, m in enumerate(run.members):
     params = rundir.member_params(run, i)
     for path in all_paths(spec.systems):
@@ -72,7 +72,7 @@ def evaluate(run, tests, n=1000, references=None):
                         f"non-finite values along {path_key(path)} (first: row {bad[0]} of the "
                         f"subsample); they lie far outside the data the model was trained on")
       per_member.setdefault(path_key(path), {})[m.name] = msnn(tests[path[-1]], recon)
-    if knn_defined:
+    if overlap_defined:
       overlap[m.name] = knn_accuracy([np.asarray(enc(params, tests[s], s)) for s in spec.systems], k=KNN_K)
 
   def with_floor(key, st):
@@ -85,7 +85,7 @@ def evaluate(run, tests, n=1000, references=None):
          "paths": {}, "groups": {},
          "latent_overlap": {**_stats(list(overlap.values())), "members": overlap, "k": KNN_K,
                             "chance": 1.0 / len(spec.systems)}}
-  if not knn_defined:  # each code's votes would have to include other systems': below chance
+  if not overlap_defined:  # each code's votes would have to include other systems': below chance
     out["latent_overlap"]["undefined"] = (f"fewer than {KNN_K + 1} test states of a system "
                                           f"({', '.join(f'{k}: {len(v)}' for k, v in tests.items())})")
   for key, vals in per_member.items():

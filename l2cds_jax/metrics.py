@@ -49,6 +49,12 @@ def subsample(s, n, seed=0):
 KNN_K = 5  # neighbours of the latent classifier
 
 
+def knn_defined(sizes, k=KNN_K):
+  """Whether knn_accuracy is defined for systems of these sizes: with k or fewer codes of its own
+  system left, a code's k votes must include other systems', below chance by construction."""
+  return k >= 1 and min(sizes) > k
+
+
 def knn_accuracy(codes, k=KNN_K, block=1024):
   """Leave-one-out k-NN accuracy of telling the systems apart from their codes.
 
@@ -60,9 +66,7 @@ def knn_accuracy(codes, k=KNN_K, block=1024):
   if len(codes) < 2:
     raise ValueError("knn_accuracy needs codes of at least two systems")
   n = min(len(c) for c in codes)
-  if k < 1 or n <= k:
-    # With k or fewer codes of its own system left, a code's k votes must include other systems':
-    # the accuracy would fall below chance by construction.
+  if not knn_defined([n], k):
     raise ValueError(f"knn_accuracy needs k >= 1 and more than k codes per system (n={n}, k={k})")
   x = np.concatenate([subsample(np.asarray(c, np.float64), n) for c in codes])
   labels = np.repeat(np.arange(len(codes)), n)

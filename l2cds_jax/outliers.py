@@ -234,15 +234,15 @@ class Reference:
   def _scores(self, system, z, member, quantile, calibration, source, factor):
     """`scores` of every code, finite or not."""
     _, threshold = self.calibrated(system, member, quantile, calibration, source, factor)
-    if calibration in ("neighbour", "combined"):
-      dist, index = metrics.nearest(z, self.codes[source][member])
-      if calibration == "combined":
-        novelty = np.asarray(dist, np.float64) / threshold["novelty"]
-        if "neighbour" not in threshold:
-          return novelty
-        return np.maximum(novelty, self.pair_distances(source, system, member)[index] / threshold["neighbour"])
+    if calibration in ("target", "pair"):
+      return metrics.min_dists(z, self.codes[system][member]) / threshold
+    dist, index = metrics.nearest(z, self.codes[source][member])
+    if calibration == "neighbour":
       return self.pair_distances(source, system, member)[index] / threshold
-    return metrics.min_dists(z, self.codes[system][member]) / threshold
+    score = dist / threshold["novelty"]  # combined: novelty, and where source is not system, neighbour
+    if "neighbour" in threshold:
+      score = np.maximum(score, self.pair_distances(source, system, member)[index] / threshold["neighbour"])
+    return score
 
 
 def read(run):

@@ -500,23 +500,28 @@ def _claim(workdir, force):
 
 
 def _stages(config, files, policies, manifest):
-  def record(*ahead):
-    """What appeared since, or with `ahead`, what a stage is about to write."""
+  def record():
+    """What appeared in the workdir since."""
     if manifest is not None:
-      manifest.expect(*ahead) if ahead else manifest.record()
+      manifest.record()
+
+  def expect(*entries):
+    """What a stage is about to write (a kill -9 during it leaves them the pipeline's)."""
+    if manifest is not None:
+      manifest.expect(*entries)
 
   start = time.time()
-  record(files.data(config.systems[0], "train"))
+  expect(files.data(config.systems[0], "train"))
   data = stage_data(config, files, policies)
   record()
-  record(files.model)
+  expect(files.model)
   model_dir, retrained = stage_train(config, files, data)
   record()
   if not sharding.is_writer():  # the other processes' share ends with training
     return None, None
   run = rundir.load_run(model_dir)
   outputs = stage_outputs(config, files)
-  record(*(f for stage in outputs.values() for f in stage), files.summary)
+  expect(*(f for stage in outputs.values() for f in stage), files.summary)
   plan = Plan(outputs, retrained)
   evaluation = stage_evaluate(config, files, run, data, plan)
   result = None

@@ -51,7 +51,7 @@ def _holdout_monitor(spec, scalers, held):
   """A function of the stacked params giving, per member, the k-NN accuracy of telling the
   systems apart from the codes of their held-out states (None when any system has none, or no
   more than the classifier's k)."""
-  if any(h is None or len(h) <= metrics_lib.KNN_K for h in held.values()):
+  if any(h is None for h in held.values()) or not metrics_lib.knn_defined([len(h) for h in held.values()]):
     return None
   encode = outliers.member_encoder(spec, {n: scalers[n].scale(held[n].s) for n in spec.systems})
 
@@ -67,12 +67,9 @@ def _on_chunk(step):
 
 
 def _parameter_count(spec):
-  """The parameters of one member: an encoder and a decoder per system, and F (dense layers)."""
-  def mlp(d_in, d_out):
-    widths = (d_in, *spec.hidden, d_out)
-    return sum((a + 1) * b for a, b in zip(widths[:-1], widths[1:]))
-  latent = spec.latent_dim
-  return sum(mlp(d, latent) + mlp(latent, d) for d in spec.state_dims) + mlp(latent, latent)
+  """The parameters of one member, from the shapes model.init would give (nothing allocated)."""
+  shapes = jax.eval_shape(lambda key: model_lib.init(spec, key), jax.random.PRNGKey(0))
+  return sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(shapes))
 
 
 def _check_memory(config, spec, n_members, datasets):
