@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import losses, train_step
+from l2cds_jax import losses, run_config, train_step
 from timing import chunk_runner, round_robin, warm
 
 SIZES = {"walker2d": 17, "ostrich2d": 21}
@@ -210,8 +210,8 @@ def main(argv=None):
   lone = [jax_runner(data, args.batch, args.steps, (s,)) for s in seeds]
   runners["sequential"] = lambda: [go() for go in lone]
   runners["vmapped"] = jax_runner(data, args.batch, args.steps, seeds)
-  defaults = config_lib.base_config().loss
-  for kind in config_lib.MATCHES:
+  defaults = run_config.LossConfig()
+  for kind in run_config.MATCHES:
     runners[f"step_{kind}"] = jax_runner(data, args.batch, args.steps, (0,), match=kind)
     runners[f"term_{kind}"] = term_runner(functools.partial(
         losses.match_loss, kind=kind, blur=defaults.match_blur, points=defaults.match_points), args.batch)
@@ -252,7 +252,7 @@ def main(argv=None):
         f"{args.seeds} lone runs in sequence: {1e3 * t['sequential'] / args.steps:.0f} ms/step "
         f"-> vmapped/sequential speed-up {t['sequential'] / t['vmapped']:.2f}x")
   print(f"NN term alone (value and gradient, {args.batch} codes per system): {1e3 * t['term_nn']:.1f} ms")
-  for kind in config_lib.MATCHES:
+  for kind in run_config.MATCHES:
     extra = t[f"step_{kind}"] / args.steps - t["jax"] / args.steps
     print(f"match term {kind} (loss.match_points {defaults.match_points}, blur {defaults.match_blur}): "
           f"alone {1e3 * t[f'term_{kind}']:.1f} ms = {t[f'term_{kind}'] / t['term_nn']:.2f}x the NN term's; "

@@ -10,10 +10,10 @@ policy, recorded through its falls (`l2cds collect --policy reference --record-f
 are falling or fallen. A contaminated training set is the clean one (DIR/walker2d_train.npz) with
 `--fraction` of its episodes, chosen at random, replaced by outside episodes; its size and the
 ostrich's data are unchanged. Every variant trains the recipe of recipe_search's
-`original_warmup` (experiments/walker_ostrich.py at --steps, FD/PV from half way) and is scored
-on clean `--split` states (the cross paths, their floors and R, as recipe_search scores) and on
-a mixed set: those clean walker states plus outside states from another seed, `--fraction` of
-the mix. A walker state is flagged when its outlier score in the ostrich is above 1, under
+`original_warmup` (RECIPE: experiments/walker_ostrich.py at --steps, FD/PV from step 4,000) and
+is scored on clean `--split` states (the cross paths, their floors and R, by variants.score) and
+on a mixed set: those clean walker states plus outside states from another seed, `--fraction`
+of the mix. A walker state is flagged when its outlier score in the ostrich is above 1, under
 each calibration of outliers.py ("combined", the default: new to the walker, farther from its
 own codes than all of its held-out codes, or "neighbour" at 3 × the median; "target": farther from the ostrich's codes than 99 % of the
 ostrich's own held-out codes; "pair": farther than 1 − nn_trim of the walker's training codes,
@@ -38,14 +38,15 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-import recipe_search  # noqa: E402  (the sibling script: its recipe, data splits and scores)
-
-from l2cds_jax import cache, collect, correspond, dataset, outliers, paths, protocol, rundir, systems, train  # noqa: E402
-from l2cds_jax import config as config_lib  # noqa: E402
+from l2cds_jax import cache, collect, correspond, dataset, outliers, paths, protocol, rundir, systems, train
+from l2cds_jax import config as config_lib
+from l2cds_jax import variants
 
 SOURCE, TARGET = "walker2d", "ostrich2d"
-RECIPE = "original_warmup"
+# recipe_search's `original_warmup`, as these runs trained it: the original code's reductions
+# and speed term, FD/PV from step 4,000, the paper's σ.
+RECIPE = {"loss.reduction": "original", "loss.weights.speed": 1.0, "loss.dynamics_start": 4000,
+          "loss.noise": config_lib.load_module("walker_ostrich").PAPER_NOISE}
 # name: (contaminated, {loss key: value}).
 VARIANTS = {"clean": (False, {}), "plain": (True, {}), "trim0.1": (True, {"nn_trim": 0.1}),
             "trim0.2": (True, {"nn_trim": 0.2}), "median3": (True, {"nn_trim_factor": 3.0}),
@@ -61,7 +62,7 @@ def robust_term(s):
   return words + (f", from step {s['nn_trim_start']}" if s.get("nn_trim_start", 0) > 0 else "")
 
 # Seeds of the outside states: training, and the mixed sets' (validation, test); none is a seed
-# of the clean splits (recipe_search.SPLITS).
+# of the clean splits (variants.SPLITS).
 OUTSIDE_SEEDS = {"train": 5000, "val": 5001, "test": 5002}
 MEDIAN_FACTORS = (3, 4, 5, 6, 7, 8, 10)  # the pair thresholds at C × the median that flag_scores tries
 
@@ -189,7 +190,7 @@ def main(argv=None):
   if not 0 < args.fraction < 1:
     p.error(f"--fraction must lie in (0, 1), got {args.fraction}")
   cache.enable()
-  recipe_search.collect_missing(args.data, (SOURCE, TARGET))
+  variants.collect_missing(args.data, (SOURCE, TARGET))
   clean = {n: dataset.load(args.data / f"{n}_train.npz", expect_system=n) for n in (SOURCE, TARGET)}
   outside = {}
   for split, seed in OUTSIDE_SEEDS.items():
@@ -198,7 +199,7 @@ def main(argv=None):
       # Training: the episodes to replace, and some spare (collection drops an episode that
       # diverges); the mixed sets: as many episodes as a clean split has.
       episodes = (int(round(args.fraction * len(np.unique(clean[SOURCE].episode)))) + 10 if split == "train"
-                  else recipe_search.SPLITS[split].episodes)
+                  else variants.SPLITS[split].episodes)
       path.parent.mkdir(parents=True, exist_ok=True)
       dataset.save(path, outside_states(SOURCE, episodes, seed))
     outside[split] = dataset.load(path, expect_system=SOURCE)
@@ -211,30 +212,29 @@ def main(argv=None):
   for name in args.variants:
     contaminated, robust = VARIANTS[name]
     loss = {"nn_trim": 0.0, "nn_trim_factor": 0.0, "nn_trim_start": 0, **robust}
-    config = recipe_search.variant_config(RECIPE, args.steps, args.batch)
     if loss["nn_trim_start"] == "dynamics":  # with the recipe's FD/PV, once the codes have met
-      loss["nn_trim_start"] = int(config.loss.dynamics_start)
+      loss["nn_trim_start"] = RECIPE["loss.dynamics_start"]
+    config = variants.variant_config({**RECIPE, **{f"loss.{k}": v for k, v in loss.items()}},
+                                     args.steps, args.batch)
     run_dir = args.out / name
     done = run_dir / f"score_{args.split}.json"
     if done.exists():
       print(f"{name}: scored already on {args.split}", flush=True)
     elif not (run_dir / "trained.txt").exists():
-      config.loss.update(loss)
-      config_lib.validate(config)
       data = {SOURCE: dirty if contaminated else clean[SOURCE], TARGET: clean[TARGET]}
       start = time.time()
       train.train(config, run_dir, data, force=True, progress=False)
       paths.write_text(run_dir / "trained.txt", f"{(time.time() - start) / 60:.2f} min\n")
     if not done.exists():
       result = {"variant": name, "contaminated": contaminated, **loss, "fraction": args.fraction,
-                **recipe_search.score(run_dir, args.data, args.split)}
+                **variants.score(run_dir, args.data, args.split)}
       paths.write_text(done, json.dumps(result, indent=1))
       print(f"{name}: {json.dumps({k: result[k] for k in ('ratio', 'R', 'knn')})}", flush=True)
     # The flags are cheap (1,111 codes): scored again on every call, both calibrations.
     flags = flag_scores(run_dir, test_clean, test_outside)
     paths.write_text(run_dir / f"flags_{args.split}.json", json.dumps(flags, indent=1))
     print(f"{name} flags: {json.dumps(flags)}", flush=True)
-  recipe_search.emit_table(table(args.out, args.split), args.table_out)
+  variants.emit_table(table(args.out, args.split), args.table_out)
   return 0
 
 

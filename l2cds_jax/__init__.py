@@ -2,6 +2,11 @@
 
 import os
 
+# The package's only import-time side effects: two environment defaults, each read once by a
+# library when it is first loaded (MuJoCo, XLA), which the modules here import at their top;
+# set any later, they would come too late. Each is a default: a value the user set is kept
+# (an unknown MUJOCO_GL excepted, below).
+
 # MuJoCo picks its GL backend when first imported: offscreen EGL unless the user chose one.
 # A value MuJoCo does not know would make its import (and so every verb, --help too) fail:
 # it is set aside here, and rendering, the only user of GL, refuses it when it runs (render.py).
@@ -16,6 +21,8 @@ if os.environ["MUJOCO_GL"].lower().strip() not in GL_CHOICES:
 # lines per load on this CPU (XLA's AOT loader flags its own tuning pseudo-features such as
 # +prefer-no-gather as missing from the host). They are harmless and drown every other line, so
 # XLA's C++ logging is quiet unless the user asks for it; Python exceptions are unaffected.
+# jaxlib reads the level once, when it is first imported (cache.enable() is too late): set here,
+# it holds for every entry point (the CLI, the pipeline, benchmarks, tests) before any imports jax.
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 __version__ = "0.1.0"

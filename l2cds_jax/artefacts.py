@@ -29,6 +29,16 @@ LAYOUT = {
     "summary": "summary.txt",
     "ablation": "ablation.md",
 }
+DATA_DIR = "data"  # the datasets: data/SYSTEM_SPLIT.npz
+# The per-pair arrays: PREFIX + "src_dst" + suffix, at the top of the workdir.
+PHASE_OFFSETS, PERTURBATION = "phase_offsets_", "perturbation_"
+
+
+def names_an_entry(name):
+  """Whether `name`, a top-level entry of a workdir, is one that Files names (so a workdir made
+  before the pipeline kept a manifest can be adopted)."""
+  tops = {relative.split("/")[0] for relative in LAYOUT.values()} | {DATA_DIR}
+  return name in tops or name.startswith((PHASE_OFFSETS, PERTURBATION))
 
 
 class Files:
@@ -41,15 +51,15 @@ class Files:
       setattr(self, name, self.root / relative)
 
   def data(self, system, split):
-    return self.root / "data" / f"{system}_{split}.npz"
+    return self.root / DATA_DIR / f"{system}_{split}.npz"
 
   def phase_offsets(self, key):
     """Member 0's phase offsets of the ordered pair `key` ("src>dst")."""
-    return self.root / f"phase_offsets_{key.replace('>', '_')}.npy"
+    return self.root / f"{PHASE_OFFSETS}{key.replace('>', '_')}.npy"
 
   def perturbation(self, key):
     """Member 0's appendix-B regression points (x, y) of the pair `key`."""
-    return self.root / f"perturbation_{key.replace('>', '_')}.npz"
+    return self.root / f"{PERTURBATION}{key.replace('>', '_')}.npz"
 
   def analysis_outputs(self, keys):
     """The analysis stage's outputs, for the ordered pairs `keys`."""

@@ -80,6 +80,25 @@ def load(path, expect_dim=None, require_finite=True, expect_system=None, min_row
   expect_system: the system the file must say it holds (meta "system"); min_rows: the fewest
   transitions that are of use to the caller (training needs two to fit a scaler)."""
   path = pathlib.Path(path)
+  arrays = _read_arrays(path)
+  _check_dtypes(path, arrays)
+  names = _check_shapes(path, arrays, expect_dim, min_rows)
+  with np.errstate(over="ignore"):
+    s, s_next = arrays["s"].astype(np.float32), arrays["s_next"].astype(np.float32)
+  if require_finite:
+    _refuse_non_finite(path, s, s_next)
+  meta = _read_meta(path, arrays["meta"])
+  _check_phase(path, arrays["phase"], meta)
+  if expect_system is not None:
+    _check_system(path, meta, expect_system)
+  return Dataset(
+      s=s, s_next=s_next,
+      phase=arrays["phase"].astype(np.int32), episode=arrays["episode"].astype(np.int32),
+      state_names=names, meta=meta)
+
+
+def _read_arrays(path):
+  """{key: array} of every key of the format, or a UserError saying why the file is not one."""
   if not path.is_file():
     kind = ("a directory, not a" if path.is_dir() else
             "a broken or looping symbolic link, not a" if path.is_symlink() else "no such")
@@ -95,7 +114,11 @@ def load(path, expect_dim=None, require_finite=True, expect_system=None, min_row
     raise
   except Exception as e:  # a truncated or foreign file
     raise UserError(f"{path}: not a readable npz file ({type(e).__name__}: {e})") from None
+  return arrays
 
+
+def _check_dtypes(path, arrays):
+  """States are real numbers, clocks integers, names and meta strings."""
   for k in ("s", "s_next"):
     if arrays[k].dtype.kind not in "fiu":
       raise UserError(f"{path}: key '{k}' must hold real numbers, got dtype {arrays[k].dtype}")
@@ -104,6 +127,10 @@ def load(path, expect_dim=None, require_finite=True, expect_system=None, min_row
       raise UserError(f"{path}: key '{k}' must hold integers, got dtype {arrays[k].dtype}")
   if arrays["state_names"].dtype.kind not in "US" or arrays["meta"].dtype.kind not in "US" or arrays["meta"].ndim:
     raise UserError(f"{path}: keys 'state_names' and 'meta' must hold strings (meta: one JSON string)")
+
+
+def _check_shapes(path, arrays, expect_dim, min_rows):
+  """Every key agrees on N and d (and d on `expect_dim`); returns the state names."""
   s, s_next = arrays["s"], arrays["s_next"]
   if s.ndim != 2:
     raise UserError(f"{path}: key 's' must have shape (N, d), got {s.shape}")
@@ -113,7 +140,6 @@ def load(path, expect_dim=None, require_finite=True, expect_system=None, min_row
   for k in ("phase", "episode"):
     if arrays[k].shape != (n,):
       raise UserError(f"{path}: key '{k}' must have shape ({n},), got {arrays[k].shape}")
-  phase = arrays["phase"]
   if n < min_rows:
     raise UserError(f"{path}: holds {n} transition(s); at least {min_rows} needed")
   names = tuple(str(x) for x in arrays["state_names"])
@@ -121,17 +147,23 @@ def load(path, expect_dim=None, require_finite=True, expect_system=None, min_row
     raise UserError(f"{path}: key 'state_names' has {len(names)} names for state size {d}")
   if expect_dim is not None and d != expect_dim:
     raise UserError(f"{path}: state size {d}, expected {expect_dim}")
-  with np.errstate(over="ignore"):
-    s, s_next = s.astype(np.float32), s_next.astype(np.float32)
-  if require_finite:
-    for k, a in (("s", s), ("s_next", s_next)):
-      bad = ~np.isfinite(a)
-      if bad.any():
-        row = int(np.argwhere(bad)[0][0])
-        raise UserError(f"{path}: key '{k}' holds {int(bad.sum())} non-finite value(s) (in float32), "
-                        f"first in row {row}")
+  return names
+
+
+def _refuse_non_finite(path, s, s_next):
+  """Checked in float32: a value finite in float64 may overflow there."""
+  for k, a in (("s", s), ("s_next", s_next)):
+    bad = ~np.isfinite(a)
+    if bad.any():
+      row = int(np.argwhere(bad)[0][0])
+      raise UserError(f"{path}: key '{k}' holds {int(bad.sum())} non-finite value(s) (in float32), "
+                      f"first in row {row}")
+
+
+def _read_meta(path, meta_array):
+  """The meta JSON object, with a usable cycle_steps if it gives one."""
   try:
-    meta = json.loads(str(arrays["meta"]))
+    meta = json.loads(str(meta_array))
   except json.JSONDecodeError as e:
     raise UserError(f"{path}: key 'meta' is not a JSON string ({e})") from None
   if not isinstance(meta, dict):
@@ -139,20 +171,25 @@ def load(path, expect_dim=None, require_finite=True, expect_system=None, min_row
   cycle = meta.get("cycle_steps", CYCLE_STEPS)
   if isinstance(cycle, bool) or not isinstance(cycle, int) or cycle < 1:
     raise UserError(f"{path}: meta 'cycle_steps' must be a positive integer, got {cycle!r}")
-  if n and (phase.min() < 0 or phase.max() >= cycle):
+  return meta
+
+
+def _check_phase(path, phase, meta):
+  """The phase clock stays within the cycle the meta declares."""
+  cycle = meta.get("cycle_steps", CYCLE_STEPS)
+  if len(phase) and (phase.min() < 0 or phase.max() >= cycle):
     raise UserError(f"{path}: key 'phase' must lie in [0, {cycle}) (meta cycle_steps), "
                     f"got [{phase.min()}, {phase.max()}]")
-  if expect_system is not None:
-    declared = meta.get("system")
-    if declared is None:
-      raise UserError(f"{path}: meta names no system; it cannot be checked to hold {expect_system!r} "
-                      "(datasets written by `l2cds collect` name theirs)")
-    if declared != expect_system:
-      raise UserError(f"{path}: holds system {declared!r}, given as {expect_system!r}")
-  return Dataset(
-      s=s, s_next=s_next,
-      phase=arrays["phase"].astype(np.int32), episode=arrays["episode"].astype(np.int32),
-      state_names=names, meta=meta)
+
+
+def _check_system(path, meta, expect_system):
+  """The file names the system the caller expects: a dataset of another system fits no model."""
+  declared = meta.get("system")
+  if declared is None:
+    raise UserError(f"{path}: meta names no system; it cannot be checked to hold {expect_system!r} "
+                    "(datasets written by `l2cds collect` name theirs)")
+  if declared != expect_system:
+    raise UserError(f"{path}: holds system {declared!r}, given as {expect_system!r}")
 
 
 def parse_named_files(items, flag):

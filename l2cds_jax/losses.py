@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from l2cds_jax import model as model_lib
-from l2cds_jax.config import LOSS_TERMS, MATCHES, REDUCTIONS
+from l2cds_jax.run_config import LOSS_TERMS, MATCHES, REDUCTIONS, LossConfig
 
 
 def squared_error(diff, over="sum"):
@@ -201,10 +201,8 @@ def speed_loss(dz, target=1.0):
   return loss, {"speed": loss}
 
 
-def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduction="paper",
-               speed_target=1.0, nn_trim=0.0, nn_trim_factor=0.0, nn_trim_on=None,
-               decoder_noise_scale=None, match=None, match_blur=0.3, match_points=0,
-               match_iterations=500):
+def l2cds_loss(params, batch, key, *, spec, weights, noise, config=LossConfig(), trim_on=None,
+               with_match=False):
   """The weighted total over all systems: λ_AE·AE + λ_NN·NN + λ_FD·FD + λ_PV·PV + λ_s·speed
   + λ_match·match.
 
@@ -212,15 +210,13 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduct
   may be traced (one value per vmapped member). Gaussian noise σ goes on the inputs of the
   decoders and of F only; the encoders and the NN/PV terms see clean codes. Every term is
   summed over systems (the speed term too: one (mean‖F‖ − 1)² per system, as the original).
-  nn_trim: the fraction of each NN direction's farthest rows left out (nn_loss; 0: none);
-  nn_trim_factor: or the rows farther than that factor × the direction's median (0: none);
-  nn_trim_on: a traced boolean, whether this step trims (None: it does).
-  decoder_noise_scale: per system (a tuple in spec.systems' order; None: all 1), the factor on
-  σ for that system's decoder input (F's input keeps σ).
-  match: match_loss's kind, or None: the term is not computed (its weight may be traced, so
-  whether to compute it is decided here, statically); match_blur, match_points, match_iterations:
-  its blur, points and Sinkhorn's most iterations.
+  config: the LossConfig whose reduction, NN block and trim, speed target, decoder noise
+  factors and match settings apply (run_config.py says what each does); its weights, noise and
+  schedule are the caller's (train_step.member_step), as they vary per member and step.
+  trim_on: a traced boolean, whether this step trims (None: it does). with_match: whether the
+  match term is computed (its weight may be traced, so the choice is made here, statically).
   """
+  reduction, noise_factors = config.reduction, config.decoder_noise_factors(spec.systems)
   over = {k: coordinate_reduction(reduction, k) for k in ("ae", "fd", "pv")}
   terms = dict.fromkeys(LOSS_TERMS, 0.0)
   codes = {}
@@ -231,20 +227,20 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, nn_block=256, reduct
     z_both = model_lib.encode(spec, params, name, jnp.concatenate([s, s_next], axis=0))
     z, z_next = z_both[:n], z_both[n:]
     codes[name] = z
-    dec_noise = noise if decoder_noise_scale is None else noise * decoder_noise_scale[i]
+    dec_noise = noise if noise_factors is None else noise * noise_factors[i]
     s_hat = model_lib.decode(spec, params, name, z + dec_noise * jax.random.normal(k_dec, z.shape))
     dz = model_lib.dynamics(spec, params, z + noise * jax.random.normal(k_dyn, z.shape))
     rate = model_lib.tempo(spec, params, name)
     terms["ae"] += ae_loss(s, s_hat, over=over["ae"])[0]
     terms["fd"] += fd_loss(z, rate * dz, z_next, over=over["fd"])[0]
     terms["pv"] += pv_loss(z, z_next, over=over["pv"], rate=rate)[0] if spec.latent_dim % 2 == 0 else 0.0
-    terms["speed"] += speed_loss(dz, speed_target)[0]
+    terms["speed"] += speed_loss(dz, config.speed_target)[0]
   for a, b in itertools.combinations(spec.systems, 2):
-    terms["nn"] += nn_loss(codes[a], codes[b], block=nn_block, trim=nn_trim, trim_factor=nn_trim_factor,
-                           trim_on=nn_trim_on)[0]
-    if match is not None:
-      terms["match"] += match_loss(codes[a], codes[b], kind=match, blur=match_blur, points=match_points,
-                                   iterations=match_iterations)[0]
+    terms["nn"] += nn_loss(codes[a], codes[b], block=config.nn_block, trim=config.nn_trim,
+                           trim_factor=config.nn_trim_factor, trim_on=trim_on)[0]
+    if with_match:
+      terms["match"] += match_loss(codes[a], codes[b], kind=config.match, blur=config.match_blur,
+                                   points=config.match_points, iterations=config.match_iterations)[0]
   total = sum(w * terms[k] for k, w in weights.items())
   metrics = {"loss": total, **{k: jnp.asarray(v) for k, v in terms.items()}}
   return total, metrics

@@ -90,7 +90,7 @@ class Spec:
                state_dims=tuple(int(config.state_dims[s]) for s in config.systems),
                latent_dim=int(m.latent_dim), hidden=tuple(int(h) for h in m.hidden),
                activation=m.activation, encoder_out=m.encoder_out, decoder_out=m.decoder_out,
-               dynamics_out=m.dynamics_out, tempo=bool(m.get("tempo", False)))
+               dynamics_out=m.dynamics_out, tempo=m.tempo)
 
   def dim(self, system):
     return self.state_dims[self.systems.index(system)]

@@ -111,11 +111,11 @@ def member_encoder(spec, states):
   return lambda params: {n: np.asarray(c) for n, c in sharding.to_host(fn(params)).items()}
 
 
-def build(spec, params, scalers, train_sets, held_sets, step, member_names, size=REFERENCE_SIZE,
-          nn_trim=0.0, nn_trim_factor=0.0):
+def build(spec, params, scalers, train_sets, held_sets, step, member_names, loss, size=REFERENCE_SIZE):
   """The arrays of reference.npz for stacked `params`. train_sets / held_sets: {system: Dataset
-  (held-out: or None)}, the parts the run trained on and held out. Every process calls it (the
-  codes come back to the host by an all-gather)."""
+  (held-out: or None)}, the parts the run trained on and held out; `loss`: the run's LossConfig,
+  whose NN trim the pair calibration divides by. Every process calls it (the codes come back to
+  the host by an all-gather)."""
   ref, episodes, held = {}, {}, {}
   for n in spec.systems:
     idx = metrics.subsample(np.arange(len(train_sets[n])), size)
@@ -137,7 +137,7 @@ def build(spec, params, scalers, train_sets, held_sets, step, member_names, size
     out[f"calibration_{n}"] = np.sort(np.stack(cal), axis=1).astype(np.float32)
   out["meta"] = np.asarray(json.dumps({"step": int(step), "members": list(member_names),
                                        "systems": list(spec.systems), "calibration": source,
-                                       "nn_trim": float(nn_trim), "nn_trim_factor": float(nn_trim_factor)}))
+                                       "nn_trim": loss.nn_trim, "nn_trim_factor": loss.nn_trim_factor}))
   return out
 
 

@@ -79,14 +79,14 @@ def data_config():
 
 
 def for_split(data, split, index=0, seed=None):
-  """The Protocol of `split` ("train" or "test") of an experiment config's `data` section, for
-  its index-th system; `seed` replaces the split's (a validation set's own)."""
+  """The Protocol of `split` ("train" or "test") of an experiment config's `data` section (a
+  run_config.DataConfig), for its index-th system; `seed` replaces the split's (a validation
+  set's own)."""
   if split not in ("train", "test"):
     raise ValueError(f"split must be 'train' or 'test', got {split!r}")
-  seed = data[f"{split}_seed"] if seed is None else seed
-  return Protocol(episodes=int(data[f"{split}_episodes"]), horizon=int(data["horizon"]),
-                  burn_in=int(data["burn_in"]), push_every=int(data["push_every"]),
-                  seed=int(seed + index * data["seed_stride"]))
+  seed = getattr(data, f"{split}_seed") if seed is None else seed
+  return Protocol(episodes=getattr(data, f"{split}_episodes"), horizon=data.horizon, burn_in=data.burn_in,
+                  push_every=data.push_every, seed=int(seed + index * data.seed_stride))
 
 
 def push_delta(rng, scale):

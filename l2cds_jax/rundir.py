@@ -27,9 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from l2cds_jax import config as config_lib
 from l2cds_jax import model as model_lib
-from l2cds_jax import paths
+from l2cds_jax import paths, run_config
 from l2cds_jax.errors import UserError
 
 CHECKPOINT_DIR = "checkpoints"
@@ -290,7 +289,7 @@ def read_model_json(workdir):
     sd = saved["spec"]
     spec = model_lib.Spec(**{**sd, "systems": tuple(sd["systems"]), "state_dims": tuple(sd["state_dims"]),
                              "hidden": tuple(sd["hidden"])})
-    members = [config_lib.Member(**m) for m in saved["members"]]
+    members = [run_config.Member(**m) for m in saved["members"]]
     scalers = {n: model_lib.Scaler.from_dict(saved["scalers"][n]) for n in spec.systems}
     for n in spec.systems:
       if scalers[n].mean.shape != (spec.dim(n),) or scalers[n].std.shape != (spec.dim(n),):

@@ -4,6 +4,7 @@ The `l2cds train` command is cli/train.py.
 """
 
 import contextlib
+import dataclasses
 import json
 import pathlib
 import time
@@ -15,7 +16,8 @@ from flax import serialization
 from tqdm import tqdm
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import curves, dataset, errors, outliers, paths, resources, rundir, sharding, train_step
+from l2cds_jax import curves, dataset, errors, outliers, paths, resources, rundir, run_config, sharding
+from l2cds_jax import train_step
 from l2cds_jax import metrics as metrics_lib
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
@@ -95,10 +97,8 @@ def _check_resume(workdir, config, spec, prints, params):
   """The scalers of the run to resume, after checking it is the same run on the same data,
   with an optimiser whose state has the structure of the saved one."""
   stored = config_lib.from_json(json.dumps(rundir.read_json(workdir / "config.json", "the run's config")))
-  current = config_lib.from_json(config_lib.to_json(config))  # keys left out take defaults, as stored's
-  a, b = dict(stored.to_dict()), dict(current.to_dict())
-  a.pop("train"), b.pop("train")
-  if json.dumps(a, sort_keys=True, default=list) != json.dumps(b, sort_keys=True, default=list):
+  outside_train = lambda c: config_lib.to_json(dataclasses.replace(c, train=run_config.TrainConfig()))
+  if outside_train(stored) != outside_train(config):
     raise UserError(f"{workdir}: config differs from the run's config.json outside train.*; "
                     "resume with the same config")
   saved_spec, _, scalers, saved = rundir.read_model_json(workdir)
@@ -119,13 +119,15 @@ def _check_optimiser(workdir, stored, config, params):
 
   if structure(stored) == structure(config):
     return
-  for key in sorted(k for k in config.train if stored.train.get(k) != config.train[k]):
-    trial = config_lib.from_json(config_lib.to_json(stored))
-    trial.train[key] = config.train[key]
+  changed = [f.name for f in dataclasses.fields(config.train)
+             if getattr(stored.train, f.name) != getattr(config.train, f.name)]
+  for key in sorted(changed):
+    new, old = getattr(config.train, key), getattr(stored.train, key)
+    trial = dataclasses.replace(stored, train=dataclasses.replace(stored.train, **{key: new}))
     if structure(trial) != structure(stored):
-      raise UserError(f"{workdir}: config train.{key}={config.train[key]!r} gives the optimiser "
-                      f"another state than the run's ({stored.train[key]!r}), so its checkpoints "
-                      f"cannot be resumed with it; resume with train.{key}={stored.train[key]!r}")
+      raise UserError(f"{workdir}: config train.{key}={new!r} gives the optimiser another state than "
+                      f"the run's ({old!r}), so its checkpoints cannot be resumed with it; resume "
+                      f"with train.{key}={old!r}")
   raise UserError(f"{workdir}: this config's optimiser state differs from the run's; resume with "
                   "the run's train.* settings")
 
@@ -142,9 +144,9 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
   Every device (`devices`, default all, of every process) trains: members split over them,
   and each member's batch too when devices are left over (sharding.py).
   """
-  config_lib.validate(config)
+  config = config_lib.validate(config)
   spec = model_lib.Spec.from_config(config)
-  mems = config_lib.members(config)
+  mems = config.runs
   _check_memory(config, spec, len(mems), datasets)
   mesh = sharding.mesh_for(len(mems), int(config.train.batch_size), devices)
   if config.train.members_loop == "map" and mesh.devices.size > 1:
@@ -211,8 +213,7 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   # The final codes' reference for outlier scores (outliers.py); only a finished run has one
   # that matches its last checkpoint.
   reference = outliers.build(spec, state.params, scalers, datasets, held, int(config.train.steps),
-                             [m.name for m in mems], nn_trim=float(config.loss.nn_trim),
-                             nn_trim_factor=float(config.loss.nn_trim_factor))
+                             [m.name for m in mems], config.loss)
   if writer:
     outliers.write(workdir, reference)
   return state

@@ -17,8 +17,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from l2cds_jax import config as config_lib
-from l2cds_jax import losses, sharding
+from l2cds_jax import losses, run_config, sharding
 from l2cds_jax import model as model_lib
 
 
@@ -60,21 +59,12 @@ def optimizer(config):
 
 
 def step_kwargs(config, opt=None, batch_size=None, mesh=None):
-  """The static arguments of member_step for a validated config (one place builds them);
-  with a device mesh (sharding.py), each member's batch is split over its "data" axis."""
-  loss = config.loss
+  """The static arguments of member_step for a Config (one place builds them); with a device
+  mesh (sharding.py), each member's batch is split over its "data" axis."""
   return dict(spec=model_lib.Spec.from_config(config), opt=opt or optimizer(config),
-              batch_size=int(batch_size or config.train.batch_size), nn_block=int(loss.nn_block),
-              reduction=str(loss.reduction), dynamics_start=int(loss.dynamics_start),
-              dynamics_ramp=int(loss.dynamics_ramp), speed_with_dynamics=bool(loss.speed_with_dynamics),
-              speed_target=float(loss.speed_target), nn_trim=float(loss.nn_trim),
-              nn_trim_factor=float(loss.nn_trim_factor), nn_trim_start=int(loss.nn_trim_start),
-              decoder_noise_scale=config_lib.decoder_noise_scale(config),
+              batch_size=int(batch_size or config.train.batch_size), loss=config.loss,
               # The match term is built into the step only when a member weighs it.
-              match=str(loss.match) if any(m.weights["match"] > 0 for m in config_lib.members(config)) else None,
-              match_blur=float(loss.match_blur), match_points=int(loss.match_points),
-              match_iterations=int(loss.match_iterations),
-              members_loop=str(config.train.members_loop),
+              with_match=config.matches, members_loop=config.train.members_loop,
               batch_sharding=None if mesh is None else sharding.batch_sharding(mesh))
 
 
@@ -108,17 +98,16 @@ def init_state(spec, members, opt) -> TrainState:
 def hyper(members) -> Hyper:
   return Hyper(
       weights={k: jnp.asarray([m.weights[k] for m in members], jnp.float32)
-               for k in config_lib.LOSS_TERMS},
+               for k in run_config.LOSS_TERMS},
       noise=jnp.asarray([m.noise for m in members], jnp.float32))
 
 
 def setup(config, mesh=None):
-  """What a training step needs besides data, for a validated config: (the initial stacked
-  TrainState, the per-member Hyper, the step's static keyword arguments), placed on `mesh`
-  (sharding.py: members over its "members" axis) when given."""
-  mems = config_lib.members(config)
+  """What a training step needs besides data, for a Config: (the initial stacked TrainState,
+  the per-member Hyper, the step's static keyword arguments), placed on `mesh` (sharding.py:
+  members over its "members" axis) when given."""
   kw = step_kwargs(config, mesh=mesh)
-  state, hp = init_state(kw["spec"], mems, kw["opt"]), hyper(mems)
+  state, hp = init_state(kw["spec"], config.runs, kw["opt"]), hyper(config.runs)
   if mesh is not None:
     state, hp = place_members(state, mesh), place_members(hp, mesh)
   return state, hp, kw
@@ -151,24 +140,18 @@ def sample_batch(data, key, batch_size, systems, batch_sharding=None):
   return batch
 
 
-def member_step(state, data, hp, *, spec, opt, batch_size, nn_block, reduction="paper",
-                dynamics_start=0, dynamics_ramp=0, speed_with_dynamics=False, speed_target=1.0,
-                nn_trim=0.0, nn_trim_factor=0.0, nn_trim_start=0, decoder_noise_scale=None,
-                match=None, match_blur=0.3, match_points=0, match_iterations=500, batch_sharding=None):
-  """One optimiser step of one member (unbatched). Returns (state, metrics)."""
+def member_step(state, data, hp, *, spec, opt, batch_size, loss, with_match=False, batch_sharding=None):
+  """One optimiser step of one member (unbatched), on the objective `loss` (a LossConfig;
+  `with_match`: whether the match term is built in). Returns (state, metrics)."""
   k_sample, k_noise = jax.random.split(jax.random.fold_in(state.key, state.step))
   batch = sample_batch(data, k_sample, batch_size, spec.systems, batch_sharding)
-  factor = dynamics_factor(state.step, dynamics_start, dynamics_ramp)
+  factor = dynamics_factor(state.step, loss.dynamics_start, loss.dynamics_ramp)
   weights = dict(hp.weights, fd=hp.weights["fd"] * factor, pv=hp.weights["pv"] * factor)
-  if speed_with_dynamics:  # the speed term shapes F's steps, which only FD ties to the data
+  if loss.speed_with_dynamics:  # the speed term shapes F's steps, which only FD ties to the data
     weights["speed"] = hp.weights["speed"] * factor
-  loss_fn = functools.partial(losses.l2cds_loss, spec=spec, weights=weights, noise=hp.noise,
-                              nn_block=nn_block, reduction=reduction, speed_target=speed_target,
-                              nn_trim=nn_trim, nn_trim_factor=nn_trim_factor,
-                              nn_trim_on=None if nn_trim_start <= 0 else state.step >= nn_trim_start,
-                              decoder_noise_scale=decoder_noise_scale, match=match,
-                              match_blur=match_blur, match_points=match_points,
-                              match_iterations=match_iterations)
+  loss_fn = functools.partial(losses.l2cds_loss, spec=spec, weights=weights, noise=hp.noise, config=loss,
+                              trim_on=None if loss.nn_trim_start <= 0 else state.step >= loss.nn_trim_start,
+                              with_match=with_match)
   (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, k_noise)
   updates, opt_state = opt.update(grads, state.opt_state, state.params)
   params = optax.apply_updates(state.params, updates)

@@ -34,20 +34,35 @@ def mirror_errors(run, test_a, test_b):
   return out
 
 
+BLUE, ORANGE = "tab:blue", "tab:orange"  # system A, system B
+
+
 def draw(run, data_a, data_b, test_a, png, member=0, n_lines=150, seed=0, caption=None):
+  """The paper's three panels of `member`: the two systems' trajectories, their latent codes
+  under the learned dynamics, and the learned A -> B map against the true mirror."""
   import matplotlib  # import time (~0.5 s): only when the figure is drawn
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
-  spec, params = run.spec, rundir.member_params(run, member)
+  params = rundir.member_params(run, member)
   rng = np.random.default_rng(seed)
   fig, axes = plt.subplots(1, 3, figsize=(15, 5))
-  blue, orange = "tab:blue", "tab:orange"
+  _draw_systems(axes[0], data_a, data_b, rng)
+  _draw_latents(axes[1], run.spec, params, run.scalers, data_a, data_b)
+  _draw_correspondence(axes[2], run, data_b, test_a, member, n_lines, rng)
+  if caption:
+    fig.suptitle(caption, fontsize=10)
+  fig.tight_layout()
+  with paths.atomic_path(png, force=True) as tmp:
+    fig.savefig(tmp, dpi=90, format="png")
+  plt.close(fig)
 
-  ax = axes[0]
-  ax.scatter(data_a.s[:, 0], data_a.s[:, 1], s=2, c=blue, alpha=0.4, label=f"{A} (turns ccw)")
-  ax.scatter(data_b.s[:, 0], data_b.s[:, 1], s=2, c=orange, alpha=0.4, label=f"{B} (turns cw)")
-  for data, color in ((data_a, blue), (data_b, orange)):
+
+def _draw_systems(ax, data_a, data_b, rng):
+  """Both systems' states, with three episodes of each drawn as trajectories."""
+  ax.scatter(data_a.s[:, 0], data_a.s[:, 1], s=2, c=BLUE, alpha=0.4, label=f"{A} (turns ccw)")
+  ax.scatter(data_b.s[:, 0], data_b.s[:, 1], s=2, c=ORANGE, alpha=0.4, label=f"{B} (turns cw)")
+  for data, color in ((data_a, BLUE), (data_b, ORANGE)):
     episodes = np.unique(data.episode)
     for e in rng.choice(episodes, min(3, len(episodes)), replace=False):
       tr = data.s[data.episode == e]
@@ -57,12 +72,14 @@ def draw(run, data_a, data_b, test_a, png, member=0, n_lines=150, seed=0, captio
   ax.set_aspect("equal")
   ax.legend(loc="lower left", fontsize=8, markerscale=4)
 
-  ax = axes[1]
+
+def _draw_latents(ax, spec, params, scalers, data_a, data_b):
+  """Both systems' codes, with the shared latent dynamics as arrows on a grid over them."""
   enc = jax.jit(lambda p, name, x: model_lib.encode(spec, p, name, x), static_argnums=1)
-  za = np.asarray(enc(params, A, run.scalers[A].scale(data_a.s)))
-  zb = np.asarray(enc(params, B, run.scalers[B].scale(data_b.s)))
-  ax.scatter(za[:, 0], za[:, 1], s=2, c=blue, alpha=0.35, label=f"E_a({A})")
-  ax.scatter(zb[:, 0], zb[:, 1], s=2, c=orange, alpha=0.35, label=f"E_b({B})")
+  za = np.asarray(enc(params, A, scalers[A].scale(data_a.s)))
+  zb = np.asarray(enc(params, B, scalers[B].scale(data_b.s)))
+  ax.scatter(za[:, 0], za[:, 1], s=2, c=BLUE, alpha=0.35, label=f"E_a({A})")
+  ax.scatter(zb[:, 0], zb[:, 1], s=2, c=ORANGE, alpha=0.35, label=f"E_b({B})")
   allz = np.concatenate([za, zb])
   lo, hi = allz.min(0), allz.max(0)
   pad = 0.1 * (hi - lo)
@@ -76,27 +93,22 @@ def draw(run, data_a, data_b, test_a, png, member=0, n_lines=150, seed=0, captio
   ax.set_aspect("equal")
   ax.legend(loc="lower left", fontsize=8, markerscale=4)
 
-  ax = axes[2]
+
+def _draw_correspondence(ax, run, data_b, test_a, member, n_lines, rng):
+  """Up to `n_lines` test states of A joined to their learned image in B, beside the true mirror."""
   idx = rng.choice(len(test_a), min(n_lines, len(test_a)), replace=False)
   src = test_a[idx]
   dst = correspond(run, A, B, src, member=member)
-  ax.scatter(data_b.s[:, 0], data_b.s[:, 1], s=2, c=orange, alpha=0.15, label=f"{B} states")
+  ax.scatter(data_b.s[:, 0], data_b.s[:, 1], s=2, c=ORANGE, alpha=0.15, label=f"{B} states")
   for p, q in zip(src, dst):
-    ax.plot([p[0], q[0]], [p[1], q[1]], "-", c=blue, lw=0.5, alpha=0.6)
-  ax.scatter(src[:, 0], src[:, 1], s=6, c=blue, label=f"{A} test states")
+    ax.plot([p[0], q[0]], [p[1], q[1]], "-", c=BLUE, lw=0.5, alpha=0.6)
+  ax.scatter(src[:, 0], src[:, 1], s=6, c=BLUE, label=f"{A} test states")
   ax.scatter(dst[:, 0], dst[:, 1], s=6, c="red", label=f"learned C(s) in {B}")
   mir = src * MIRROR
   ax.scatter(mir[:, 0], mir[:, 1], s=14, facecolors="none", edgecolors="k", lw=0.5, label="true mirror(s)")
   ax.set_title("correspondence A -> B vs true mirror")
   ax.set_aspect("equal")
   ax.legend(loc="lower left", fontsize=8, markerscale=2)
-
-  if caption:
-    fig.suptitle(caption, fontsize=10)
-  fig.tight_layout()
-  with paths.atomic_path(png, force=True) as tmp:
-    fig.savefig(tmp, dpi=90, format="png")
-  plt.close(fig)
 
 
 def score(run, data_a, data_b, test_a, test_b, png, member=None):

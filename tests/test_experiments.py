@@ -1,15 +1,15 @@
 """Every experiment of experiments/ loads and validates at every scale it offers (no training);
-the choice rule of the outlier experiment's script."""
+the recipe search's variants build checked configs; the choice rule of the outlier experiment's
+script."""
 
 import importlib.util
 import inspect
-import sys
 
 import numpy as np
 import pytest
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import paths, systems
+from l2cds_jax import paths, run_config, systems, variants
 
 
 def _cases():
@@ -17,7 +17,7 @@ def _cases():
   config.load reads it: one without a `scale` argument has only "full")."""
   for name in config_lib.experiment_names():
     get_config = config_lib.load_module(name).get_config
-    scales = config_lib.SCALES if "scale" in inspect.signature(get_config).parameters else ("full",)
+    scales = run_config.SCALES if "scale" in inspect.signature(get_config).parameters else ("full",)
     for scale in scales:
       yield name, scale
 
@@ -47,14 +47,14 @@ def test_experiment_loads_and_validates(name, scale):
   for key, value in applied.items():
     node = c
     for part in key.split("."):
-      node = node[part]
+      node = getattr(node, part)
     assert node == value, (key, node, value)
   # FD and PV (when weighed) switch on before training ends, at smoke scale too (its 2 steps
   # then run every term of the objective).
-  weights = [m.weights for m in config_lib.members(c)]
+  weights = [m.weights for m in c.runs]
   if any(w["fd"] > 0 or w["pv"] > 0 for w in weights):
     assert c.loss.dynamics_start < t.steps
-  names = [m.name for m in config_lib.members(c)]
+  names = [m.name for m in c.runs]
   assert names and len(set(names)) == len(names)
   # what the pipeline collects (system i with seed + i * seed_stride): no test episode shares
   # its seed with a training episode of any system
@@ -64,17 +64,32 @@ def test_experiment_loads_and_validates(name, scale):
   assert d.train_episodes >= 1 and d.test_episodes >= 1 and not seeds["train"] & seeds["test"]
 
 
+SCRIPTS = ("recipe_search", "outliers")  # the scripts that train variants (l2cds_jax.variants)
+
+
 def _script(name):
   """The module of a script of experiments/ (not a config: for its own helpers)."""
-  folder = str(paths.EXPERIMENTS_DIR)
-  sys.path.insert(0, folder)  # the script imports its siblings
-  try:
-    spec = importlib.util.spec_from_file_location(f"_script_{name}", paths.EXPERIMENTS_DIR / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-  finally:
-    sys.path.remove(folder)
+  spec = importlib.util.spec_from_file_location(f"_script_{name}", paths.EXPERIMENTS_DIR / f"{name}.py")
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
   return module
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_script_imports_the_package_not_its_siblings(name):
+  assert "sys.path" not in (paths.EXPERIMENTS_DIR / f"{name}.py").read_text()
+
+
+def test_recipe_search_variants_build_checked_configs():
+  """Every variant of experiments/recipe_search.py is a valid config of its experiment, at its
+  own length where it names one (no training)."""
+  recipe_search = _script("recipe_search")
+  named = {"paper", "original_warmup", "match_sinkhorn_w1", "wp_r10", "tempo16", "tempo25_plain"}
+  assert named <= set(recipe_search.VARIANTS)
+  for name, variant in recipe_search.VARIANTS.items():
+    c = variants.variant_config(variant, 8000, 2048)
+    assert c.train.steps == variant.get("steps", 8000) and c.loss.dynamics_start < c.train.steps, name
+    assert tuple(c.systems) == tuple(variant.get("systems", c.systems)), name
 
 
 def test_outlier_flags_factor_chosen_on_validation():

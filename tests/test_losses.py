@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from l2cds_jax import losses
+from l2cds_jax.run_config import LossConfig
 from l2cds_jax import model as model_lib
 
 
@@ -203,7 +204,7 @@ def test_original_reduction_divides_by_each_term_width():
   batch = _batch(spec)
   w = dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=1.0)
   f = lambda red: jax.jit(functools.partial(losses.l2cds_loss, spec=spec, weights=w, noise=0.0,
-                                            reduction=red))(params, batch, jax.random.PRNGKey(0))[1]
+                                            config=LossConfig(reduction=red)))(params, batch, jax.random.PRNGKey(0))[1]
   paper, original = f("paper"), f("original")
   ae_paper = {}
   for name, d in zip(spec.systems, spec.state_dims):
@@ -240,7 +241,7 @@ def test_nn_trim_zero_is_the_plain_loss():
   w = dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=1.0)
   f = lambda **kw: jax.jit(functools.partial(losses.l2cds_loss, spec=spec, weights=w, noise=0.1, **kw))(
       params, batch, jax.random.PRNGKey(0))[1]
-  plain, trim0 = f(), f(nn_trim=0.0)
+  plain, trim0 = f(), f(config=LossConfig(nn_trim=0.0))
   for k in plain:
     assert float(trim0[k]) == float(plain[k]), k
 
@@ -363,11 +364,11 @@ def test_decoder_noise_scale_changes_only_the_decoders_noise():
   f = lambda noise, **kw: losses.l2cds_loss(params, batch, jax.random.PRNGKey(0), spec=spec, weights=w,
                                             noise=noise, **kw)[1]
   noisy, clean = f(0.3), f(0.0)
-  quiet = f(0.3, decoder_noise_scale=(0.0, 0.0))
+  quiet = f(0.3, config=LossConfig(decoder_noise_scale={"p": 0.0, "q": 0.0}))
   assert float(quiet["ae"]) == pytest.approx(float(clean["ae"]), rel=1e-6)
   assert float(quiet["fd"]) == pytest.approx(float(noisy["fd"]), rel=1e-6)
   assert float(noisy["ae"]) != pytest.approx(float(clean["ae"]), rel=1e-3)  # so the test can fail
-  ones = f(0.3, decoder_noise_scale=(1.0, 1.0))
+  ones = f(0.3, config=LossConfig(decoder_noise_scale={"p": 1.0, "q": 1.0}))
   for k in noisy:
     assert float(ones[k]) == float(noisy[k]), k
 
@@ -442,7 +443,7 @@ def test_match_term_is_in_the_total_only_when_asked():
   w = dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0, match=2.0)
   off = losses.l2cds_loss(params, batch, jax.random.PRNGKey(1), spec=spec, weights=w, noise=0.0)
   on = losses.l2cds_loss(params, batch, jax.random.PRNGKey(1), spec=spec, weights=w, noise=0.0,
-                         match="mmd", match_blur=0.3)
+                         config=LossConfig(match="mmd", match_blur=0.3), with_match=True)
   assert float(off[1]["match"]) == 0.0
   z = {n: model_lib.encode(spec, params, n, batch[n][0]) for n in spec.systems}
   pairs = (("p", "q"), ("p", "r"), ("q", "r"))

@@ -1,12 +1,14 @@
 """The experiment pipeline end to end at smoke scale: every stage runs and writes its output,
 and a second run reuses what the first one made."""
 
+import dataclasses
+import hashlib
 import json
 
 import numpy as np
 import pytest
 
-from l2cds_jax import analysis, correspond, paths, pipeline, rundir, tables
+from l2cds_jax import analysis, correspond, paths, pipeline, publish, rundir, stage_cache, tables
 from l2cds_jax.errors import UserError
 
 
@@ -23,13 +25,13 @@ def test_pipeline_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
   assert "MSNN" in first and "phase consistency" in first
   # What --publish ships of a main job's model: what correspond reads, one checkpoint, examples.
   shipped = tmp_path / "models" / "wp"
-  pipeline.ship_model(pipeline.Files(workdir), shipped)
+  publish.ship_model(pipeline.Files(workdir), shipped)
   assert not (shipped / "metrics.jsonl").exists() and (shipped / "README.md").is_file()
   assert rundir.checkpoint_steps(shipped) == rundir.checkpoint_steps(workdir / "model")[:1]
   example = np.load(shipped / "example_walker2d.npz")["s"]
-  assert example.shape == (pipeline.EXAMPLE_STATES, 17)
+  assert example.shape == (publish.EXAMPLE_STATES, 17)
   mapped = correspond.correspond(rundir.load_run(shipped), "walker2d", "pendulum", example)
-  assert mapped.shape == (pipeline.EXAMPLE_STATES, 2) and np.isfinite(mapped).all()
+  assert mapped.shape == (publish.EXAMPLE_STATES, 2) and np.isfinite(mapped).all()
   capsys.readouterr()
   assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "smoke"]) == 0
   second = capsys.readouterr().out
@@ -39,7 +41,7 @@ def test_pipeline_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
   assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "smoke", "--publish"]) == 2
   assert "smoke" in capsys.readouterr().err
   with pytest.raises(UserError, match="smoke run"):
-    pipeline.publish("walker_pendulum", workdir)
+    publish.publish("walker_pendulum", workdir)
   # A workdir made at one scale is not silently reused at another.
   assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "cpu"]) == 2
   err = capsys.readouterr().err
@@ -57,12 +59,12 @@ def test_publish_copies_a_finished_runs_small_results(tmp_path, monkeypatch):
   (workdir / "ablation.md").write_text("| table |")
   monkeypatch.setattr(paths, "EXPERIMENTS_DIR", tmp_path / "experiments")
   with pytest.raises(UserError, match="no finished pipeline run"):
-    pipeline.publish("ablation", workdir)
+    publish.publish("ablation", workdir)
   (workdir / "summary.txt").write_text("summary")
-  pipeline.publish("ablation", workdir)
+  publish.publish("ablation", workdir)
   results = tmp_path / "experiments" / "results"
   assert sorted(p.name for p in (results / "ablation").iterdir()) == ["eval.json", "latent_pca.png", "summary.txt"]
-  assert (results / pipeline.ABLATION_TABLE).read_text() == "| table |"
+  assert (results / publish.ABLATION_TABLE).read_text() == "| table |"
 
 
 def test_pipeline_refuses_an_unknown_experiment(tmp_path, capsys):
@@ -109,7 +111,7 @@ def test_wedges_pipeline_smoke_scores_the_mirror(tmp_path, capsys):
   assert (workdir / "plots" / "wedges.png").stat().st_size > 0
   assert "train: reusing" in capsys.readouterr().out
   # --force removes what the pipeline wrote (its manifest), and nothing else.
-  written = set((workdir / pipeline.MANIFEST).read_text().split())
+  written = set((workdir / stage_cache.MANIFEST).read_text().split())
   assert {"data", "model", "eval.json", "mirror.json", "plots", "pipeline.json"} <= written
   (workdir / "notes.txt").write_text("mine")
   assert pipeline.main(["wedges", "--workdir", str(workdir), "--scale", "smoke", "--force"]) == 2
@@ -120,15 +122,20 @@ def test_wedges_pipeline_smoke_scores_the_mirror(tmp_path, capsys):
 
 
 def test_a_workdir_made_before_later_config_keys_is_still_recognised():
+  """A workdir's record holds the digest of the config's dict as it was then, without the keys
+  added since: the fingerprint of today's config, those keys at their defaults, is that digest."""
   from l2cds_jax import config as config_lib
-  config = config_lib.load("walker_ostrich", "cpu")
-  older = config_lib.load("walker_ostrich", "cpu")  # as a config from before those keys
-  for (*parents, key), default in pipeline.LATER_KEYS.items():
+  from l2cds_jax import run_config
+  config = config_lib.validate(config_lib.load("walker_ostrich", "cpu"))
+  older = config_lib.load("walker_ostrich", "cpu").to_dict()  # as a config from before those keys
+  for (*parents, key), default in run_config.later_keys().items():
     node = older
     for part in parents:
       node = node[part]
     if node[key] == default:  # a key the experiment sets away from its default was never absent
       del node[key]
-  assert pipeline.fingerprint(config) == pipeline.fingerprint(older)
-  config.loss.nn_trim = 0.1  # a later key away from its default does change the fingerprint
-  assert pipeline.fingerprint(config) != pipeline.fingerprint(older)
+  recorded = hashlib.sha1(config_lib.dict_to_json(older).encode()).hexdigest()[:12]
+  assert stage_cache.fingerprint(config) == recorded
+  # a later key away from its default does change the fingerprint
+  trimmed = dataclasses.replace(config, loss=dataclasses.replace(config.loss, nn_trim=0.1))
+  assert stage_cache.fingerprint(trimmed) != recorded

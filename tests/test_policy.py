@@ -221,7 +221,7 @@ def test_inference_round_trip(tmp_path):
 
 
 def test_gait_period_of_a_clean_cycle():
-  from l2cds_jax.policies.evaluate import gait_period
+  from l2cds_jax.policies.walk_eval import gait_period
 
   t = np.arange(400)
   angles = np.stack([np.sin(2 * np.pi * t / 20), np.cos(2 * np.pi * t / 20 + 1.0)], 1)
@@ -229,7 +229,7 @@ def test_gait_period_of_a_clean_cycle():
 
 
 def test_lag1_autocorrelation_of_a_sinusoid_its_harmonic_and_chatter():
-  from l2cds_jax.policies import evaluate
+  from l2cds_jax.policies import walk_eval as evaluate
 
   t = np.arange(400)
   x = np.stack([np.sin(2 * np.pi * t / 20), np.sin(4 * np.pi * t / 20), (-1.0) ** t], axis=-1)
@@ -259,7 +259,7 @@ def test_cli_refuses_to_train_over_a_policy(tmp_path, capsys):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["walker2d", "ostrich2d"])
 def test_shipped_policy_meets_the_quality_bar(name):
-  from l2cds_jax.policies import evaluate
+  from l2cds_jax.policies import walk_eval as evaluate
 
   system = systems.get(name)
   policy = inference.load(name, inference.default_policy_dir(name))
@@ -349,7 +349,7 @@ def test_action_rate_penalty_charges_the_change_of_the_offsets():
 
 def test_stages_walk_without_the_action_rate_penalty_then_push_with_it(tmp_path):
   from l2cds_jax import config
-  from l2cds_jax.policies import train
+  from l2cds_jax.policies import ppo as train
 
   # The shipped configs charge no action rate; a user's may, in the pushed stage only.
   cfg = config.load(str(train.default_config_path("walker2d")))

@@ -16,7 +16,7 @@ import pytest
 import l2cds_jax
 from core_helpers import TINY, data_args, evaluate_args
 from l2cds_jax import config as config_lib
-from l2cds_jax import dataset, paths, pipeline, render
+from l2cds_jax import dataset, paths, pipeline, render, stage_cache
 from l2cds_jax import errors
 from l2cds_jax.errors import UserError
 
@@ -317,14 +317,14 @@ def test_pipeline_force_removes_only_what_the_pipeline_wrote(tmp_path, capsys):
   (work / "data").mkdir(parents=True)
   (work / "data" / "a.npz").write_bytes(b"ours")
   (work / "pipeline.json").write_text("{}")
-  (work / pipeline.MANIFEST).write_text("data\npipeline.json\n")
+  (work / stage_cache.MANIFEST).write_text("data\npipeline.json\n")
   (work / "notes.txt").write_text("the user's")
   before = _snapshot(tmp_path)
   _pipeline_refused(capsys, ["wedges", "--workdir", work, "--scale", "smoke", "--force"],
                     "notes.txt", "did not write")
   assert _snapshot(tmp_path) == before
   (work / "notes.txt").unlink()
-  paths.remove(pipeline._claim(work, force=True))
+  paths.remove(stage_cache.claim(work, force=True))
   assert list(work.iterdir()) == []
   # A folder that is no pipeline's workdir (the current folder, say) is refused with or
   # without --force, and left as it was.
@@ -428,14 +428,14 @@ def test_a_stage_is_done_only_when_all_its_outputs_are(tmp_path):
   for files in outputs.values():
     for f in files:
       f.write_text("" if f.name == "DONE" else "{}")
-  assert pipeline.Plan(outputs, retrained=False).reuse("analysis")
+  assert stage_cache.Plan(outputs, retrained=False).reuse("analysis")
   (tmp_path / "phase_offsets_a_b.npy").unlink()  # an intermediate file lost
-  plan = pipeline.Plan(outputs, retrained=False)
+  plan = stage_cache.Plan(outputs, retrained=False)
   assert not plan.reuse("analysis") and not plan.reuse("figures")
   # Redoing a stage removes the later stages' outputs first: a rerun cannot skip them.
   assert not (tmp_path / "plots" / "DONE").exists() and not (tmp_path / "analysis.json").exists()
   (tmp_path / "analysis.json").write_text("{not json")
-  assert not pipeline.intact([tmp_path / "analysis.json"])
+  assert not stage_cache.intact([tmp_path / "analysis.json"])
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
@@ -644,15 +644,15 @@ def test_a_pipeline_killed_mid_stage_still_owns_what_it_began(tmp_path, capsys, 
   work = tmp_path / "w"
 
   def killed_in_training(config, files, data):
-    monkeypatch.setattr(pipeline.Manifest, "record", lambda self: None)  # kill -9: nothing after
+    monkeypatch.setattr(stage_cache.Manifest, "record", lambda self: None)  # kill -9: nothing after
     (files.model / "checkpoints").mkdir(parents=True)
     raise KeyboardInterrupt
   monkeypatch.setattr(pipeline, "stage_train", killed_in_training)
   assert pipeline.main(["wedges", "--workdir", str(work), "--scale", "smoke"]) == 130
   monkeypatch.undo()
-  assert "model" in (work / pipeline.MANIFEST).read_text().split()
-  assert {p.name for p in pipeline._claim(work, force=True)} == {"model", "data", "pipeline.json", pipeline.MANIFEST}
-  manifest = pipeline.Manifest(work)
+  assert "model" in (work / stage_cache.MANIFEST).read_text().split()
+  assert {p.name for p in stage_cache.claim(work, force=True)} == {"model", "data", "pipeline.json", stage_cache.MANIFEST}
+  manifest = stage_cache.Manifest(work)
   (work / "eval.json").write_text("{}")
   manifest.record()
   assert manifest.ours(work / ".eval.json.abc123.json") and not manifest.ours(work / ".notes.txt.abc123")

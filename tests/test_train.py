@@ -1,5 +1,6 @@
 """The training step and loop: jit == no jit, resume == unbroken, members == lone runs."""
 
+import dataclasses
 import json
 
 import jax
@@ -19,7 +20,7 @@ def wedges():
 
 
 def _setup(config, datasets):
-  state, hp, kw = train_step.setup(config)
+  state, hp, kw = train_step.setup(config_lib.validate(config))
   scalers = {n: model_lib.Scaler.fit(d.s) for n, d in datasets.items()}
   return state, train_step.scale_data(datasets, scalers), hp, kw
 
@@ -270,25 +271,26 @@ def test_nn_trim_reaches_the_step(wedges):
   is the smaller (its largest rows are left out), and the other terms are untouched."""
   config = core_helpers.tiny_config()
   state, data, hp, kw = _setup(config, wedges)
-  assert kw["nn_trim"] == 0.0 and kw["decoder_noise_scale"] is None
+  assert kw["loss"].nn_trim == 0.0 and kw["loss"].decoder_noise_factors(("wedges_a", "wedges_b")) is None
   config.loss.nn_trim = 0.25
   config.loss.decoder_noise_scale = {"wedges_b": 0.5}
-  assert train_step.step_kwargs(config)["nn_trim"] == 0.25
-  assert train_step.step_kwargs(config)["decoder_noise_scale"] == (1.0, 0.5)
-  step = lambda trim: _step(state, data, hp, dict(kw, nn_trim=trim))[1]
+  loss = train_step.step_kwargs(config_lib.validate(config))["loss"]
+  assert loss.nn_trim == 0.25 and loss.decoder_noise_factors(("wedges_a", "wedges_b")) == (1.0, 0.5)
+  with_loss = lambda **options: dict(kw, loss=dataclasses.replace(kw["loss"], **options))
+  step = lambda trim: _step(state, data, hp, with_loss(nn_trim=trim))[1]
   plain, trimmed = step(0.0), step(0.25)
   assert float(trimmed["nn"][0]) < float(plain["nn"][0])
   for k in ("ae", "fd", "pv"):
     assert float(trimmed[k][0]) == float(plain[k][0]), k
   # loss.nn_trim_start: before it the step's NN term is the plain one
   config.loss.nn_trim_start = 1
-  assert train_step.step_kwargs(config)["nn_trim_start"] == 1
-  late = _step(state, data, hp, dict(kw, nn_trim=0.25, nn_trim_start=1))[1]
+  assert train_step.step_kwargs(config_lib.validate(config))["loss"].nn_trim_start == 1
+  late = _step(state, data, hp, with_loss(nn_trim=0.25, nn_trim_start=1))[1]
   assert float(late["nn"][0]) == pytest.approx(float(plain["nn"][0]), rel=1e-6)
   # ... and from it on, the trimmed one (the same step: its batch follows the step counter)
   later = state.replace(step=state.step + 1)
-  on = _step(later, data, hp, dict(kw, nn_trim=0.25, nn_trim_start=1))[1]
-  always = _step(later, data, hp, dict(kw, nn_trim=0.25))[1]
+  on = _step(later, data, hp, with_loss(nn_trim=0.25, nn_trim_start=1))[1]
+  always = _step(later, data, hp, with_loss(nn_trim=0.25))[1]
   assert float(on["nn"][0]) == pytest.approx(float(always["nn"][0]), rel=1e-6)
   assert float(on["nn"][0]) < float(_step(later, data, hp, kw)[1]["nn"][0])
 

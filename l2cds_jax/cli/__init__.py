@@ -1,7 +1,8 @@
 """The `l2cds` command: one verb per job, each in a module of this package that exposes
 `add_cli(subparsers)` and parses, checks and reports around the library function it calls
 (cli/train.py around train.train, ...); the library modules know nothing of argparse. This
-file only dispatches and turns a UserError into one line on stderr and exit code 2."""
+file only dispatches and turns a UserError into one line on stderr and exit code 2
+(run_reporting, which `python -m l2cds_jax.pipeline` shares)."""
 
 import argparse
 import importlib
@@ -45,29 +46,39 @@ def main(argv=None):
   args, extra = parser.parse_known_args(argv)
   if extra and not getattr(args, "accepts_overrides", False):
     parser.error(f"unrecognized arguments: {' '.join(extra)}")
+
+  def verb():
+    rc = args.func(args, extra) if getattr(args, "accepts_overrides", False) else args.func(args)
+    if rc == 0:
+      sharding.finish()
+    return rc
+  return run_reporting(f"l2cds {args.verb}", verb)
+
+
+def run_reporting(label, fn, interrupted="interrupted"):
+  """fn()'s exit code, with what ends it early reported on one line of stderr that begins with
+  `label` (`l2cds VERB`, `pipeline NAME`): the user's mistake or the machine's as an error
+  (code 2), Ctrl-C or SIGTERM as `interrupted` (the signal's code; temporary files are gone by
+  then), a bug as an internal error after its traceback (code 1)."""
   try:
     with errors.sigterm_raises():
-      rc = args.func(args, extra) if getattr(args, "accepts_overrides", False) else args.func(args)
-      if rc == 0:
-        sharding.finish()
-      return rc
+      return fn()
   except UserError as e:
-    sys.stderr.write(f"l2cds {args.verb}: error: {e}\n")
+    sys.stderr.write(f"{label}: error: {e}\n")
     return 2
-  except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: temporary files are gone by now
-    sys.stderr.write(f"l2cds {args.verb}: interrupted\n")
+  except KeyboardInterrupt as e:
+    sys.stderr.write(f"{label}: {interrupted}\n")
     return errors.exit_code(e)
   except MemoryError:
-    sys.stderr.write(f"l2cds {args.verb}: error: out of memory; ask for less (fewer steps, "
+    sys.stderr.write(f"{label}: error: out of memory; ask for less (fewer steps, "
                      "episodes or states)\n")
     return 2
   except Exception as e:  # a bug, not bad input (unless the machine or a path is at fault)
     problem = errors.environment_problem(e)
     if problem is not None:
-      sys.stderr.write(f"l2cds {args.verb}: error: {problem}\n")
+      sys.stderr.write(f"{label}: error: {problem}\n")
       return 2
     traceback.print_exc()
-    sys.stderr.write(f"l2cds {args.verb}: internal error (a bug in l2cds-jax, not in your input); "
+    sys.stderr.write(f"{label}: internal error (a bug in l2cds-jax, not in your input); "
                      "please report it with the command line and the traceback above\n")
     return 1
-

@@ -47,22 +47,7 @@ def run(args):
   for flag, name in (("--source", args.source), ("--target", args.target)):
     if name not in trained.spec.systems:
       raise UserError(f"{flag} {name!r}: not in this run ({', '.join(trained.spec.systems)})")
-  if args.outliers is None and any(x is not None for x in (args.outlier_quantile, args.outlier_calibration,
-                                                            args.outlier_factor)):
-    raise UserError("--outlier-quantile, --outlier-factor and --outlier-calibration need --outliers report "
-                    "or --outliers drop")
-  calibration = args.outlier_calibration or outliers.DEFAULT_CALIBRATION
-  q, factor = args.outlier_quantile, args.outlier_factor
-  if q is not None and not 0.0 < q <= 1.0:  # NaN fails too
-    raise UserError(f"--outlier-quantile {q}: must be in (0, 1]")
-  if factor is not None:
-    if calibration == "target":
-      raise UserError("--outlier-factor: for --outlier-calibration pair, neighbour or combined (target takes "
-                      "a quantile)")
-    if q is not None and calibration != "combined":  # combined: the quantile is its novelty part's
-      raise UserError("--outlier-factor and --outlier-quantile: give one of them")
-    if not 0.0 < factor < float("inf"):  # NaN fails too
-      raise UserError(f"--outlier-factor {factor}: must be a positive number")
+  calibration, q, factor = _outlier_options(args)
   index = rundir.member_index(trained, args.member)
   s = dataset.load_named({args.source: args.inp}, trained.spec.dims, "--in", require_all=False, min_rows=1,
                          states=True, bare=True)[args.source]
@@ -79,29 +64,60 @@ def run(args):
             "step": trained.step, "input": str(args.inp)}
     extra, dropped = {}, 0
     if reference is not None:
-      score = correspond_lib.outlier_scores(trained, args.source, args.target, s, member=index, quantile=q,
-                                            reference=reference, calibration=calibration, factor=factor)
-      q, threshold = reference.calibrated(args.target, index, q, calibration, args.source, factor)
-      meta["outliers"] = {"mode": args.outliers, "calibration": calibration, "quantile": q,
-                          "threshold": threshold}
-      if calibration == "combined" and "neighbour" in threshold:  # threshold: its two parts' dict
-        meta["outliers"]["median_factor"] = outliers.NEIGHBOUR_FACTOR if factor is None else factor
-      elif q is None:  # --outlier-factor or the run's nn_trim_factor set the pair threshold
-        meta["outliers"]["median_factor"] = reference.pair_factor() if factor is None else factor
-      if args.outliers == "drop":
-        keep = np.flatnonzero(score <= 1.0)
-        dropped = len(s) - len(keep)
-        out, extra = out[keep], {"index": keep, "outlier_score": score[keep]}
-      else:
-        extra = {"outlier_score": score, "outlier": score > 1.0}
+      out, extra, dropped, meta["outliers"] = _score_outliers(args, trained, index, s, out, reference,
+                                                              calibration, q, factor)
     names = trained.state_names.get(args.target, [])
     with open(tmp, "wb") as f:
       np.savez(f, s=out, state_names=np.asarray(names, dtype=str), meta=np.asarray(json.dumps(meta)), **extra)
+  _report(args, len(s), dropped, extra)
+  return 0
+
+
+def _outlier_options(args):
+  """(calibration, quantile, factor) of the --outlier-* flags, each checked, and checked to go
+  with --outliers and with each other."""
+  if args.outliers is None and any(x is not None for x in (args.outlier_quantile, args.outlier_calibration,
+                                                            args.outlier_factor)):
+    raise UserError("--outlier-quantile, --outlier-factor and --outlier-calibration need --outliers report "
+                    "or --outliers drop")
+  calibration = args.outlier_calibration or outliers.DEFAULT_CALIBRATION
+  q, factor = args.outlier_quantile, args.outlier_factor
+  if q is not None and not 0.0 < q <= 1.0:  # NaN fails too
+    raise UserError(f"--outlier-quantile {q}: must be in (0, 1]")
+  if factor is not None:
+    if calibration == "target":
+      raise UserError("--outlier-factor: for --outlier-calibration pair, neighbour or combined (target takes "
+                      "a quantile)")
+    if q is not None and calibration != "combined":  # combined: the quantile is its novelty part's
+      raise UserError("--outlier-factor and --outlier-quantile: give one of them")
+    if not 0.0 < factor < float("inf"):  # NaN fails too
+      raise UserError(f"--outlier-factor {factor}: must be a positive number")
+  return calibration, q, factor
+
+
+def _score_outliers(args, trained, index, s, out, reference, calibration, q, factor):
+  """(the mapped states kept, the npz's extra keys, how many were dropped, the meta's "outliers")
+  for --outliers report or drop."""
+  score = correspond_lib.outlier_scores(trained, args.source, args.target, s, member=index, quantile=q,
+                                        reference=reference, calibration=calibration, factor=factor)
+  q, threshold = reference.calibrated(args.target, index, q, calibration, args.source, factor)
+  meta = {"mode": args.outliers, "calibration": calibration, "quantile": q, "threshold": threshold}
+  if calibration == "combined" and "neighbour" in threshold:  # threshold: its two parts' dict
+    meta["median_factor"] = outliers.NEIGHBOUR_FACTOR if factor is None else factor
+  elif q is None:  # --outlier-factor or the run's nn_trim_factor set the pair threshold
+    meta["median_factor"] = reference.pair_factor() if factor is None else factor
   if args.outliers == "drop":
-    print(f"left out {dropped} of {len(s)} {args.source} state(s) with an outlier score above 1 "
+    keep = np.flatnonzero(score <= 1.0)
+    return out[keep], {"index": keep, "outlier_score": score[keep]}, len(s) - len(keep), meta
+  return out, {"outlier_score": score, "outlier": score > 1.0}, 0, meta
+
+
+def _report(args, n_states, dropped, extra):
+  """One line of what was dropped or flagged (with --outliers), one of what was mapped."""
+  if args.outliers == "drop":
+    print(f"left out {dropped} of {n_states} {args.source} state(s) with an outlier score above 1 "
           f"(no counterpart in {args.target})")
   elif args.outliers == "report":
-    print(f"{int(np.sum(extra['outlier']))} of {len(s)} {args.source} state(s) score above 1 "
+    print(f"{int(np.sum(extra['outlier']))} of {n_states} {args.source} state(s) score above 1 "
           f"(no counterpart in {args.target})")
-  print(f"mapped {len(s) - dropped} {args.source} state(s) to {args.target}: {args.out}")
-  return 0
+  print(f"mapped {n_states - dropped} {args.source} state(s) to {args.target}: {args.out}")

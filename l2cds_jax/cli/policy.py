@@ -13,10 +13,10 @@ import numpy as np
 from l2cds_jax import config as config_lib
 from l2cds_jax import paths, protocol, render, systems
 from l2cds_jax.errors import UserError
-from l2cds_jax.policies import evaluate
+from l2cds_jax.policies import walk_eval
 from l2cds_jax.policies.resolve import resolve_policy
 
-# What `policy train` writes in --out (policies/train.py, policies/checkpoint.py), and the
+# What `policy train` writes in --out (policies/ppo.py, policies/checkpoint.py), and the
 # evaluations `make policies` writes beside it (stale once the policy is retrained, so --force
 # removes them too).
 OURS = ("checkpoint", ".checkpoint.tmp", ".checkpoint.old", "config.json", "progress.jsonl",
@@ -28,13 +28,13 @@ def _ours(path):
 
 
 def _train(args, extra):
-  from l2cds_jax.policies import train  # brax: imported when a policy trains, not to build the CLI
+  from l2cds_jax.policies import ppo  # brax: imported when a policy trains, not to build the CLI
 
-  config_path = pathlib.Path(args.config) if args.config else train.default_config_path(args.system)
+  config_path = pathlib.Path(args.config) if args.config else ppo.default_config_path(args.system)
   cfg = config_lib.apply_overrides(config_lib.load(str(config_path)), extra)
   if cfg.get("system") != args.system:
     raise UserError(f"{config_path} is a config for {cfg.get('system')!r}, not {args.system!r}")
-  train.validate(cfg)
+  ppo.validate(cfg)
   out = pathlib.Path(args.out)
   # Every check before --out is touched; --force removes only what a policy training wrote.
   paths.remove(paths.claim_dir(out, args.force, _ours, "policy train",
@@ -42,7 +42,7 @@ def _train(args, extra):
   print(f"training {args.system} -> {out} with {config_path}", flush=True)
   print(cfg, flush=True)
   t0 = time.time()
-  summary = train.train_and_save(cfg, out)
+  summary = ppo.train_and_save(cfg, out)
   command = "l2cds " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if args.command is None else args.command
   paths.write_text(out / "COMMAND.txt",
       f"{command}\n\n"
@@ -63,13 +63,13 @@ def _evaluate(args):
   paths.refuse_existing([args.json, args.png, args.mp4], force)  # before minutes of rollouts
   system = systems.get(args.system)
   policy, name = resolve_policy(system, args.policy)
-  qp, qv, fl, off = evaluate.run_episodes(system, policy, jax.random.PRNGKey(args.seed), args.episodes,
-                                          args.steps, push_every=args.push_every)
+  qp, qv, fl, off = walk_eval.run_episodes(system, policy, jax.random.PRNGKey(args.seed), args.episodes,
+                                           args.steps, push_every=args.push_every)
   plan = protocol.Protocol().resolved(system)  # the protocol's noise and push of the system
   result = {"system": args.system, "policy": name, "seed": args.seed,
             "action_noise": plan.action_noise, "push_scale": plan.push_scale,
             "push_period": args.push_every,
-            **evaluate.metrics(system, qp, qv, fl, off, getattr(policy, "action_scale", None))}
+            **walk_eval.metrics(system, qp, qv, fl, off, getattr(policy, "action_scale", None))}
   if args.json:
     with paths.atomic_path(args.json, force=force) as tmp:
       pathlib.Path(tmp).write_text(json.dumps(result, indent=2) + "\n")

@@ -36,7 +36,7 @@ def run(args, extra):
     config = config_lib.load(args.config)
   elif args.resume:
     stored = rundir.read_json(pathlib.Path(args.workdir) / "config.json", "the run's config to resume with")
-    config = config_lib.from_json(json.dumps(stored))
+    config = config_lib.to_configdict(config_lib.from_json(json.dumps(stored)))
   else:
     raise UserError("--config is required (unless --resume)")
   config = config_lib.validate(config_lib.apply_overrides(config, extra))
@@ -46,5 +46,5 @@ def run(args, extra):
                 progress=not args.no_progress)
   step = int(np.asarray(sharding.to_host(state.step))[0])  # a collective: every process gathers
   if sharding.is_writer():
-    print(f"trained {len(config_lib.members(config))} member(s) to step {step} in {args.workdir}")
+    print(f"trained {len(config.runs)} member(s) to step {step} in {args.workdir}")
   return 0

@@ -16,10 +16,9 @@ import pathlib
 import time
 
 import jax
-from brax.training.agents.ppo import train as ppo
+from brax.training.agents.ppo import train as brax_ppo
 
-from l2cds_jax import config as config_lib
-from l2cds_jax import curves, paths
+from l2cds_jax import curves, paths, run_config
 from l2cds_jax.errors import UserError
 from l2cds_jax.policies import checkpoint
 from l2cds_jax.policies import reward as reward_lib
@@ -92,6 +91,7 @@ def train_and_save(cfg, out_dir, log=print):
 
 
 def train_stage(cfg, out_dir, log=print):
+  """Trains one stage into `out_dir`: its checkpoint, progress.jsonl, curves and summary.json."""
   out_dir = pathlib.Path(out_dir)
   out_dir.mkdir(parents=True, exist_ok=True)
   env, eval_env = make_envs(cfg)
@@ -100,6 +100,45 @@ def train_stage(cfg, out_dir, log=print):
   board = curves.Curves(out_dir)  # TensorBoard events beside progress.jsonl
   t0 = time.time()
   last = {}
+  progress = _progress_writer(progress_path, board, t0, last, log)
+
+  def save_params(step, make_policy, params):
+    del make_policy
+    checkpoint.save(out_dir, params, int(step), env.observation_size, env.action_size, cfg)
+
+  make_policy, params, _ = brax_ppo.train(
+      restore_params=_warm_start(cfg, log), environment=env, eval_env=eval_env,
+      **{key: getattr(cfg, key) for key in PPO_ARGUMENTS}, deterministic_eval=True,
+      network_factory=checkpoint.network_factory(cfg), progress_fn=progress, policy_params_fn=save_params)
+  del make_policy
+  board.close()
+  step = int(last.get("step", cfg.num_timesteps))
+  checkpoint.save(out_dir, params, step, env.observation_size, env.action_size, cfg)
+  summary = dict(last, wall_s=round(time.time() - t0, 1))
+  paths.write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+  return summary
+
+
+# The config keys handed to brax's ppo.train under their own names.
+PPO_ARGUMENTS = ("num_timesteps", "episode_length", "num_envs", "num_eval_envs", "num_evals",
+                 "unroll_length", "batch_size", "num_minibatches", "num_updates_per_batch",
+                 "learning_rate", "entropy_cost", "discounting", "gae_lambda", "clipping_epsilon",
+                 "max_grad_norm", "reward_scaling", "normalize_observations", "seed")
+
+
+def _warm_start(cfg, log):
+  """The parameters of `restore_from` (normaliser, policy and value), or None: a second stage
+  with other reward weights starts from the first's networks."""
+  if not cfg.get("restore_from"):
+    return None
+  restore = jax.tree.map(jax.numpy.asarray, checkpoint.load(cfg.restore_from)[0])
+  log(f"warm start from {cfg.restore_from}", flush=True)
+  return restore
+
+
+def _progress_writer(progress_path, board, t0, last, log):
+  """brax's progress_fn: each evaluation's scalars as a line of `progress_path`, TensorBoard
+  curves and one log line; `last` keeps the latest row for the stage's summary."""
 
   def progress(step, metrics):
     row = {"step": int(step), "time_s": round(time.time() - t0, 1)}
@@ -116,56 +155,13 @@ def train_stage(cfg, out_dir, log=print):
         f"v_x/step {row.get('eval/episode_v_x', float('nan')) / max(row.get('eval/avg_episode_length', 1.0), 1.0):5.2f}",
         flush=True)
 
-  def save_params(step, make_policy, params):
-    del make_policy
-    checkpoint.save(out_dir, params, int(step), env.observation_size, env.action_size, cfg)
-
-  restore = None
-  if cfg.get("restore_from"):
-    # Warm start (a second stage with other reward weights): normaliser, policy and value.
-    restore = jax.tree.map(jax.numpy.asarray, checkpoint.load(cfg.restore_from)[0])
-    log(f"warm start from {cfg.restore_from}", flush=True)
-
-  make_policy, params, _ = ppo.train(
-      restore_params=restore,
-      environment=env,
-      eval_env=eval_env,
-      num_timesteps=cfg.num_timesteps,
-      episode_length=cfg.episode_length,
-      num_envs=cfg.num_envs,
-      num_eval_envs=cfg.num_eval_envs,
-      num_evals=cfg.num_evals,
-      unroll_length=cfg.unroll_length,
-      batch_size=cfg.batch_size,
-      num_minibatches=cfg.num_minibatches,
-      num_updates_per_batch=cfg.num_updates_per_batch,
-      learning_rate=cfg.learning_rate,
-      entropy_cost=cfg.entropy_cost,
-      discounting=cfg.discounting,
-      gae_lambda=cfg.gae_lambda,
-      clipping_epsilon=cfg.clipping_epsilon,
-      max_grad_norm=cfg.max_grad_norm,
-      reward_scaling=cfg.reward_scaling,
-      normalize_observations=cfg.normalize_observations,
-      deterministic_eval=True,
-      network_factory=checkpoint.network_factory(cfg),
-      seed=cfg.seed,
-      progress_fn=progress,
-      policy_params_fn=save_params,
-  )
-  del make_policy
-  board.close()
-  step = int(last.get("step", cfg.num_timesteps))
-  checkpoint.save(out_dir, params, step, env.observation_size, env.action_size, cfg)
-  summary = dict(last, wall_s=round(time.time() - t0, 1))
-  paths.write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
-  return summary
+  return progress
 
 
 def validate(cfg):
   """Refuses a PPO config that brax cannot train, in one line naming the key: every value
   typed and in range, and the batch arithmetic brax asserts (checked before any work)."""
-  num, choice = config_lib.check_number, config_lib.check_choice
+  num, choice = run_config.check_number, run_config.check_choice
 
   def get(key):
     if key not in cfg:
@@ -176,7 +172,7 @@ def validate(cfg):
           "unroll_length", "batch_size", "num_minibatches", "num_updates_per_batch")
   for key in ints:
     num(key, get(key), integer=True, lo=1, hi=10 ** 12)
-  num("seed", get("seed"), integer=True, lo=config_lib.SEED_RANGE[0], hi=config_lib.SEED_RANGE[1])
+  num("seed", get("seed"), integer=True, lo=run_config.SEED_RANGE[0], hi=run_config.SEED_RANGE[1])
   for key in ("learning_rate", "clipping_epsilon", "reward_scaling", "init_noise_std", "action_scale"):
     if not num(key, get(key), lo=0.0) > 0:
       raise UserError(f"config {key}: must be > 0, got {cfg[key]}")

@@ -1,0 +1,87 @@
+"""What the pipeline's stages make of their data and trained run (pipeline.py runs them and
+keeps what they make): a note on fallen episodes, the measures of analysis.py over every ordered
+pair of systems, and the figures and videos of viz.py."""
+
+import jax
+
+from l2cds_jax import correspond, protocol, render, rundir, systems
+from l2cds_jax import model as model_lib
+from l2cds_jax.artefacts import Analysis
+
+
+def falls(name, meta):
+  """What `meta`, a training set's, says of its episodes that fell (None when none did)."""
+  fell, dropped = meta.get("fallen_episodes", 0), len(meta.get("dropped_episodes", []))
+  if not (fell or dropped):
+    return None
+  recorded = ("and were reset (no fallen state recorded)" if meta.get("reset_on_fall")
+              else "and were recorded through the fall")
+  return f"{fell} of the {meta['episodes']} {name} training episodes fell {recorded}; {dropped} dropped"
+
+
+def analyse(config, run, data, latents, rollout_steps):
+  """Phase consistency (every member), the appendix-B perturbation regression (member 0) for
+  every ordered pair of systems, and the gait of member 0's decoded latent rollout (`latents`,
+  the export's arrays, of `rollout_steps` steps). An Analysis, not yet saved."""
+  from l2cds_jax import analysis  # scipy (~0.4 s of import): not for a refused command line
+
+  tests = {n: data[n, "test"] for n in config.systems}
+  result = Analysis(summary={"phase": {}, "perturbation": {}, "rollout": {}}, phase_offsets={},
+                    perturbation={})
+  for src, dst in analysis.ordered_pairs(config.systems):
+    key = f"{src}>{dst}"
+    per_member = {}
+    for i, m in enumerate(run.members):
+      off = analysis.phase_offsets(run, src, dst, tests[src].s, tests[src].phase, tests[dst].s,
+                                   tests[dst].phase, member=i)
+      per_member[m.name] = {**analysis.phase_consistency(off), "group": m.group}
+      if i == 0:
+        result.phase_offsets[key] = off
+    result.summary["phase"][key] = per_member
+    reg = analysis.perturbation_regression(
+        run, src, dst, tests[src].s, push_index_source=systems.get(src).push_index,
+        push_index_target=systems.get(dst).push_index,
+        width=protocol.Protocol().resolved(systems.get(src)).push_scale or 1.0)
+    result.perturbation[key] = {"x": reg.pop("x"), "y": reg.pop("y")}
+    result.summary["perturbation"][key] = reg
+  result.summary["rollout"] = {"start": f"{config.systems[0]}:0", "steps": rollout_steps, "systems": {
+      n: analysis.rollout_gait(latents[f"rollout_{n}"], tests[n].state_names, tests[n].s,
+                               cycle_steps=systems.cycle_steps(n))
+      for n in config.systems}}
+  return result
+
+
+def draw_figures(config, files, run, data, evaluation, result, latents):
+  """The latent field, the perturbation regressions, the phase offsets, and filmstrips and
+  videos of the latent rollout and of the first system beside its correspondences, into the
+  workdir's plots/ and videos/ (`files`)."""
+  from l2cds_jax import viz  # matplotlib (~0.5 s of import): only when figures are drawn
+
+  plots = files.plots
+  params = rundir.member_params(run, 0)
+  names = tuple(config.systems)
+  codes = {n: latents[f"z_{n}"] for n in names}
+  field = jax.jit(lambda z: model_lib.dynamics(run.spec, params, z))
+  knn = evaluation["latent_overlap"]["members"][run.members[0].name]
+  viz.plot_latent(codes, latents["rollout_z"], field, plots / "latent_pca.png", knn_accuracy=knn)
+  regs = {key: {**result.summary["perturbation"][key], **xy} for key, xy in result.perturbation.items()}
+  viz.plot_perturbation(regs, plots / "perturbation.png")
+  viz.plot_phase_offsets(result.phase_offsets, plots / "phase_offsets.png")
+  # Appendix A: the latent rollout decoded into every system.
+  frames = min(60, int(config.outputs.video_frames))
+  decoded = {n: viz.render_states(systems.get(n), latents[f"rollout_{n}"][:frames]) for n in names}
+  render.save_filmstrip([decoded[n][::6][:10] for n in names], plots / "latent_rollout.png",
+                        labels=[f"t={t}" for t in range(0, frames, 6)], row_labels=list(names))
+  files.videos.mkdir(exist_ok=True)
+  render.save_video(viz.side_by_side([decoded[n] for n in names]), files.videos / "latent_rollout.mp4")
+  # Qualitative: the first system under its policy, with pushes, beside its correspondences.
+  a = names[0]
+  test = data[a, "test"]
+  s_src = test.s[test.episode == test.episode[0]][:int(config.outputs.video_frames)]
+  frames = viz.side_by_side([viz.render_states(systems.get(a), s_src)]
+                            + [viz.render_states(systems.get(b), correspond.correspond(run, a, b, s_src))
+                               for b in names[1:]])
+  target = "_".join(names[1:])
+  render.save_video(frames, files.videos / f"{a}_to_{target}.mp4")
+  shown = list(range(0, min(len(frames), 100), 10))
+  render.save_filmstrip(frames[shown], plots / f"{a}_to_{target}.png", labels=[f"t={t}" for t in shown])

@@ -1,0 +1,207 @@
+"""What a pipeline workdir already holds, so that an interrupted run continues where it stopped.
+
+A stage is done only when all its outputs are there and whole; one that runs again makes every
+later one run again. The workdir records what made it (pipeline.json: a run made otherwise is
+refused) and what the pipeline wrote there (MANIFEST: all that --force may remove).
+"""
+
+import contextlib
+import hashlib
+import json
+import pathlib
+import zipfile
+
+from l2cds_jax import dataset, paths, rundir, run_config, sharding
+from l2cds_jax import config as config_lib
+from l2cds_jax.artefacts import Files, names_an_entry
+from l2cds_jax.errors import UserError
+from l2cds_jax.progress import log
+
+MANIFEST = ".pipeline-manifest"
+
+
+class Manifest:
+  """The top-level entries of a workdir that the pipeline wrote, one name a line in MANIFEST:
+  all that --force may remove. An entry is recorded when it appears during a run (which holds
+  the workdir's lock), so what the user put there is never taken for the pipeline's."""
+
+  def __init__(self, workdir):
+    self.workdir, self.path = workdir, workdir / MANIFEST
+    if self.path.is_file():
+      self.names = set(self.path.read_text(errors="replace").splitlines()) - {""}
+    elif Files(workdir).record.is_file():  # made before the manifest: adopt what is ours
+      self.names = {n for n in self._names() if names_an_entry(n)}
+    else:
+      self.names = set()
+    self.found = self._names() - self.names  # the user's, as the run found them
+
+  def _names(self):
+    if not self.workdir.is_dir():
+      return set()
+    return {p.name for p in self.workdir.iterdir()} - {MANIFEST, paths.LOCK}
+
+  def ours(self, path):
+    name = path.name
+    # A temporary of one of ours (paths.atomic_path's ".NAME.xxxx") that a killed run left.
+    temporary = name.startswith(".") and any(name.startswith(f".{n}.") for n in self.names)
+    return name in self.names or name == MANIFEST or temporary
+
+  def record(self):
+    self._update(self._names() - self.found)
+
+  def expect(self, *entries):
+    """Records the top-level names of `entries` (paths in the workdir) before a stage writes
+    them, so that a run killed mid-stage (kill -9) still owns what it began."""
+    self._update({pathlib.Path(e).relative_to(self.workdir).parts[0] for e in entries} - self.found)
+
+  def _update(self, new):
+    names = self.names | new
+    if names != self.names or not self.path.is_file():
+      self.names = names
+      paths.write_text(self.path, "".join(f"{n}\n" for n in sorted(names)))
+
+
+def intact(files):
+  """Whether every file is there and whole (a JSON parses, an .npz is a zip; a DONE marker is
+  empty, anything else is not)."""
+  for f in map(pathlib.Path, files):
+    if not f.is_file() or (f.stat().st_size == 0) != (f.name == "DONE"):
+      return False
+    if f.suffix == ".npz" and not zipfile.is_zipfile(f):
+      return False
+    if f.suffix == ".json":
+      try:
+        json.loads(f.read_text())
+      except (json.JSONDecodeError, UnicodeDecodeError, OSError):
+        return False
+  return True
+
+
+def stage_outputs(config, files):
+  """{stage: the files that make it done}, for the stages after training, in their order."""
+  from l2cds_jax import analysis  # scipy (~0.4 s of import): not for a refused command line
+
+  keys = [f"{src}>{dst}" for src, dst in analysis.ordered_pairs(config.systems)]
+  out = {"evaluate": [files.eval]}
+  if config.outputs.figures:  # before the analysis, which decodes its latent rollout
+    out["export"] = [files.latents]
+  if config.outputs.figures or config.outputs.ablation_table:
+    out["analysis"] = files.analysis_outputs(keys)
+  if config.outputs.figures:
+    out["figures"] = files.figures(tuple(config.systems))
+  if config.outputs.mirror:
+    out["mirror"] = [files.mirror, files.mirror_plot]
+  return out
+
+
+class Plan:
+  """Which stages after training run. A stage is reused only when all its outputs are intact
+  and no stage before it ran; one that runs first removes its outputs and every later stage's
+  (so a rerun interrupted half-way cannot take a stale output for a finished one)."""
+
+  def __init__(self, outputs, retrained):
+    self.outputs, self.redo = outputs, False
+    if retrained:
+      self._invalidate(0)
+
+  def _invalidate(self, start):
+    for stage in list(self.outputs)[start:]:
+      for f in self.outputs[stage]:
+        f.unlink(missing_ok=True)
+    self.redo = True
+
+  def reuse(self, stage):
+    if not self.redo and intact(self.outputs[stage]):
+      return True
+    if not self.redo:
+      self._invalidate(list(self.outputs).index(stage))
+    return False
+
+
+def reusable_data(path, system):
+  """The dataset at `path` if it is there and whole, else None (a damaged one is said so)."""
+  if not path.exists():
+    return None
+  try:
+    return dataset.load(path, expect_dim=system.state_dim)
+  except UserError as e:
+    log(f"data: {e}; collecting it again")
+    return None
+
+
+def trained_on(model_dir, datasets):
+  """Whether the run in `model_dir` was trained on exactly these datasets."""
+  try:
+    saved = rundir.read_json(model_dir / "model.json", "the run's model description").get("data", {})
+  except (UserError, AttributeError):
+    return False
+  return all(saved.get(n) == dataset.fingerprint(d) for n, d in datasets.items())
+
+
+def fingerprint(config):
+  """The config's digest, as `pipeline.json` records it. Settings added after workdirs were first
+  fingerprinted (run_config's `later` ones) are left out at their defaults, so a workdir made
+  before they existed is still its own."""
+  d = run_config.to_dict(config)
+  for (*parents, key), default in run_config.later_keys().items():
+    node = d
+    for part in parents:
+      node = node.get(part, {})
+    if node.get(key, default) == default:
+      node.pop(key, None)
+  return hashlib.sha1(config_lib.dict_to_json(d).encode()).hexdigest()[:12]
+
+
+def check_provenance(name, files, config, policies):
+  """Records what a workdir is made of (experiment, scale, the config's fingerprint, policies);
+  refuses to reuse one made otherwise, since every stage reuses the outputs it finds."""
+  digest = fingerprint(config)
+  wanted = {"experiment": name, "scale": config.scale, "config": digest,
+            "policies": dict(sorted(policies.items()))}
+  if files.record.exists():
+    had = rundir.read_json(files.record, "the pipeline's record of this workdir")
+    if had != wanted:
+      raise UserError(f"{files.root} was made with {json.dumps(had)}, not {json.dumps(wanted)}; "
+                      "pass --force to start it over, or choose another --workdir")
+  else:
+    paths.write_text(files.record, json.dumps(wanted, indent=1) + "\n")
+
+
+def claim(workdir, force):
+  """What --force is to remove from `workdir`: only what the pipeline wrote there (a workdir
+  holding anything else is refused); a non-empty folder that is no pipeline's workdir is
+  refused too, so that the pipeline never writes among the user's files."""
+  if Files(workdir).record.is_file() and not force:
+    return []
+  return paths.claim_dir(workdir, force, Manifest(workdir).ours, "the pipeline",
+                         hint="it holds no pipeline run (no pipeline.json); choose a new or empty --workdir")
+
+
+class _Unrecorded:
+  """The manifest of a process other than the writer: the writer records the workdir."""
+
+  def record(self):
+    pass
+
+  def expect(self, *entries):
+    pass
+
+
+@contextlib.contextmanager
+def opened(name, files, config, policies, force):
+  """The workdir, claimed (--force: started over), locked and checked against what made it,
+  while the body runs; yields its Manifest, recorded again when the body ends. The processes
+  other than the writer touch nothing (their manifest records nothing)."""
+  if not sharding.is_writer():
+    yield _Unrecorded()
+    return
+  stale = claim(files.root, force)
+  with paths.locked(files.root, "pipeline run"):
+    paths.remove(stale)
+    manifest = Manifest(files.root)
+    try:
+      check_provenance(name, files, config, policies)
+      manifest.record()
+      yield manifest
+    finally:
+      manifest.record()

@@ -1,0 +1,88 @@
+"""The typed run config: every setting documented and checked where it is declared, a config's
+dict given back as it came (config.json and the pipeline's fingerprint read it), and bad values
+named by their key, whether they come from a ConfigDict or are set by hand."""
+
+import dataclasses
+import json
+
+import pytest
+
+from l2cds_jax import config as config_lib
+from l2cds_jax import run_config
+from l2cds_jax.errors import UserError
+
+
+def test_every_setting_has_a_doc_and_every_leaf_a_check():
+  for cls in (*run_config.SECTIONS.values(), run_config.Config):
+    for f in dataclasses.fields(cls):
+      if not f.init or f.name in run_config.SECTIONS:
+        continue
+      assert f.metadata.get("doc"), f"{cls.__name__}.{f.name} has no doc"
+      if cls is not run_config.Config:  # systems and members are checked by Config.check
+        assert f.metadata.get("check"), f"{cls.__name__}.{f.name} has no check"
+
+
+@pytest.mark.parametrize("name", config_lib.experiment_names())
+def test_every_experiment_round_trips_through_its_dict_and_json(name):
+  for scale in run_config.SCALES:
+    raw = config_lib.load(name, scale)
+    typed = config_lib.validate(raw)
+    assert json.loads(config_lib.dict_to_json(run_config.to_dict(typed))) == json.loads(
+        config_lib.dict_to_json(raw.to_dict()))
+    assert config_lib.from_json(config_lib.to_json(typed)) == typed
+
+
+def test_a_bad_value_names_its_key():
+  with pytest.raises(UserError, match=r"config loss\.nn_block: must be \[1, "):
+    run_config.from_dict({"loss": {"nn_block": 0}})
+  with pytest.raises(UserError, match=r"config train\.eval_every \(150\) must be a positive multiple"):
+    run_config.from_dict({"train": {"eval_every": 150}})
+  with pytest.raises(UserError, match=r"config loss\.nn_trimm: no such key \(did you mean 'nn_trim'\?\)"):
+    run_config.from_dict({"loss": {"nn_trimm": 0.1}})
+  with pytest.raises(UserError, match=r"config members\[1\]\.seed: expected an integer"):
+    run_config.from_dict({"members": [{"name": "a"}, {"name": "b", "seed": 1.5}]})
+
+
+def test_a_section_set_by_hand_is_checked_too():
+  with pytest.raises(UserError, match=r"config loss\.nn_trim: must be in \[0, 1\)"):
+    run_config.LossConfig(nn_trim=1.0)
+  with pytest.raises(UserError, match="config model.activation: 'swish' is not one of"):
+    run_config.ModelConfig(activation="swish")
+  loss = run_config.LossConfig(nn_block=64)  # an int where an int belongs, kept as such
+  assert loss.nn_block == 64 and isinstance(loss.nn_block, int)
+  with pytest.raises(dataclasses.FrozenInstanceError):
+    loss.nn_block = 32
+  with pytest.raises(TypeError):  # nor can a dict inside it change
+    loss.weights["nn"] = 2.0
+
+
+def test_a_configs_dict_is_its_own():
+  """to_dict gives a new dict: the pipeline's fingerprint, which drops keys from it, leaves the
+  config whole (it once took the match weight out of the config that training then wrote)."""
+  config = config_lib.validate(config_lib.load("wedges", "smoke"))
+  d = run_config.to_dict(config)
+  del d["loss"]["weights"]["match"]
+  d["members"].clear()
+  assert config.loss.weights["match"] == 0.0 and config.members
+  from l2cds_jax import stage_cache
+  stage_cache.fingerprint(config)
+  assert json.loads(config_lib.to_json(config))["loss"]["weights"]["match"] == 0.0
+
+
+def test_members_expand_once_over_the_loss_defaults():
+  config = run_config.from_dict({"loss": {"noise": 0.1}, "members": [
+      {"name": "a", "seed": 3}, {"name": "b", "weights": {"nn": 0.0}, "noise": 0.0}]})
+  a, b = config.runs
+  assert (a.seed, a.noise, a.weights["nn"]) == (3, 0.1, 1.0)
+  assert (b.seed, b.noise, b.weights["nn"], b.weights["ae"]) == (0, 0.0, 0.0, 1.0)
+  assert run_config.to_dict(config)["members"][1] == {"name": "b", "weights": {"nn": 0.0}, "noise": 0.0}
+  lone = run_config.Config()
+  assert [m.name for m in lone.runs] == ["run"] and not lone.matches
+
+
+def test_later_keys_are_the_settings_marked_later():
+  later = run_config.later_keys()
+  assert later[("loss", "nn_trim_factor")] == 0.0 and later[("loss", "decoder_noise_scale")] == {}
+  assert later[("loss", "weights", "match")] == 0.0 and later[("model", "tempo")] is False
+  # the paper's own settings were fingerprinted from the start
+  assert ("loss", "noise") not in later and ("train", "steps") not in later
