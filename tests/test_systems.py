@@ -111,10 +111,11 @@ def test_servo_targets_pass_a_first_order_filter(name):
   system = systems.get(name)
   assert system.filter_dim == system.action_dim
   np.testing.assert_allclose(system.mj_model.actuator_dynprm[:, 0], 0.05)
-  state = system.reset(jax.random.PRNGKey(0), 4)
+  # One jitted program: MJX's reset run eagerly, op by op, took 35 s on this CPU.
+  state, nxt = jax.jit(lambda key: (lambda st: (st, system.step(st, st.data.act + 0.3)))(
+      system.reset(key, 4)))(jax.random.PRNGKey(0))
   np.testing.assert_allclose(np.asarray(state.data.act), np.asarray(system.ref_act[4]))
   target = state.data.act + 0.3
-  nxt = jax.jit(system.step)(state, target)
   want = target + (state.data.act - target) * np.exp(-1.0)
   np.testing.assert_allclose(np.asarray(nxt.data.act), np.asarray(want), atol=1e-5)
 
