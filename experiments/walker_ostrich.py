@@ -49,7 +49,6 @@ def ablation_members(seeds=(0, 1, 2, 3, 4), with_match=False):
 def get_config(scale="full"):
   c = config_lib.base_config()
   c.systems = ("walker2d", "ostrich2d")
-  c.state_dims = {"walker2d": 17, "ostrich2d": 21}
   c.model.latent_dim = 8
   c.loss.weights.update(WITH_MATCH)
   c.loss.noise = NOISE

@@ -13,7 +13,6 @@ def get_config(scale="full"):
   walker_ostrich = config_lib.load_module("walker_ostrich")
   c = walker_ostrich.get_config()  # the walker-ostrich model and objective
   c.systems = ("walker2d", "ostrich2d", "pendulum")
-  c.state_dims = {"walker2d": 17, "ostrich2d": 21, "pendulum": 2}
   # Not yet run with the main pair's match term: over three pairs it costs three times the main
   # job's, and the published three-system results were made without it.
   c.loss.weights.match = 0.0

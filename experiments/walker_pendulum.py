@@ -22,7 +22,6 @@ def get_config(scale="full"):
   walker_ostrich = config_lib.load_module("walker_ostrich")
   c = walker_ostrich.get_config()  # the main pair's recipe, length and batch at full scale
   c.systems = ("walker2d", "pendulum")
-  c.state_dims = {"walker2d": 17, "pendulum": 2}
   c.model.latent_dim = 4
   c.loss.weights.update(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=1.0, match=0.0)  # chosen without the match term
   c.loss.noise = 0.1

@@ -6,7 +6,6 @@ from l2cds_jax import config as config_lib
 def get_config(scale="full"):
   c = config_lib.base_config()
   c.systems = ("wedges_a", "wedges_b")
-  c.state_dims = {"wedges_a": 2, "wedges_b": 2}
   c.model.latent_dim = 2
   c.model.hidden = (64, 64)
   # A first-order system: no pose/velocity split in its state, so no PV term. FD weight 100:

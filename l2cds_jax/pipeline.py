@@ -19,6 +19,7 @@ import numpy as np
 from l2cds_jax import cache, cli, collect, dataset, evaluate, export, paths, protocol, publish
 from l2cds_jax import report, rundir, run_config, sharding, stage_cache, systems, tables, train, wedges_experiment
 from l2cds_jax.artefacts import Analysis, Files, save_array, save_json
+from l2cds_jax.cli import args as cli_args
 from l2cds_jax import config as config_lib
 from l2cds_jax.errors import UserError
 from l2cds_jax.policies.resolve import resolve_policy
@@ -225,12 +226,12 @@ def main(argv=None):
   parser.add_argument("--publish", action="store_true",
                       help="when the run is done, copy its small results into experiments/results/ "
                            "(the make targets do; not a smoke run)")
-  sharding.add_cli_flags(parser)
+  cli_args.several_processes(parser)
   args = parser.parse_args(argv)
   cache.enable()
 
   def pipeline():
-    sharding.initialize_from(args)
+    cli_args.join_processes(args)
     policies = {system: str(path)
                 for system, path in dataset.parse_named_files(args.policy, "--policy").items()}
     if args.publish and args.scale == "smoke":

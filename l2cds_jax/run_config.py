@@ -278,7 +278,8 @@ SECTIONS = {"model": ModelConfig, "loss": LossConfig, "train": TrainConfig, "dat
 class Config(Section):
   """A whole run: the systems, the sections, and the members trained together."""
   systems: tuple = setting(("wedges_a", "wedges_b"), "the systems, in the order the model lists them (>= 2)")
-  state_dims: dict = setting({"wedges_a": 2, "wedges_b": 2}, "{system: its state size}", check_mapping)
+  state_dims: dict = setting({}, "{system: its state size}; a system left out takes its own (the "
+                             "registry builds it to read it)", check_mapping)
   seed: int = number(0, "the seed of a lone run", integer=True, lo=SEED_RANGE[0], hi=SEED_RANGE[1])
   model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
   loss: LossConfig = dataclasses.field(default_factory=LossConfig)
@@ -293,10 +294,10 @@ class Config(Section):
   def check(self):
     systems = _check_systems(self.systems)
     object.__setattr__(self, "systems", systems)
-    for name in systems:
-      if name not in self.state_dims:
-        raise UserError(f"config state_dims: no state size for system {name!r}")
-      check_number(f"state_dims.{name}", self.state_dims[name], integer=True, lo=1, hi=10_000)
+    # Only the systems' sizes are kept, so a config's dict names each size once.
+    dims = {name: check_number(f"state_dims.{name}", self.state_dims[name], integer=True, lo=1, hi=10_000)
+            if name in self.state_dims else systems_lib.get(name).state_dim for name in systems}
+    object.__setattr__(self, "state_dims", types.MappingProxyType(dims))
     for name in self.loss.decoder_noise_scale:
       if name not in systems:
         raise UserError(f"config loss.decoder_noise_scale: {name!r} is not one of the systems "

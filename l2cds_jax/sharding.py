@@ -75,21 +75,28 @@ def _join_watched(join, what):
     os.close(read_end), os.close(write_end)
 
 
+def check_processes(coordinator, num_processes, process_id, names=("coordinator", "num_processes", "process_id")):
+  """Refuses a multi-process run's address, size or index that cannot work; `names` are what
+  the caller calls the three (the CLI: its flags)."""
+  c, n, i = names
+  if None in (coordinator, num_processes, process_id):
+    raise UserError(f"{c}, {n} and {i} go together")
+  host, _, port = str(coordinator).rpartition(":")
+  if not host or not port.isdigit():
+    raise UserError(f"{c} {coordinator}: expected HOST:PORT (e.g. localhost:1234)")
+  if num_processes < 1:
+    raise UserError(f"{n} {num_processes}: must be at least 1")
+  if not 0 <= process_id < num_processes:
+    raise UserError(f"{i} {process_id}: must lie in [0, {n}={num_processes})")
+
+
 def initialize(coordinator=None, num_processes=None, process_id=None):
   """Joins a multi-process run (jax.distributed) before any other JAX work. With no
   arguments it does nothing unless a cluster environment jax detects by itself (SLURM, ...)
   is there; on CPUs the collectives go through gloo."""
   explicit = coordinator is not None or num_processes is not None or process_id is not None
-  if explicit and None in (coordinator, num_processes, process_id):
-    raise UserError("--coordinator, --num-processes and --process-id go together")
   if explicit:
-    host, _, port = str(coordinator).rpartition(":")
-    if not host or not port.isdigit():
-      raise UserError(f"--coordinator {coordinator}: expected HOST:PORT (e.g. localhost:1234)")
-    if num_processes < 1:
-      raise UserError(f"--num-processes {num_processes}: must be at least 1")
-    if not 0 <= process_id < num_processes:
-      raise UserError(f"--process-id {process_id}: must lie in [0, --num-processes={num_processes})")
+    check_processes(coordinator, num_processes, process_id)
   elif not any(k in os.environ for k in ("SLURM_JOB_ID", "OMPI_COMM_WORLD_SIZE", "JAX_COORDINATOR_ADDRESS")):
     return
   jax.config.update("jax_cpu_collectives_implementation", "gloo")
@@ -110,18 +117,6 @@ def finish():
   if jax.process_count() > 1:
     barrier("finished")
     jax.distributed.shutdown()
-
-
-def add_cli_flags(parser):
-  """--coordinator/--num-processes/--process-id: one process per host, the same command on each."""
-  g = parser.add_argument_group("several processes (jax.distributed; every process runs the same command)")
-  g.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0")
-  g.add_argument("--num-processes", type=int, help="how many processes take part")
-  g.add_argument("--process-id", type=int, help="this process's index (0 writes the outputs)")
-
-
-def initialize_from(args):
-  initialize(args.coordinator, args.num_processes, args.process_id)
 
 
 def is_writer():

@@ -8,7 +8,7 @@ import json
 import pytest
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import run_config
+from l2cds_jax import run_config, systems
 from l2cds_jax.errors import UserError
 
 
@@ -27,8 +27,10 @@ def test_every_experiment_round_trips_through_its_dict_and_json(name):
   for scale in run_config.SCALES:
     raw = config_lib.load(name, scale)
     typed = config_lib.validate(raw)
+    # the dict as the ConfigDict held it, but for the state sizes: the systems' own, theirs only
+    held = {**raw.to_dict(), "state_dims": {n: systems.get(n).state_dim for n in typed.systems}}
     assert json.loads(config_lib.dict_to_json(run_config.to_dict(typed))) == json.loads(
-        config_lib.dict_to_json(raw.to_dict()))
+        config_lib.dict_to_json(held))
     assert config_lib.from_json(config_lib.to_json(typed)) == typed
 
 
@@ -78,6 +80,15 @@ def test_members_expand_once_over_the_loss_defaults():
   assert run_config.to_dict(config)["members"][1] == {"name": "b", "weights": {"nn": 0.0}, "noise": 0.0}
   lone = run_config.Config()
   assert [m.name for m in lone.runs] == ["run"] and not lone.matches
+
+
+def test_state_sizes_come_from_the_systems_unless_given():
+  config = run_config.from_dict({"systems": ("wedges_a", "pendulum")})
+  assert dict(config.state_dims) == {"wedges_a": 2, "pendulum": 2}
+  given = run_config.from_dict({"systems": ("wedges_a", "wedges_b"), "state_dims": {"wedges_a": 3, "walker2d": 17}})
+  assert dict(given.state_dims) == {"wedges_a": 3, "wedges_b": 2}  # a size given is kept; others' go
+  with pytest.raises(UserError, match="config state_dims.wedges_a: expected an integer"):
+    run_config.from_dict({"state_dims": {"wedges_a": "two"}})
 
 
 def test_later_keys_are_the_settings_marked_later():

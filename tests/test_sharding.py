@@ -94,8 +94,13 @@ def test_initialize_checks_its_arguments():
   from l2cds_jax.errors import UserError
   with pytest.raises(UserError, match="go together"):
     sharding.initialize("localhost:1", None, 0)
-  with pytest.raises(UserError, match="process-id"):
+  with pytest.raises(UserError, match=r"process_id 5: must lie in \[0, num_processes=2\)"):
     sharding.initialize("localhost:1", 2, 5)
+  # the CLI's check names its flags; the library's, its parameters
+  import argparse
+  from l2cds_jax.cli import args as cli_args
+  with pytest.raises(UserError, match=r"--process-id 5: must lie in \[0, --num-processes=2\)"):
+    cli_args.join_processes(argparse.Namespace(coordinator="localhost:1", num_processes=2, process_id=5))
 
 
 @pytest.mark.slow

@@ -4,7 +4,7 @@ reads a trained run, the file it writes, the member of a batched run, files of n
 import argparse
 import pathlib
 
-from l2cds_jax import rundir
+from l2cds_jax import rundir, sharding
 from l2cds_jax.errors import UserError
 
 
@@ -53,3 +53,23 @@ def open_run(args, suffix):
     raise UserError(f"--out {args.out}: is a file of the run it reads (--workdir {args.workdir}); "
                     "write it elsewhere (--force does not overwrite a run's own files)")
   return run
+
+
+PROCESS_FLAGS = ("--coordinator", "--num-processes", "--process-id")
+
+
+def several_processes(parser):
+  """--coordinator/--num-processes/--process-id: one process per host, the same command on each."""
+  g = parser.add_argument_group("several processes (jax.distributed; every process runs the same command)")
+  g.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0")
+  g.add_argument("--num-processes", type=int, help="how many processes take part")
+  g.add_argument("--process-id", type=int, help="this process's index (0 writes the outputs)")
+
+
+def join_processes(args):
+  """Joins the multi-process run the flags of several_processes ask for (sharding.initialize),
+  a bad combination of them named by flag."""
+  given = (args.coordinator, args.num_processes, args.process_id)
+  if any(v is not None for v in given):
+    sharding.check_processes(*given, names=PROCESS_FLAGS)
+  sharding.initialize(*given)

@@ -5,6 +5,7 @@ import time
 
 from l2cds_jax import collect as collect_lib
 from l2cds_jax import dataset, paths, protocol, resources, sharding, systems
+from l2cds_jax.cli import args as args_lib
 from l2cds_jax.errors import UserError
 from l2cds_jax.policies.resolve import resolve_policy
 
@@ -29,7 +30,7 @@ def add_cli(subparsers):
                  help="record through falls instead of resetting the episode (the data then hold fallen states)")
   p.add_argument("--chunk", type=int, default=collect_lib.CHUNK, help="episodes per compiled batch")
   p.add_argument("--force", action="store_true", help="overwrite an existing --out")
-  sharding.add_cli_flags(p)
+  args_lib.several_processes(p)
   p.set_defaults(func=run)
 
 
@@ -40,7 +41,7 @@ def run(args):
   paths.refuse_existing([out], args.force)  # a link too: with --force, written where it points
   if args.chunk < 1:
     raise UserError(f"--chunk must be at least 1, got {args.chunk}")
-  sharding.initialize_from(args)
+  args_lib.join_processes(args)
   system = systems.get(args.system)
   plan = protocol.Protocol(episodes=args.episodes, horizon=args.horizon, burn_in=args.burn_in,
                   action_noise=args.action_noise, push_every=args.push_every,

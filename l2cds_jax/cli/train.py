@@ -24,14 +24,14 @@ def add_cli(subparsers):
   p.add_argument("--force", action="store_true", help="start over in a non-empty workdir")
   p.add_argument("--resume", action="store_true", help="continue from the workdir's last checkpoint")
   p.add_argument("--no-progress", action="store_true", help="no progress bar")
-  sharding.add_cli_flags(p)
+  args_lib.several_processes(p)
   p.set_defaults(func=run, accepts_overrides=True)
 
 
 def run(args, extra):
   if args.force and args.resume:
     raise UserError("--force and --resume exclude each other")
-  sharding.initialize_from(args)
+  args_lib.join_processes(args)
   if args.config:
     config = config_lib.load(args.config)
   elif args.resume:
