@@ -78,7 +78,7 @@ train-walker-pendulum-tempo: $(STAMP)
 # states, and writes both tables to runs/outliers/table_{val,test}.md (ours, and what they show:
 # experiments/results/outliers.md).
 outliers: $(STAMP)
-	for split in val test; do $(PY) experiments/outliers.py --data $(or $(WORKDIR),runs/outliers)/data \
+	for split in val test; do $(PY) experiments/outlier_runs.py --data $(or $(WORKDIR),runs/outliers)/data \
 	  --out $(or $(WORKDIR),runs/outliers) --split $$split --table-out $(or $(WORKDIR),runs/outliers)/table_$$split.md \
 	  || exit 1; done
 

@@ -37,7 +37,7 @@ def synthetic_data(config, seed=0):
 
 def runner(members, batch, loop, steps):
   """A callable running `steps` steps of `members` members the `loop` way, in one jitted call."""
-  config = config_lib.load("walker_ostrich")
+  config = config_lib.from_file("walker_ostrich")
   config.train.batch_size, config.train.members_loop = batch, loop
   config.loss.dynamics_start = 0  # every term on, as after the warm-up
   config.members = [dict(name=f"m{i}", seed=i) for i in range(members)]

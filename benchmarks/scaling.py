@@ -30,7 +30,7 @@ def child(n_members, batch, steps, repeats):
   from l2cds_jax import config as config_lib
 
   cache.enable()
-  config = config_lib.load("walker_ostrich")
+  config = config_lib.from_file("walker_ostrich")
   config.train.batch_size = batch
   config.members = [dict(name=f"s{s}", seed=s) for s in range(n_members)]
   config = config_lib.validate(config)

@@ -54,7 +54,7 @@ def synthetic_data(seed=0):
 
 
 def jax_setup(batch, seeds, match=None):
-  config = config_lib.load("walker_ostrich")
+  config = config_lib.from_file("walker_ostrich")
   config.train.batch_size = batch
   weights = WEIGHTS
   if match is not None:

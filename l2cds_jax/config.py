@@ -128,7 +128,7 @@ def load_module(spec: str):
   return module
 
 
-def load(spec: str, scale: str = "full") -> ml_collections.ConfigDict:
+def from_file(spec: str, scale: str = "full") -> ml_collections.ConfigDict:
   """A config from a file path, or from the name of a file in experiments/ ("wedges"), at
   `scale` (a config file's get_config(scale); one without the argument has only "full")."""
   module = load_module(spec)

@@ -159,7 +159,7 @@ def run_experiment(name, workdir, scale="cpu", force=False, policies=None, publi
   known = config_lib.experiment_names()
   if name not in known:
     raise UserError(f"unknown experiment {name!r}; known: {', '.join(known)}")
-  config = config_lib.validate(config_lib.load(name, scale))
+  config = config_lib.validate(config_lib.from_file(name, scale))
   policies = dict(policies or {})
   for system in policies:
     if system not in config.systems:

@@ -1,6 +1,6 @@
 """Variants of an experiment (config overrides) trained outside the pipeline and scored on
 held-out splits, as the pipeline's stages score a finished experiment: the harness that
-experiments/recipe_search.py and experiments/outliers.py share, so that choosing a recipe
+experiments/recipe_search.py and experiments/outlier_runs.py share, so that choosing a recipe
 measures a run the way the published results do.
 
 A variant is a dict {config path: value}, plus the SPECIAL keys: "experiment" (the config it
@@ -30,7 +30,7 @@ SPLITS = {"train": protocol.for_split(_DATA, "train"), "val": protocol.for_split
 def variant_config(variant, steps, batch):
   """The checked config of `variant` at `steps` steps of batch `batch` (one checkpoint, at the
   end); the variant's own values win, its "steps" included."""
-  c = config_lib.load(variant.get("experiment", DEFAULT_EXPERIMENT))
+  c = config_lib.from_file(variant.get("experiment", DEFAULT_EXPERIMENT))
   if "systems" in variant:
     c.systems = tuple(variant["systems"])
   steps = int(variant.get("steps", steps))

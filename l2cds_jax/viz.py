@@ -1,15 +1,14 @@
 """Figures of a trained correspondence: the latent in PCA with F as a vector field, the
 perturbation regression, phase offsets, and rendered motions (filmstrips and videos)."""
 
-import matplotlib
+import numpy as np
+# Figures made directly, not through pyplot: no backend to choose, so importing this module
+# leaves the process's matplotlib backend as it was.
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from l2cds_jax import paths, render, systems  # noqa: E402
-from l2cds_jax.analysis import phase_consistency  # noqa: E402
-from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS  # noqa: E402
+from l2cds_jax import paths, render, systems
+from l2cds_jax.analysis import phase_consistency
+from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 
 COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 
@@ -17,7 +16,6 @@ COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 def _save(fig, path):
   with paths.atomic_path(path, force=True) as tmp:
     fig.savefig(tmp, dpi=110, format="png")
-  plt.close(fig)
 
 
 def pca(x):
@@ -37,7 +35,8 @@ def plot_latent(codes, rollout_z, dynamics_fn, path, grid=15, knn_accuracy=None)
   mean, comps = pca(everything)
   k = min(2, comps.shape[0])
   proj = lambda z: (np.asarray(z) - mean) @ comps[:k].T
-  fig, ax = plt.subplots(figsize=(6, 5))
+  fig = Figure(figsize=(6, 5))
+  ax = fig.subplots()
   for (name, z), color in zip(codes.items(), COLORS):
     p = proj(z)
     ax.scatter(p[:, 0], p[:, 1] if k > 1 else np.zeros(len(p)), s=3, alpha=0.35, color=color,
@@ -72,7 +71,8 @@ def _pushed_name(system_name):
 
 def plot_perturbation(results, path):
   """results: {"a>b": perturbation_regression(...)}; one panel per direction."""
-  fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 4), squeeze=False)
+  fig = Figure(figsize=(5 * len(results), 4))
+  axes = fig.subplots(1, len(results), squeeze=False)
   for ax, (key, r) in zip(axes[0], results.items()):
     x, y = r["x"], r["y"]
     ax.scatter(x, y, s=2, alpha=0.25, color="tab:blue")
@@ -98,7 +98,8 @@ def plot_perturbation(results, path):
 def plot_phase_offsets(offsets, path):
   """offsets: {label: Δφ array in cycle fractions}; a histogram per label (bins of 1/CYCLE_STEPS),
   titled with its consistency R."""
-  fig, axes = plt.subplots(1, len(offsets), figsize=(4 * len(offsets), 3), squeeze=False)
+  fig = Figure(figsize=(4 * len(offsets), 3))
+  axes = fig.subplots(1, len(offsets), squeeze=False)
   for ax, (label, off) in zip(axes[0], offsets.items()):
     ax.hist(off, bins=(np.arange(CYCLE_STEPS + 1) - 0.5) / CYCLE_STEPS, color="tab:green")
     ax.set_title(f"{label}: R = {phase_consistency(off)['R']:.2f}", fontsize=9)

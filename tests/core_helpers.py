@@ -42,7 +42,7 @@ def synthetic_dataset(name, dim, n=200, seed=0):
 
 def tiny_config(**train):
   """The wedges config shrunk to test size."""
-  c = config_lib.load("wedges")
+  c = config_lib.from_file("wedges")
   c.members = []  # one run, unless a test asks for more
   c.model.hidden = (16, 16)
   c.loss.weights = dict(ae=1.0, nn=1.0, fd=1.0, pv=1.0, speed=0.0)

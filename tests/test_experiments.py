@@ -32,7 +32,7 @@ def test_every_experiment_is_covered():
 
 @pytest.mark.parametrize("name,scale", CASES)
 def test_experiment_loads_and_validates(name, scale):
-  c = config_lib.validate(config_lib.load(name, scale))
+  c = config_lib.validate(config_lib.from_file(name, scale))
   assert c.scale == scale
   # the systems are registered ones, and the config's state sizes are theirs
   assert len(c.systems) >= 2 and set(c.state_dims) == set(c.systems)
@@ -64,7 +64,7 @@ def test_experiment_loads_and_validates(name, scale):
   assert d.train_episodes >= 1 and d.test_episodes >= 1 and not seeds["train"] & seeds["test"]
 
 
-SCRIPTS = ("recipe_search", "outliers")  # the scripts that train variants (l2cds_jax.variants)
+SCRIPTS = ("recipe_search", "outlier_runs")  # the scripts that train variants (l2cds_jax.variants)
 
 
 def _script(name):
@@ -93,9 +93,9 @@ def test_recipe_search_variants_build_checked_configs():
 
 
 def test_outlier_flags_factor_chosen_on_validation():
-  """experiments/outliers.py's choice of the flags' factor: of the factors with the best
+  """experiments/outlier_runs.py's choice of the flags' factor: of the factors with the best
   validation F1, the middle one (the lower of two middles); precision and recall by hand."""
-  outliers_script = _script("outliers")
+  outliers_script = _script("outlier_runs")
   clean, far = np.asarray([0.5, 2.5, 6.5]), np.asarray([5.0, 9.0, 12.0])
   assert outliers_script.flag_counts(clean, far, 4.0) == {"precision": 0.75, "recall": 1.0, "flagged_clean": 1}
   assert outliers_script.flag_counts(clean, far, 6.0) == {"precision": 2 / 3, "recall": 2 / 3, "flagged_clean": 1}

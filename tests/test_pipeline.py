@@ -126,8 +126,8 @@ def test_a_workdir_made_before_later_config_keys_is_still_recognised():
   added since: the fingerprint of today's config, those keys at their defaults, is that digest."""
   from l2cds_jax import config as config_lib
   from l2cds_jax import run_config
-  config = config_lib.validate(config_lib.load("walker_ostrich", "cpu"))
-  older = config_lib.load("walker_ostrich", "cpu").to_dict()  # as a config from before those keys
+  config = config_lib.validate(config_lib.from_file("walker_ostrich", "cpu"))
+  older = config_lib.from_file("walker_ostrich", "cpu").to_dict()  # as a config from before those keys
   for (*parents, key), default in run_config.later_keys().items():
     node = older
     for part in parents:

@@ -200,7 +200,7 @@ def test_inference_round_trip(tmp_path):
   norm = running_statistics.init_state(specs.Array((n_obs,), jnp.float32))
   params = (norm, nets.policy_network.init(k1), nets.value_network.init(k2))
   checkpoint.save(tmp_path, params, 7, n_obs, n_act, cfg)
-  policy = inference.load("walker2d", tmp_path)
+  policy = inference.load_policy("walker2d", tmp_path)
   # The policy reads only s, the phase and the filter state: a State without the rest of the
   # physics data keeps this test fast.
   states = systems.State(data=_Filter(act=jax.random.normal(jax.random.PRNGKey(3), (3, 6))),
@@ -215,9 +215,9 @@ def test_inference_round_trip(tmp_path):
   assert np.all(np.asarray(got) >= np.asarray(system.ctrl_low) - 1e-6)
   assert np.all(np.asarray(got) <= np.asarray(system.ctrl_high) + 1e-6)
   with pytest.raises(UserError, match="trained for"):
-    inference.load("ostrich2d", tmp_path)
+    inference.load_policy("ostrich2d", tmp_path)
   with pytest.raises(UserError, match="no policy checkpoint"):
-    inference.load("walker2d", tmp_path / "missing")
+    inference.load_policy("walker2d", tmp_path / "missing")
 
 
 def test_gait_period_of_a_clean_cycle():
@@ -262,7 +262,7 @@ def test_shipped_policy_meets_the_quality_bar(name):
   from l2cds_jax.policies import walk_eval as evaluate
 
   system = systems.get(name)
-  policy = inference.load(name, inference.default_policy_dir(name))
+  policy = inference.load_policy(name, inference.default_policy_dir(name))
   # Walking: the protocol's action noise, no pushes.
   qp, qv, fl, off = evaluate.run_episodes(system, policy, jax.random.PRNGKey(1), 64, 1000, push_every=0)
   m = evaluate.metrics(system, qp, qv, fl, off, policy.action_scale)
@@ -291,7 +291,7 @@ def test_shipped_policy_collects_walking_data(name):
   from l2cds_jax import collect
 
   system = systems.get(name)
-  data = collect.collect(system, inference.load(name, inference.default_policy_dir(name)),
+  data = collect.collect(system, inference.load_policy(name, inference.default_policy_dir(name)),
                          protocol.Protocol(seed=0), progress=False)
   assert data.meta["fallen_episodes"] <= 0.03 * 500, data.meta
   assert data.meta["dropped_episodes"] == []
@@ -352,7 +352,7 @@ def test_stages_walk_without_the_action_rate_penalty_then_push_with_it(tmp_path)
   from l2cds_jax.policies import ppo as train
 
   # The shipped configs charge no action rate; a user's may, in the pushed stage only.
-  cfg = config.load(str(train.default_config_path("walker2d")))
+  cfg = config.from_file(str(train.default_config_path("walker2d")))
   assert cfg.reward_action_rate == cfg.walk_reward_action_rate == 0.0
   cfg.reward_action_rate = 2.0
   (walk, walk_dir), (push, push_dir) = train.stages(cfg, tmp_path)

@@ -25,7 +25,7 @@ def test_every_setting_has_a_doc_and_every_leaf_a_check():
 @pytest.mark.parametrize("name", config_lib.experiment_names())
 def test_every_experiment_round_trips_through_its_dict_and_json(name):
   for scale in run_config.SCALES:
-    raw = config_lib.load(name, scale)
+    raw = config_lib.from_file(name, scale)
     typed = config_lib.validate(raw)
     # the dict as the ConfigDict held it, but for the state sizes: the systems' own, theirs only
     held = {**raw.to_dict(), "state_dims": {n: systems.get(n).state_dim for n in typed.systems}}
@@ -61,7 +61,7 @@ def test_a_section_set_by_hand_is_checked_too():
 def test_a_configs_dict_is_its_own():
   """to_dict gives a new dict: the pipeline's fingerprint, which drops keys from it, leaves the
   config whole (it once took the match weight out of the config that training then wrote)."""
-  config = config_lib.validate(config_lib.load("wedges", "smoke"))
+  config = config_lib.validate(config_lib.from_file("wedges", "smoke"))
   d = run_config.to_dict(config)
   del d["loss"]["weights"]["match"]
   d["members"].clear()

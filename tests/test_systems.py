@@ -68,7 +68,7 @@ def test_pendulum_limit_cycle_period_is_its_cycle(name, period):
 
 @pytest.mark.parametrize("name", ["walker2d", "ostrich2d"])
 def test_gait_is_closed_and_mirrored(name):
-  gait = gaits.load(name)
+  gait = gaits.shipped_reference(name)
   half = CYCLE_STEPS // 2
   names = gait.joint_names
   assert gait.qpos.shape == (CYCLE_STEPS, len(names))
@@ -87,7 +87,7 @@ def test_gait_is_closed_and_mirrored(name):
 def test_reference_plants_the_stance_foot_and_advances_at_the_target_speed(name):
   """Measured on the MJCF by MuJoCo's forward kinematics, not by the gait's own construction."""
   model = systems.get(name).mj_model
-  gait = gaits.load(name)
+  gait = gaits.shipped_reference(name)
   speed = gaits.stance_foot_speed(model, gait)
   assert speed[gait.planted].max() < 0.05, f"{name}: a planted foot moves at {speed[gait.planted].max():.3f} m/s"
   # A foot is planted on every phase, both feet at each switch (double support), and the

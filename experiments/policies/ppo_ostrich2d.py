@@ -7,7 +7,7 @@ from l2cds_jax import config
 
 
 def get_config():
-  c = config.load(str(pathlib.Path(__file__).with_name("ppo_walker2d.py")))
+  c = config.from_file(str(pathlib.Path(__file__).with_name("ppo_walker2d.py")))
   c.system = "ostrich2d"
   # Reward weights (velocity, orientation, pose). The original's (0.05, 0.15, 0.8) stepped in
   # place; the walker's 0.25 on velocity still gave v_x ~ 0 after 3M steps, so 0.35 here, taken

@@ -31,7 +31,7 @@ def _train(args, extra):
   from l2cds_jax.policies import ppo  # brax: imported when a policy trains, not to build the CLI
 
   config_path = pathlib.Path(args.config) if args.config else ppo.default_config_path(args.system)
-  cfg = config_lib.apply_overrides(config_lib.load(str(config_path)), extra)
+  cfg = config_lib.apply_overrides(config_lib.from_file(str(config_path)), extra)
   if cfg.get("system") != args.system:
     raise UserError(f"{config_path} is a config for {cfg.get('system')!r}, not {args.system!r}")
   ppo.validate(cfg)

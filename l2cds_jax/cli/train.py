@@ -33,7 +33,7 @@ def run(args, extra):
     raise UserError("--force and --resume exclude each other")
   args_lib.join_processes(args)
   if args.config:
-    config = config_lib.load(args.config)
+    config = config_lib.from_file(args.config)
   elif args.resume:
     stored = rundir.read_json(pathlib.Path(args.workdir) / "config.json", "the run's config to resume with")
     config = config_lib.to_configdict(config_lib.from_json(json.dumps(stored)))

@@ -48,7 +48,7 @@ def save(policy_dir, params, step, obs_size, action_size, cfg):
   (policy_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str) + "\n")
 
 
-def load(policy_dir):
+def restore(policy_dir):
   """(params, ppo_networks, train config dict) of a saved policy; a UserError if absent."""
   path = pathlib.Path(policy_dir).resolve() / CKPT
   if not path.is_dir():

@@ -1,6 +1,6 @@
 """The policy a collector runs: a pure function from a system State to absolute PD targets.
 
-    act = inference.load("walker2d", inference.default_policy_dir("walker2d"))
+    act = inference.load_policy("walker2d", inference.default_policy_dir("walker2d"))
     targets = jax.vmap(act)(states)   # jittable, vmappable, deterministic
 """
 
@@ -26,7 +26,7 @@ def default_policy_dir(system_name: str) -> pathlib.Path:
 
 def load_raw(system_name: str, policy_dir) -> Callable[[jax.Array], jax.Array]:
   """obs -> deterministic action in [-1, 1] (before the reference is added)."""
-  params, nets, train_cfg = checkpoint.load(policy_dir)
+  params, nets, train_cfg = checkpoint.restore(policy_dir)
   if train_cfg.get("system") != system_name:
     raise UserError(f"{policy_dir}: policy was trained for {train_cfg.get('system')!r}, "
                     f"not {system_name!r}")
@@ -40,7 +40,7 @@ def load_raw(system_name: str, policy_dir) -> Callable[[jax.Array], jax.Array]:
   return act, train_cfg
 
 
-def load(system_name: str, policy_dir) -> Callable:
+def load_policy(system_name: str, policy_dir) -> Callable:
   """State -> absolute PD targets (reference + scaled offset, clipped to the ctrl range); the
   function's `action_scale` is the offset at |action| = 1 (rad)."""
   system = systems.get(system_name)

@@ -131,7 +131,7 @@ def _warm_start(cfg, log):
   with other reward weights starts from the first's networks."""
   if not cfg.get("restore_from"):
     return None
-  restore = jax.tree.map(jax.numpy.asarray, checkpoint.load(cfg.restore_from)[0])
+  restore = jax.tree.map(jax.numpy.asarray, checkpoint.restore(cfg.restore_from)[0])
   log(f"warm start from {cfg.restore_from}", flush=True)
   return restore
 

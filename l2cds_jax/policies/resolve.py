@@ -27,4 +27,4 @@ def resolve_policy(system, policy_arg):
       sys.stderr.write(f"l2cds collect: no shipped policy for {system.name}; tracking the reference "
                        "open loop with PD (the biped will fall)\n")
       return system.controller, "reference"
-  return inference.load(system.name, policy_arg), paths.display(policy_arg)
+  return inference.load_policy(system.name, policy_arg), paths.display(policy_arg)

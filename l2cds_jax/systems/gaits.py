@@ -168,7 +168,7 @@ def build(system, model, speed=TARGET_SPEED, duty=DUTY, clearance=CLEARANCE, bob
 
 
 @functools.cache
-def load(system: str) -> Gait:
+def shipped_reference(system: str) -> Gait:
   """The reference of a shipped biped, on its MJCF in envs_xml/."""
   model = mujoco.MjModel.from_xml_path(str(paths.XML_DIR / f"{system}.xml"))
   return build(system, model)

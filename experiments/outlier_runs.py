@@ -3,7 +3,7 @@ walker sample of which a known fraction lies outside the walking regime, with th
 the trimmed nearest-neighbour terms (loss.nn_trim, loss.nn_trim_factor), and the outlier flags
 measured against the known contamination.
 
-  python experiments/outliers.py --data DIR [VARIANT ...] [--out runs/outliers] [--split val|test]
+  python experiments/outlier_runs.py --data DIR [VARIANT ...] [--out runs/outliers] [--split val|test]
 
 The outside states are the walker's open-loop ones: the reference gait tracked by PD without a
 policy, recorded through its falls (`l2cds collect --policy reference --record-falls`), so they
@@ -14,7 +14,7 @@ ostrich's data are unchanged. Every variant trains the recipe of recipe_search's
 is scored on clean `--split` states (the cross paths, their floors and R, by variants.score) and
 on a mixed set: those clean walker states plus outside states from another seed, `--fraction`
 of the mix. A walker state is flagged when its outlier score in the ostrich is above 1, under
-each calibration of outliers.py ("combined", the default: new to the walker, farther from its
+each calibration of l2cds_jax/outliers.py ("combined", the default: new to the walker, farther from its
 own codes than all of its held-out codes, or "neighbour" at 3 × the median; "target": farther from the ostrich's codes than 99 % of the
 ostrich's own held-out codes; "pair": farther than 1 − nn_trim of the walker's training codes,
 99 % untrimmed, or than C × their median for a run trained with nn_trim_factor C; "neighbour":
