@@ -48,8 +48,9 @@ class Protocol:
   reset_on_fall: bool = True
   max_resets: int = MAX_RESETS
 
-  def resolved(self, system):
-    """The protocol with the system's defaults filled in, checked."""
+  def resolved(self, system, name=lambda field: field):
+    """The protocol with the system's defaults filled in, checked; an error names a field as
+    `name(field)` says (the CLI: its flag)."""
     p = dataclasses.replace(
         self,
         action_noise=system.action_noise if self.action_noise is None else self.action_noise,
@@ -57,16 +58,17 @@ class Protocol:
     for field, low in (("episodes", 1), ("horizon", 1), ("burn_in", 0), ("push_every", 0),
                        ("max_resets", 0)):
       if getattr(p, field) < low:
-        raise UserError(f"--{field.replace('_', '-')} must be at least {low}, got {getattr(p, field)}")
+        raise UserError(f"{name(field)} must be at least {low}, got {getattr(p, field)}")
     for field in ("action_noise", "push_scale"):
       if not np.isfinite(getattr(p, field)) or getattr(p, field) < 0:
-        raise UserError(f"--{field.replace('_', '-')} must be a finite number >= 0, got {getattr(p, field)}")
+        raise UserError(f"{name(field)} must be a finite number >= 0, got {getattr(p, field)}")
     if p.noise_shape not in NOISE_SHAPES:
-      raise UserError(f"--noise-shape must be one of {', '.join(NOISE_SHAPES)}, got {p.noise_shape!r}")
+      raise UserError(f"{name('noise_shape')} must be one of {', '.join(NOISE_SHAPES)}, got {p.noise_shape!r}")
     if not 0 <= p.seed <= 2 ** 32 - 1:
-      raise UserError(f"--seed must lie in [0, 2^32 - 1] (a PRNG key holds 32 bits), got {p.seed}")
+      raise UserError(f"{name('seed')} must lie in [0, 2^32 - 1] (a PRNG key holds 32 bits), got {p.seed}")
     if p.episodes * p.horizon > 2 ** 31 - 1:
-      raise UserError(f"--episodes x --horizon = {p.episodes * p.horizon} transitions: too many for one file")
+      raise UserError(f"{name('episodes')} x {name('horizon')} = {p.episodes * p.horizon} transitions: "
+                      "too many for one file")
     return p
 
 

@@ -334,5 +334,5 @@ def member_index(run, name):
     return 0
   names = [m.name for m in run.members]
   if name not in names:
-    raise UserError(f"--member {name!r}: not in this run (members: {', '.join(names)})")
+    raise UserError(f"member {name!r}: not in this run (members: {', '.join(names)})")
   return names.index(name)

@@ -284,5 +284,5 @@ def test_scalar_noise_moves_every_joint_alike():
     noise = data.s_next - 0.9 * data.s @ rot.T
     assert np.abs(noise).max() > 1e-3
     assert np.allclose(noise[:, 0], noise[:, 1], atol=1e-5) == alike
-  with pytest.raises(UserError, match="--noise-shape"):
+  with pytest.raises(UserError, match="noise_shape must be one of"):  # the CLI's says --noise-shape
     protocol.Protocol(noise_shape="one").resolved(system)

@@ -8,6 +8,11 @@ from l2cds_jax import rundir, sharding
 from l2cds_jax.errors import UserError
 
 
+def flag(field):
+  """The command-line flag of a library field ("noise_shape" -> "--noise-shape")."""
+  return "--" + field.replace("_", "-")
+
+
 def run_reader(subparsers, name, help, description):
   """The parser of a verb that reads a trained run (`--workdir`)."""
   p = subparsers.add_parser(name, help=help, description=description)

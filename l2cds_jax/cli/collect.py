@@ -46,7 +46,7 @@ def run(args):
   plan = protocol.Protocol(episodes=args.episodes, horizon=args.horizon, burn_in=args.burn_in,
                   action_noise=args.action_noise, push_every=args.push_every,
                   push_scale=args.push_scale, seed=args.seed, noise_shape=args.noise_shape,
-                  reset_on_fall=not args.record_falls).resolved(system)
+                  reset_on_fall=not args.record_falls).resolved(system, name=args_lib.flag)
   steps, chunk = plan.burn_in + plan.horizon, min(args.chunk, plan.episodes)
   floats = 2 * system.state_dim + 2
   resources.check(4 * floats * (plan.episodes * plan.horizon * 2 + chunk * steps * 3),
