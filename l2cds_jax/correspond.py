@@ -23,7 +23,7 @@ from l2cds_jax import model as model_lib
 
 def correspond(run, source, target, s, member=0):
   params = rundir.member_params(run, member)
-  fn = jax.jit(lambda p, x: model_lib.correspond(run.spec, p, run.scalers, (source, target), x))
+  fn = jax.jit(lambda p, x: model_lib.map_along(run.spec, p, run.scalers, (source, target), x))
   return np.asarray(fn(params, s))
 
 

@@ -56,7 +56,7 @@ def evaluate(run, tests, n=1000, references=None):
       raise UserError(f"the sampling floor of {name} is {floors[name]:.3g}: its reference states "
                       f"{'are not finite' if not np.isfinite(floors[name]) else 'are its test states'} "
                       "(the floor needs other data of the system, e.g. its training set)")
-  fn = jax.jit(lambda params, s, path: model_lib.correspond(spec, params, run.scalers, path, s),
+  fn = jax.jit(lambda params, s, path: model_lib.map_along(spec, params, run.scalers, path, s),
                static_argnums=2)
   enc = jax.jit(lambda params, s, name: model_lib.encode(spec, params, name, run.scalers[name].scale(s)),
                 static_argnums=2)

@@ -158,7 +158,7 @@ def tempo_ratio(spec, params, system):
   return tempo(spec, params, system) / tempo(spec, params, spec.systems[0])
 
 
-def correspond(spec, params, scalers, path, s):
+def map_along(spec, params, scalers, path, s):
   """Raw states of path[0] through latent and decoders along `path` -> raw states of path[-1].
 
   path ("a", "b") is s -> E_a -> D_b; ("a", "b", "a") re-encodes with E_b and decodes D_a;

@@ -53,7 +53,7 @@ def test_correspond_round_trip_path():
   rng = np.random.default_rng(0)
   scalers = {"a": model_lib.Scaler.fit(rng.normal(size=(10, 3))), "b": model_lib.Scaler.fit(rng.normal(size=(10, 2)))}
   s = jnp.asarray(rng.normal(size=(4, 3)), jnp.float32)
-  got = model_lib.correspond(spec, params, scalers, ("a", "b", "a"), s)
+  got = model_lib.map_along(spec, params, scalers, ("a", "b", "a"), s)
   x = scalers["a"].scale(s)
   x = model_lib.decode(spec, params, "b", model_lib.encode(spec, params, "a", x))
   x = model_lib.decode(spec, params, "a", model_lib.encode(spec, params, "b", x))
