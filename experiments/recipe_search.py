@@ -97,7 +97,8 @@ VARIANTS = {
        for period in (16, 25)
        for suffix, extra in {"_plain": {}, "": {"model.tempo": True},
                              "_speed0": {"model.tempo": True, "loss.weights.speed": 0.0},
-                             "_seed1": {"model.tempo": True, "seed": 1}}.items()},
+                             "_seed1": {"model.tempo": True, "seed": 1},
+                             "_16k": {"model.tempo": True, "steps": 16000}}.items()},
     # walker2d <-> pendulum as its experiment stands (latent 4, σ 0.1), without and with the match term.
     **based_on({"experiment": "walker_pendulum", "loss.dynamics_start": 4000}, {
         "wp_r10": {},
