@@ -14,7 +14,7 @@ from l2cds_jax import paths, run_config, systems, variants
 
 def _cases():
   """(experiment, scale) for each experiment and each scale its get_config accepts (as
-  config.load reads it: one without a `scale` argument has only "full")."""
+  config.from_file reads it: one without a `scale` argument has only "full")."""
   for name in config_lib.experiment_names():
     get_config = config_lib.load_module(name).get_config
     scales = run_config.SCALES if "scale" in inspect.signature(get_config).parameters else ("full",)
