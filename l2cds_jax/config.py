@@ -20,11 +20,13 @@ from ml_collections.config_flags import config_path
 
 from l2cds_jax import paths
 from l2cds_jax import run_config
+from l2cds_jax import systems as systems_lib
 from l2cds_jax.errors import UserError
 
 def base_config() -> ml_collections.ConfigDict:
-  """Every setting at its default (the paper's model and optimiser), as a ConfigDict to edit."""
-  return ml_collections.ConfigDict(run_config.to_dict(run_config.Config()))
+  """Every setting at its default (the paper's model and optimiser), as a ConfigDict to edit.
+  No state sizes: from_file fills in those of the systems the experiment chooses."""
+  return ml_collections.ConfigDict({**run_config.to_dict(run_config.Config()), "state_dims": {}})
 
 
 # A few steps of everything, for the pipeline's own test: not a result. (As many test episodes
@@ -147,7 +149,17 @@ def from_file(spec: str, scale: str = "full") -> ml_collections.ConfigDict:
   if not isinstance(config, ml_collections.ConfigDict):
     raise UserError(f"config {module.path}: get_config() must return an ml_collections.ConfigDict, "
                     f"not {type(config).__name__}")
+  _fill_state_dims(config)
   return config
+
+
+def _fill_state_dims(config):
+  """Each of the config's systems gets its own state size unless the file gave one, so that
+  `--config.state_dims.NAME=...` finds its key (validate refuses a size of no system)."""
+  if "systems" in config and "state_dims" in config and isinstance(config.systems, (tuple, list)):
+    for name in config.systems:
+      if name in systems_lib.NAMES and name not in config.state_dims:
+        config.state_dims[name] = systems_lib.state_dim(name)
 
 
 def _coerce(key, old, text):
@@ -216,15 +228,25 @@ def dict_to_json(d) -> str:
   return json.dumps(d, indent=2, sort_keys=True, default=list)
 
 
+# Settings that runs once recorded and that are gone, with the value that behaves as today.
+RETIRED = {("loss", "speed_systems"): "all"}
+
+
 def from_json(text: str) -> run_config.Config:
   """A config written by to_json. Keys added since the file was written take their defaults
   (which keep the earlier behaviour: sums over coordinates, no FD/PV warm-up, constant lr)."""
   try:
     d = json.loads(text)
     d.pop("runtime", None)
+    for (section, key), default in RETIRED.items():
+      if d.get(section, {}).get(key, default) != default:
+        raise UserError(f"{section}.{key}={d[section][key]!r}: a setting l2cds no longer has")
+      d.get(section, {}).pop(key, None)
+    return run_config.from_dict(d)
   except (json.JSONDecodeError, TypeError, ValueError, AttributeError) as e:
     raise UserError(f"config.json: not a config written by l2cds ({type(e).__name__}: {e})") from None
-  return run_config.from_dict(d)
+  except UserError as e:
+    raise UserError(f"config.json: {e}") from None
 
 
 def to_configdict(config: run_config.Config) -> ml_collections.ConfigDict:

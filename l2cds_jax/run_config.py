@@ -4,9 +4,11 @@ and its check side by side.
 An experiment's ml_collections ConfigDict (config.py loads it and applies `--config.a.b=v`
 overrides) becomes a `Config` once, at the edge (`from_dict`, which checks every value and
 names the key of the first bad one); everything after reads typed fields, and the loss takes
-its `LossConfig` whole. `to_dict` gives back the plain dict the ConfigDict held: config.json
-records it and the pipeline fingerprints it. Adding a setting: a field here (its default, doc
-and check), its use, its test.
+its `LossConfig` whole. `to_dict` gives the config back as plain data, defaults filled in:
+config.json records it and the pipeline fingerprints it. Adding a setting: a field here (its
+default, doc and check), its use, its test. The dicts inside are read-only mappings, so a
+Config is neither hashable nor picklable: hand it to jax inside a closure (functools.partial),
+not as a static argument.
 """
 
 import dataclasses
@@ -57,10 +59,23 @@ def check_flag(key, value):
 
 
 def check_mapping(key, value):
-  """A read-only copy of the mapping `value` (a frozen config holds no dict one could change)."""
-  if not hasattr(value, "keys") or not hasattr(value, "items"):
+  """A read-only copy of the mapping `value`, mappings inside it too (a frozen config holds no
+  dict one could change, nor one it shares with the ConfigDict it came from)."""
+  if not _is_mapping(value):
     raise UserError(f"config {key}: expected a dict, got {value!r}")
-  return types.MappingProxyType(dict(value))
+  return _frozen(value)
+
+
+def _is_mapping(value):
+  return hasattr(value, "keys") and hasattr(value, "items")
+
+
+def _frozen(value):
+  if _is_mapping(value):
+    return types.MappingProxyType({k: _frozen(v) for k, v in value.items()})
+  if isinstance(value, (tuple, list)):
+    return type(value)(_frozen(v) for v in value)
+  return value
 
 
 def check_weights(key, value, base=None):
@@ -278,8 +293,8 @@ SECTIONS = {"model": ModelConfig, "loss": LossConfig, "train": TrainConfig, "dat
 class Config(Section):
   """A whole run: the systems, the sections, and the members trained together."""
   systems: tuple = setting(("wedges_a", "wedges_b"), "the systems, in the order the model lists them (>= 2)")
-  state_dims: dict = setting({}, "{system: its state size}; a system left out takes its own (the "
-                             "registry builds it to read it)", check_mapping)
+  state_dims: dict = setting({}, "{system: its state size}; a system left out takes its own "
+                             "(systems.state_dim)", check_mapping)
   seed: int = number(0, "the seed of a lone run", integer=True, lo=SEED_RANGE[0], hi=SEED_RANGE[1])
   model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
   loss: LossConfig = dataclasses.field(default_factory=LossConfig)
@@ -294,9 +309,11 @@ class Config(Section):
   def check(self):
     systems = _check_systems(self.systems)
     object.__setattr__(self, "systems", systems)
-    # Only the systems' sizes are kept, so a config's dict names each size once.
+    for name in self.state_dims:
+      if name not in systems:
+        raise UserError(f"config state_dims: {name!r} is not one of the systems ({', '.join(systems)})")
     dims = {name: check_number(f"state_dims.{name}", self.state_dims[name], integer=True, lo=1, hi=10_000)
-            if name in self.state_dims else systems_lib.get(name).state_dim for name in systems}
+            if name in self.state_dims else systems_lib.state_dim(name) for name in systems}
     object.__setattr__(self, "state_dims", types.MappingProxyType(dims))
     for name in self.loss.decoder_noise_scale:
       if name not in systems:
@@ -382,8 +399,9 @@ def from_dict(d) -> Config:
 
 
 def to_dict(config) -> dict:
-  """The plain dict a Config was built from (its expanded runs left out): a new one, which the
-  caller may change."""
+  """The config as plain data (its expanded runs left out), as config.json holds it: the dict
+  it was built from with every default filled in (state sizes for its systems, a member's
+  optional terms at 0). A new dict, which the caller may change."""
   out = {f.name: _plain(getattr(config, f.name)) for f in dataclasses.fields(config) if f.init}
   if isinstance(config, Config):
     out["members"] = list(out["members"])
@@ -393,7 +411,7 @@ def to_dict(config) -> dict:
 def _plain(value):
   if isinstance(value, Section):
     return to_dict(value)
-  if isinstance(value, (dict, types.MappingProxyType)):
+  if _is_mapping(value):
     return {k: _plain(v) for k, v in value.items()}
   if isinstance(value, (tuple, list)):
     return type(value)(_plain(v) for v in value)

@@ -328,11 +328,12 @@ def member_params(run, index):
   return jax.tree_util.tree_map(lambda x: x[index], run.params)
 
 
-def member_index(run, name):
-  """Index of the member called `name` (None: the first)."""
+def member_index(run, name, label="member"):
+  """Index of the member called `name` (None: the first); an unknown one is refused with the
+  name as `label` (the CLI: its flag)."""
   if name is None:
     return 0
   names = [m.name for m in run.members]
   if name not in names:
-    raise UserError(f"member {name!r}: not in this run (members: {', '.join(names)})")
+    raise UserError(f"{label} {name!r}: not in this run (members: {', '.join(names)})")
   return names.index(name)

@@ -8,6 +8,7 @@ import dataclasses
 import json
 import pathlib
 import time
+import types
 
 import jax
 import jax.numpy as jnp
@@ -123,7 +124,9 @@ def _check_optimiser(workdir, stored, config, params):
              if getattr(stored.train, f.name) != getattr(config.train, f.name)]
   for key in sorted(changed):
     new, old = getattr(config.train, key), getattr(stored.train, key)
-    trial = dataclasses.replace(stored, train=dataclasses.replace(stored.train, **{key: new}))
+    # Only the optimiser is built from the trial, so its train section goes unchecked: a change
+    # of one key alone may break a rule between keys (train.log_every's multiples).
+    trial = types.SimpleNamespace(train=types.SimpleNamespace(**{**run_config.to_dict(stored.train), key: new}))
     if structure(trial) != structure(stored):
       raise UserError(f"{workdir}: config train.{key}={new!r} gives the optimiser another state than "
                       f"the run's ({old!r}), so its checkpoints cannot be resumed with it; resume "

@@ -33,6 +33,7 @@ def variant_config(variant, steps, batch):
   c = config_lib.from_file(variant.get("experiment", DEFAULT_EXPERIMENT))
   if "systems" in variant:
     c.systems = tuple(variant["systems"])
+    c.state_dims = {}  # each system's own (validate fills them in)
   steps = int(variant.get("steps", steps))
   c.train.steps, c.train.batch_size, c.train.checkpoint_every = steps, batch, steps
   c.train.eval_every = 1000 if steps % 1000 == 0 else steps

@@ -489,6 +489,11 @@ def test_resume_names_the_setting_that_changed_the_optimiser(files, trained, tmp
   before = _snapshot(run)
   refused(["train", "--workdir", run, "--resume", "--no-progress", *data_args(files),
            "--config.train.decoder_lr_scale=2.0"], "train.decoder_lr_scale", "resume with")
+  # with train.log_every changed too: a trial of checkpoint_every=4 alone breaks the multiple rule
+  # (the run's log_every is 5), which must not hide the setting that changed the optimiser
+  refused(["train", "--workdir", run, "--resume", "--no-progress", *data_args(files),
+           "--config.train.decoder_lr_scale=2.0", "--config.train.log_every=2",
+           "--config.train.checkpoint_every=4", "--config.train.eval_every=4"], "train.decoder_lr_scale", "resume with")
   refused(["train", "--workdir", run, "--resume", "--no-progress", *data_args(files),
            "--config.train.steps=5"], "step 10", "train.steps=5")
   assert _snapshot(run) == before

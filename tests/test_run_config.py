@@ -56,6 +56,13 @@ def test_a_section_set_by_hand_is_checked_too():
     loss.nn_block = 32
   with pytest.raises(TypeError):  # nor can a dict inside it change
     loss.weights["nn"] = 2.0
+  # nor one inside a member, which the ConfigDict it came from shares no more
+  source = config_lib.from_file("wedges")
+  config = config_lib.validate(source)
+  source.members[3]["weights"]["speed"] = 5.0
+  assert config.members[3]["weights"]["speed"] == 1.0
+  with pytest.raises(TypeError):
+    config.members[3]["weights"]["speed"] = 5.0
 
 
 def test_a_configs_dict_is_its_own():
@@ -85,10 +92,29 @@ def test_members_expand_once_over_the_loss_defaults():
 def test_state_sizes_come_from_the_systems_unless_given():
   config = run_config.from_dict({"systems": ("wedges_a", "pendulum")})
   assert dict(config.state_dims) == {"wedges_a": 2, "pendulum": 2}
-  given = run_config.from_dict({"systems": ("wedges_a", "wedges_b"), "state_dims": {"wedges_a": 3, "walker2d": 17}})
-  assert dict(given.state_dims) == {"wedges_a": 3, "wedges_b": 2}  # a size given is kept; others' go
+  given = run_config.from_dict({"systems": ("wedges_a", "wedges_b"), "state_dims": {"wedges_a": 3}})
+  assert dict(given.state_dims) == {"wedges_a": 3, "wedges_b": 2}  # a size given is kept
   with pytest.raises(UserError, match="config state_dims.wedges_a: expected an integer"):
     run_config.from_dict({"state_dims": {"wedges_a": "two"}})
+  with pytest.raises(UserError, match="config state_dims: 'walker2D' is not one of the systems"):
+    run_config.from_dict({"systems": ("walker2d", "pendulum"), "state_dims": {"walker2D": 17}})
+  # an experiment's file gives every system its key, so one size can be overridden
+  c = config_lib.apply_overrides(config_lib.from_file("walker_ostrich"), ["--config.state_dims.walker2d=18"])
+  assert dict(config_lib.validate(c).state_dims) == {"walker2d": 18, "ostrich2d": 21}
+
+
+def test_a_config_json_of_an_older_run_reads_back_or_says_why():
+  text = config_lib.to_json(run_config.Config())
+  d = json.loads(text)
+  d["loss"]["speed_systems"] = "all"  # a setting since retired, at the value that behaves as today
+  assert config_lib.from_json(json.dumps(d)) == run_config.Config()
+  d["loss"]["speed_systems"] = "first"
+  with pytest.raises(UserError, match=r"config.json: loss.speed_systems='first': a setting l2cds no longer has"):
+    config_lib.from_json(json.dumps(d))
+  d["loss"].pop("speed_systems")
+  d["loss"]["nn_block"] = 0
+  with pytest.raises(UserError, match=r"config.json: config loss.nn_block: must be"):
+    config_lib.from_json(json.dumps(d))
 
 
 def test_later_keys_are_the_settings_marked_later():

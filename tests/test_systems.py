@@ -29,7 +29,7 @@ def run_controller(system, rng, steps):
                                   for n in systems.NAMES if n not in ("pendulum16", "pendulum25")])
 def test_builds_jits_and_steps(name):
   system = systems.get(name)
-  assert system.state_dim == STATE_DIMS[name] == len(set(system.state_names))
+  assert system.state_dim == STATE_DIMS[name] == systems.state_dim(name) == len(set(system.state_names))
   final, (s, phase) = run_controller(system, jax.random.PRNGKey(0), 100)
   assert s.shape == (100, STATE_DIMS[name])
   assert np.isfinite(np.asarray(s)).all()

@@ -48,7 +48,7 @@ def run(args):
     if name not in trained.spec.systems:
       raise UserError(f"{flag} {name!r}: not in this run ({', '.join(trained.spec.systems)})")
   calibration, q, factor = _outlier_options(args)
-  index = rundir.member_index(trained, args.member)
+  index = rundir.member_index(trained, args.member, "--member")
   s = dataset.load_named({args.source: args.inp}, trained.spec.dims, "--in", require_all=False, min_rows=1,
                          states=True, bare=True)[args.source]
   # The reference is read before --out is touched: a run without one writes nothing.

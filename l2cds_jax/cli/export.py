@@ -41,7 +41,7 @@ def run(args):
     raise UserError(f"--start {start!r}: no --data given for that system")
   if not 0 <= index < len(states[start]):
     raise UserError(f"--start {args.start!r}: index out of range (0..{len(states[start]) - 1})")
-  member = rundir.member_index(trained, args.member)
+  member = rundir.member_index(trained, args.member, "--member")
   n_states = sum(len(s) for s in states.values())
   resources.check(export_lib.memory_bytes(trained.spec, n_states, args.steps) + sum(s.nbytes for s in states.values()),
                   f"export --steps {args.steps}", "ask for fewer --steps")

@@ -18,6 +18,10 @@ _REGISTRY = {
     "wedges_b": ("wedges", "Wedges", {"mirrored": True}),
 }
 NAMES = tuple(_REGISTRY)
+# Each system's state size, known without building it (which loads its XML and puts it on the
+# device): a config check needs it. tests/test_systems.py checks it against the built systems.
+STATE_DIMS = {"walker2d": 17, "ostrich2d": 21, "pendulum": 2, "pendulum16": 2, "pendulum25": 2,
+              "wedges_a": 2, "wedges_b": 2}
 
 
 @functools.cache
@@ -29,6 +33,13 @@ def get(name: str) -> System:
   return getattr(importlib.import_module(f"l2cds_jax.systems.{module}"), cls)(**kwargs)
 
 
+def state_dim(name: str) -> int:
+  """The state size of system `name`, without building it."""
+  if name not in _REGISTRY:
+    raise UserError(f"unknown system {name!r}; known systems: {', '.join(NAMES)}")
+  return STATE_DIMS[name]
+
+
 def cycle_steps(name: str) -> int:
   """Control steps per cycle of system `name`, without building it."""
   if name not in _REGISTRY:
@@ -36,4 +47,5 @@ def cycle_steps(name: str) -> int:
   return int(_REGISTRY[name][2].get("cycle_steps", CYCLE_STEPS))
 
 
-__all__ = ["CONTROL_DT", "CYCLE_STEPS", "NAMES", "State", "System", "cycle_steps", "get"]
+__all__ = ["CONTROL_DT", "CYCLE_STEPS", "NAMES", "STATE_DIMS", "State", "System", "cycle_steps", "get",
+           "state_dim"]
