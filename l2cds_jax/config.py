@@ -3,15 +3,14 @@
 A config file defines `get_config()` (or `get_config(scale)`) returning an ml_collections
 ConfigDict, best started from `base_config()`: the settings of run_config.py, where each one's
 default, meaning and check are written. The ConfigDict is what experiment files and overrides
-edit; `validate` turns it into the typed, frozen `run_config.Config` the library reads, and
-config.json holds it as JSON (`to_json` / `from_json`).
+edit; `validate` turns it into the typed, frozen `run_config.Config` the library reads (which
+run_config.to_json / from_json write to and read from config.json).
 """
 
 import ast
 import difflib
 import importlib.util
 import inspect
-import json
 import pathlib
 import traceback
 
@@ -22,6 +21,7 @@ from l2cds_jax import paths
 from l2cds_jax import run_config
 from l2cds_jax import systems as systems_lib
 from l2cds_jax.errors import UserError
+
 
 def base_config() -> ml_collections.ConfigDict:
   """Every setting at its default (the paper's model and optimiser), as a ConfigDict to edit.
@@ -212,41 +212,6 @@ def validate(config) -> run_config.Config:
   if not isinstance(config, ml_collections.ConfigDict):
     raise UserError(f"config: get_config() must return an ml_collections.ConfigDict, got {type(config).__name__}")
   return run_config.from_dict(config.to_dict())
-
-
-def to_json(config, runtime=None) -> str:
-  """The config as JSON; `runtime` (where the run ran: devices, processes, mesh) is recorded
-  beside it under "runtime", which from_json sets aside."""
-  d = run_config.to_dict(validate(config))
-  if runtime is not None:
-    d["runtime"] = runtime
-  return dict_to_json(d)
-
-
-def dict_to_json(d) -> str:
-  """A config's dict as to_json writes it (the pipeline fingerprints this text)."""
-  return json.dumps(d, indent=2, sort_keys=True, default=list)
-
-
-# Settings that runs once recorded and that are gone, with the value that behaves as today.
-RETIRED = {("loss", "speed_systems"): "all"}
-
-
-def from_json(text: str) -> run_config.Config:
-  """A config written by to_json. Keys added since the file was written take their defaults
-  (which keep the earlier behaviour: sums over coordinates, no FD/PV warm-up, constant lr)."""
-  try:
-    d = json.loads(text)
-    d.pop("runtime", None)
-    for (section, key), default in RETIRED.items():
-      if d.get(section, {}).get(key, default) != default:
-        raise UserError(f"{section}.{key}={d[section][key]!r}: a setting l2cds no longer has")
-      d.get(section, {}).pop(key, None)
-    return run_config.from_dict(d)
-  except (json.JSONDecodeError, TypeError, ValueError, AttributeError) as e:
-    raise UserError(f"config.json: not a config written by l2cds ({type(e).__name__}: {e})") from None
-  except UserError as e:
-    raise UserError(f"config.json: {e}") from None
 
 
 def to_configdict(config: run_config.Config) -> ml_collections.ConfigDict:

@@ -6,7 +6,7 @@ import shutil
 import numpy as np
 
 from l2cds_jax import dataset, paths, rundir
-from l2cds_jax import config as config_lib
+from l2cds_jax import run_config
 from l2cds_jax.artefacts import Files
 from l2cds_jax.errors import UserError
 from l2cds_jax.progress import log
@@ -58,7 +58,7 @@ def ship_model(files, target):
   for note in (shipped / str(step)).rglob("commit_success.txt"):
     note.write_text(f"Checkpoint commit was successful to {paths.display(target / note.parent.relative_to(staging))}")
   rundir.record_checksums(shipped, step)
-  config = config_lib.from_json((run / "config.json").read_text())
+  config = run_config.from_json((run / "config.json").read_text())
   for system in config.systems:
     s = dataset.load(files.data(system, "test")).s[:EXAMPLE_STATES]
     np.savez(staging / f"example_{system}.npz", s=s)

@@ -5,7 +5,7 @@ An experiment's ml_collections ConfigDict (config.py loads it and applies `--con
 overrides) becomes a `Config` once, at the edge (`from_dict`, which checks every value and
 names the key of the first bad one); everything after reads typed fields, and the loss takes
 its `LossConfig` whole. `to_dict` gives the config back as plain data, defaults filled in:
-config.json records it and the pipeline fingerprints it. Adding a setting: a field here (its
+config.json records it (`to_json`, read back by `from_json`) and the pipeline fingerprints it. Adding a setting: a field here (its
 default, doc and check), its use, its test. The dicts inside are read-only mappings, so a
 Config is neither hashable nor picklable: hand it to jax inside a closure (functools.partial),
 not as a static argument.
@@ -13,6 +13,7 @@ not as a static argument.
 
 import dataclasses
 import difflib
+import json
 import math
 import types
 
@@ -427,3 +428,38 @@ def later_keys():
       if f.metadata.get("later"):
         out[section, f.name] = f.default_factory() if f.default is dataclasses.MISSING else f.default
   return out
+
+
+def to_json(config, runtime=None) -> str:
+  """The config as JSON; `runtime` (where the run ran: devices, processes, mesh) is recorded
+  beside it under "runtime", which from_json sets aside."""
+  d = to_dict(config)
+  if runtime is not None:
+    d["runtime"] = runtime
+  return dict_to_json(d)
+
+
+def dict_to_json(d) -> str:
+  """A config's dict as to_json writes it (the pipeline fingerprints this text)."""
+  return json.dumps(d, indent=2, sort_keys=True, default=list)
+
+
+# Settings that runs once recorded and that are gone, with the value that behaves as today.
+RETIRED = {("loss", "speed_systems"): "all"}
+
+
+def from_json(text: str) -> Config:
+  """A config written by to_json. Keys added since the file was written take their defaults
+  (which keep the earlier behaviour: sums over coordinates, no FD/PV warm-up, constant lr)."""
+  try:
+    d = json.loads(text)
+    d.pop("runtime", None)
+    for (section, key), default in RETIRED.items():
+      if d.get(section, {}).get(key, default) != default:
+        raise UserError(f"{section}.{key}={d[section][key]!r}: a setting l2cds no longer has")
+      d.get(section, {}).pop(key, None)
+    return from_dict(d)
+  except (json.JSONDecodeError, TypeError, ValueError, AttributeError) as e:
+    raise UserError(f"config.json: not a config written by l2cds ({type(e).__name__}: {e})") from None
+  except UserError as e:
+    raise UserError(f"config.json: {e}") from None

@@ -12,7 +12,6 @@ import pathlib
 import zipfile
 
 from l2cds_jax import dataset, paths, rundir, run_config, sharding
-from l2cds_jax import config as config_lib
 from l2cds_jax.artefacts import Files, names_an_entry
 from l2cds_jax.errors import UserError
 from l2cds_jax.progress import log
@@ -149,7 +148,7 @@ def fingerprint(config):
       node = node.get(part, {})
     if node.get(key, default) == default:
       node.pop(key, None)
-  return hashlib.sha1(config_lib.dict_to_json(d).encode()).hexdigest()[:12]
+  return hashlib.sha1(run_config.dict_to_json(d).encode()).hexdigest()[:12]
 
 
 def check_provenance(name, files, config, policies):

@@ -97,8 +97,8 @@ def _check_memory(config, spec, n_members, datasets):
 def _check_resume(workdir, config, spec, prints, params):
   """The scalers of the run to resume, after checking it is the same run on the same data,
   with an optimiser whose state has the structure of the saved one."""
-  stored = config_lib.from_json(json.dumps(rundir.read_json(workdir / "config.json", "the run's config")))
-  outside_train = lambda c: config_lib.to_json(dataclasses.replace(c, train=run_config.TrainConfig()))
+  stored = run_config.from_json(json.dumps(rundir.read_json(workdir / "config.json", "the run's config")))
+  outside_train = lambda c: run_config.to_json(dataclasses.replace(c, train=run_config.TrainConfig()))
   if outside_train(stored) != outside_train(config):
     raise UserError(f"{workdir}: config differs from the run's config.json outside train.*; "
                     "resume with the same config")
@@ -195,7 +195,7 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
       paths.write_text(workdir / rundir.METRICS, "")
     done = 0
   if writer:
-    paths.write_text(workdir / "config.json", config_lib.to_json(config, runtime=sharding.describe(mesh)))
+    paths.write_text(workdir / "config.json", run_config.to_json(config, runtime=sharding.describe(mesh)))
   sharding.barrier("written")
   data = train_step.scale_data(datasets, scalers, mesh)
   t = config.train

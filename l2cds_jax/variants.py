@@ -74,7 +74,7 @@ def score(run_dir, data_dir, split="val"):
   ratios (model.tempo). The stages' own files are not kept."""
   run_dir, data_dir = pathlib.Path(run_dir), pathlib.Path(data_dir)
   run = rundir.load_run(run_dir)
-  config = config_lib.from_json((run_dir / "config.json").read_text())
+  config = run_config.from_json((run_dir / "config.json").read_text())
   names = run.spec.systems
   data = {}
   for n in names:

@@ -134,7 +134,7 @@ def test_a_workdir_made_before_later_config_keys_is_still_recognised():
       node = node[part]
     if node[key] == default:  # a key the experiment sets away from its default was never absent
       del node[key]
-  recorded = hashlib.sha1(config_lib.dict_to_json(older).encode()).hexdigest()[:12]
+  recorded = hashlib.sha1(run_config.dict_to_json(older).encode()).hexdigest()[:12]
   assert stage_cache.fingerprint(config) == recorded
   # a later key away from its default does change the fingerprint
   trimmed = dataclasses.replace(config, loss=dataclasses.replace(config.loss, nn_trim=0.1))

@@ -29,9 +29,9 @@ def test_every_experiment_round_trips_through_its_dict_and_json(name):
     typed = config_lib.validate(raw)
     # the dict as the ConfigDict held it, but for the state sizes: the systems' own, theirs only
     held = {**raw.to_dict(), "state_dims": {n: systems.get(n).state_dim for n in typed.systems}}
-    assert json.loads(config_lib.dict_to_json(run_config.to_dict(typed))) == json.loads(
-        config_lib.dict_to_json(held))
-    assert config_lib.from_json(config_lib.to_json(typed)) == typed
+    assert json.loads(run_config.dict_to_json(run_config.to_dict(typed))) == json.loads(
+        run_config.dict_to_json(held))
+    assert run_config.from_json(run_config.to_json(typed)) == typed
 
 
 def test_a_bad_value_names_its_key():
@@ -75,7 +75,7 @@ def test_a_configs_dict_is_its_own():
   assert config.loss.weights["match"] == 0.0 and config.members
   from l2cds_jax import stage_cache
   stage_cache.fingerprint(config)
-  assert json.loads(config_lib.to_json(config))["loss"]["weights"]["match"] == 0.0
+  assert json.loads(run_config.to_json(config))["loss"]["weights"]["match"] == 0.0
 
 
 def test_members_expand_once_over_the_loss_defaults():
@@ -104,17 +104,17 @@ def test_state_sizes_come_from_the_systems_unless_given():
 
 
 def test_a_config_json_of_an_older_run_reads_back_or_says_why():
-  text = config_lib.to_json(run_config.Config())
+  text = run_config.to_json(run_config.Config())
   d = json.loads(text)
   d["loss"]["speed_systems"] = "all"  # a setting since retired, at the value that behaves as today
-  assert config_lib.from_json(json.dumps(d)) == run_config.Config()
+  assert run_config.from_json(json.dumps(d)) == run_config.Config()
   d["loss"]["speed_systems"] = "first"
   with pytest.raises(UserError, match=r"config.json: loss.speed_systems='first': a setting l2cds no longer has"):
-    config_lib.from_json(json.dumps(d))
+    run_config.from_json(json.dumps(d))
   d["loss"].pop("speed_systems")
   d["loss"]["nn_block"] = 0
   with pytest.raises(UserError, match=r"config.json: config loss.nn_block: must be"):
-    config_lib.from_json(json.dumps(d))
+    run_config.from_json(json.dumps(d))
 
 
 def test_later_keys_are_the_settings_marked_later():

@@ -9,6 +9,7 @@ import pytest
 
 import core_helpers
 from l2cds_jax import config as config_lib
+from l2cds_jax import run_config
 from l2cds_jax import model as model_lib
 from l2cds_jax import metrics, rundir, train, train_step
 from l2cds_jax.errors import UserError
@@ -87,7 +88,7 @@ def test_same_seed_same_result_and_loss_falls(wedges, tmp_path):
   first, last = lines[0]["members"]["run"], lines[-1]["members"]["run"]
   assert set(first) == {"loss", "ae", "nn", "fd", "pv", "speed", "match"}
   assert last["loss"] < first["loss"]
-  stored = config_lib.from_json((tmp_path / "a" / "config.json").read_text())
+  stored = run_config.from_json((tmp_path / "a" / "config.json").read_text())
   assert stored.train.steps == 40 and tuple(stored.systems) == ("wedges_a", "wedges_b")
 
 

@@ -6,6 +6,7 @@ import pathlib
 import numpy as np
 
 from l2cds_jax import config as config_lib
+from l2cds_jax import run_config
 from l2cds_jax import dataset, rundir, sharding
 from l2cds_jax import train as train_lib
 from l2cds_jax.cli import args as args_lib
@@ -36,7 +37,7 @@ def run(args, extra):
     config = config_lib.from_file(args.config)
   elif args.resume:
     stored = rundir.read_json(pathlib.Path(args.workdir) / "config.json", "the run's config to resume with")
-    config = config_lib.to_configdict(config_lib.from_json(json.dumps(stored)))
+    config = config_lib.to_configdict(run_config.from_json(json.dumps(stored)))
   else:
     raise UserError("--config is required (unless --resume)")
   config = config_lib.validate(config_lib.apply_overrides(config, extra))
