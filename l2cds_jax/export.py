@@ -49,7 +49,10 @@ def export(run, states, steps, start_system, start_index=0, member=0):
   for name in spec.systems:
     zs = rollouts.get(name, out["rollout_z"])
     decoded = np.empty((len(zs), spec.dim(name)), np.float32)
-    for i in range(0, len(zs), DECODE_BLOCK):  # a block at a time (memory_bytes)
-      decoded[i:i + DECODE_BLOCK] = np.asarray(decode(params, zs[i:i + DECODE_BLOCK], name))
+    block = min(DECODE_BLOCK, len(zs))  # a block at a time (memory_bytes), all of one shape:
+    for i in range(0, len(zs), block):  # the last is padded, so the decoder compiles once
+      z = zs[i:i + block]
+      z = np.pad(z, ((0, block - len(z)), (0, 0)))
+      decoded[i:i + block] = np.asarray(decode(params, z, name))[:len(zs) - i]
     out[f"rollout_{name}"] = decoded
   return out

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from l2cds_jax import cache, cli, collect, dataset, evaluate, export, paths, protocol, publish
+from l2cds_jax import cache, cli, collect, dataset, export, paths, protocol, publish
 from l2cds_jax import report, rundir, run_config, sharding, stage_cache, systems, tables, train, wedges_experiment
 from l2cds_jax.artefacts import Analysis, Files, save_array, save_json
 from l2cds_jax.cli import args as cli_args
@@ -82,8 +82,7 @@ def stage_evaluate(config, files, run, data, plan):
   if plan.reuse("evaluate"):
     return rundir.read_json(files.eval, "the evaluation")
   log("evaluate: MSNN of every path, sampling floors, latent overlap")
-  result = evaluate.evaluate(run, {n: data[n, "test"].s for n in config.systems},
-                             references={n: data[n, "train"].s for n in config.systems})
+  result = report.evaluation(config, run, data)
   save_json(files.eval, result)
   return result
 

@@ -1,10 +1,10 @@
 """What the pipeline's stages make of their data and trained run (pipeline.py runs them and
-keeps what they make): a note on fallen episodes, the measures of analysis.py over every ordered
-pair of systems, and the figures and videos of viz.py."""
+keeps what they make): a note on fallen episodes, the evaluation, the measures of analysis.py over
+every ordered pair of systems, and the figures and videos of viz.py."""
 
 import jax
 
-from l2cds_jax import correspond, protocol, render, rundir, systems
+from l2cds_jax import correspond, evaluate, protocol, render, rundir, systems
 from l2cds_jax import model as model_lib
 from l2cds_jax.artefacts import Analysis
 
@@ -17,6 +17,13 @@ def falls(name, meta):
   recorded = ("and were reset (no fallen state recorded)" if meta.get("reset_on_fall")
               else "and were recorded through the fall")
   return f"{fell} of the {meta['episodes']} {name} training episodes fell {recorded}; {dropped} dropped"
+
+
+def evaluation(config, run, data):
+  """MSNN of every path with the sampling floors (the training states as their references), and
+  the latent overlap, on the test states of `data` (evaluate.py)."""
+  return evaluate.evaluate(run, {n: data[n, "test"].s for n in config.systems},
+                           references={n: data[n, "train"].s for n in config.systems})
 
 
 def analyse(config, run, data, latents, rollout_steps):

@@ -286,58 +286,6 @@ class Member:
   noise: float
 
 
-SECTIONS = {"model": ModelConfig, "loss": LossConfig, "train": TrainConfig, "data": DataConfig,
-            "outputs": OutputsConfig}
-
-
-@dataclasses.dataclass(frozen=True)
-class Config(Section):
-  """A whole run: the systems, the sections, and the members trained together."""
-  systems: tuple = setting(("wedges_a", "wedges_b"), "the systems, in the order the model lists them (>= 2)")
-  state_dims: dict = setting({}, "{system: its state size}; a system left out takes its own "
-                             "(systems.state_dim)", check_mapping)
-  seed: int = number(0, "the seed of a lone run", integer=True, lo=SEED_RANGE[0], hi=SEED_RANGE[1])
-  model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
-  loss: LossConfig = dataclasses.field(default_factory=LossConfig)
-  train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
-  members: tuple = setting((), "() for one run; or {name, seed, group?, weights?, noise?} dicts trained "
-                           "together in one program (weights/noise default to loss')")
-  data: DataConfig = dataclasses.field(default_factory=DataConfig)
-  outputs: OutputsConfig = dataclasses.field(default_factory=OutputsConfig)
-  scale: str = choice("full", SCALES, "the scale the experiment was loaded at (config.at_scale)")
-  runs: tuple = dataclasses.field(init=False, repr=False, compare=False)  # members, expanded
-
-  def check(self):
-    systems = _check_systems(self.systems)
-    object.__setattr__(self, "systems", systems)
-    for name in self.state_dims:
-      if name not in systems:
-        raise UserError(f"config state_dims: {name!r} is not one of the systems ({', '.join(systems)})")
-    dims = {name: check_number(f"state_dims.{name}", self.state_dims[name], integer=True, lo=1, hi=10_000)
-            if name in self.state_dims else systems_lib.state_dim(name) for name in systems}
-    object.__setattr__(self, "state_dims", types.MappingProxyType(dims))
-    for name in self.loss.decoder_noise_scale:
-      if name not in systems:
-        raise UserError(f"config loss.decoder_noise_scale: {name!r} is not one of the systems "
-                        f"({', '.join(systems)})")
-    for k in ("train_seed", "test_seed"):
-      check_number(f"data.{k}", getattr(self.data, k), integer=True, lo=SEED_RANGE[0],
-                   hi=SEED_RANGE[1] - self.data.seed_stride * len(systems))
-    object.__setattr__(self, "members", tuple(check_mapping(f"members[{i}]", m) for i, m in
-                                              enumerate(_check_list("members", self.members))))
-    object.__setattr__(self, "runs", tuple(_expand_members(self)))
-    for run in self.runs:
-      if run.weights["pv"] > 0 and self.model.latent_dim % 2:
-        raise UserError(f"config model.latent_dim={self.model.latent_dim} is odd, but the PV loss (member "
-                        f"{run.name!r}, weight {run.weights['pv']}) splits the latent into pose and "
-                        f"velocity halves; use an even latent_dim or set loss.weights.pv=0")
-
-  @property
-  def matches(self):
-    """Whether any member weighs the match term (only then is it built into the step)."""
-    return any(run.weights["match"] > 0 for run in self.runs)
-
-
 def _check_systems(systems):
   if not isinstance(systems, (tuple, list)) or not all(isinstance(s, str) for s in systems):
     raise UserError(f"config systems: expected a tuple of system names, got {systems!r}")
@@ -352,10 +300,60 @@ def _check_systems(systems):
   return systems
 
 
-def _check_list(key, value):
+def _check_members(key, value):
   if not isinstance(value, (list, tuple)):
     raise UserError(f"config {key}: expected a list of dicts, got {value!r}")
-  return value
+  return tuple(check_mapping(f"{key}[{i}]", m) for i, m in enumerate(value))
+
+
+SECTIONS = {"model": ModelConfig, "loss": LossConfig, "train": TrainConfig, "data": DataConfig,
+            "outputs": OutputsConfig}
+
+
+@dataclasses.dataclass(frozen=True)
+class Config(Section):
+  """A whole run: the systems, the sections, and the members trained together."""
+  systems: tuple = setting(("wedges_a", "wedges_b"), "the systems, in the order the model lists them (>= 2)",
+                           lambda key, v: _check_systems(v))
+  state_dims: dict = setting({}, "{system: its state size}; a system left out takes its own "
+                             "(systems.state_dim)", check_mapping)
+  seed: int = number(0, "the seed of a lone run", integer=True, lo=SEED_RANGE[0], hi=SEED_RANGE[1])
+  model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+  loss: LossConfig = dataclasses.field(default_factory=LossConfig)
+  train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+  members: tuple = setting((), "() for one run; or {name, seed, group?, weights?, noise?} dicts trained "
+                           "together in one program (weights/noise default to loss')", _check_members)
+  data: DataConfig = dataclasses.field(default_factory=DataConfig)
+  outputs: OutputsConfig = dataclasses.field(default_factory=OutputsConfig)
+  scale: str = choice("full", SCALES, "the scale the experiment was loaded at (config.at_scale)")
+  runs: tuple = dataclasses.field(init=False, repr=False, compare=False)  # members, expanded
+
+  def check(self):
+    systems = self.systems
+    for name in self.state_dims:
+      if name not in systems:
+        raise UserError(f"config state_dims: {name!r} is not one of the systems ({', '.join(systems)})")
+    dims = {name: check_number(f"state_dims.{name}", self.state_dims[name], integer=True, lo=1, hi=10_000)
+            if name in self.state_dims else systems_lib.state_dim(name) for name in systems}
+    object.__setattr__(self, "state_dims", types.MappingProxyType(dims))
+    for name in self.loss.decoder_noise_scale:
+      if name not in systems:
+        raise UserError(f"config loss.decoder_noise_scale: {name!r} is not one of the systems "
+                        f"({', '.join(systems)})")
+    for k in ("train_seed", "test_seed"):
+      check_number(f"data.{k}", getattr(self.data, k), integer=True, lo=SEED_RANGE[0],
+                   hi=SEED_RANGE[1] - self.data.seed_stride * len(systems))
+    object.__setattr__(self, "runs", tuple(_expand_members(self)))
+    for run in self.runs:
+      if run.weights["pv"] > 0 and self.model.latent_dim % 2:
+        raise UserError(f"config model.latent_dim={self.model.latent_dim} is odd, but the PV loss (member "
+                        f"{run.name!r}, weight {run.weights['pv']}) splits the latent into pose and "
+                        f"velocity halves; use an even latent_dim or set loss.weights.pv=0")
+
+  @property
+  def matches(self):
+    """Whether any member weighs the match term (only then is it built into the step)."""
+    return any(run.weights["match"] > 0 for run in self.runs)
 
 
 def _expand_members(config):

@@ -9,12 +9,10 @@ systems). A data folder holds SYSTEM_{train,val,test}.npz (SPLITS).
 """
 
 import pathlib
-import tempfile
 
-from l2cds_jax import collect, dataset, paths, pipeline, protocol, rundir, run_config, systems
+from l2cds_jax import collect, dataset, paths, pipeline, protocol, report, rundir, run_config, systems
 from l2cds_jax import config as config_lib
 from l2cds_jax import model as model_lib
-from l2cds_jax.artefacts import Files
 from l2cds_jax.policies.resolve import resolve_policy
 
 SPECIAL = ("experiment", "steps", "systems")
@@ -59,19 +57,12 @@ def collect_missing(data_dir, names):
       dataset.save(path, collect.collect(system, policy, plan, policy_name=policy_name))
 
 
-class _Afresh:
-  """A stage plan that reuses nothing: the stages measure this run now."""
-
-  def reuse(self, stage):
-    return False
-
-
 def score(run_dir, data_dir, split="val"):
   """Scores of a trained run on the `split` states, by the pipeline's evaluation and analysis
-  stages with those states as the test states and the training states as the floors'
+  stages compute (report.py), with those states as the test states and the training states as the floors'
   references: MSNN with floors, latent overlap, member 0's phase consistency (cycle fractions)
   and within-state perturbation slopes, the decoded latent rollout's gait, and the learnt tempo
-  ratios (model.tempo). The stages' own files are not kept."""
+  ratios (model.tempo). Nothing is written."""
   run_dir, data_dir = pathlib.Path(run_dir), pathlib.Path(data_dir)
   run = rundir.load_run(run_dir)
   config = run_config.from_json((run_dir / "config.json").read_text())
@@ -80,10 +71,9 @@ def score(run_dir, data_dir, split="val"):
   for n in names:
     data[n, "test"] = dataset.load(data_dir / f"{n}_{split}.npz")
     data[n, "train"] = dataset.load(data_dir / f"{n}_train.npz")
-  with tempfile.TemporaryDirectory() as workdir:
-    files = Files(workdir)
-    ev = pipeline.stage_evaluate(config, files, run, data, _Afresh())
-    summary = pipeline.stage_analysis(config, files, run, data, None, _Afresh()).summary
+  ev = report.evaluation(config, run, data)
+  summary = report.analyse(config, run, data, pipeline.export_arrays(config, run, data),
+                           pipeline.ROLLOUT_STEPS).summary
   first = run.members[0].name
   out = {"split": split, "systems": list(names), "step": run.step,
          "paths": {k: v["mean"] for k, v in ev["paths"].items()},
