@@ -98,7 +98,18 @@ VARIANTS = {
        for suffix, extra in {"_plain": {}, "": {"model.tempo": True},
                              "_speed0": {"model.tempo": True, "loss.weights.speed": 0.0},
                              "_seed1": {"model.tempo": True, "seed": 1},
-                             "_16k": {"model.tempo": True, "steps": 16000}}.items()},
+                             "_16k": {"model.tempo": True, "steps": 16000},
+                             # the main pair's match term (round 10), on half its points for time
+                             "_match": {"model.tempo": True, "loss.match": "sinkhorn",
+                                        "loss.weights.match": 1.0, "loss.match_points": 256},
+                             # the rates start at the cycles measured in the data (T_1 / T_k)
+                             "_datainit": {"model.tempo": True, "model.tempo_init": "data"},
+                             "_datainit_match": {"model.tempo": True, "model.tempo_init": "data",
+                                                 "loss.match": "sinkhorn", "loss.weights.match": 1.0,
+                                                 "loss.match_points": 256},
+                             "_datainit_match10": {"model.tempo": True, "model.tempo_init": "data",
+                                                   "loss.match": "sinkhorn", "loss.weights.match": 10.0,
+                                                   "loss.match_points": 256}}.items()},
     # walker2d <-> pendulum as its experiment stands (latent 4, σ 0.1), without and with the match term.
     **based_on({"experiment": "walker_pendulum", "loss.dynamics_start": 4000}, {
         "wp_r10": {},

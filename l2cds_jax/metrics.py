@@ -84,3 +84,46 @@ def knn_accuracy(codes, k=KNN_K, block=1024):
     np.add.at(votes, (np.arange(len(rows))[:, None], labels[nearest]), 1.0 + rank_bonus[None])
     right += int(np.sum(np.argmax(votes, axis=1) == labels[rows]))
   return right / len(x)
+
+
+def cycle_period(s, episode, peak_fraction=0.9, min_peak=0.2):
+  """The period, in rows, of the cycle that `s` (N, d) repeats within each episode (rows of one
+  `episode` id in time order), measured from the states alone; None where they show no cycle.
+
+  The columns are standardised and their autocorrelations summed, pooled over the episodes
+  (each lag averaged over the row pairs it has). The period is the first local peak past the
+  first negative lag to reach `peak_fraction` of the highest one (a multiple of the period
+  peaks nearly as high, and a walker's half-cycle, one step of two, lower), refined between
+  lags by a parabola through the peak and its neighbours. A highest peak under `min_peak` (of
+  the autocorrelation at lag 0) is noise, not a cycle."""
+  s, episode = np.asarray(s, np.float64), np.asarray(episode)
+  std = s.std(axis=0)
+  x = (s[:, std > 1e-12] - s.mean(axis=0)[std > 1e-12]) / std[std > 1e-12]
+  lengths = np.unique(episode, return_counts=True)[1]
+  max_lag = int(np.median(lengths)) // 2 if len(lengths) else 0
+  if x.shape[1] == 0 or max_lag < 3:
+    return None
+  total, count = np.zeros(max_lag + 1), np.zeros(max_lag + 1)
+  for e in np.unique(episode):
+    xe = x[episode == e]
+    xe = xe - xe.mean(axis=0)
+    n = len(xe)
+    if n < 2:
+      continue
+    size = 1 << int(np.ceil(np.log2(2 * n)))  # zero-padded: a linear, not circular, correlation
+    f = np.fft.rfft(xe, size, axis=0)
+    ac = np.fft.irfft(np.sum(np.abs(f) ** 2, axis=1), size)[:min(n, max_lag + 1)]
+    total[:len(ac)] += ac
+    count[:len(ac)] += n - np.arange(len(ac))
+  ac = total / np.maximum(count, 1) / max(total[0] / count[0], 1e-300)
+  negative = np.flatnonzero(ac < 0)
+  if not len(negative):
+    return None
+  lags = np.arange(negative[0], max_lag)
+  peaks = lags[(ac[lags] > 0) & (ac[lags] >= ac[lags - 1]) & (ac[lags] >= ac[lags + 1])]
+  if not len(peaks) or ac[peaks].max() < min_peak:
+    return None
+  lag = int(peaks[np.argmax(ac[peaks] >= peak_fraction * ac[peaks].max())])
+  a, b, c = ac[lag - 1], ac[lag], ac[lag + 1]
+  curvature = a - 2 * b + c
+  return float(lag + (0.5 * (a - c) / curvature if curvature < 0 else 0.0))

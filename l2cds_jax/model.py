@@ -110,8 +110,9 @@ class Spec:
     return MLP(self.hidden, self.latent_dim, self.activation, self.dynamics_out)
 
 
-def init(spec: Spec, key) -> dict:
-  """Fresh parameters; each network's key is folded from `key` by a fixed index."""
+def init(spec: Spec, key, log_tempo=None) -> dict:
+  """Fresh parameters; each network's key is folded from `key` by a fixed index. `log_tempo`
+  ({system: log τ}, with `spec.tempo`): where the learnt rates start (default 0, equal tempo)."""
   params = {"encoders": {}, "decoders": {}}
   for i, name in enumerate(spec.systems):
     d = spec.dim(name)
@@ -122,11 +123,12 @@ def init(spec: Spec, key) -> dict:
   params["dynamics"] = spec.dynamics().init(
       jax.random.fold_in(key, 2 * len(spec.systems)), jnp.zeros((1, spec.latent_dim)))["params"]
   if spec.tempo:
-    # log τ of every system, 0 (equal tempo) at the start. The speed term asks ‖F‖ = its target
+    # log τ of every system, by default 0 (equal tempo) at the start. The speed term asks ‖F‖ = its target
     # on every code, which fixes F's scale, so each system's τ is its own latent step over it;
     # fixing one system's τ at 1 instead would pull F's scale two ways there. Without the
     # speed term τ·F has a free scale and only the ratios (tempo_ratio) mean something.
-    params["tempo"] = {name: jnp.zeros(()) for name in spec.systems}
+    log_tempo = log_tempo or {}
+    params["tempo"] = {name: jnp.asarray(log_tempo.get(name, 0.0), jnp.float32) for name in spec.systems}
   return params
 
 

@@ -26,6 +26,7 @@ OPTIONAL_TERMS = ("match",)  # a full weights dict may leave these out: they wei
 MATCHES = ("sinkhorn", "mmd")  # the match term's divergences (losses.match_loss)
 ACTIVATIONS = ("relu", "leaky_relu", "tanh", "elu", "gelu", "silu")
 SQUASHES = ("tanh", "none")
+TEMPO_INITS = ("equal", "data")  # where model.tempo's rates start (train.initial_tempo)
 LR_SCHEDULES = ("constant", "cosine")
 MEMBERS_LOOPS = ("vmap", "map")  # how a step runs its members (train_step.batched_step)
 REDUCTIONS = ("paper", "original")  # how losses reduce over coordinates (losses.py)
@@ -153,6 +154,14 @@ class ModelConfig(Section):
   dynamics_out: str = choice("tanh", SQUASHES, "F's output squash")
   tempo: bool = flag(False, "each system advances along the shared F at its own learnt rate: "
                      "s'_{t+1} = s'_t + τ_k F(s'_t) (false: the paper's, every τ 1)", later=True)
+  tempo_init: str = choice("equal", TEMPO_INITS, "where the learnt rates start: 'equal' (every τ 1) or "
+                           "'data' (τ_k = T_1 / T_k, each system's cycle of T_k steps measured from its "
+                           "training states' autocorrelation)", later=True)
+
+  def check(self):
+    if self.tempo_init != "equal" and not self.tempo:
+      raise UserError(f"config model.tempo_init: {self.tempo_init!r} starts the learnt rates, which "
+                      "model.tempo turns on; set model.tempo=True or leave tempo_init 'equal'")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -166,6 +166,22 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
       return _train(config, workdir, datasets, spec, mems, mesh, resume, progress)
 
 
+def initial_tempo(config, datasets):
+  """{system: log τ} where model.tempo's rates start: None (every τ 1) unless model.tempo_init
+  is 'data', then log(T_1 / T_k) of the cycles measured in each system's training states
+  (metrics.cycle_period), so the learnt ratios start at the data's."""
+  if config.model.tempo_init != "data":
+    return None
+  periods = {}
+  for name, d in datasets.items():
+    periods[name] = metrics_lib.cycle_period(d.s, d.episode)
+    if periods[name] is None:
+      raise UserError(f"config model.tempo_init 'data': the {name} training states repeat no cycle "
+                      "that their autocorrelation shows; use tempo_init 'equal'")
+  first = periods[config.systems[0]]
+  return {name: float(np.log(first / p)) for name, p in periods.items()}
+
+
 def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   """train(), in a checked run directory that this process holds."""
   writer = sharding.is_writer()
@@ -174,7 +190,7 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   split = {n: split_holdout(datasets[n], int(config.train.holdout_episodes)) for n in spec.systems}
   held = {n: split[n][1] for n in spec.systems}
   datasets = {n: split[n][0] for n in spec.systems}
-  state, hp, kw = train_step.setup(config, mesh)
+  state, hp, kw = train_step.setup(config, mesh, None if resume else initial_tempo(config, datasets))
   if resume:  # every check before anything of the run is changed
     member0 = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), state.params)
     scalers = _check_resume(workdir, config, spec, prints, member0)

@@ -84,12 +84,13 @@ def member_keys(seed):
   return k_init, k_train
 
 
-def init_state(spec, members, opt) -> TrainState:
-  """A stacked TrainState; each member initialised on its own, so batching changes nothing."""
+def init_state(spec, members, opt, log_tempo=None) -> TrainState:
+  """A stacked TrainState; each member initialised on its own, so batching changes nothing.
+  `log_tempo`: model.init's, for every member."""
   states = []
   for m in members:
     k_init, k_train = member_keys(m.seed)
-    params = model_lib.init(spec, k_init)
+    params = model_lib.init(spec, k_init, log_tempo)
     states.append(TrainState(step=jnp.asarray(0, jnp.int32), params=params,
                              opt_state=opt.init(params), key=k_train))
   return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
@@ -102,12 +103,12 @@ def hyper(members) -> Hyper:
       noise=jnp.asarray([m.noise for m in members], jnp.float32))
 
 
-def setup(config, mesh=None):
+def setup(config, mesh=None, log_tempo=None):
   """What a training step needs besides data, for a Config: (the initial stacked TrainState,
   the per-member Hyper, the step's static keyword arguments), placed on `mesh` (sharding.py:
-  members over its "members" axis) when given."""
+  members over its "members" axis) when given. `log_tempo`: where model.tempo's rates start."""
   kw = step_kwargs(config, mesh=mesh)
-  state, hp = init_state(kw["spec"], config.runs, kw["opt"]), hyper(config.runs)
+  state, hp = init_state(kw["spec"], config.runs, kw["opt"], log_tempo), hyper(config.runs)
   if mesh is not None:
     state, hp = place_members(state, mesh), place_members(hp, mesh)
   return state, hp, kw

@@ -123,3 +123,11 @@ def test_later_keys_are_the_settings_marked_later():
   assert later[("loss", "weights", "match")] == 0.0 and later[("model", "tempo")] is False
   # the paper's own settings were fingerprinted from the start
   assert ("loss", "noise") not in later and ("train", "steps") not in later
+
+
+def test_tempo_init_other_than_equal_needs_the_tempo():
+  with pytest.raises(UserError, match="model.tempo_init: 'data' starts the learnt rates"):
+    run_config.ModelConfig(tempo_init="data")
+  assert run_config.ModelConfig(tempo=True, tempo_init="data").tempo_init == "data"
+  with pytest.raises(UserError, match="model.tempo_init"):
+    run_config.ModelConfig(tempo=True, tempo_init="measured")

@@ -315,3 +315,32 @@ def test_a_run_with_the_per_system_tempo_learns_its_rate_and_reads_back(wedges, 
       model_lib.decode(run.spec, params, "wedges_b", want_b)), rtol=1e-5, atol=1e-6)
   np.testing.assert_allclose(out["rollout_z"], model_lib.latent_rollout(
       run.spec, params, out["z_wedges_a"][0], 3), rtol=1e-6)
+
+
+def test_tempo_init_data_starts_each_rate_at_the_cycle_its_states_repeat():
+  """model.tempo_init 'data': log τ_k starts at log(T_1 / T_k) of the measured cycles (wedges_a
+  repeating every 20 rows, wedges_b every 16: ratio 1.25), in every member; 'equal' starts at 0;
+  states with no cycle are refused by system."""
+  import types
+
+  def cycling(period, seed):
+    rng = np.random.default_rng(seed)
+    t = np.arange(100)[None] + rng.uniform(0, period, (30, 1))
+    s = np.stack([np.sin(2 * np.pi * t / period), np.cos(2 * np.pi * t / period)], axis=-1)
+    return types.SimpleNamespace(s=s.reshape(-1, 2), episode=np.repeat(np.arange(30), 100))
+
+  config = core_helpers.tiny_config()
+  config.model.tempo, config.model.tempo_init = True, "data"
+  config.members = [dict(name="s0", seed=0), dict(name="s1", seed=1)]
+  config = config_lib.validate(config)
+  log_tempo = train.initial_tempo(config, {"wedges_a": cycling(20, 0), "wedges_b": cycling(16, 1)})
+  assert log_tempo["wedges_a"] == pytest.approx(0.0)
+  assert np.exp(log_tempo["wedges_b"]) == pytest.approx(1.25, rel=0.01)
+  state, _, kw = train_step.setup(config, None, log_tempo)
+  np.testing.assert_allclose(np.exp(state.params["tempo"]["wedges_b"]), [np.exp(log_tempo["wedges_b"])] * 2, rtol=1e-6)
+  assert float(model_lib.tempo_ratio(kw["spec"], jax.tree_util.tree_map(lambda x: x[1], state.params),
+                                     "wedges_b")) == pytest.approx(1.25, rel=0.01)
+  noise = types.SimpleNamespace(s=np.random.default_rng(2).normal(size=(3000, 2)), episode=np.repeat(np.arange(30), 100))
+  with pytest.raises(UserError, match="wedges_b training states repeat no cycle"):
+    train.initial_tempo(config, {"wedges_a": cycling(20, 0), "wedges_b": noise})
+  assert train.initial_tempo(config_lib.validate(core_helpers.tiny_config()), {}) is None
