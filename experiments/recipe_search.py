@@ -37,6 +37,8 @@ SINKHORN = {**RECIPE, "loss.match": "sinkhorn", "loss.weights.match": 1.0}  # ch
 WP = {"experiment": "walker_pendulum", "model.latent_dim": 2, **WARMUP}
 # The tempo runs: walker2d against pendulums of 16 and 25 steps a cycle, on the pair's recipe.
 TEMPO = {**WP, "model.latent_dim": 4}
+# ... with the rates learnt and the match term of round 10 on half its points (for time).
+TEMPO_MATCH = {"model.tempo": True, "loss.match": "sinkhorn", "loss.weights.match": 1.0, "loss.match_points": 256}
 
 
 def based_on(base, overrides):
@@ -100,16 +102,16 @@ VARIANTS = {
                              "_seed1": {"model.tempo": True, "seed": 1},
                              "_16k": {"model.tempo": True, "steps": 16000},
                              # the main pair's match term (round 10), on half its points for time
-                             "_match": {"model.tempo": True, "loss.match": "sinkhorn",
-                                        "loss.weights.match": 1.0, "loss.match_points": 256},
+                             "_match": {**TEMPO_MATCH},
                              # the rates start at the cycles measured in the data (T_1 / T_k)
                              "_datainit": {"model.tempo": True, "model.tempo_init": "data"},
-                             "_datainit_match": {"model.tempo": True, "model.tempo_init": "data",
-                                                 "loss.match": "sinkhorn", "loss.weights.match": 1.0,
-                                                 "loss.match_points": 256},
-                             "_datainit_match10": {"model.tempo": True, "model.tempo_init": "data",
-                                                   "loss.match": "sinkhorn", "loss.weights.match": 10.0,
-                                                   "loss.match_points": 256}}.items()},
+                             "_datainit_match": {**TEMPO_MATCH, "model.tempo_init": "data"},
+                             "_datainit_match10": {**TEMPO_MATCH, "model.tempo_init": "data",
+                                                   "loss.weights.match": 10.0},
+                             **{f"_dm_{name}": {**TEMPO_MATCH, "model.tempo_init": "data", **more}
+                                for name, more in {"latent2": {"model.latent_dim": 2},
+                                                   "fdpv10": {"loss.weights.fd": 10.0, "loss.weights.pv": 10.0},
+                                                   "noise0.02": {"loss.noise": 0.02}}.items()}}.items()},
     # walker2d <-> pendulum as its experiment stands (latent 4, σ 0.1), without and with the match term.
     **based_on({"experiment": "walker_pendulum", "loss.dynamics_start": 4000}, {
         "wp_r10": {},
