@@ -40,6 +40,8 @@ TEMPO = {**WP, "model.latent_dim": 4}
 # ... with the rates learnt and the match term of round 10 on half its points (for time).
 TEMPO_MATCH = {"model.tempo": True, "loss.match": "sinkhorn", "loss.weights.match": 1.0, "loss.match_points": 256}
 
+SEEDS4 = tuple({"name": f"seed{i}", "seed": i} for i in range(4))
+
 
 def based_on(base, overrides):
   """{name: `base` with that variant's overrides on top}."""
@@ -111,7 +113,11 @@ VARIANTS = {
                              **{f"_dm_{name}": {**TEMPO_MATCH, "model.tempo_init": "data", **more}
                                 for name, more in {"latent2": {"model.latent_dim": 2},
                                                    "fdpv10": {"loss.weights.fd": 10.0, "loss.weights.pv": 10.0},
-                                                   "noise0.02": {"loss.noise": 0.02}}.items()}}.items()},
+                                                   "noise0.02": {"loss.noise": 0.02}}.items()},
+                             # four seeds trained together, to see the spread and choose by loss
+                             "_match_seeds4": {**TEMPO_MATCH, "members": SEEDS4},
+                             "_datainit_match_seeds4": {**TEMPO_MATCH, "model.tempo_init": "data",
+                                                        "members": SEEDS4}}.items()},
     # walker2d <-> pendulum as its experiment stands (latent 4, σ 0.1), without and with the match term.
     **based_on({"experiment": "walker_pendulum", "loss.dynamics_start": 4000}, {
         "wp_r10": {},
@@ -188,6 +194,8 @@ def main(argv=None):
     paths.write_text(run_dir / "score.json", json.dumps(result, indent=1))
     print(f"{name}: {json.dumps({k: result.get(k) for k in ('ratio', 'R', 'knn', 'tempo', 'train_min')})}",
           flush=True)
+    for member, m in result.get("members", {}).items():
+      print(f"  {member}: {json.dumps(m)}", flush=True)
   if args.table or args.table_out:
     variants.emit_table(table(args.out), args.table_out)
   return 0

@@ -88,6 +88,23 @@ def score(run_dir, data_dir, split="val"):
     out["tempo_own"] = {n: float(model_lib.tempo(run.spec, params, n)) for n in names}
     out["true_tempo"] = {n: systems.cycle_steps(names[0]) / systems.cycle_steps(n) for n in names}
   out["rollout"] = summary["rollout"]["systems"]
+  if len(run.members) > 1:
+    out["members"] = member_scores(run, summary["phase"], rundir.read_metrics(run_dir))
+  return out
+
+
+def member_scores(run, phase, metrics, tail=0.1):
+  """{member: its R each way, its learnt tempo ratios (model.tempo) and `final_loss`, the mean
+  total training loss over the last `tail` of metrics.jsonl's lines}: what choosing among
+  members trained together by their loss alone (no phase labels) would see."""
+  last = metrics[-max(1, int(len(metrics) * tail)):]
+  out = {}
+  for i, m in enumerate(run.members):
+    out[m.name] = {"seed": m.seed, "R": {k: members[m.name]["R"] for k, members in phase.items()},
+                   "final_loss": sum(line["members"][m.name]["loss"] for line in last) / len(last)}
+    if run.spec.tempo:
+      params = rundir.member_params(run, i)
+      out[m.name]["tempo"] = {n: float(model_lib.tempo_ratio(run.spec, params, n)) for n in run.spec.systems}
   return out
 
 

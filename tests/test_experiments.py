@@ -107,3 +107,17 @@ def test_outlier_flags_factor_chosen_on_validation():
                                        "neighbour") == 6.0
   assert outliers_script.chosen_factor(grid({"3": half, "4": perfect}), "neighbour") == 4.0
   assert outliers_script.chosen_factor({}, "neighbour") is None
+
+
+def test_member_scores_average_the_last_tenth_of_the_log():
+  """variants.member_scores: each member's R from the analysis' phase block, and its final loss
+  as the mean total of the last tenth of metrics.jsonl's lines (one line at least)."""
+  from types import SimpleNamespace
+  members = [run_config.Member(name=n, group="g", seed=s, weights={}, noise=0.0) for n, s in (("a", 3), ("b", 7))]
+  run = SimpleNamespace(members=members, spec=SimpleNamespace(tempo=False, systems=("x", "y")))
+  phase = {"x>y": {"a": {"R": 0.9}, "b": {"R": 0.4}}, "y>x": {"a": {"R": 0.8}, "b": {"R": 0.5}}}
+  lines = [{"step": i, "members": {"a": {"loss": float(i)}, "b": {"loss": 2.0 * i}}} for i in range(1, 21)]
+  out = variants.member_scores(run, phase, lines)
+  assert out["a"] == {"seed": 3, "R": {"x>y": 0.9, "y>x": 0.8}, "final_loss": 19.5}
+  assert out["b"]["final_loss"] == 39.0 and "tempo" not in out["b"]
+  assert variants.member_scores(run, phase, lines[:3])["a"]["final_loss"] == 3.0
