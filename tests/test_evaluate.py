@@ -219,7 +219,8 @@ def test_combined_outlier_flags_find_a_regime_the_training_data_held_without_cou
   test_blob = _stationary_blob(30, seed=2)
   clean_scores, blob_scores = (correspond.outlier_scores(run, "wedges_a", "wedges_b", x, reference=ref)
                                for x in (test_clean, test_blob))
-  assert _precision_recall(clean_scores, blob_scores) >= (0.9, 0.9), (clean_scores, blob_scores)
+  precision, recall = _precision_recall(clean_scores, blob_scores)
+  assert precision >= 0.9 and recall >= 0.9, (clean_scores, blob_scores)
   # The novelty part alone misses them (they are like A's training states); "target" flags a
   # large share of the clean states (A's codes are not fused with B's).
   novelty = ref.scores("wedges_a", correspond.encode(run, "wedges_a", test_blob), calibration="target")
