@@ -117,7 +117,10 @@ VARIANTS = {
                              # four seeds trained together, to see the spread and choose by loss
                              "_match_seeds4": {**TEMPO_MATCH, "members": SEEDS4},
                              "_datainit_match_seeds4": {**TEMPO_MATCH, "model.tempo_init": "data",
-                                                        "members": SEEDS4}}.items()},
+                                                        "members": SEEDS4},
+                             # FD and PV (so the shared dynamics) from step 0, before the codes meet
+                             "_match_fd0_seeds3": {**TEMPO_MATCH, "loss.dynamics_start": 0,
+                                                   "members": SEEDS4[:3]}}.items()},
     # walker2d <-> pendulum as its experiment stands (latent 4, σ 0.1), without and with the match term.
     **based_on({"experiment": "walker_pendulum", "loss.dynamics_start": 4000}, {
         "wp_r10": {},
