@@ -39,6 +39,7 @@ WP = {"experiment": "walker_pendulum", "model.latent_dim": 2, **WARMUP}
 TEMPO = {**WP, "model.latent_dim": 4}
 # ... with the rates learnt and the match term of round 10 on half its points (for time).
 TEMPO_MATCH = {"model.tempo": True, "loss.match": "sinkhorn", "loss.weights.match": 1.0, "loss.match_points": 256}
+DATAINIT_MATCH = {**TEMPO_MATCH, "model.tempo_init": "data"}  # ... and the rates start at the data's cycles
 
 SEEDS4 = tuple({"name": f"seed{i}", "seed": i} for i in range(4))
 
@@ -104,20 +105,18 @@ VARIANTS = {
                              "_seed1": {"model.tempo": True, "seed": 1},
                              "_16k": {"model.tempo": True, "steps": 16000},
                              # the main pair's match term (round 10), on half its points for time
-                             "_match": {**TEMPO_MATCH},
+                             "_match": TEMPO_MATCH,
                              # the rates start at the cycles measured in the data (T_1 / T_k)
                              "_datainit": {"model.tempo": True, "model.tempo_init": "data"},
-                             "_datainit_match": {**TEMPO_MATCH, "model.tempo_init": "data"},
-                             "_datainit_match10": {**TEMPO_MATCH, "model.tempo_init": "data",
-                                                   "loss.weights.match": 10.0},
-                             **{f"_dm_{name}": {**TEMPO_MATCH, "model.tempo_init": "data", **more}
+                             "_datainit_match": DATAINIT_MATCH,
+                             "_datainit_match10": {**DATAINIT_MATCH, "loss.weights.match": 10.0},
+                             **{f"_dm_{name}": {**DATAINIT_MATCH, **more}
                                 for name, more in {"latent2": {"model.latent_dim": 2},
                                                    "fdpv10": {"loss.weights.fd": 10.0, "loss.weights.pv": 10.0},
                                                    "noise0.02": {"loss.noise": 0.02}}.items()},
                              # four seeds trained together, to see the spread and choose by loss
                              "_match_seeds4": {**TEMPO_MATCH, "members": SEEDS4},
-                             "_datainit_match_seeds4": {**TEMPO_MATCH, "model.tempo_init": "data",
-                                                        "members": SEEDS4},
+                             "_datainit_match_seeds4": {**DATAINIT_MATCH, "members": SEEDS4},
                              # FD and PV (so the shared dynamics) from step 0, before the codes meet
                              "_match_fd0_seeds3": {**TEMPO_MATCH, "loss.dynamics_start": 0,
                                                    "members": SEEDS4[:3]}}.items()},

@@ -98,13 +98,14 @@ def cycle_period(s, episode, peak_fraction=0.9, min_peak=0.2):
   the autocorrelation at lag 0) is noise, not a cycle."""
   s, episode = np.asarray(s, np.float64), np.asarray(episode)
   std = s.std(axis=0)
-  x = (s[:, std > 1e-12] - s.mean(axis=0)[std > 1e-12]) / std[std > 1e-12]
-  lengths = np.unique(episode, return_counts=True)[1]
+  varying = std > 1e-12
+  x = (s[:, varying] - s.mean(axis=0)[varying]) / std[varying]
+  ids, lengths = np.unique(episode, return_counts=True)
   max_lag = int(np.median(lengths)) // 2 if len(lengths) else 0
   if x.shape[1] == 0 or max_lag < 3:
     return None
   total, count = np.zeros(max_lag + 1), np.zeros(max_lag + 1)
-  for e in np.unique(episode):
+  for e in ids:
     xe = x[episode == e]
     xe = xe - xe.mean(axis=0)
     n = len(xe)

@@ -74,34 +74,35 @@ def score(run_dir, data_dir, split="val"):
   ev = report.evaluation(config, run, data)
   summary = report.analyse(config, run, data, pipeline.export_arrays(config, run, data),
                            pipeline.ROLLOUT_STEPS).summary
-  first = run.members[0].name
+  per_member = member_scores(run, summary["phase"], rundir.read_metrics(run_dir))
+  first = per_member[run.members[0].name]
   out = {"split": split, "systems": list(names), "step": run.step,
          "paths": {k: v["mean"] for k, v in ev["paths"].items()},
          "ratio": {k: v["ratio"] for k, v in ev["paths"].items() if "ratio" in v},
-         "floors": ev["floors"], "knn": ev["latent_overlap"]["mean"],
-         "R": {k: members[first]["R"] for k, members in summary["phase"].items()},
+         "floors": ev["floors"], "knn": ev["latent_overlap"]["mean"], "R": first["R"],
          "slope": {k: {s: reg["within_state"][s] for s in ("beta", "p")}
                    for k, reg in summary["perturbation"].items()}}
   if run.spec.tempo:
     params = rundir.member_params(run, 0)
-    out["tempo"] = {n: float(model_lib.tempo_ratio(run.spec, params, n)) for n in names}
+    out["tempo"] = first["tempo"]
     out["tempo_own"] = {n: float(model_lib.tempo(run.spec, params, n)) for n in names}
     out["true_tempo"] = {n: systems.cycle_steps(names[0]) / systems.cycle_steps(n) for n in names}
   out["rollout"] = summary["rollout"]["systems"]
   if len(run.members) > 1:
-    out["members"] = member_scores(run, summary["phase"], rundir.read_metrics(run_dir))
+    out["members"] = per_member
   return out
 
 
 def member_scores(run, phase, metrics, tail=0.1):
   """{member: its R each way, its learnt tempo ratios (model.tempo) and `final_loss`, the mean
-  total training loss over the last `tail` of metrics.jsonl's lines}: what choosing among
-  members trained together by their loss alone (no phase labels) would see."""
+  total training loss over the last `tail` of metrics.jsonl's lines (None without a log)}: what
+  choosing among members trained together by their loss alone (no phase labels) would see."""
   last = metrics[-max(1, int(len(metrics) * tail)):]
   out = {}
   for i, m in enumerate(run.members):
+    losses = [line["members"][m.name]["loss"] for line in last]
     out[m.name] = {"seed": m.seed, "R": {k: members[m.name]["R"] for k, members in phase.items()},
-                   "final_loss": sum(line["members"][m.name]["loss"] for line in last) / len(last)}
+                   "final_loss": sum(losses) / len(losses) if losses else None}
     if run.spec.tempo:
       params = rundir.member_params(run, i)
       out[m.name]["tempo"] = {n: float(model_lib.tempo_ratio(run.spec, params, n)) for n in run.spec.systems}

@@ -83,3 +83,17 @@ def data_args(files, split=0):
 def evaluate_args(files):
   """--test flags for both wedges systems' test files."""
   return ["--test", f"wedges_a={files['wedges_a'][1]}", "--test", f"wedges_b={files['wedges_b'][1]}"]
+
+
+def cycling_states(period, episodes=40, length=200, noise=0.05, half_step=False, seed=0):
+  """States repeating a cycle of `period` rows, each episode at its own phase, with noise; with
+  `half_step`, a walker-like pair of legs half a cycle apart and a strong feature (its pitch,
+  say) that repeats every step, twice a cycle."""
+  rng = np.random.default_rng(seed)
+  rows, ids = [], []
+  for e in range(episodes):
+    w = 2 * np.pi * (np.arange(length) + rng.uniform(0, period)) / period
+    cols = [np.sin(w), np.cos(w)] if not half_step else [np.sin(w), np.sin(w + np.pi), 2 * np.cos(2 * w)]
+    rows.append(np.stack(cols, axis=1) + noise * rng.normal(size=(length, len(cols))))
+    ids.append(np.full(length, e))
+  return np.concatenate(rows), np.concatenate(ids)

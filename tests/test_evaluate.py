@@ -308,23 +308,9 @@ def test_neighbour_scores_take_the_pair_score_of_the_nearest_source_code():
   assert index.tolist() == [1, 2, 2]
 
 
-def _cycling(period, episodes=40, length=200, noise=0.05, half_step=False, seed=0):
-  """States repeating a cycle of `period` rows, each episode at its own phase, with noise; with
-  `half_step`, a walker-like pair of legs half a cycle apart and a strong feature (its pitch,
-  say) that repeats every step, twice a cycle."""
-  rng = np.random.default_rng(seed)
-  rows, ids = [], []
-  for e in range(episodes):
-    w = 2 * np.pi * (np.arange(length) + rng.uniform(0, period)) / period
-    cols = [np.sin(w), np.cos(w)] if not half_step else [np.sin(w), np.sin(w + np.pi), 2 * np.cos(2 * w)]
-    rows.append(np.stack(cols, axis=1) + noise * rng.normal(size=(length, len(cols))))
-    ids.append(np.full(length, e))
-  return np.concatenate(rows), np.concatenate(ids)
-
-
 @pytest.mark.parametrize("period, half_step", [(16, False), (25, False), (17.5, False), (20, True)])
 def test_cycle_period_measures_the_cycle_from_the_states(period, half_step):
-  s, episode = _cycling(period, half_step=half_step)
+  s, episode = core_helpers.cycling_states(period, half_step=half_step)
   assert metrics.cycle_period(s, episode) == pytest.approx(period, rel=0.01)
 
 

@@ -324,10 +324,8 @@ def test_tempo_init_data_starts_each_rate_at_the_cycle_its_states_repeat():
   import types
 
   def cycling(period, seed):
-    rng = np.random.default_rng(seed)
-    t = np.arange(100)[None] + rng.uniform(0, period, (30, 1))
-    s = np.stack([np.sin(2 * np.pi * t / period), np.cos(2 * np.pi * t / period)], axis=-1)
-    return types.SimpleNamespace(s=s.reshape(-1, 2), episode=np.repeat(np.arange(30), 100))
+    s, episode = core_helpers.cycling_states(period, episodes=30, length=100, noise=0.0, seed=seed)
+    return types.SimpleNamespace(s=s, episode=episode)
 
   config = core_helpers.tiny_config()
   config.model.tempo, config.model.tempo_init = True, "data"
