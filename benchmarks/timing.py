@@ -23,13 +23,16 @@ def round_robin(runners, repeats):
   return {k: statistics.median(v) for k, v in times.items()}
 
 
-def chunk_runner(chunk, state, data, hp):
+def chunk_runner(chunk, state, data, hp, out=None):
   """A warmed callable running one call of a training chunk (train_step.make_chunk), which donates
-  its state: each call carries the state on from the last."""
+  its state: each call carries the state on from the last. `out`, a dict, gets the last call's
+  metrics (per-member means over the chunk's steps) under "metrics"."""
   box = [state]
 
   def go():
     box[0], metrics = chunk(box[0], data, hp)
     jax.block_until_ready(metrics)
+    if out is not None:
+      out["metrics"] = metrics
 
   return warm(go)

@@ -2,14 +2,15 @@
 with the paper's decoder/dynamics noise (σ 5e-3, not the main job's 0.02) and without it, 5 seeds
 each: 30 members trained together in one vmapped program (`make ablation`).
 
-WITH_MATCH_ROW adds a row, the full model with the match term (5 members more). It is off: in one
-vmapped program every member then runs the Sinkhorn iterations, and a try of the 35 members
-(sharing the CPU with a benchmark) ran at 1.3 s or more a step, against about 0.25 s for the
-30 (docs/benchmarks.md): past an hour on 2 cores."""
+WITH_MATCH_ROW adds a row, the full model with the match term (5 members more), as the main job
+trains it (not in the paper). With ott-jax's solver it was off: every member then ran its
+Sinkhorn iterations to the slowest member's count, and a try of the 35 members ran at 1.3 s or
+more a step. The project's own solver (l2cds_jax/sinkhorn.py) skips the members that weigh the
+term 0 and converges in a few dozen cheap iterations (docs/benchmarks.md)."""
 
 from l2cds_jax import config as config_lib
 
-WITH_MATCH_ROW = False
+WITH_MATCH_ROW = True
 CPU = {"train.steps": 4500, "train.batch_size": 256, "train.checkpoint_every": 500,
        "train.eval_every": 500, "loss.dynamics_start": 2250}
 

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from l2cds_jax import model as model_lib
+from l2cds_jax import sinkhorn
 from l2cds_jax.run_config import LOSS_TERMS, MATCHES, REDUCTIONS, LossConfig
 
 
@@ -138,18 +139,6 @@ def nn_loss(z_a, z_b, *, block=256, trim=0.0, trim_factor=0.0, trim_on=None):
   return loss, {"nn": loss}
 
 
-def sinkhorn(x, y, *, blur, iterations=500):
-  """The debiased Sinkhorn divergence OT_ε(x, y) − ½ OT_ε(x, x) − ½ OT_ε(y, y) between two
-  uniform point clouds, squared Euclidean cost, ε = blur² (ott-jax; gradients by implicit
-  differentiation of the potentials, after at most `iterations`). Zero when the clouds are equal, positive
-  otherwise, and it weighs where the mass sits: unlike the NN term, two clouds that interleave
-  with different densities are still apart."""
-  # Imported here: ott-jax (with lineax and equinox) adds seconds to every CLI start otherwise.
-  from ott.tools import sinkhorn_divergence as ott_divergence
-  value, _ = ott_divergence.sinkdiv(x, y, epsilon=blur ** 2, solve_kwargs=dict(max_iterations=iterations))
-  return value
-
-
 def mmd(x, y, *, blur):
   """The squared maximum mean discrepancy between two point clouds (the biased V-statistic)
   under a sum of Gaussian kernels of widths blur × (1/2, 1, 2): zero when the clouds are
@@ -160,16 +149,22 @@ def mmd(x, y, *, blur):
   return mean_kernel(x, x) + mean_kernel(y, y) - 2 * mean_kernel(x, y)
 
 
-def match_loss(z_a, z_b, *, kind="sinkhorn", blur=0.3, points=0, iterations=500):
+def match_loss(z_a, z_b, *, kind="sinkhorn", blur=0.3, points=0, iterations=500, active=True):
   """The distribution-matching term between two systems' codes (loss.weights.match): `kind`
-  "sinkhorn" (at most `iterations`) or "mmd", on the first `points` rows of each batch (rows
-  are sampled at random, so these are a random subset; 0: every row)."""
+  "sinkhorn", the debiased Sinkhorn divergence with ε = blur² (sinkhorn.py; its solves stop at
+  convergence or after about `iterations`), or "mmd", on the first `points` rows of each batch
+  (rows are sampled at random, so these are a random subset; 0: every row). Its metrics hold
+  `match_iterations`, the Sinkhorn iterations it took (0 for MMD). `active` False (may be
+  traced): a member that weighs the term 0, whose Sinkhorn solves are skipped (value 0)."""
   if kind not in MATCHES:
     raise ValueError(f"match must be one of {MATCHES}, got {kind!r}")
   if points:
     z_a, z_b = z_a[:points], z_b[:points]
-  loss = sinkhorn(z_a, z_b, blur=blur, iterations=iterations) if kind == "sinkhorn" else mmd(z_a, z_b, blur=blur)
-  return loss, {"match": loss}
+  if kind == "sinkhorn":
+    loss, n_iterations = sinkhorn.divergence(z_a, z_b, blur=blur, iterations=iterations, active=active)
+  else:
+    loss, n_iterations = mmd(z_a, z_b, blur=blur), 0
+  return loss, {"match": loss, "match_iterations": jnp.asarray(n_iterations, jnp.float32)}
 
 
 def fd_loss(z, dz, z_next, *, over="sum"):
@@ -202,7 +197,7 @@ def speed_loss(dz, target=1.0):
 
 
 def l2cds_loss(params, batch, key, *, spec, weights, noise, config=LossConfig(), trim_on=None,
-               with_match=False):
+               with_match=False, match_blur=None):
   """The weighted total over all systems: λ_AE·AE + λ_NN·NN + λ_FD·FD + λ_PV·PV + λ_s·speed
   + λ_match·match.
 
@@ -214,7 +209,9 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, config=LossConfig(),
   factors and match settings apply (run_config.py says what each does); its weights, noise and
   schedule are the caller's (train_step.member_step), as they vary per member and step.
   trim_on: a traced boolean, whether this step trims (None: it does). with_match: whether the
-  match term is computed (its weight may be traced, so the choice is made here, statically).
+  match term is computed (its weight may be traced, so the choice is made here, statically);
+  with it the metrics hold `match_iterations`, its Sinkhorn iterations summed over the pairs.
+  match_blur: the match term's blur at this step (may be traced; None: config.match_blur).
   """
   reduction, noise_factors = config.reduction, config.decoder_noise_factors(spec.systems)
   over = {k: coordinate_reduction(reduction, k) for k in ("ae", "fd", "pv")}
@@ -235,12 +232,19 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, config=LossConfig(),
     terms["fd"] += fd_loss(z, rate * dz, z_next, over=over["fd"])[0]
     terms["pv"] += pv_loss(z, z_next, over=over["pv"], rate=rate)[0] if spec.latent_dim % 2 == 0 else 0.0
     terms["speed"] += speed_loss(dz, config.speed_target)[0]
+  iterations = 0.0  # the match term's Sinkhorn iterations, over every pair
   for a, b in itertools.combinations(spec.systems, 2):
     terms["nn"] += nn_loss(codes[a], codes[b], block=config.nn_block, trim=config.nn_trim,
                            trim_factor=config.nn_trim_factor, trim_on=trim_on)[0]
     if with_match:
-      terms["match"] += match_loss(codes[a], codes[b], kind=config.match, blur=config.match_blur,
-                                   points=config.match_points, iterations=config.match_iterations)[0]
+      blur = config.match_blur if match_blur is None else match_blur
+      value, match_metrics = match_loss(codes[a], codes[b], kind=config.match, blur=blur,
+                                        points=config.match_points, iterations=config.match_iterations,
+                                        active=jnp.asarray(weights.get("match", 1.0)) > 0)
+      terms["match"] += value
+      iterations += match_metrics["match_iterations"]
   total = sum(w * terms[k] for k, w in weights.items())
   metrics = {"loss": total, **{k: jnp.asarray(v) for k, v in terms.items()}}
+  if with_match:
+    metrics["match_iterations"] = iterations
   return total, metrics

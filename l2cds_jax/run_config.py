@@ -195,13 +195,21 @@ class LossConfig(Section):
                       "batches of codes, which weighs where their mass sits (not in the paper)", later=True)
   match_blur: float = number(0.3, "its length scale in latent units: Sinkhorn's ε = blur², MMD's kernels "
                              "of widths blur x (1/2, 1, 2)", lo=1e-3, hi=1e3, later=True)
+  match_blur_start: float = number(0.0, "0 (off), or the blur the match term starts from, annealed "
+                                   "geometrically to match_blur over match_anneal_steps: coarse to fine, so "
+                                   "the clouds meet as wholes before their details do", lo=0.0, hi=1e3, later=True)
+  match_anneal_steps: int = number(0, "the steps of that annealing", integer=True, lo=0, hi=10 ** 9, later=True)
   match_points: int = number(512, "the codes per system it compares, a random subset of the batch (0: the "
                              "whole batch; Sinkhorn's cost grows with its square)", integer=True, lo=0,
                              hi=2 ** 20, later=True)
-  match_iterations: int = number(500, "Sinkhorn's most iterations: its cost per step once the codes spread",
+  match_iterations: int = number(500, "about the most iterations each of Sinkhorn's three solves takes (it stops "
+                                 "sooner once converged)",
                                  integer=True, lo=1, hi=10 ** 6, later=True)
 
   def check(self):
+    if self.match_blur_start and not self.match_anneal_steps:
+      raise UserError(f"config loss.match_blur_start: {self.match_blur_start} anneals the blur over "
+                      "loss.match_anneal_steps, which is 0; set it, or match_blur_start 0 (off)")
     if not 0.0 <= self.nn_trim < 1.0:
       raise UserError(f"config loss.nn_trim: must be in [0, 1), got {self.nn_trim}")
     if 0.0 < self.nn_trim_factor < 1.0:

@@ -78,6 +78,15 @@ def dynamics_factor(step, start, ramp):
   return jnp.clip((step - start + 1) / ramp, 0.0, 1.0)
 
 
+def match_blur(step, loss):
+  """The match term's blur at `step`: loss.match_blur, or annealed from loss.match_blur_start
+  to it geometrically over loss.match_anneal_steps (None when not annealed)."""
+  if not loss.match_blur_start:
+    return None
+  t = jnp.clip(jnp.asarray(step, jnp.float32) / loss.match_anneal_steps, 0.0, 1.0)
+  return loss.match_blur_start ** (1.0 - t) * loss.match_blur ** t
+
+
 def member_keys(seed):
   """A member's init and training keys, split from its seed by purpose."""
   k_init, k_train = jax.random.split(jax.random.PRNGKey(seed))
@@ -152,7 +161,7 @@ def member_step(state, data, hp, *, spec, opt, batch_size, loss, with_match=Fals
     weights["speed"] = hp.weights["speed"] * factor
   loss_fn = functools.partial(losses.l2cds_loss, spec=spec, weights=weights, noise=hp.noise, config=loss,
                               trim_on=None if loss.nn_trim_start <= 0 else state.step >= loss.nn_trim_start,
-                              with_match=with_match)
+                              with_match=with_match, match_blur=match_blur(state.step, loss))
   (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, k_noise)
   updates, opt_state = opt.update(grads, state.opt_state, state.params)
   params = optax.apply_updates(state.params, updates)
@@ -174,6 +183,11 @@ def batched_step(state, data, hp, *, members_loop="vmap", **kw):
       raise ValueError("members_loop 'map' is for one device; a batch split over devices needs 'vmap'")
     return jax.lax.map(lambda args: step(args[0], data, args[1]), (state, hp))
   axis = "members" if kw.get("batch_sharding") is not None else None
+  if axis is None and state.step.shape[0] == 1:
+    # One member: stepped without vmap. XLA:CPU runs some batch-1 products inside loops (the
+    # match term's Sinkhorn iterations) several times slower than the same unbatched ones.
+    one = lambda tree: jax.tree_util.tree_map(lambda x: x[0], tree)
+    return jax.tree_util.tree_map(lambda x: x[None], step(one(state), data, one(hp)))
   return jax.vmap(step, in_axes=(0, None, 0), spmd_axis_name=axis)(state, data, hp)
 
 

@@ -405,23 +405,6 @@ def test_match_gradient_moves_codes_towards_the_other_cloud(kind):
   assert float(step[0]) > 0 and float(step[0]) > 5 * float(jnp.abs(step[1:]).max())
 
 
-def test_sinkhorn_of_two_single_points_is_their_squared_distance():
-  # One point each: the only coupling is the point mass, its entropy term is 0 and the self
-  # terms are 0, so S_ε = ‖x − y‖² for every ε.
-  x, y = jnp.array([[0.0, 0.0]]), jnp.array([[0.3, 0.4]])
-  assert float(losses.sinkhorn(x, y, blur=0.3)) == pytest.approx(0.25, rel=1e-4)
-
-
-def test_sinkhorn_iterations_cap_the_solver():
-  # Two clouds at a small ε need many iterations: capped early the value is another, and from
-  # some cap on it no longer moves (converged).
-  x, y = _clouds()
-  y = y + jnp.array([1.0, 0.0, 0.0])
-  value = {n: float(losses.match_loss(x, y, kind="sinkhorn", blur=0.1, iterations=n)[0]) for n in (10, 500, 1000)}
-  assert value[500] == pytest.approx(value[1000], rel=1e-4)
-  assert abs(value[10] - value[500]) > 1e-3 * abs(value[500])
-
-
 def test_mmd_hand_value():
   # x = {0}, y = {d} on a line: Σ_w [k_w(0) + k_w(0) − 2 k_w(d)], k_w(d) = exp(−d² / 2(w·blur)²).
   d, blur = 0.5, 0.3

@@ -92,8 +92,12 @@ def test_same_seed_same_result_and_loss_falls(wedges, tmp_path):
   assert stored.train.steps == 40 and tuple(stored.systems) == ("wedges_a", "wedges_b")
 
 
-def test_resume_after_kill_equals_unbroken_run(wedges, tmp_path, monkeypatch):
+@pytest.mark.parametrize("match", [0.0, 1.0])
+def test_resume_after_kill_equals_unbroken_run(wedges, tmp_path, monkeypatch, match):
+  # With the match term too: its Sinkhorn solves run to a tolerance, so a resumed step must
+  # take the very iterations the unbroken one took.
   config = core_helpers.tiny_config(steps=40, checkpoint_every=20)
+  config.loss.weights = dict(config.loss.weights, match=match)
   unbroken = train.train(config, tmp_path / "unbroken", wedges, progress=False)
 
   def kill(step):
