@@ -33,8 +33,11 @@ WARMUP = {"loss.reduction": "original", "loss.weights.speed": 1.0, "loss.dynamic
 # The main pair's recipe chosen in round 8 (original_warmup_noise0.02), the base of later rounds.
 RECIPE = {**WARMUP, "loss.noise": 0.02}
 SINKHORN = {**RECIPE, "loss.match": "sinkhorn", "loss.weights.match": 1.0}  # chosen in round 10
-# walker2d <-> pendulum at the latent 2 its experiment held when round 7 ran.
-WP = {"experiment": "walker_pendulum", "model.latent_dim": 2, **WARMUP}
+# walker2d <-> pendulum's recipe of round 7 (its experiment's default until round 12 chose the
+# main pair's objective); WP, the base round 7 searched from, at the latent 2 it then held.
+WP_R7 = {"experiment": "walker_pendulum", "model.latent_dim": 4, "loss.weights.fd": 1.0, "loss.weights.pv": 1.0,
+         "loss.weights.match": 0.0, "loss.noise": 0.1}
+WP = {**WP_R7, "model.latent_dim": 2, **WARMUP}
 # The tempo runs: walker2d against pendulums of 16 and 25 steps a cycle, on the pair's recipe.
 TEMPO = {**WP, "model.latent_dim": 4}
 # ... with the rates learnt and the match term of round 10 on half its points (for time).
@@ -42,6 +45,14 @@ TEMPO_MATCH = {"model.tempo": True, "loss.match": "sinkhorn", "loss.weights.matc
 DATAINIT_MATCH = {**TEMPO_MATCH, "model.tempo_init": "data"}  # ... and the rates start at the data's cycles
 
 SEEDS4 = tuple({"name": f"seed{i}", "seed": i} for i in range(4))
+# Round 12 (every pair, every seed): the main pair's objective (SINKHORN: latent 8, FD/PV 1e3,
+# σ 0.02, the match term) on the pairs with a pendulum, two seeds trained together, and the
+# levers tried on it: the blur annealed coarse to fine, the pendulum's decoder noise, shorter
+# latent steps (a smooth cycle rather than one jump a phase).
+SEEDS2 = SEEDS4[:2]
+R12 = {**SINKHORN, "members": SEEDS2}
+R12_TEMPO = {**R12, "model.tempo": True, "model.tempo_init": "data"}
+ANNEAL = {"loss.match_blur_start": 1.0, "loss.match_anneal_steps": 4000}
 
 
 def based_on(base, overrides):
@@ -120,8 +131,18 @@ VARIANTS = {
                              # FD and PV (so the shared dynamics) from step 0, before the codes meet
                              "_match_fd0_seeds3": {**TEMPO_MATCH, "loss.dynamics_start": 0,
                                                    "members": SEEDS4[:3]}}.items()},
-    # walker2d <-> pendulum as its experiment stands (latent 4, σ 0.1), without and with the match term.
-    **based_on({"experiment": "walker_pendulum", "loss.dynamics_start": 4000}, {
+    **based_on({**R12, "systems": ("walker2d", "pendulum")}, {
+        "r12_wp": {},
+        "r12_wp_anneal": ANNEAL,
+        "r12_wp_pdec5": {"loss.decoder_noise_scale": {"pendulum": 5.0}},
+        "r12_wp_target0.3": {"loss.speed_target": 0.3},
+    }),
+    **{f"r12_t{period}{suffix}": {**R12_TEMPO, "systems": ("walker2d", f"pendulum{period}"), **extra}
+       for period in (16, 25)
+       for suffix, extra in {"": {}, "_anneal": ANNEAL, "_target0.3": {"loss.speed_target": 0.3},
+                             "_pdec5": {"loss.decoder_noise_scale": {f"pendulum{period}": 5.0}}}.items()},
+    # walker2d <-> pendulum's round-7 recipe (latent 4, σ 0.1), without and with the match term.
+    **based_on({**WP_R7, "loss.dynamics_start": 4000}, {
         "wp_r10": {},
         "wp_r10_match_sinkhorn_w1": {"loss.weights.match": 1.0},
     }),
@@ -158,7 +179,28 @@ def table(out_dir):
         row += (f" {s['tempo'][b]:.3f} ({s['true_tempo'][b]:.3f}) |" if "tempo" in s else " 1 (fixed) |")
       rows.append(row)
     out.append("\n".join(rows))
+    seeded = [(name, s) for name, s in scored if "members" in s and "seam" in next(iter(s["members"].values()))]
+    if seeded:
+      out.append(member_table(a, b, seeded, tempo))
   return "\n\n".join(out)
+
+
+def member_table(a, b, scored, tempo):
+  """One row per member of the variants that trained several together: each cross path over its
+  floor, R and the seam score each way, the decoded rollout's period, the learnt tempo."""
+  A, B = short(a), short(b)
+  rows = [f"| variant | member | {A}L{B} / floor | {B}L{A} / floor | R {A}→{B} | R {B}→{A} | seam {A}→{B} "
+          f"| seam {B}→{A} | rollout period {A} / {B} |" + (f" tempo {B} |" if tempo else ""),
+          "|---|---|" + "---|" * (8 if tempo else 7)]
+  ab, ba = f"{a}>{b}", f"{b}>{a}"
+  for name, s in scored:
+    for member, m in s["members"].items():
+      row = (f"| {name} | {member} | {m['ratio'][ab]:.2f} | {m['ratio'][ba]:.2f} | {m['R'][ab]:.2f} | {m['R'][ba]:.2f} "
+             f"| {m['seam'][ab]:.2f} | {m['seam'][ba]:.2f} | {m['period'][a]:.1f} / {m['period'][b]:.1f} |")
+      if tempo:
+        row += f" {m['tempo'][b]:.3f} |" if "tempo" in m else " |"
+      rows.append(row)
+  return "\n".join(rows)
 
 
 def main(argv=None):

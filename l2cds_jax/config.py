@@ -89,6 +89,30 @@ def at_scale(config, scale, cpu):
   return config
 
 
+MAX_SEEDS = 1000  # more members than any machine trains in one program
+
+
+def with_seeds(config, n):
+  """The config with `n` seeds of each of its runs as its members: a config of one run gets
+  members s0 ... s{n-1} (seeds config.seed + 0 ... n - 1); a config whose members already come
+  in groups over seeds (the ablation's "full/s0", ...) keeps one of each group, its first, at
+  seeds 0 ... n - 1 ("full/s0" ... "full/s{n-1}"), so every group has n seeds."""
+  n = int(n)
+  if not 1 <= n <= MAX_SEEDS:
+    raise UserError(f"seeds: must be from 1 to {MAX_SEEDS}, got {n}")
+  config = ml_collections.ConfigDict(config.to_dict())
+  members = [dict(m) for m in config.members]
+  if not members:
+    config.members = [dict(name=f"s{i}", seed=int(config.seed) + i) for i in range(n)]
+    return config
+  firsts = {}
+  for m in members:
+    firsts.setdefault(m.get("group", m["name"]), m)
+  config.members = [{**m, "name": f"{group}/s{i}", "group": group, "seed": i}
+                    for group, m in firsts.items() for i in range(n)]
+  return config
+
+
 def experiment_names():
   """The experiments: files of experiments/ that define get_config (not its helper scripts)."""
   return sorted(p.stem for p in paths.EXPERIMENTS_DIR.glob("*.py")

@@ -9,6 +9,8 @@ how well the systems' latent codes can be told apart.
 * `knn_accuracy`: leave-one-out k-nearest-neighbour classification of pooled codes by system.
   1/len(systems) means the codes are fused (no neighbourhood tells the systems apart), 1.0 that
   they are disjoint.
+* `seam_score`: how far a cross map tears trajectories apart (largest mapped steps over the
+  target's own), which tells a run whose timing jumps without phase labels.
 """
 
 import numpy as np
@@ -44,6 +46,26 @@ def subsample(s, n, seed=0):
     return s
   idx = np.sort(np.random.default_rng(seed).choice(len(s), n, replace=False))
   return s[idx]
+
+
+SEAM_QUANTILE = 0.99  # of the steps compared by seam_score
+SEAM_TRUST = 2.0  # PROVISIONAL, to be set from the runs' seam scores against R (docs/core.md)
+
+
+def seam_score(mapped, mapped_next, own, own_next, scale, quantile=SEAM_QUANTILE):
+  """How far a cross map tears trajectories apart, from states alone (no phase labels): the
+  `quantile` of the steps between consecutive mapped states (each transition s -> s' of the
+  source mapped on both sides) over the same quantile of the target's own steps (its
+  transitions), both measured in units of `scale` (the target's per-coordinate spread).
+
+  A map that moves along the target's cycle as the target does scores about 1 (about the
+  tempo ratio T_target / T_source for systems of different tempo); where the map's timing jumps
+  between stretches of the cycle (a seam), consecutive source states land on far-apart target
+  states, a few times the target's own step, at every seam crossing: once a cycle is 1 step in
+  20, so the 99th percentile sees one seam. Pushes in both sets (the data protocol's) fall in
+  both quantiles alike."""
+  step = lambda a, b: np.linalg.norm((np.asarray(b, np.float64) - np.asarray(a, np.float64)) / scale, axis=1)
+  return float(np.quantile(step(mapped, mapped_next), quantile) / np.quantile(step(own, own_next), quantile))
 
 
 KNN_K = 5  # neighbours of the latent classifier

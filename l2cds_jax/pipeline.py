@@ -151,14 +151,24 @@ def stage_mirror(config, files, run, data, plan):
   return result
 
 
-def run_experiment(name, workdir, scale="cpu", force=False, policies=None, publish_results=False):
+def run_experiment(name, workdir, scale="cpu", force=False, policies=None, publish_results=False,
+                   overrides=(), seeds=None):
   """Runs experiment `name` (a config in experiments/) at `scale` into `workdir`; returns
   (the evaluation, the analysis summary with the mirror score when there is one) of the
-  trained run. `publish_results`: then publish() them, while the workdir is still locked."""
+  trained run. `publish_results`: then publish() them, while the workdir is still locked.
+  `overrides`: `--config.a.b=v` arguments applied to the experiment's config (not published);
+  `seeds`: N seeds of the experiment's runs as its members (config.with_seeds), trained
+  together and scored one by one."""
   known = config_lib.experiment_names()
   if name not in known:
     raise UserError(f"unknown experiment {name!r}; known: {', '.join(known)}")
-  config = config_lib.validate(config_lib.from_file(name, scale))
+  if overrides and publish_results:
+    raise UserError("--publish: a run with --config overrides is not the experiment's result; "
+                    "leave out one or the other")
+  config = config_lib.from_file(name, scale)
+  if seeds is not None:
+    config = config_lib.with_seeds(config, seeds)
+  config = config_lib.validate(config_lib.apply_overrides(config, overrides))
   policies = dict(policies or {})
   for system in policies:
     if system not in config.systems:
@@ -169,7 +179,8 @@ def run_experiment(name, workdir, scale="cpu", force=False, policies=None, publi
     sharding.barrier("workdir")
     results = _stages(config, files, policies, manifest)
     if publish_results and sharding.is_writer():
-      publish.publish(name, files.root)
+      publish.publish(name if seeds is None else f"{name}_seeds{seeds}", files.root,
+                      ship=seeds is None)
     return results
 
 
@@ -225,8 +236,16 @@ def main(argv=None):
   parser.add_argument("--publish", action="store_true",
                       help="when the run is done, copy its small results into experiments/results/ "
                            "(the make targets do; not a smoke run)")
+  parser.add_argument("--seeds", type=cli_args.at_least(1, ""), metavar="N",
+                      help="train N seeds of the experiment's runs together (members s0 ... or "
+                           "GROUP/s0 ...), each scored on its own; published to experiments/results/"
+                           "NAME_seedsN/, without shipping a model")
   cli_args.several_processes(parser)
-  args = parser.parse_args(argv)
+  parser.epilog = ("Config values can be overridden with --config.a.b=v (as with `l2cds train`), e.g. "
+                   "--config.loss.weights.match=0.0; such a run is not published.")
+  args, overrides = parser.parse_known_args(argv)
+  if not all(arg.startswith("--config.") for arg in overrides):
+    parser.error(f"unrecognized arguments: {' '.join(a for a in overrides if not a.startswith('--config.'))}")
   cache.enable()
 
   def pipeline():
@@ -236,7 +255,7 @@ def main(argv=None):
     if args.publish and args.scale == "smoke":
       raise UserError("--publish: a smoke run is a test of the pipeline, not a result to publish")
     run_experiment(args.experiment, args.workdir, scale=args.scale, force=args.force,
-                   policies=policies, publish_results=args.publish)
+                   policies=policies, publish_results=args.publish, overrides=overrides, seeds=args.seeds)
     sharding.finish()
     return 0
   # Ctrl-C or SIGTERM: what is finished stays, temporaries go.

@@ -18,10 +18,11 @@ SHIPPED_MODELS = ("walker_ostrich",)
 EXAMPLE_STATES = 20  # held-out test states per system shipped beside the model (example_SYSTEM.npz)
 
 
-def publish(name, workdir):
+def publish(name, workdir, ship=True):
   """Copies a finished run's small results (figures, JSON, summary; the ablation table) to
-  experiments/results/, where they are committed; datasets, checkpoints and videos stay in the
-  workdir. Only on request (--publish): a run never writes into the source tree by itself."""
+  experiments/results/NAME/, where they are committed; datasets, checkpoints and videos stay in
+  the workdir. Only on request (--publish): a run never writes into the source tree by itself.
+  `ship`: an experiment of SHIPPED_MODELS also ships its trained model."""
   files = Files(workdir)
   if not files.summary.is_file():
     raise UserError(f"{files.root}: no finished pipeline run to publish (no {files.summary.name})")
@@ -34,9 +35,10 @@ def publish(name, workdir):
     if src.exists():
       shutil.copyfile(src, target / src.name)
   if files.ablation.is_file():
-    shutil.copyfile(files.ablation, paths.EXPERIMENTS_DIR / "results" / ABLATION_TABLE)
+    table = ABLATION_TABLE if name == "ablation" else f"{name}_{ABLATION_TABLE}"
+    shutil.copyfile(files.ablation, paths.EXPERIMENTS_DIR / "results" / table)
   log(f"published figures and results to {paths.display(target)}")
-  if name in SHIPPED_MODELS:
+  if ship and name in SHIPPED_MODELS:
     ship_model(files, paths.EXPERIMENTS_DIR / "models" / name)
 
 

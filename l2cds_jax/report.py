@@ -4,7 +4,7 @@ every ordered pair of systems, and the figures and videos of viz.py."""
 
 import jax
 
-from l2cds_jax import correspond, evaluate, protocol, render, rundir, systems
+from l2cds_jax import correspond, evaluate, export, protocol, render, rundir, systems
 from l2cds_jax import model as model_lib
 from l2cds_jax.artefacts import Analysis
 
@@ -20,16 +20,18 @@ def falls(name, meta):
 
 
 def evaluation(config, run, data):
-  """MSNN of every path with the sampling floors (the training states as their references), and
-  the latent overlap, on the test states of `data` (evaluate.py)."""
+  """MSNN of every path with the sampling floors (the training states as their references), the
+  latent overlap and the seam scores, on the test states of `data` (evaluate.py)."""
   return evaluate.evaluate(run, {n: data[n, "test"].s for n in config.systems},
-                           references={n: data[n, "train"].s for n in config.systems})
+                           references={n: data[n, "train"].s for n in config.systems},
+                           transitions={n: (data[n, "test"].s, data[n, "test"].s_next) for n in config.systems})
 
 
 def analyse(config, run, data, latents, rollout_steps):
   """Phase consistency (every member), the appendix-B perturbation regression (member 0) for
-  every ordered pair of systems, and the gait of member 0's decoded latent rollout (`latents`,
-  the export's arrays, of `rollout_steps` steps). An Analysis, not yet saved."""
+  every ordered pair of systems, and the gait of every member's decoded latent rollout of
+  `rollout_steps` steps (member 0's from `latents`, the export's arrays; under "systems", and
+  every member's under "members"). An Analysis, not yet saved."""
   from l2cds_jax import analysis  # scipy (~0.4 s of import): not for a refused command line
 
   tests = {n: data[n, "test"] for n in config.systems}
@@ -51,10 +53,16 @@ def analyse(config, run, data, latents, rollout_steps):
         width=protocol.Protocol().resolved(systems.get(src)).push_scale or 1.0)
     result.perturbation[key] = {"x": reg.pop("x"), "y": reg.pop("y")}
     result.summary["perturbation"][key] = reg
-  result.summary["rollout"] = {"start": f"{config.systems[0]}:0", "steps": rollout_steps, "systems": {
-      n: analysis.rollout_gait(latents[f"rollout_{n}"], tests[n].state_names, tests[n].s,
-                               cycle_steps=systems.cycle_steps(n))
-      for n in config.systems}}
+  def gaits(arrays):
+    return {n: analysis.rollout_gait(arrays[f"rollout_{n}"], tests[n].state_names, tests[n].s,
+                                     cycle_steps=systems.cycle_steps(n)) for n in config.systems}
+
+  per_member = {run.members[0].name: gaits(latents)}
+  for i, m in enumerate(run.members[1:], start=1):
+    per_member[m.name] = gaits(export.export(run, {n: tests[n].s[:1] for n in config.systems},
+                                             rollout_steps, config.systems[0], member=i))
+  result.summary["rollout"] = {"start": f"{config.systems[0]}:0", "steps": rollout_steps,
+                               "systems": per_member[run.members[0].name], "members": per_member}
   return result
 
 

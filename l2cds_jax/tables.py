@@ -3,6 +3,8 @@ figures, its note, and the summary of a run (pipeline.py writes them; this modul
 
 import numpy as np
 
+from l2cds_jax.metrics import SEAM_TRUST
+
 # Paper Table 1 (DART states; ours are MuJoCo states, so only the pattern should carry over).
 PAPER = {
     "full": (0.89, 0.78, 1.07, 1.09, 1.35, 1.30),
@@ -63,6 +65,37 @@ def ablation_note(scale, members, step, batch_size, n_train, n_test, test_seed):
           "(0.5 = fused, 1 = disjoint).")
 
 
+def member_rows(evaluation, result):
+  """{member: {"ratio": {"a>b": MSNN / floor}, "R": {"a>b": R}, "seam": {"a>b": seam score},
+  "period": {system: the decoded rollout's period}}}: each member's own scores, as a run of
+  several seeds reports them one row per seed (what is missing from the inputs is left out)."""
+  names = list(next(iter(evaluation["paths"].values()))["members"])
+  rows = {m: {"ratio": {}, "R": {}, "seam": {}, "period": {}} for m in names}
+  for key, st in evaluation["paths"].items():
+    if "floor" in st:
+      for m, v in st["members"].items():
+        rows[m]["ratio"][key] = v / st["floor"]
+  for key, st in evaluation.get("seam", {}).items():
+    for m, v in st["members"].items():
+      rows[m]["seam"][key] = v
+  for key, members in result.get("phase", {}).items():
+    for m, v in members.items():
+      rows[m]["R"][key] = v["R"]
+  for m, gaits in result.get("rollout", {}).get("members", {}).items():
+    rows[m]["period"] = {n: g["period"] for n, g in gaits.items()}
+  return rows
+
+
+def _member_lines(rows):
+  lines = ["per member (cross path / floor, R, seam score; decoded rollout's period):"]
+  for m, row in rows.items():
+    cells = [f"{key} {row['ratio'][key]:.2f}x R {row['R'].get(key, float('nan')):.2f} seam "
+             f"{row['seam'].get(key, float('nan')):.2f}" for key in row["ratio"]]
+    periods = ", ".join(f"{n} {p:.1f}" for n, p in row["period"].items())
+    lines.append(f"  {m}: " + "; ".join(cells) + (f"; period {periods}" if periods else ""))
+  return lines
+
+
 def summary_text(config, name, data, evaluation, result):
   """The run's summary (summary.txt): the data, every path's MSNN with the floors, the latent
   overlap, and from `result` (the analysis summary) phase consistency, the perturbation
@@ -92,4 +125,10 @@ def summary_text(config, name, data, evaluation, result):
     extra = "".join(f", {k} {g[k]:.2f}" for k in ("mean_vx", "min_height") if k in g)
     lines.append(f"latent rollout decoded into {n}: period {g['period']:.1f} steps, amplitude "
                  f"{g['amplitude']:.2f} of the data's{extra}")
+  for key, st in evaluation.get("seam", {}).items():
+    lines.append(f"seam score {key}: {st['mean']:.2f} ± {st['std']:.2f} (1 = the map moves as the target "
+                 f"does; above {SEAM_TRUST:g} its timing jumps: do not trust the run)")
+  rows = member_rows(evaluation, result)
+  if len(rows) > 1:
+    lines += _member_lines(rows)
   return "\n".join(lines)

@@ -10,7 +10,7 @@ systems). A data folder holds SYSTEM_{train,val,test}.npz (SPLITS).
 
 import pathlib
 
-from l2cds_jax import collect, dataset, paths, pipeline, protocol, report, rundir, run_config, systems
+from l2cds_jax import collect, dataset, paths, pipeline, protocol, report, rundir, run_config, systems, tables
 from l2cds_jax import config as config_lib
 from l2cds_jax import model as model_lib
 from l2cds_jax.policies.resolve import resolve_policy
@@ -74,12 +74,14 @@ def score(run_dir, data_dir, split="val"):
   ev = report.evaluation(config, run, data)
   summary = report.analyse(config, run, data, pipeline.export_arrays(config, run, data),
                            pipeline.ROLLOUT_STEPS).summary
-  per_member = member_scores(run, summary["phase"], rundir.read_metrics(run_dir))
+  per_member = member_scores(run, summary["phase"], rundir.read_metrics(run_dir),
+                             rows=tables.member_rows(ev, summary))
   first = per_member[run.members[0].name]
   out = {"split": split, "systems": list(names), "step": run.step,
          "paths": {k: v["mean"] for k, v in ev["paths"].items()},
          "ratio": {k: v["ratio"] for k, v in ev["paths"].items() if "ratio" in v},
          "floors": ev["floors"], "knn": ev["latent_overlap"]["mean"], "R": first["R"],
+         "seam": {k: v["members"][run.members[0].name] for k, v in ev.get("seam", {}).items()},
          "slope": {k: {s: reg["within_state"][s] for s in ("beta", "p")}
                    for k, reg in summary["perturbation"].items()}}
   if run.spec.tempo:
@@ -93,16 +95,19 @@ def score(run_dir, data_dir, split="val"):
   return out
 
 
-def member_scores(run, phase, metrics, tail=0.1):
+def member_scores(run, phase, metrics, tail=0.1, rows=None):
   """{member: its R each way, its learnt tempo ratios (model.tempo) and `final_loss`, the mean
   total training loss over the last `tail` of metrics.jsonl's lines (None without a log)}: what
-  choosing among members trained together by their loss alone (no phase labels) would see."""
+  choosing among members trained together by their loss alone (no phase labels) would see.
+  `rows` (tables.member_rows): each member's cross ratios, seam scores and rollout periods too."""
   last = metrics[-max(1, int(len(metrics) * tail)):]
   out = {}
   for i, m in enumerate(run.members):
     losses = [line["members"][m.name]["loss"] for line in last]
     out[m.name] = {"seed": m.seed, "R": {k: members[m.name]["R"] for k, members in phase.items()},
                    "final_loss": sum(losses) / len(losses) if losses else None}
+    if rows is not None:
+      out[m.name].update({k: rows[m.name][k] for k in ("ratio", "seam", "period")})
     if run.spec.tempo:
       params = rundir.member_params(run, i)
       out[m.name]["tempo"] = {n: float(model_lib.tempo_ratio(run.spec, params, n)) for n in run.spec.systems}

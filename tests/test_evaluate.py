@@ -142,6 +142,48 @@ def test_floors_and_ratios(members_run):
   assert "5-NN accuracy" in evaluate.format_table(result)
 
 
+def _circle(phase, period, noise=0.0, seed=0):
+  """States on a unit circle, a `period`-step cycle (2-D), with a little noise."""
+  rng = np.random.default_rng(seed)
+  angle = 2 * np.pi * np.asarray(phase, np.float64) / period
+  return np.stack([np.cos(angle), np.sin(angle)], 1) + noise * rng.normal(size=(len(angle), 2))
+
+
+def test_seam_score_tells_a_faithful_map_from_one_whose_timing_jumps():
+  # The target cycles at 20 steps. A faithful map of a 20-step source lands one target step
+  # on per source step; a map with a seam (its offset jumps by 0.4 of a cycle once a cycle)
+  # makes a jump across the cycle at every crossing; a map of a 16-step source moves
+  # 20/16 of a target step per source step.
+  t = np.arange(1000)
+  own, own_next = _circle(t, 20, 0.001), _circle(t + 1, 20, 0.001, seed=1)
+  scale = np.ones(2)
+  seam = lambda phase, nxt: metrics.seam_score(_circle(phase, 20), _circle(nxt, 20), own, own_next, scale)
+  faithful = seam(t, t + 1)
+  offset = lambda p: p + 8.0 * ((p % 20) >= 10)  # +0.4 cycle over the second half of each cycle
+  torn = seam(offset(t), offset(t + 1))
+  tempo = seam(t * 20 / 16, (t + 1) * 20 / 16)
+  assert faithful == pytest.approx(1.0, abs=0.1)
+  assert tempo == pytest.approx(20 / 16, abs=0.1)
+  assert torn > 3.0 * faithful
+
+
+def test_evaluate_scores_the_seams_of_every_member_given_transitions(members_run):
+  run, _, _ = members_run
+  sets = {n: core_helpers.wedges_dataset(n, episodes=5, seed=50 + i) for i, n in enumerate(run.spec.systems)}
+  result = evaluate.evaluate(run, {n: d.s for n, d in sets.items()}, n=30,
+                             transitions={n: (d.s, d.s_next) for n, d in sets.items()})
+  assert set(result["seam"]) == {"wedges_a>wedges_b", "wedges_b>wedges_a"}
+  st = result["seam"]["wedges_a>wedges_b"]
+  assert set(st["members"]) == {"s0", "s1", "nonn"} and all(np.isfinite(v) and v > 0 for v in st["members"].values())
+  # member s1's score is the seam score of its own map on the (subsampled) transitions
+  pairs = {n: np.split(metrics.subsample(np.concatenate([d.s, d.s_next], 1).astype(np.float32), 30), 2, axis=1)
+           for n, d in sets.items()}
+  mapped = [correspond.correspond(run, "wedges_a", "wedges_b", x, member=1) for x in pairs["wedges_a"]]
+  want = metrics.seam_score(*mapped, *pairs["wedges_b"], scale=np.asarray(run.scalers["wedges_b"].std))
+  assert st["members"]["s1"] == pytest.approx(want, rel=1e-5)
+  assert "seam score wedges_a>wedges_b" in evaluate.format_table(result)
+
+
 def test_nearest_other_leaves_out_the_own_group():
   x = np.array([[0.0], [0.5], [3.0], [10.0]])
   np.testing.assert_allclose(outliers.nearest_other(x, [0, 0, 1, 1], block=3), [3.0, 2.5, 2.5, 9.5])

@@ -21,13 +21,15 @@ def add_cli(subparsers):
 
 def run(args):
   trained = args_lib.open_run(args, ".json")
-  tests = dataset.load_named(dataset.parse_named_files(args.test, "--test"), trained.spec.dims, "--test",
-                             what="test data", states=True)
+  test_sets = dataset.load_named(dataset.parse_named_files(args.test, "--test"), trained.spec.dims, "--test",
+                                 what="test data")
+  tests = {n: d.s for n, d in test_sets.items()}
   refs = dataset.parse_named_files(args.reference, "--reference")
   references = (dataset.load_named(refs, trained.spec.dims, "--reference", require_all=False, states=True)
                 if refs else None)
   with paths.atomic_path(args.out, force=args.force) as tmp:
-    result = evaluate_lib.evaluate(trained, tests, n=args.n, references=references)
+    result = evaluate_lib.evaluate(trained, tests, n=args.n, references=references,
+                                   transitions={n: (d.s, d.s_next) for n, d in test_sets.items()})
     tmp.write_text(json.dumps(result, indent=1, allow_nan=False))  # strict JSON: evaluate refuses NaN
   print(evaluate_lib.format_table(result))
   return 0
