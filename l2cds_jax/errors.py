@@ -4,6 +4,7 @@ SIGTERM made into an exception, so that a killed verb cleans up as a Ctrl-C does
 import contextlib
 import os
 import signal
+import time
 
 
 class UserError(Exception):
@@ -27,6 +28,36 @@ def environment_problem(exc):
   if isinstance(exc, RuntimeError) and "Unable to initialize backend" in str(exc):
     return f"JAX could not start the backend asked for (JAX_PLATFORMS={os.environ.get('JAX_PLATFORMS', '')!r}): {exc}"
   return None
+
+
+def stdout_closed():
+  """Whether the reader of standard output has gone (`l2cds ... | head`), so that writing
+  there fails with EPIPE."""
+  import select
+  import sys
+  try:
+    fd = sys.stdout.fileno()
+  except (AttributeError, OSError, ValueError):  # replaced by an object with no file (a test's)
+    return False
+  poll = select.poll()
+  poll.register(fd, select.POLLOUT)
+  return any(events & select.POLLERR for _, events in poll.poll(0))
+
+
+def flush_stdout():
+  """Flushes standard output; where its reader has gone, points it at /dev/null instead (the
+  interpreter's last flush, at exit, would report the closed pipe as an error) and returns
+  False."""
+  import sys
+  try:
+    sys.stdout.flush()
+    return True
+  except BrokenPipeError:
+    pass
+  devnull = os.open(os.devnull, os.O_WRONLY)
+  os.dup2(devnull, sys.stdout.fileno())
+  os.close(devnull)
+  return False
 
 
 def exit_code(interrupt):
@@ -87,3 +118,39 @@ def raise_if_signalled():
     signum = _pending.pop()
     _pending.clear()
     raise KeyboardInterrupt if signum == signal.SIGINT else Interrupted(signum)
+
+
+POLL_S = 0.1  # how often a waiting main thread looks for a signal
+GRACE_S = 4.0  # how long a held signal lets a running computation finish before it is left
+
+
+def interruptible(fn, *args, **kwargs):
+  """fn(*args, **kwargs), run on a worker thread while the main thread waits where signals
+  reach it. XLA runs a long computation (a training chunk, a rollout) inside one C++ call,
+  where Python's signal handlers never run: a Ctrl-C or SIGTERM would wait for its end, minutes
+  maybe. Here a signal that raises (sigterm_raises, SIGINT) raises at once; one that
+  deferred_signals holds lets the computation finish for up to GRACE_S (a chunk that ends in
+  time is kept), then raises. A computation left running is abandoned: its thread is a daemon,
+  which the process does not wait for when it ends. Off the main thread, fn runs in place."""
+  import threading  # here: most verbs never wait on a computation
+  if threading.current_thread() is not threading.main_thread():
+    return fn(*args, **kwargs)
+  result = {}
+
+  def work():
+    try:
+      result["value"] = fn(*args, **kwargs)
+    except BaseException as e:  # handed to the waiting thread
+      result["error"] = e
+  worker = threading.Thread(target=work, name="l2cds-computation", daemon=True)
+  worker.start()
+  deadline = None
+  while worker.is_alive():
+    worker.join(POLL_S)
+    if _pending and deadline is None:
+      deadline = time.monotonic() + GRACE_S
+    if deadline is not None and time.monotonic() > deadline and worker.is_alive():
+      raise_if_signalled()
+  if "error" in result:
+    raise result["error"]
+  return result["value"]

@@ -1,8 +1,11 @@
-"""Where the repository's shipped files live, and atomic writes."""
+"""Where the repository's shipped files live, and writing files: atomic outputs that never
+overwrite what appeared meanwhile, our temporaries, claimed and locked directories."""
 
 import contextlib
+import errno
 import os
 import pathlib
+import re
 import shutil
 import socket
 import tempfile
@@ -32,44 +35,133 @@ def _umask():
   return mask
 
 
-@contextlib.contextmanager
-def atomic_path(path, force=False):
-  """Yields a temporary path beside `path`; renames it onto `path` only on success.
+# Our temporaries: atomic_path's ".NAME.XXXXXXXX.l2cds-tmp.SUFFIX" (".XXXXXXXX.l2cds-tmp.SUFFIX"
+# for a long NAME) and writable_dir's ".write-check.XXXXXXXX". A kill -9 can leave one behind;
+# is_temporary tells them from the user's files, so that they never block --force, --resume or
+# the pipeline (claim_dir removes them). Earlier versions named atomic_path's ".NAME.XXXXXXXX.SUFFIX".
+TEMP_MARK = "l2cds-tmp"
+_RANDOM = "[a-z0-9_]{8}"  # tempfile's random part
+_TEMPORARY = re.compile(rf"\.(?:.+\.)?{_RANDOM}\.{TEMP_MARK}(?:\.[^.]*)?|\.write-check\.{_RANDOM}")
+_EARLIER = re.compile(rf"\.(?P<name>.+)\.{_RANDOM}")
 
-  Refuses an existing `path` unless `force`, so nothing a user had is lost by accident, and a
-  failure half-way leaves no partial file behind. A place that cannot be written (read-only,
-  full, not a directory) is a UserError naming the path.
-  """
+
+def is_temporary(path) -> bool:
+  """Whether `path` names a temporary of ours (a kill -9 left it: no writer holds it once the
+  directory's lock is ours)."""
+  name = pathlib.Path(path).name
+  if _TEMPORARY.fullmatch(name):
+    return True
+  suffix = pathlib.Path(name).suffix  # an earlier version's ".NAME.XXXXXXXX.SUFFIX"
+  earlier = _EARLIER.fullmatch(name[: len(name) - len(suffix)]) if suffix else None
+  return earlier is not None and earlier["name"].endswith(suffix)
+
+
+class WriteError(UserError):
+  """An output that could not be written (a full disk, a permission): the message names it."""
+
+
+def cannot_write(path, e):
+  """The WriteError for OSError `e` while writing `path`."""
+  return WriteError(f"{path}: cannot write it ({e.strerror or e or type(e).__name__})")
+
+
+def _looping_link(path):
+  """The first component of `path` that is a symbolic link which loops (ELOOP), else None."""
   path = pathlib.Path(path)
-  refuse_existing([path], force)
+  try:
+    os.stat(path)
+    return None
+  except OSError as e:
+    if e.errno != errno.ELOOP:
+      return None
+  for p in (*reversed(path.parents), path):
+    try:
+      os.stat(p)
+    except OSError as e:
+      if e.errno == errno.ELOOP:
+        return p
+  return path
+
+
+def check_output(path, force=False):
+  """The one check of an output file, before any work: where writing `path` would write (a
+  link's target: the link is kept). Refuses an existing one unless `force` (a link, even a
+  dangling one, counts), a link that loops, a directory, a place below a file."""
+  path = pathlib.Path(path)
+  loop = _looping_link(path)
+  if loop is not None:
+    raise UserError(f"{path}: {'it' if loop == path else loop} is a symbolic link that loops (to "
+                    "itself or through others); remove it or choose another path")
+  if (path.exists() or path.is_symlink()) and not force:
+    raise UserError(f"{path} exists; pass --force to overwrite it")
   if path.is_symlink():  # write where the link points, and keep the link
-    path = path.resolve()
+    path = pathlib.Path(os.path.realpath(path))
   if path.is_dir():
     raise UserError(f"{path} is a directory, not a file")
   existing = next(p for p in path.parents if p.exists())  # "/" at the latest
   if not existing.is_dir():
     raise UserError(f"{path}: cannot write it ({existing} is a file, not a directory)")
+  return path
+
+
+@contextlib.contextmanager
+def atomic_path(path, force=False):
+  """Yields a temporary path beside `path`; puts it at `path` only on success.
+
+  Refuses an existing `path` unless `force` (check_output), so nothing a user had is lost by
+  accident, and a failure half-way leaves no partial file behind. Without `force` the file is
+  put in place only if `path` is still free then (a file that appeared there meanwhile is kept:
+  a hard link cannot replace one). A place that cannot be written (read-only, full, not a
+  directory) is a UserError naming the path.
+  """
+  path = check_output(path, force)
   tmp = None
   try:
     path.parent.mkdir(parents=True, exist_ok=True)
     # The temporary's name holds the target's where it fits in a name's 255 bytes, with the
-    # random part and the suffix (a legal long --out name must not be refused for its temporary).
-    prefix = f".{path.name}." if len(os.fsencode(path.name)) <= 200 else ".l2cds-tmp."
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=path.suffix)
+    # random part and the suffix (a legal long --out name must not be refused for its temporary);
+    # it ends in the target's suffix, by which some writers (ffmpeg) pick the format.
+    fits = len(os.fsencode(path.name + path.suffix)) <= 200
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}." if fits else ".",
+                               suffix=f".{TEMP_MARK}{path.suffix}")
     os.close(fd)
     yield pathlib.Path(tmp)
     os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual mode
-    os.replace(tmp, path)
+    _publish(tmp, path, force)
   except OSError as e:
-    raise UserError(f"{path}: cannot write it ({e.strerror or e})") from None
+    raise cannot_write(path, e) from None
   finally:
-    if tmp is not None and os.path.exists(tmp):
+    if tmp is not None and os.path.lexists(tmp):
       os.remove(tmp)
+
+
+def _publish(tmp, path, force):
+  """Puts the finished `tmp` at `path`: with `force` over what is there; else only where
+  nothing is, checked by the kernel at the moment of the link, so no file that appeared since
+  check_output is overwritten."""
+  if not force:
+    appeared = UserError(f"{path}: appeared while this ran (it was not there at the start); left "
+                         "it as it is and wrote nothing (pass --force to overwrite it)")
+    try:
+      os.link(tmp, path)
+    except FileExistsError:
+      raise appeared from None
+    except OSError as e:
+      if e.errno not in (errno.EPERM, errno.EOPNOTSUPP, errno.ENOTSUP, errno.EMLINK, errno.EXDEV):
+        raise
+      if os.path.lexists(path):  # no hard links here: the same check, a moment before the rename
+        raise appeared from None
+      os.replace(tmp, path)
+    return
+  os.replace(tmp, path)
 
 
 def writable_dir(path):
   """Creates directory `path` (and parents) or raises a UserError naming it."""
   path = pathlib.Path(path)
+  loop = _looping_link(path)
+  if loop is not None:
+    raise UserError(f"{path}: {loop} is a symbolic link that loops; remove it or choose another directory")
   try:
     path.mkdir(parents=True, exist_ok=True)
     probe = tempfile.NamedTemporaryFile(dir=path, prefix=".write-check.")
@@ -80,18 +172,18 @@ def writable_dir(path):
 
 
 def refuse_existing(outputs, force):
-  """The one rule for a verb's output files, checked before any work: one that exists (a
-  link, even a dangling one, included) is refused unless `force`."""
-  for path in map(pathlib.Path, filter(None, outputs)):
-    if (path.exists() or path.is_symlink()) and not force:
-      raise UserError(f"{path} exists; pass --force to overwrite it")
+  """The one rule for a verb's output files, checked before any work (check_output): one that
+  exists (a link, even a dangling one, included) is refused unless `force`."""
+  for path in filter(None, outputs):
+    check_output(path, force)
 
 
 def claim_dir(path, force, ours, verb, hint="pass --force to start over"):
   """Checks output directory `path` before anything is written there, and returns the entries
   that `force` is to remove. A file (or a path below one) is refused; a non-empty directory
   needs `force`; and `force` removes only what `ours(entry)` says the verb wrote, so a
-  directory holding anything else is refused whole."""
+  directory holding anything else is refused whole. Our temporaries (is_temporary) are
+  returned to be removed either way."""
   path = pathlib.Path(path)
   blocker = next((p for p in (path, *path.parents) if p.exists() or p.is_symlink()), None)
   if blocker is not None and not blocker.is_dir():
@@ -100,13 +192,21 @@ def claim_dir(path, force, ours, verb, hint="pass --force to start over"):
   if not path.is_dir():
     return []
   entries = sorted(p for p in path.iterdir() if p.name != LOCK)
-  if entries and not force:
+  # A temporary of ours is no one's content: removed (once the lock is held), never refused.
+  if [p for p in entries if not is_temporary(p)] and not force:
     raise UserError(f"{path}: not empty; {hint}")
-  foreign = [p for p in entries if not ours(p)]
+  foreign = [p for p in entries if not (ours(p) or is_temporary(p))]
   if foreign:
     raise UserError(f"{path}: holds {foreign[0].name}, which {verb} did not write; --force "
                     f"removes only what {verb} wrote, so move it away or choose another directory")
   return entries
+
+
+def temporaries(directory):
+  """The temporaries of ours in `directory` (is_temporary), which a kill -9 left: remove() them
+  once the directory's lock is held."""
+  directory = pathlib.Path(directory)
+  return sorted(p for p in directory.iterdir() if is_temporary(p)) if directory.is_dir() else []
 
 
 def remove(entries):
@@ -131,7 +231,10 @@ def locked(directory, verb):
   directory = writable_dir(directory)
   path = directory / LOCK
   while True:
-    handle = open(path, "a+")
+    try:
+      handle = open(path, "a+")
+    except OSError as e:
+      raise cannot_write(path, e) from None
     try:
       fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -146,9 +249,11 @@ def locked(directory, verb):
     except FileNotFoundError:
       pass
     handle.close()
-  handle.truncate(0)
-  handle.write(f"process {os.getpid()} on {socket.gethostname()}\n")
-  handle.flush()
+  try:  # who holds it, for the refusal above (unbuffered: a full disk leaves it empty, no matter)
+    os.ftruncate(handle.fileno(), 0)
+    os.write(handle.fileno(), f"process {os.getpid()} on {socket.gethostname()}\n".encode())
+  except OSError:
+    pass
   try:
     yield directory
   finally:
@@ -160,3 +265,12 @@ def write_text(path, text):
   """Atomic: a process killed mid-write leaves the old file or none, never half of one."""
   with atomic_path(path, force=True) as tmp:
     tmp.write_text(text)
+
+
+def append_text(path, text):
+  """Appends `text` to `path` (a log); a failure (a full disk) is a WriteError naming it."""
+  try:
+    with open(path, "a") as f:
+      f.write(text)
+  except OSError as e:
+    raise cannot_write(path, e) from None

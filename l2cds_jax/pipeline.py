@@ -230,6 +230,7 @@ def main(argv=None):
   cache.enable()
 
   def pipeline():
+    sharding.check_backend()
     cli_args.join_processes(args)
     policies = {system: str(path)
                 for system, path in dataset.parse_named_files(args.policy, "--policy").items()}

@@ -59,6 +59,8 @@ class Protocol:
                        ("max_resets", 0)):
       if getattr(p, field) < low:
         raise UserError(f"{name(field)} must be at least {low}, got {getattr(p, field)}")
+      if getattr(p, field) > 2 ** 31 - 1:  # a step count of a jitted loop: 32 bits
+        raise UserError(f"{name(field)} must be at most 2^31 - 1, got {getattr(p, field)}")
     for field in ("action_noise", "push_scale"):
       if not np.isfinite(getattr(p, field)) or getattr(p, field) < 0:
         raise UserError(f"{name(field)} must be a finite number >= 0, got {getattr(p, field)}")

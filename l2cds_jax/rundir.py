@@ -13,6 +13,7 @@ The read side (evaluate, correspond, export, analysis, figures) needs only this 
 write side is here too (model.json, metrics, checkpoints), TensorBoard curves in curves.py.
 """
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -57,17 +58,27 @@ def is_ours(path):
 
 
 def prepare(workdir, force, resume):
-  """The run directory, checked before anything is written: --resume needs a run there; a
-  non-empty directory needs --force, which may remove only what a run writes (a directory
-  holding anything else is refused). Returns (workdir, what --force is to remove once the
-  run holds the directory's lock)."""
+  """The run directory, checked before anything is written: --resume needs a run there (its
+  config.json, written first; a run stopped before its first checkpoint resumes from step 0);
+  a non-empty directory needs --force, which may remove only what a run writes (a directory
+  holding anything else is refused). Returns (workdir, what is to be removed once the run
+  holds the directory's lock: what --force removes, and the temporaries a kill -9 left)."""
   workdir = pathlib.Path(workdir)
   if resume:
-    if not (workdir / "model.json").is_file() or not (workdir / CHECKPOINT_DIR).is_dir():
-      raise UserError(f"{workdir}: no run to resume (needs model.json and {CHECKPOINT_DIR}/)")
-    return workdir, []
+    if not (workdir / "config.json").is_file() and not (workdir / "model.json").is_file():
+      raise UserError(f"{workdir}: no run to resume (no config.json or model.json); train it "
+                      "without --resume")
+    return workdir, leftovers(workdir)
   return workdir, paths.claim_dir(workdir, force, is_ours, "l2cds train",
                                   hint="pass --force to start over or --resume to continue")
+
+
+def leftovers(workdir):
+  """What a killed run left that no reader uses: our temporaries in the run directory and its
+  checksums, orbax's unfinished checkpoint directories."""
+  root = pathlib.Path(workdir) / CHECKPOINT_DIR
+  unfinished = sorted(p for p in root.iterdir() if ".orbax-checkpoint-tmp" in p.name) if root.is_dir() else []
+  return [*paths.temporaries(workdir), *paths.temporaries(root / CHECKSUMS), *unfinished]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -101,8 +112,7 @@ def read_metrics(workdir):
 
 
 def append_metrics(workdir, line):
-  with open(pathlib.Path(workdir) / METRICS, "a") as f:
-    f.write(json.dumps(line) + "\n")
+  paths.append_text(pathlib.Path(workdir) / METRICS, json.dumps(line) + "\n")
 
 
 def truncate_metrics(workdir, step):
@@ -135,22 +145,83 @@ def _digest(step_dir):
 def save(mngr, state, step):
   """Saves a stacked TrainState at its step (synchronously), then the checksums of its files
   (checkpoints/checksums/<step>.json), by which readers tell an intact checkpoint from a
-  damaged one without asking orbax to read a broken file."""
+  damaged one without asking orbax to read a broken file. A disk without room for it is
+  refused before orbax starts (a write that fails half-way leaves orbax's threads printing
+  tracebacks); one that fills during the save is the same one line."""
   import orbax.checkpoint as ocp  # import time, as in checkpointer
+  root = pathlib.Path(mngr.directory)
+  tree = serialization.to_state_dict(state)
+  _check_room(root, tree, step)
   try:
-    mngr.save(step, args=ocp.args.StandardSave(serialization.to_state_dict(state)), force=True)
-    mngr.wait_until_finished()
+    with _quiet_threads():
+      mngr.save(step, args=ocp.args.StandardSave(tree), force=True)
+      mngr.wait_until_finished()
     if jax.process_index() != 0:  # every process saves its shards; process 0 the checksums
       return
-    root = pathlib.Path(mngr.directory)
     record_checksums(root, step)
     for old in (root / CHECKSUMS).glob("*.json"):  # orbax keeps the newest two steps
       if not (root / old.stem).is_dir():
         old.unlink()
-  except (OSError, ValueError) as e:  # orbax reports a full disk as a ValueError
-    reason = getattr(e, "strerror", None) or (str(e).splitlines() or [type(e).__name__])[0][:160]
-    raise UserError(f"{mngr.directory}: cannot write checkpoint step {step} ({reason}); free "
-                    "disk space (then --resume) or choose another --workdir") from None
+  except (OSError, ValueError, RuntimeError) as e:  # orbax reports a full disk as a ValueError
+    raise UserError(f"{root}: cannot write checkpoint step {step} ({_reason(e)}); free disk space "
+                    "(then --resume) or choose another --workdir") from None
+
+
+def _check_room(root, tree, step):
+  """Refuses a checkpoint the disk has no room for: about the size of the newest one there (the
+  oldest is removed only after the new one is whole), else of the arrays and orbax's files."""
+  try:
+    free = shutil.disk_usage(root).free
+  except OSError:
+    return
+  steps = [s for s in checkpoint_steps(root.parent) if s != step]
+  if steps:
+    need = sum(f.stat().st_size for f in (root / str(steps[0])).rglob("*") if f.is_file())
+  else:
+    leaves = jax.tree_util.tree_leaves(tree)
+    need = sum(int(np.prod(np.shape(x))) * np.dtype(getattr(x, "dtype", np.float32)).itemsize
+               for x in leaves) + 1536 * len(leaves)  # orbax's metadata: about 1.4 KiB a leaf
+  need = int(1.1 * need) + (32 << 10)
+  if free < need:
+    raise UserError(f"{root}: no room for checkpoint step {step} (about {need >> 10} KiB needed, "
+                    f"{free >> 10} KiB free); free disk space (then --resume) or choose another --workdir")
+
+
+def _reason(e):
+  """The cause of a failed save in a few words: the OS's reason when one lies in the chain of
+  exceptions (orbax wraps them), else the first line of the message."""
+  seen = e
+  while seen is not None:
+    if isinstance(seen, OSError) and seen.strerror:
+      return seen.strerror
+    seen = seen.__cause__ or seen.__context__
+  text = str(e)
+  for errno_text in ("No space left on device", "Disk quota exceeded", "Read-only file system",
+                     "Permission denied"):
+    if errno_text in text:
+      return errno_text
+  first = (text.splitlines() or [type(e).__name__])[0]
+  return first if len(first) <= 160 else first[:157] + "..."
+
+
+@contextlib.contextmanager
+def _quiet_threads():
+  """While orbax saves: its threads' failures reach the caller as the exception save() raises,
+  not as tracebacks and log lines on stderr. After a failure its threads and futures keep
+  reporting for a while (from C++ callbacks, when they are collected): they stay quiet for the
+  rest of the process, which ends with the one line of that exception."""
+  import threading
+  saved = [(name, logging.getLogger(name).level) for name in ("absl", "asyncio")]
+  hooks = threading.excepthook, sys.excepthook, sys.unraisablehook
+  quiet = lambda *args: None
+  for name, _ in saved:
+    logging.getLogger(name).setLevel(logging.CRITICAL)
+  # sys.excepthook: where a callback into Python from a C++ thread reports its exception.
+  threading.excepthook = sys.excepthook = sys.unraisablehook = quiet
+  yield
+  for name, level in saved:  # only on success
+    logging.getLogger(name).setLevel(level)
+  threading.excepthook, sys.excepthook, sys.unraisablehook = hooks
 
 
 def record_checksums(root, step):

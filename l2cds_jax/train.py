@@ -7,6 +7,7 @@ import contextlib
 import dataclasses
 import json
 import pathlib
+import sys
 import time
 import types
 
@@ -94,21 +95,28 @@ def _check_memory(config, spec, n_members, datasets):
                   "ask for a smaller train.batch_size or fewer members")
 
 
-def _check_resume(workdir, config, spec, prints, params):
-  """The scalers of the run to resume, after checking it is the same run on the same data,
-  with an optimiser whose state has the structure of the saved one."""
-  stored = run_config.from_json(json.dumps(rundir.read_json(workdir / "config.json", "the run's config")))
-  outside_train = lambda c: run_config.to_json(dataclasses.replace(c, train=run_config.TrainConfig()))
-  if outside_train(stored) != outside_train(config):
-    raise UserError(f"{workdir}: config differs from the run's config.json outside train.*; "
-                    "resume with the same config")
+def _check_resume(workdir, config, spec, prints, params, from_checkpoint):
+  """The scalers of the run to resume, after checking it is the same run on the same data (what
+  config.json and model.json record of it), with an optimiser whose state has the structure of
+  the saved one. A run stopped before its first checkpoint (`from_checkpoint` False) may lack
+  model.json: it starts over from step 0 (None: its scalers are fitted again)."""
+  stored = None
+  if (workdir / "config.json").is_file() or from_checkpoint:
+    stored = run_config.from_json(json.dumps(rundir.read_json(workdir / "config.json", "the run's config")))
+    outside_train = lambda c: run_config.to_json(dataclasses.replace(c, train=run_config.TrainConfig()))
+    if outside_train(stored) != outside_train(config):
+      raise UserError(f"{workdir}: config differs from the run's config.json outside train.*; "
+                      "resume with the same config")
+  if not (workdir / "model.json").is_file() and not from_checkpoint:
+    return None
   saved_spec, _, scalers, saved = rundir.read_model_json(workdir)
   if saved_spec != spec:
     raise UserError(f"{workdir}: model.json describes another model than config.json")
   for name in spec.systems:
     if saved.get("data", {}).get(name) != prints[name]:
       raise UserError(f"{workdir}: dataset for {name!r} differs from the one this run trained on")
-  _check_optimiser(workdir, stored, config, params)
+  if from_checkpoint:
+    _check_optimiser(workdir, stored, config, params)
   return scalers
 
 
@@ -157,13 +165,19 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
                     f"{mesh.devices.size}; use 'vmap' (members then split over the devices)")
   writer = sharding.is_writer()  # every process computes; process 0 writes
   workdir, stale = rundir.prepare(workdir, force, resume) if writer else (pathlib.Path(workdir), [])
-  # One writer per run directory: a second `train` there is refused, not interleaved.
-  with paths.locked(workdir, "l2cds train") if writer else contextlib.nullcontext():
-    paths.remove(stale)
-    # A signal stops the run between chunks (errors.deferred_signals), never inside a library's
-    # threads (orbax's, TensorBoard's), where raising could leave one that never ends.
-    with errors.deferred_signals():
-      return _train(config, workdir, datasets, spec, mems, mesh, resume, progress)
+  try:
+    # One writer per run directory: a second `train` there is refused, not interleaved.
+    with paths.locked(workdir, "l2cds train") if writer else contextlib.nullcontext():
+      paths.remove(stale)
+      # A signal stops the run between chunks (errors.deferred_signals), never inside a library's
+      # threads (orbax's), where raising could leave one that never ends; a long chunk is left
+      # running after errors.GRACE_S (errors.interruptible).
+      with errors.deferred_signals():
+        return _train(config, workdir, datasets, spec, mems, mesh, resume, progress)
+  except paths.WriteError as e:  # a full disk: what was written stays, the run can go on
+    if (pathlib.Path(workdir) / "config.json").is_file():
+      raise UserError(f"{e}; once there is room, --resume continues the run") from None
+    raise
 
 
 def initial_tempo(config, datasets):
@@ -190,10 +204,14 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   split = {n: split_holdout(datasets[n], int(config.train.holdout_episodes)) for n in spec.systems}
   held = {n: split[n][1] for n in spec.systems}
   datasets = {n: split[n][0] for n in spec.systems}
-  state, hp, kw = train_step.setup(config, mesh, None if resume else initial_tempo(config, datasets))
+  # A run stopped before its first checkpoint resumes from step 0, as it began.
+  from_checkpoint = resume and bool(rundir.checkpoint_steps(workdir))
+  state, hp, kw = train_step.setup(config, mesh, None if from_checkpoint else initial_tempo(config, datasets))
+  scalers = None
   if resume:  # every check before anything of the run is changed
     member0 = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), state.params)
-    scalers = _check_resume(workdir, config, spec, prints, member0)
+    scalers = _check_resume(workdir, config, spec, prints, member0, from_checkpoint)
+  if from_checkpoint:
     restored, done = rundir.restore_intact(workdir, rundir.abstract_of(serialization.to_state_dict(state)))
     if done > config.train.steps:  # config.json would record steps the run went past
       raise UserError(f"{workdir}: the run is at step {done}, past train.steps={config.train.steps}; "
@@ -203,15 +221,17 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
     if writer:
       rundir.set_aside_newer(workdir, done)
       rundir.truncate_metrics(workdir, done)
+      paths.write_text(workdir / "config.json", run_config.to_json(config, runtime=sharding.describe(mesh)))
   else:
-    scalers = {n: model_lib.Scaler.fit(datasets[n].s) for n in spec.systems}
-    if writer:
+    if resume and writer:
+      sys.stderr.write(f"{workdir}: no checkpoint yet; the run starts over from step 0\n")
+    scalers = scalers or {n: model_lib.Scaler.fit(datasets[n].s) for n in spec.systems}
+    if writer:  # config.json first: it is what --resume needs to know the run
+      paths.write_text(workdir / "config.json", run_config.to_json(config, runtime=sharding.describe(mesh)))
       rundir.write_model_json(workdir, spec, mems, scalers, {n: datasets[n].state_names for n in spec.systems},
                               prints, {n: 0 if held[n] is None else len(held[n]) for n in spec.systems})
       paths.write_text(workdir / rundir.METRICS, "")
     done = 0
-  if writer:
-    paths.write_text(workdir / "config.json", run_config.to_json(config, runtime=sharding.describe(mesh)))
   sharding.barrier("written")
   data = train_step.scale_data(datasets, scalers, mesh)
   t = config.train
@@ -250,8 +270,8 @@ def loop(state, data, hp, kw, *, steps, log_every, done=0, callbacks=(), progres
       n = min(log_every - done % log_every, steps - done)
       if n not in chunks:
         chunks[n] = train_step.make_chunk(n, **kw)
-      state, metrics = chunks[n](state, data, hp)
-      metrics = sharding.to_host(metrics)
+      # On a worker thread, so that a signal is seen while a long chunk runs (errors.interruptible).
+      state, metrics = errors.interruptible(_run_chunk, chunks[n], state, data, hp)
       done += n
       for callback in callbacks:
         callback(done, state, metrics)
@@ -261,6 +281,11 @@ def loop(state, data, hp, kw, *, steps, log_every, done=0, callbacks=(), progres
   finally:
     bar.close()
   return state
+
+
+def _run_chunk(chunk, state, data, hp):
+  state, metrics = chunk(state, data, hp)
+  return state, sharding.to_host(metrics)
 
 
 class Checkpoints:

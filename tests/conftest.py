@@ -29,12 +29,15 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 @pytest.fixture
 def run_cli(capsys):
-  """run_cli(argv) runs an `l2cds` verb in-process: (exit code, stdout, stderr). Bad input
-  may end in 0, 1 or 2 but never in a traceback."""
+  """run_cli(argv) runs an `l2cds` verb in-process: (exit code, stdout, stderr), a usage
+  error's too. Bad input may end in 0, 1 or 2 but never in a traceback."""
 
   def run(argv):
     capsys.readouterr()
-    rc = cli.main([str(a) for a in argv])
+    try:
+      rc = cli.main([str(a) for a in argv])
+    except SystemExit as e:  # a usage error (argparse: a flag's value out of range, say)
+      rc = e.code
     out, err = capsys.readouterr()
     assert "Traceback" not in err, err
     return rc, out, err

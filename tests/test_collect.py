@@ -120,13 +120,16 @@ def test_cli_writes_the_schema(tmp_path, capsys):
 
 @pytest.mark.parametrize("args, message", [
     (["--system", "nope"], "unknown system 'nope'"),
-    (["--system", "pendulum", "--episodes", "0"], "--episodes must be at least 1"),
-    (["--system", "pendulum", "--horizon", "-3"], "--horizon must be at least 1"),
+    (["--system", "pendulum", "--episodes", "0"], "--episodes: must be at least 1"),
+    (["--system", "pendulum", "--horizon", "-3"], "--horizon: must be at least 1"),
     (["--system", "pendulum", "--action-noise", "-1"], "--action-noise must be"),
 ])
 def test_cli_refuses_bad_input(tmp_path, capsys, args, message):
   out = tmp_path / "x.npz"
-  rc = cli.main(["collect", *args, "--out", str(out)])
+  try:
+    rc = cli.main(["collect", *args, "--out", str(out)])
+  except SystemExit as e:  # an integer flag out of range is a usage error
+    rc = e.code
   err = capsys.readouterr().err
   assert rc == 2
   assert message in err and err.count("\n") == 1

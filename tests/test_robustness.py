@@ -126,6 +126,7 @@ def test_unwritable_outputs_name_the_path(files, trained, tmp_path, refused, mon
   def full_disk(*_):
     raise OSError(28, "No space left on device")
   monkeypatch.setattr(os, "replace", full_disk)
+  monkeypatch.setattr(os, "link", full_disk)  # the publish without --force
   refused(["evaluate", "--workdir", trained, *evaluate_args(files), "--out", tmp_path / "e.json"],
           "e.json", "No space left")
   monkeypatch.undo()
@@ -367,7 +368,7 @@ def test_a_run_directory_has_one_writer(files, trained, tmp_path, refused, capsy
 
 def test_outputs_are_not_overwritten_without_force(tmp_path, run_cli, refused):
   for flag in ("--json", "--png", "--mp4"):
-    existing = tmp_path / f"mine{flag[2:]}"
+    existing = tmp_path / f"mine.{flag[2:]}"
     existing.write_text("mine")
     refused(["policy", "evaluate", "--system", "walker2d", "--policy", "reference",
              "--episodes", 1, "--steps", 100, flag, existing], str(existing), "--force")
@@ -610,7 +611,7 @@ def test_small_input_mistakes_are_one_line(files, tmp_path, run_cli, refused):
           "adir.npz: a directory, not a dataset file")
   refused(["collect", "--system", "wedges_a", "--episodes", "2", "--out", tmp_path / "c.npz",
            "--coordinator", "localhost:1234", "--num-processes", "0", "--process-id", "0"],
-          "--num-processes 0", "at least 1")
+          "--num-processes", "at least 1, got 0")
   long_name = tmp_path / ("x" * 250 + ".npz")  # 254 bytes: legal
   rc, _, err = run_cli(["collect", "--system", "wedges_a", "--episodes", "2", "--horizon", "5", "--out", long_name])
   assert rc == 0, err

@@ -6,6 +6,7 @@ file only dispatches and turns a UserError into one line on stderr and exit code
 
 import argparse
 import importlib
+import signal
 import sys
 import traceback
 
@@ -43,26 +44,36 @@ def build_parser():
 def main(argv=None):
   parser = build_parser()
   cache.enable()
-  args, extra = parser.parse_known_args(argv)
+  try:
+    args, extra = parser.parse_known_args(argv)
+  except SystemExit:  # --help, or a usage error: its text may meet a closed pipe
+    errors.flush_stdout()
+    raise
   if extra and not getattr(args, "accepts_overrides", False):
     parser.error(f"unrecognized arguments: {' '.join(extra)}")
 
   def verb():
+    sharding.check_backend()  # JAX_PLATFORMS and XLA_FLAGS, before any verb starts the backend
     rc = args.func(args, extra) if getattr(args, "accepts_overrides", False) else args.func(args)
     if rc == 0:
       sharding.finish()
     return rc
-  return run_reporting(f"l2cds {args.verb}", verb)
+  sub = getattr(args, "policy_verb", None)  # `l2cds policy train|evaluate`
+  return run_reporting(f"l2cds {args.verb}" + (f" {sub}" if sub else ""), verb)
 
 
 def run_reporting(label, fn, interrupted="interrupted"):
   """fn()'s exit code, with what ends it early reported on one line of stderr that begins with
   `label` (`l2cds VERB`, `pipeline NAME`): the user's mistake or the machine's as an error
   (code 2), Ctrl-C or SIGTERM as `interrupted` (the signal's code; temporary files are gone by
-  then), a bug as an internal error after its traceback (code 1)."""
+  then), a bug as an internal error after its traceback (code 1). A reader of stdout that went
+  away (`| head`) ends it quietly, with the code of the SIGPIPE that would end a C tool."""
   try:
     with errors.sigterm_raises():
-      return fn()
+      rc = fn()
+    if not errors.flush_stdout():  # the closed pipe shows here, not at the exit's last flush
+      return 128 + signal.SIGPIPE
+    return rc
   except UserError as e:
     sys.stderr.write(f"{label}: error: {e}\n")
     return 2
@@ -74,6 +85,9 @@ def run_reporting(label, fn, interrupted="interrupted"):
                      "episodes or states)\n")
     return 2
   except Exception as e:  # a bug, not bad input (unless the machine or a path is at fault)
+    if isinstance(e, BrokenPipeError) and errors.stdout_closed():
+      errors.flush_stdout()
+      return 128 + signal.SIGPIPE
     problem = errors.environment_problem(e)
     if problem is not None:
       sys.stderr.write(f"{label}: error: {problem}\n")

@@ -2,9 +2,10 @@
 reads a trained run, the file it writes, the member of a batched run, files of named systems."""
 
 import argparse
+import os
 import pathlib
 
-from l2cds_jax import rundir, sharding
+from l2cds_jax import paths, rundir, sharding
 from l2cds_jax.errors import UserError
 
 
@@ -35,25 +36,60 @@ def output(p, suffix, help):
   p.add_argument("--force", action="store_true", help="overwrite --out")
 
 
-def at_least(low, why=""):
-  """An argparse type: an integer >= `low` (a usage error, one line, otherwise)."""
+# JAX counts steps, episodes and indices in 32-bit integers (x64 is off): a count past this
+# wraps or overflows inside a jitted program.
+INT32_MAX = 2 ** 31 - 1
+SEED_MAX = 2 ** 32 - 1  # a PRNG key holds 32 bits of a seed
+
+
+JAX_BITS = " (JAX counts in 32-bit integers)"
+
+
+def integer(low, high=INT32_MAX, why=JAX_BITS):
+  """The one parser of an integer flag, an argparse type: an integer in [low, high], else a
+  usage error (one line naming the flag, the bound and the value given; `why`: the upper
+  bound's reason)."""
+  bound = {INT32_MAX: "2^31 - 1", SEED_MAX: "2^32 - 1"}.get(high, str(high))
+
   def parse(text):
     try:
       value = int(text)
     except ValueError:
       raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    digits = str(value)
+    shown = digits if len(digits) <= 24 else f"{digits[:20]}... ({len(digits)} digits)"
     if value < low:
-      raise argparse.ArgumentTypeError(f"must be >= {low}{why}, got {value}")
+      raise argparse.ArgumentTypeError(f"must be at least {low}, got {shown}")
+    if value > high:
+      raise argparse.ArgumentTypeError(f"must be at most {bound}{why}, got {shown}")
     return value
   return parse
 
 
+def at_least(low, why=JAX_BITS):
+  """An integer flag >= `low` (and within 32 bits, as every count in a jitted program)."""
+  return integer(low, INT32_MAX, why or JAX_BITS)
+
+
+def seed(p, default, help=None):
+  """`--seed`: an integer in [0, 2^32 - 1]."""
+  p.add_argument("--seed", type=integer(0, SEED_MAX, " (a PRNG key holds 32 bits)"), default=default,
+                 help=help)
+
+
+def check_suffix(flag, path, suffixes):
+  """An output file's name ends in one of `suffixes` (its format), checked before any work."""
+  if not str(path).endswith(tuple(suffixes)):
+    raise UserError(f"{flag} {path}: must end in {' or '.join(suffixes)}")
+
+
 def open_run(args, suffix):
-  """The trained run of `--workdir`, once `--out` is checked to end in `suffix`."""
-  if not str(args.out).endswith(suffix):
-    raise UserError(f"--out {args.out}: must end in {suffix}")
+  """The trained run of `--workdir`, once `--out` is checked (paths.check_output) to end in
+  `suffix` and to be writable."""
+  check_suffix("--out", args.out, (suffix,))
+  paths.check_output(args.out, args.force)
   run = rundir.load_run(args.workdir)
-  out, workdir = pathlib.Path(args.out).resolve(), pathlib.Path(args.workdir).resolve()
+  out, workdir = pathlib.Path(os.path.realpath(args.out)), pathlib.Path(args.workdir).resolve()
   if out.exists() and workdir in out.parents and rundir.is_ours(workdir / out.relative_to(workdir).parts[0]):
     raise UserError(f"--out {args.out}: is a file of the run it reads (--workdir {args.workdir}); "
                     "write it elsewhere (--force does not overwrite a run's own files)")
@@ -67,8 +103,8 @@ def several_processes(parser):
   """--coordinator/--num-processes/--process-id: one process per host, the same command on each."""
   g = parser.add_argument_group("several processes (jax.distributed; every process runs the same command)")
   g.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0")
-  g.add_argument("--num-processes", type=int, help="how many processes take part")
-  g.add_argument("--process-id", type=int, help="this process's index (0 writes the outputs)")
+  g.add_argument("--num-processes", type=at_least(1), help="how many processes take part")
+  g.add_argument("--process-id", type=at_least(0), help="this process's index (0 writes the outputs)")
 
 
 def join_processes(args):

@@ -14,21 +14,25 @@ def add_cli(subparsers):
   p = subparsers.add_parser("collect", help="collect a transition dataset (npz) by batched rollouts",
                             description=collect_lib.__doc__.split("\n\n")[0])
   p.add_argument("--system", required=True, help=f"one of {', '.join(systems.NAMES)}")
-  p.add_argument("--episodes", type=int, default=protocol.Protocol.episodes, help="episodes R (resets)")
-  p.add_argument("--horizon", type=int, default=protocol.Protocol.horizon, help="recorded steps H per episode")
-  p.add_argument("--seed", type=int, default=protocol.Protocol.seed)
+  p.add_argument("--episodes", type=args_lib.at_least(1), default=protocol.Protocol.episodes,
+                 help="episodes R (resets)")
+  p.add_argument("--horizon", type=args_lib.at_least(1), default=protocol.Protocol.horizon,
+                 help="recorded steps H per episode")
+  args_lib.seed(p, protocol.Protocol.seed)
   p.add_argument("--out", required=True, help="output .npz file")
   p.add_argument("--policy", default=None,
                  help="policy directory, or 'reference' for open-loop PD tracking (default: the shipped policy)")
   p.add_argument("--action-noise", type=float, default=None, help="σ of Gaussian action noise (default: per system)")
-  p.add_argument("--push-every", type=int, default=protocol.Protocol.push_every, help="steps between pushes (0: none)")
+  p.add_argument("--push-every", type=args_lib.at_least(0), default=protocol.Protocol.push_every,
+                 help="steps between pushes (0: none)")
   p.add_argument("--push-scale", type=float, default=None, help="push scale p (default: per system)")
-  p.add_argument("--burn-in", type=int, default=protocol.Protocol.burn_in, help="unrecorded steps after each reset")
+  p.add_argument("--burn-in", type=args_lib.at_least(0), default=protocol.Protocol.burn_in,
+                 help="unrecorded steps after each reset")
   p.add_argument("--noise-shape", choices=protocol.NOISE_SHAPES, default=protocol.Protocol.noise_shape,
                  help="action noise: an independent draw per joint, or one scalar for all (the original's)")
   p.add_argument("--record-falls", action="store_true",
                  help="record through falls instead of resetting the episode (the data then hold fallen states)")
-  p.add_argument("--chunk", type=int, default=collect_lib.CHUNK, help="episodes per compiled batch")
+  p.add_argument("--chunk", type=args_lib.at_least(1), default=collect_lib.CHUNK, help="episodes per compiled batch")
   p.add_argument("--force", action="store_true", help="overwrite an existing --out")
   args_lib.several_processes(p)
   p.set_defaults(func=run)
@@ -39,17 +43,16 @@ def run(args):
   if out.suffix != ".npz":
     raise UserError(f"--out {out}: a dataset file must end in .npz")
   paths.refuse_existing([out], args.force)  # a link too: with --force, written where it points
-  if args.chunk < 1:
-    raise UserError(f"--chunk must be at least 1, got {args.chunk}")
   args_lib.join_processes(args)
   system = systems.get(args.system)
   plan = protocol.Protocol(episodes=args.episodes, horizon=args.horizon, burn_in=args.burn_in,
                   action_noise=args.action_noise, push_every=args.push_every,
                   push_scale=args.push_scale, seed=args.seed, noise_shape=args.noise_shape,
                   reset_on_fall=not args.record_falls).resolved(system, name=args_lib.flag)
-  steps, chunk = plan.burn_in + plan.horizon, min(args.chunk, plan.episodes)
+  # The recorded rows: the burn-in is run, not kept, so it costs time and no memory.
+  chunk = min(args.chunk, plan.episodes)
   floats = 2 * system.state_dim + 2
-  resources.check(4 * floats * (plan.episodes * plan.horizon * 2 + chunk * steps * 3),
+  resources.check(4 * floats * (plan.episodes * plan.horizon * 2 + chunk * plan.horizon * 3),
                   f"collect --episodes {plan.episodes} --horizon {plan.horizon}",
                   "ask for fewer episodes or a shorter horizon (or a smaller --chunk)")
   policy, name = resolve_policy(system, args.policy)

@@ -11,7 +11,8 @@ import jax
 import numpy as np
 
 from l2cds_jax import config as config_lib
-from l2cds_jax import paths, protocol, render, systems
+from l2cds_jax import errors, paths, protocol, render, resources, systems
+from l2cds_jax.cli import args as args_lib
 from l2cds_jax.errors import UserError
 from l2cds_jax.policies import walk_eval
 from l2cds_jax.policies.resolve import resolve_policy
@@ -55,24 +56,29 @@ def _train(args, extra):
 
 
 def _evaluate(args):
-  if args.episodes < 1 or args.steps <= 2 * protocol.BURN_IN:
-    raise UserError(f"need --episodes >= 1 and --steps > {2 * protocol.BURN_IN}")
-  if args.push_every < 0:
-    raise UserError(f"--push-every must be at least 0 (0: no pushes), got {args.push_every}")
   force = args.force
+  for flag, value, suffixes in (("--json", args.json, (".json",)), ("--png", args.png, (".png",)),
+                                ("--mp4", args.mp4, (".mp4", ".gif"))):
+    if value:
+      args_lib.check_suffix(flag, value, suffixes)
   paths.refuse_existing([args.json, args.png, args.mp4], force)  # before minutes of rollouts
   system = systems.get(args.system)
+  # What run_episodes holds: qpos, qvel, falls and offsets of every step, on the device and the host.
+  floats = args.episodes * (args.steps + 1) * (system.nq + system.nv + 1 + system.action_dim)
+  resources.check(2 * 4 * floats, f"policy evaluate --episodes {args.episodes} --steps {args.steps}",
+                  "ask for fewer --episodes or --steps")
   policy, name = resolve_policy(system, args.policy)
-  qp, qv, fl, off = walk_eval.run_episodes(system, policy, jax.random.PRNGKey(args.seed), args.episodes,
-                                           args.steps, push_every=args.push_every)
+  qp, qv, fl, off = errors.interruptible(walk_eval.run_episodes, system, policy, jax.random.PRNGKey(args.seed),
+                                         args.episodes, args.steps, push_every=args.push_every)
   plan = protocol.Protocol().resolved(system)  # the protocol's noise and push of the system
   result = {"system": args.system, "policy": name, "seed": args.seed,
             "action_noise": plan.action_noise, "push_scale": plan.push_scale,
             "push_period": args.push_every,
             **walk_eval.metrics(system, qp, qv, fl, off, getattr(policy, "action_scale", None))}
+  text = json.dumps(result, indent=2, allow_nan=False)  # strict JSON: metrics says null, never NaN
   if args.json:
     with paths.atomic_path(args.json, force=force) as tmp:
-      pathlib.Path(tmp).write_text(json.dumps(result, indent=2) + "\n")
+      pathlib.Path(tmp).write_text(text + "\n")
   if args.png or args.mp4:
     ep = int(np.argmin(fl.any(1)))  # first episode that never falls, else episode 0
     if args.png:  # 10 snapshots 2 control steps apart (one cycle), after the burn-in
@@ -82,7 +88,7 @@ def _evaluate(args):
     if args.mp4:  # 15 s in real time (20 control steps per second)
       render.save_video(render.render_qpos(system, qp[ep, : min(len(qp[ep]), 301)]), args.mp4,
                         force=force)
-  print(json.dumps(result, indent=2))
+  print(text)
   return 0
 
 
@@ -103,13 +109,13 @@ def add_cli(subparsers):
   e = sub.add_parser("evaluate", help="fall rate, speed and gait period under noise and pushes")
   e.add_argument("--system", required=True, choices=("walker2d", "ostrich2d"))
   e.add_argument("--policy", help="policy directory (default: the shipped one), or 'reference'")
-  e.add_argument("--episodes", type=int, default=64)
-  e.add_argument("--steps", type=int, default=1000)
-  e.add_argument("--seed", type=int, default=1)
-  e.add_argument("--push-every", type=int, default=protocol.PUSH_EVERY,
+  e.add_argument("--episodes", type=args_lib.at_least(1), default=64)
+  e.add_argument("--steps", type=args_lib.at_least(2 * protocol.BURN_IN + 1), default=1000)
+  args_lib.seed(e, 1)
+  e.add_argument("--push-every", type=args_lib.at_least(0), default=protocol.PUSH_EVERY,
                  help=f"control steps between pushes (default {protocol.PUSH_EVERY}, the protocol's; 0: none)")
-  e.add_argument("--json", help="also write the result to this json file")
-  e.add_argument("--png", help="also write a filmstrip PNG of episode 0")
-  e.add_argument("--mp4", help="also write an mp4 of episode 0")
+  e.add_argument("--json", help="also write the result to this .json file")
+  e.add_argument("--png", help="also write a filmstrip .png of episode 0")
+  e.add_argument("--mp4", help="also write a video of episode 0 (.mp4, or .gif)")
   e.add_argument("--force", action="store_true", help="overwrite existing --json/--png/--mp4 files")
   e.set_defaults(func=_evaluate)

@@ -36,7 +36,7 @@ def run(args, extra):
   if args.config:
     config = config_lib.from_file(args.config)
   elif args.resume:
-    stored = rundir.read_json(pathlib.Path(args.workdir) / "config.json", "the run's config to resume with")
+    stored = rundir.read_json(pathlib.Path(args.workdir) / "config.json", "the run's config to resume with; or give --config")
     config = config_lib.to_configdict(run_config.from_json(json.dumps(stored)))
   else:
     raise UserError("--config is required (unless --resume)")

@@ -9,7 +9,8 @@ travelled / time, over the episodes that never fall), the gait period (the lag o
 major peak of the actuated joint angles' autocorrelation), the smoothness (each velocity's
 lag-1 autocorrelation across one control step: a pure period-20 sinusoid gives 0.95, its
 second harmonic 0.81, step-to-step chatter goes negative) and how much the policy corrects its
-reference (the mean |PD offset| and the share of offsets at the action bound).
+reference (the mean |PD offset| and the share of offsets at the action bound). A figure that
+no episode defines (every one fell) is null, and "undefined" says why: the result is strict JSON.
 """
 
 import jax
@@ -106,8 +107,9 @@ def metrics(system, qpos, qvel, fallen, offsets=None, action_scale=None):
     names = system.joint_names
     ac = lag1_autocorrelation(qvel[ok, protocol.BURN_IN:, 2:])  # root pitch, then every joint
     out["smoothness"] = {f"v_{n}": round(float(a), 3) for n, a in zip(names[2:], ac)}
-  else:
-    out.update(mean_speed=float("nan"), gait_period=0)
+  else:  # strict JSON: a figure that no episode defines is null, and "undefined" says why
+    out.update(mean_speed=None, gait_period=None)
+    out["undefined"] = {k: f"every one of the {len(ever)} episode(s) fell" for k in ("mean_speed", "gait_period")}
   # The mean root x-velocity over all steps before a fall, for policies that fall.
   alive = ~fallen[:, 1:]
   out["mean_vx_alive"] = float((qvel[:, 1:, 0] * alive).sum() / max(alive.sum(), 1))
@@ -115,7 +117,11 @@ def metrics(system, qpos, qvel, fallen, offsets=None, action_scale=None):
   if offsets is not None:
     live = np.broadcast_to(alive[:, :, None], offsets.shape)  # the steps before any fall
     mag = np.abs(offsets)[live]
-    out["offset_mean_abs"] = float(mag.mean()) if mag.size else float("nan")
-    if action_scale is not None and mag.size:
-      out["offset_at_bound"] = float(np.mean(mag >= action_scale * (1 - 1e-3)))
+    if mag.size:
+      out["offset_mean_abs"] = float(mag.mean())
+      if action_scale is not None:
+        out["offset_at_bound"] = float(np.mean(mag >= action_scale * (1 - 1e-3)))
+    else:
+      out["offset_mean_abs"] = None
+      out.setdefault("undefined", {})["offset_mean_abs"] = "every episode fell at its first step"
   return out
