@@ -22,9 +22,24 @@ from l2cds_jax import model as model_lib
 
 
 def correspond(run, source, target, s, member=0):
+  """The `target` states (N, d_target) of raw `source` states s (N, d_source), mapped a block
+  at a time (model.in_blocks: memory_bytes holds however many states there are)."""
   params = rundir.member_params(run, member)
   fn = jax.jit(lambda p, x: model_lib.map_along(run.spec, p, run.scalers, (source, target), x))
-  return np.asarray(fn(params, s))
+  return model_lib.in_blocks(lambda x: fn(params, x), np.asarray(s, np.float32))
+
+
+def memory_bytes(spec, source, target, n_states, scored=False):
+  """What mapping n_states states holds at its peak, in bytes, beside the input states
+  themselves: the mapped states and one block's activations of the encoder and decoder; with
+  `scored` (outlier scores), the codes of every state (float32 and the scores' float64 copy),
+  their nearest neighbours' indices and distances and the scores."""
+  widest = max(*spec.hidden, spec.latent_dim, spec.dim(source), spec.dim(target))
+  block = 4 * model_lib.BLOCK * 2 * (len(spec.hidden) + 1) * widest
+  per_state = 4 * spec.dim(target)
+  if scored:
+    per_state += 12 * spec.latent_dim + 8 * 4
+  return n_states * per_state + block
 
 
 def outlier_scores(run, source, target, s, member=0, quantile=None, reference=None,
@@ -41,4 +56,4 @@ def encode(run, source, s, member=0):
   """The latent codes (N, latent) of raw `source` states s under member `member`'s encoder."""
   params = rundir.member_params(run, member)
   fn = jax.jit(lambda p, x: model_lib.encode(run.spec, p, source, run.scalers[source].scale(x)))
-  return np.asarray(fn(params, s))
+  return model_lib.in_blocks(lambda x: fn(params, x), np.asarray(s, np.float32))

@@ -206,7 +206,7 @@ def parse_named_files(items, flag):
 
 
 def load_named(files, dims, flag, *, what="dataset", require_all=True, min_rows=2, states=False,
-               bare=False):
+               bare=False, names=None):
   """The one way the verbs read their state files: {system: Dataset} for `files` ({system:
   path}), in the order given, every problem a UserError naming flag, file, key or shape.
 
@@ -214,7 +214,9 @@ def load_named(files, dims, flag, *, what="dataset", require_all=True, min_rows=
   and with require_all each of them needs a file (`what` says what is missing). Each file is
   checked by `load`: its state size, its own meta's system, at least `min_rows` rows.
   states: each file's `s` array instead of its Dataset. bare (with states): a file holding only
-  `s`, states to map rather than a dataset, is taken too."""
+  `s`, states to map rather than a dataset, is taken too. names: {system: state names} of the
+  run that reads them (model.json's): a file that names its columns must name them so, in that
+  order (a file of reordered or other columns would be mapped as if it were the run's)."""
   systems = tuple(dims)
   unknown = [n for n in files if n not in dims]
   if unknown:
@@ -228,17 +230,21 @@ def load_named(files, dims, flag, *, what="dataset", require_all=True, min_rows=
   for name, path in files.items():
     dim = int(dims[name])
     if bare:
-      out[name] = _states_or_dataset(path, dim, name, min_rows)
+      out[name], got = _states_or_dataset(path, dim, name, min_rows)
     else:
       data = load(path, expect_dim=dim, expect_system=name, min_rows=min_rows)
-      out[name] = data.s if states else data
+      out[name], got = (data.s if states else data), data.state_names
+    expected = tuple((names or {}).get(name) or ())
+    if expected and got is not None and tuple(got) != expected:
+      raise UserError(f"{path}: state_names ({', '.join(got)}) differ from the run's {name} states "
+                      f"({', '.join(expected)}); give states in the run's order of columns")
   return out
 
 
 def _states_or_dataset(path, dim, system, min_rows):
-  """The `s` array of an npz of `system`'s states: a full dataset is validated by `load` (its
-  meta must name `system`); a bare file holding only `s` gets the same shape, type and
-  finiteness checks here."""
+  """(the `s` array, its state names or None) of an npz of `system`'s states: a full dataset is
+  validated by `load` (its meta must name `system`); a bare file holding `s` (and maybe
+  `state_names`, as correspond writes) gets the same shape, type and finiteness checks here."""
   path = pathlib.Path(path)
   if not path.is_file():
     raise UserError(f"{path}: no such file")
@@ -246,12 +252,19 @@ def _states_or_dataset(path, dim, system, min_rows):
     with np.load(path, allow_pickle=False) as z:
       keys = set(z.files)
       s = z["s"] if "s" in keys else None
+      names = z["state_names"] if "state_names" in keys else None
   except Exception as e:
     raise UserError(f"{path}: not a readable npz file ({type(e).__name__}: {e})") from None
   if s is not None:
     _refuse_raw_members(path, {"s": s})
   if set(KEYS) <= keys:
-    return load(path, expect_dim=dim, expect_system=system, min_rows=min_rows).s
+    data = load(path, expect_dim=dim, expect_system=system, min_rows=min_rows)
+    return data.s, data.state_names
+  if names is not None:
+    _refuse_raw_members(path, {"state_names": names})
+    if names.dtype.kind not in "US" or names.ndim != 1:
+      raise UserError(f"{path}: key 'state_names' must hold strings, one per column")
+    names = tuple(str(x) for x in names)
   if s is None:
     raise UserError(f"{path}: missing key 's' (the states to map)")
   if s.dtype.kind not in "fiu":
@@ -262,4 +275,6 @@ def _states_or_dataset(path, dim, system, min_rows):
     s = s.astype(np.float32)
   if not np.isfinite(s).all():
     raise UserError(f"{path}: key 's' holds non-finite values (in float32)")
-  return s
+  if names is not None and len(names) != dim:
+    raise UserError(f"{path}: key 'state_names' has {len(names)} names for state size {dim}")
+  return s, names

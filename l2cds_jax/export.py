@@ -18,14 +18,15 @@ from l2cds_jax import rundir
 from l2cds_jax import model as model_lib
 
 
-DECODE_BLOCK = 65536  # rollout steps decoded at a time: the decoder's activations stay small
+DECODE_BLOCK = model_lib.BLOCK  # states encoded, rollout steps decoded at a time (model.in_blocks)
 
 
 def memory_bytes(spec, n_states, steps):
-  """What export() holds in host memory at its peak, in bytes (float32): the codes of the given
-  states, each rollout (on a CPU the device's array is the host's), each decoded rollout, and
-  one block's activations of the widest network. Checked against the measured peak by a slow
-  test (tests/test_robustness.py)."""
+  """What export() holds in host memory at its peak, in bytes (float32), beside the given states
+  themselves: their codes, each rollout (on a CPU the device's array is the host's), each
+  decoded rollout, and one block's activations of the widest network (the encoder of the given
+  states and the decoder of the rollouts run a block at a time). Checked against the measured
+  peak by a slow test (tests/test_robustness.py), at many steps and at many states."""
   rollouts = len(spec.systems) if spec.tempo else 1
   per_step = 4 * (spec.latent_dim * rollouts + sum(spec.state_dims))
   block = 4 * DECODE_BLOCK * (len(spec.hidden) + 2) * max(*spec.hidden, *spec.state_dims, spec.latent_dim)
@@ -35,9 +36,12 @@ def memory_bytes(spec, n_states, steps):
 def export(run, states, steps, start_system, start_index=0, member=0):
   """{key: array} as described in the module docstring. states: {system: raw (N, d)}."""
   spec, params = run.spec, rundir.member_params(run, member)
+  encode = jax.jit(lambda p, x, name: model_lib.encode(spec, p, name, run.scalers[name].scale(x)),
+                   static_argnums=2)
   out = {}
   for name, s in states.items():
-    out[f"z_{name}"] = np.asarray(model_lib.encode(spec, params, name, run.scalers[name].scale(jnp.asarray(s))))
+    out[f"z_{name}"] = model_lib.in_blocks(lambda x: encode(params, x, name), np.asarray(s, np.float32),
+                                           DECODE_BLOCK)
   z0 = jnp.asarray(out[f"z_{start_system}"][start_index])
   rollout = jax.jit(lambda p, z, name: model_lib.latent_rollout(spec, p, z, steps, name),
                     static_argnums=2)
@@ -46,13 +50,7 @@ def export(run, states, steps, start_system, start_index=0, member=0):
   out["rollout_z"] = rollouts[spec.systems[0]]
   decode = jax.jit(lambda p, z, name: run.scalers[name].unscale(model_lib.decode(spec, p, name, z)),
                    static_argnums=2)
-  for name in spec.systems:
+  for name in spec.systems:  # a block at a time (memory_bytes)
     zs = rollouts.get(name, out["rollout_z"])
-    decoded = np.empty((len(zs), spec.dim(name)), np.float32)
-    block = min(DECODE_BLOCK, len(zs))  # a block at a time (memory_bytes), all of one shape:
-    for i in range(0, len(zs), block):  # the last is padded, so the decoder compiles once
-      z = zs[i:i + block]
-      z = np.pad(z, ((0, block - len(z)), (0, 0)))
-      decoded[i:i + block] = np.asarray(decode(params, z, name))[:len(zs) - i]
-    out[f"rollout_{name}"] = decoded
+    out[f"rollout_{name}"] = model_lib.in_blocks(lambda z: decode(params, z, name), zs, DECODE_BLOCK)
   return out

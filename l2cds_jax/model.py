@@ -182,3 +182,24 @@ def latent_rollout(spec, params, z0, steps, system=None):
     return z_next, z_next
   _, zs = jax.lax.scan(body, z0, None, length=steps)
   return jnp.concatenate([z0[None], zs], axis=0)
+
+
+BLOCK = 65536  # rows a blockwise map (in_blocks) runs at a time
+
+
+def in_blocks(fn, x, block=BLOCK):
+  """fn, a jitted map of rows (N, ...) -> (N, ...), applied to `x` a block of rows at a time, on
+  the host: its temporaries (every layer's activations) stay one block's however many rows
+  there are, and every block has one shape (the last is padded), so fn compiles once."""
+  x = np.asarray(x)
+  n = len(x)
+  block = max(1, min(block, n))
+  out = None
+  for i in range(0, max(n, 1), block):
+    part = x[i:i + block]
+    part = np.pad(part, ((0, block - len(part)),) + ((0, 0),) * (x.ndim - 1))
+    y = np.asarray(fn(part))[:max(0, min(block, n - i))]
+    if out is None:
+      out = np.empty((n, *y.shape[1:]), y.dtype)
+    out[i:i + len(y)] = y
+  return out

@@ -83,15 +83,21 @@ def _looping_link(path):
   return path
 
 
+def refuse_loop(path, what):
+  """A UserError when `path`, or a directory on the way to it, is a symbolic link that loops."""
+  loop = _looping_link(path)
+  if loop is not None:
+    where = "a symbolic link" if loop == pathlib.Path(path) else f"{loop} is a symbolic link"
+    raise UserError(f"{path}: {where} that loops (to itself or through others); remove it or "
+                    f"choose another {what}")
+
+
 def check_output(path, force=False):
   """The one check of an output file, before any work: where writing `path` would write (a
   link's target: the link is kept). Refuses an existing one unless `force` (a link, even a
   dangling one, counts), a link that loops, a directory, a place below a file."""
   path = pathlib.Path(path)
-  loop = _looping_link(path)
-  if loop is not None:
-    raise UserError(f"{path}: {'it' if loop == path else loop} is a symbolic link that loops (to "
-                    "itself or through others); remove it or choose another path")
+  refuse_loop(path, "path")
   if (path.exists() or path.is_symlink()) and not force:
     raise UserError(f"{path} exists; pass --force to overwrite it")
   if path.is_symlink():  # write where the link points, and keep the link
@@ -159,9 +165,7 @@ def _publish(tmp, path, force):
 def writable_dir(path):
   """Creates directory `path` (and parents) or raises a UserError naming it."""
   path = pathlib.Path(path)
-  loop = _looping_link(path)
-  if loop is not None:
-    raise UserError(f"{path}: {loop} is a symbolic link that loops; remove it or choose another directory")
+  refuse_loop(path, "directory")
   try:
     path.mkdir(parents=True, exist_ok=True)
     probe = tempfile.NamedTemporaryFile(dir=path, prefix=".write-check.")
@@ -185,6 +189,7 @@ def claim_dir(path, force, ours, verb, hint="pass --force to start over"):
   directory holding anything else is refused whole. Our temporaries (is_temporary) are
   returned to be removed either way."""
   path = pathlib.Path(path)
+  refuse_loop(path, "directory")
   blocker = next((p for p in (path, *path.parents) if p.exists() or p.is_symlink()), None)
   if blocker is not None and not blocker.is_dir():
     where = "is a file" if blocker == path else f"lies below {blocker}, a file"

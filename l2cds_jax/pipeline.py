@@ -36,11 +36,11 @@ def stage_data(config, files, policies):
     policy, policy_name = resolve_policy(system, policies.get(name))
     for split in ("train", "test"):
       path = files.data(name, split)
-      out[name, split] = stage_cache.reusable_data(path, system)
+      plan = protocol.for_split(config.data, split, index=i)
+      out[name, split] = stage_cache.reusable_data(path, system, plan)
       if out[name, split] is not None:
         log(f"data: reusing {path}")
         continue
-      plan = protocol.for_split(config.data, split, index=i)
       log(f"data: collecting {name} {split} ({plan.episodes} episodes x {plan.horizon} steps, seed {plan.seed})")
       # Both splits run chunks of one size, so the test split reuses the training one's program.
       chunk = min(collect.CHUNK, int(config.data.train_episodes))
@@ -188,7 +188,7 @@ def _stages(config, files, policies, manifest):
   run = rundir.load_run(model_dir)
   outputs = stage_cache.stage_outputs(config, files)
   manifest.expect(*(f for stage in outputs.values() for f in stage), files.summary)
-  plan = stage_cache.Plan(outputs, retrained)
+  plan = stage_cache.Plan(outputs, retrained, files.root)
   evaluation = stage_evaluate(config, files, run, data, plan)
   result = None
   if config.outputs.figures or config.outputs.ablation_table:
@@ -204,6 +204,7 @@ def _stages(config, files, policies, manifest):
   summary = dict(result.summary) if result is not None else {}
   if config.outputs.mirror:
     summary["mirror"] = stage_mirror(config, files, run, data, plan)
+  plan.finish()
   text = tables.summary_text(config, files.root.name, data, evaluation, summary)
   paths.write_text(files.summary, text + "\n")
   print(text)

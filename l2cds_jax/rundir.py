@@ -350,6 +350,16 @@ def write_model_json(workdir, spec, members, scalers, state_names, data_prints, 
       "holdout_states": holdout_states}, indent=1))
 
 
+def state_names(workdir):
+  """{system: state names} that model.json records ({} when it is missing or damaged: its
+  readers say so)."""
+  try:
+    names = read_json(pathlib.Path(workdir) / "model.json", "the run's model description").get("state_names")
+  except (UserError, AttributeError):
+    return {}
+  return names if isinstance(names, dict) else {}
+
+
 def read_model_json(workdir):
   """(spec, members, scalers, saved dict) from model.json, every key checked."""
   workdir = pathlib.Path(workdir)

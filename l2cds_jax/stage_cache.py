@@ -17,6 +17,7 @@ from l2cds_jax.errors import UserError
 from l2cds_jax.progress import log
 
 MANIFEST = ".pipeline-manifest"
+STAGES = ".pipeline-stages.json"  # {stage: {file: sha256}} of what each finished stage wrote
 
 
 class Manifest:
@@ -37,13 +38,13 @@ class Manifest:
   def _names(self):
     if not self.workdir.is_dir():
       return set()
-    return {p.name for p in self.workdir.iterdir()} - {MANIFEST, paths.LOCK}
+    return {p.name for p in self.workdir.iterdir()} - {MANIFEST, STAGES, paths.LOCK}
 
   def ours(self, path):
     name = path.name
-    # A temporary of one of ours (paths.atomic_path's ".NAME.xxxx") that a killed run left.
-    temporary = name.startswith(".") and any(name.startswith(f".{n}.") for n in self.names)
-    return name in self.names or name == MANIFEST or temporary
+    # A temporary that a killed run left: paths' (is_temporary), or of one of ours (".NAME.xxxx").
+    temporary = paths.is_temporary(path) or (name.startswith(".") and any(name.startswith(f".{n}.") for n in self.names))
+    return name in self.names or name in (MANIFEST, STAGES) or temporary
 
   def record(self):
     self._update(self._names() - self.found)
@@ -93,13 +94,29 @@ def stage_outputs(config, files):
   return out
 
 
-class Plan:
-  """Which stages after training run. A stage is reused only when all its outputs are intact
-  and no stage before it ran; one that runs first removes its outputs and every later stage's
-  (so a rerun interrupted half-way cannot take a stale output for a finished one)."""
+def _digests(files, root):
+  """{path relative to root: sha256} of `files`."""
+  return {str(pathlib.Path(f).relative_to(root)): hashlib.sha256(pathlib.Path(f).read_bytes()).hexdigest()
+          for f in files}
 
-  def __init__(self, outputs, retrained):
-    self.outputs, self.redo = outputs, False
+
+class Plan:
+  """Which stages after training run. A stage is reused only when all its outputs are intact,
+  are the very files it wrote (their digests, recorded in STAGES under `root` when it
+  finished: a file that parses but was changed or copied over, `{}` for an evaluation, is
+  not reused) and no stage before it ran; one that runs first removes its outputs and every
+  later stage's (so a rerun interrupted half-way cannot take a stale output for a finished
+  one). A stage that ran is recorded when the next is asked for, and the last by finish()."""
+
+  def __init__(self, outputs, retrained, root):
+    self.outputs, self.redo, self.root = outputs, False, pathlib.Path(root)
+    self.path, self.ran = self.root / STAGES, []
+    try:
+      self.record = json.loads(self.path.read_text()) if self.path.is_file() else {}
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError):
+      self.record = {}
+    if not isinstance(self.record, dict):
+      self.record = {}
     if retrained:
       self._invalidate(0)
 
@@ -107,25 +124,60 @@ class Plan:
     for stage in list(self.outputs)[start:]:
       for f in self.outputs[stage]:
         f.unlink(missing_ok=True)
+      self.record.pop(stage, None)
+    self._write()
     self.redo = True
 
+  def _write(self):
+    paths.write_text(self.path, json.dumps(self.record, indent=1, sort_keys=True) + "\n")
+
+  def _unchanged(self, stage):
+    files = self.outputs[stage]
+    return intact(files) and self.record.get(stage) == _digests(files, self.root)
+
   def reuse(self, stage):
-    if not self.redo and intact(self.outputs[stage]):
+    self.finish()
+    if not self.redo and self._unchanged(stage):
       return True
     if not self.redo:
+      if intact(self.outputs[stage]):  # there and whole, but not (or no longer) what the stage wrote
+        log(f"{stage}: {', '.join(str(f) for f in self.outputs[stage])}: not as this stage wrote "
+            "them (or from a version that did not record them); running it again")
       self._invalidate(list(self.outputs).index(stage))
+    self.ran.append(stage)
     return False
 
+  def finish(self):
+    """Records the stages that ran and wrote all their outputs."""
+    done = [stage for stage in self.ran if intact(self.outputs[stage])]
+    for stage in done:
+      self.record[stage] = _digests(self.outputs[stage], self.root)
+    self.ran = [stage for stage in self.ran if stage not in done]
+    if done:
+      self._write()
 
-def reusable_data(path, system):
-  """The dataset at `path` if it is there and whole, else None (a damaged one is said so)."""
+
+def reusable_data(path, system, plan):
+  """The dataset at `path` if it is there, whole and collected as `plan` (a Protocol) says, for
+  `system`, else None (what is wrong is said: a file of another system, seed or size copied
+  there is collected again)."""
   if not path.exists():
     return None
   try:
-    return dataset.load(path, expect_dim=system.state_dim)
+    data = dataset.load(path, expect_dim=system.state_dim, expect_system=system.name)
   except UserError as e:
     log(f"data: {e}; collecting it again")
     return None
+  want = plan.resolved(system)
+  differ = [k for k in ("seed", "episodes", "horizon", "burn_in", "push_every")
+            if k in data.meta and data.meta[k] != getattr(want, k)]
+  kept = want.episodes - len(data.meta.get("dropped_episodes", []))
+  if differ or len(data) != kept * want.horizon:
+    what = (f"meta {differ[0]} {data.meta[differ[0]]!r}, not {getattr(want, differ[0])!r}" if differ
+            else f"{len(data)} transitions, not {kept * want.horizon}")
+    log(f"data: {path}: not what this experiment collects ({what}); collecting it again")
+    return None
+  return data
 
 
 def trained_on(model_dir, datasets):

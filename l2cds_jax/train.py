@@ -95,7 +95,7 @@ def _check_memory(config, spec, n_members, datasets):
                   "ask for a smaller train.batch_size or fewer members")
 
 
-def _check_resume(workdir, config, spec, prints, params, from_checkpoint):
+def _check_resume(workdir, config, spec, prints, names, params, from_checkpoint):
   """The scalers of the run to resume, after checking it is the same run on the same data (what
   config.json and model.json record of it), with an optimiser whose state has the structure of
   the saved one. A run stopped before its first checkpoint (`from_checkpoint` False) may lack
@@ -115,6 +115,9 @@ def _check_resume(workdir, config, spec, prints, params, from_checkpoint):
   for name in spec.systems:
     if saved.get("data", {}).get(name) != prints[name]:
       raise UserError(f"{workdir}: dataset for {name!r} differs from the one this run trained on")
+    if tuple(saved.get("state_names", {}).get(name, names[name])) != tuple(names[name]):
+      raise UserError(f"{workdir}: the {name} data name their columns ({', '.join(names[name])}), "
+                      f"the run's ({', '.join(saved['state_names'][name])})")
   if from_checkpoint:
     _check_optimiser(workdir, stored, config, params)
   return scalers
@@ -210,7 +213,8 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   scalers = None
   if resume:  # every check before anything of the run is changed
     member0 = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), state.params)
-    scalers = _check_resume(workdir, config, spec, prints, member0, from_checkpoint)
+    names = {n: datasets[n].state_names for n in spec.systems}
+    scalers = _check_resume(workdir, config, spec, prints, names, member0, from_checkpoint)
   if from_checkpoint:
     restored, done = rundir.restore_intact(workdir, rundir.abstract_of(serialization.to_state_dict(state)))
     if done > config.train.steps:  # config.json would record steps the run went past

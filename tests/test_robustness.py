@@ -426,12 +426,21 @@ def test_a_stage_is_done_only_when_all_its_outputs_are(tmp_path):
   outputs = {"analysis": [tmp_path / "analysis.json", tmp_path / "phase_offsets_a_b.npy"],
              "figures": [tmp_path / "plots" / "x.png", tmp_path / "plots" / "DONE"]}
   (tmp_path / "plots").mkdir()
-  for files in outputs.values():
-    for f in files:
-      f.write_text("" if f.name == "DONE" else "{}")
-  assert stage_cache.Plan(outputs, retrained=False).reuse("analysis")
+
+  def run(plan):  # the stages as the pipeline runs them: each writes its outputs when not reused
+    reused = []
+    for stage, files in outputs.items():
+      if plan.reuse(stage):
+        reused.append(stage)
+        continue
+      for f in files:
+        f.write_text("" if f.name == "DONE" else '{"ok": 1}')
+    plan.finish()
+    return reused
+  assert run(stage_cache.Plan(outputs, retrained=False, root=tmp_path)) == []
+  assert run(stage_cache.Plan(outputs, retrained=False, root=tmp_path)) == ["analysis", "figures"]
   (tmp_path / "phase_offsets_a_b.npy").unlink()  # an intermediate file lost
-  plan = stage_cache.Plan(outputs, retrained=False)
+  plan = stage_cache.Plan(outputs, retrained=False, root=tmp_path)
   assert not plan.reuse("analysis") and not plan.reuse("figures")
   # Redoing a stage removes the later stages' outputs first: a rerun cannot skip them.
   assert not (tmp_path / "plots" / "DONE").exists() and not (tmp_path / "analysis.json").exists()

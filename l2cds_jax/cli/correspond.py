@@ -6,7 +6,7 @@ import json
 import numpy as np
 
 from l2cds_jax import correspond as correspond_lib
-from l2cds_jax import dataset, outliers, paths, rundir
+from l2cds_jax import dataset, errors, outliers, paths, resources, rundir
 from l2cds_jax.cli import args as args_lib
 from l2cds_jax.errors import UserError
 
@@ -50,23 +50,27 @@ def run(args):
   calibration, q, factor = _outlier_options(args)
   index = rundir.member_index(trained, args.member, "--member")
   s = dataset.load_named({args.source: args.inp}, trained.spec.dims, "--in", require_all=False, min_rows=1,
-                         states=True, bare=True)[args.source]
+                         states=True, bare=True, names=trained.state_names)[args.source]
   # The reference is read before --out is touched: a run without one writes nothing.
   reference = outliers.read(trained) if args.outliers else None
+  resources.check(correspond_lib.memory_bytes(trained.spec, args.source, args.target, len(s), reference is not None),
+                  f"correspond of {len(s)} state(s)", "map fewer states at a time (split --in)")
+  # The work before the output's temporary exists: a kill leaves nothing behind, and a signal
+  # stops it within moments (errors.interruptible).
+  out = errors.interruptible(correspond_lib.correspond, trained, args.source, args.target, s, member=index)
+  lost = np.flatnonzero(~np.isfinite(out).all(axis=1))
+  if len(lost) and reference is None:  # with --outliers, such states score inf and are flagged
+    raise UserError(f"{len(lost)} of {len(s)} {args.source} state(s) map to non-finite values (first: row "
+                    f"{lost[0]} of --in): they lie far outside the data the model was trained on; "
+                    "--outliers report or drop marks them")
+  meta = {"source": args.source, "target": args.target, "member": trained.members[index].name,
+          "step": trained.step, "input": str(args.inp)}
+  extra, dropped = {}, 0
+  if reference is not None:
+    out, extra, dropped, meta["outliers"] = errors.interruptible(
+        _score_outliers, args, trained, index, s, out, reference, calibration, q, factor)
+  names = trained.state_names.get(args.target, [])
   with paths.atomic_path(args.out, force=args.force) as tmp:
-    out = correspond_lib.correspond(trained, args.source, args.target, s, member=index)
-    lost = np.flatnonzero(~np.isfinite(out).all(axis=1))
-    if len(lost) and reference is None:  # with --outliers, such states score inf and are flagged
-      raise UserError(f"{len(lost)} of {len(s)} {args.source} state(s) map to non-finite values (first: row "
-                      f"{lost[0]} of --in): they lie far outside the data the model was trained on; "
-                      "--outliers report or drop marks them")
-    meta = {"source": args.source, "target": args.target, "member": trained.members[index].name,
-            "step": trained.step, "input": str(args.inp)}
-    extra, dropped = {}, 0
-    if reference is not None:
-      out, extra, dropped, meta["outliers"] = _score_outliers(args, trained, index, s, out, reference,
-                                                              calibration, q, factor)
-    names = trained.state_names.get(args.target, [])
     with open(tmp, "wb") as f:
       np.savez(f, s=out, state_names=np.asarray(names, dtype=str), meta=np.asarray(json.dumps(meta)), **extra)
   _report(args, len(s), dropped, extra)

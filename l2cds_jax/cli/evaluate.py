@@ -22,9 +22,10 @@ def add_cli(subparsers):
 def run(args):
   trained = args_lib.open_run(args, ".json")
   tests = dataset.load_named(dataset.parse_named_files(args.test, "--test"), trained.spec.dims, "--test",
-                             what="test data", states=True)
+                             what="test data", states=True, names=trained.state_names)
   refs = dataset.parse_named_files(args.reference, "--reference")
-  references = (dataset.load_named(refs, trained.spec.dims, "--reference", require_all=False, states=True)
+  references = (dataset.load_named(refs, trained.spec.dims, "--reference", require_all=False, states=True,
+                                   names=trained.state_names)
                 if refs else None)
   with paths.atomic_path(args.out, force=args.force) as tmp:
     result = evaluate_lib.evaluate(trained, tests, n=args.n, references=references)

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 
-from l2cds_jax import dataset, paths, resources, rundir
+from l2cds_jax import dataset, errors, paths, resources, rundir
 from l2cds_jax import export as export_lib
 from l2cds_jax.cli import args as args_lib
 from l2cds_jax.errors import UserError
@@ -29,7 +29,7 @@ def run(args):
   if not files:
     raise UserError("--data: give at least one NAME=FILE.npz")
   states = dataset.load_named(files, trained.spec.dims, "--data", require_all=False, min_rows=1,
-                              states=True, bare=True)
+                              states=True, bare=True, names=trained.state_names)
   start, index = (args.start or next(iter(files))), 0
   if ":" in start:
     start, idx = start.split(":", 1)
@@ -44,15 +44,17 @@ def run(args):
   member = rundir.member_index(trained, args.member, "--member")
   n_states = sum(len(s) for s in states.values())
   resources.check(export_lib.memory_bytes(trained.spec, n_states, args.steps) + sum(s.nbytes for s in states.values()),
-                  f"export --steps {args.steps}", "ask for fewer --steps")
+                  f"export of {n_states} state(s) and --steps {args.steps}", "ask for fewer --steps or states")
+  # The work before the output's temporary exists: a kill leaves nothing behind, and a signal
+  # stops it within moments (errors.interruptible).
+  out = errors.interruptible(export_lib.export, trained, states, args.steps, start, index, member=member)
+  bad = sorted(k for k, v in out.items() if not np.isfinite(v).all())
+  if bad:
+    raise UserError(f"export: {', '.join(bad)} hold non-finite values (the --data states, or the "
+                    "latent rollout from them, lie far outside what the model was trained on); nothing written")
+  meta = {"member": trained.members[member].name, "step": trained.step, "start": start,
+          "start_index": index, "steps": args.steps, "systems": list(trained.spec.systems)}
   with paths.atomic_path(args.out, force=args.force) as tmp:
-    out = export_lib.export(trained, states, args.steps, start, index, member=member)
-    bad = sorted(k for k, v in out.items() if not np.isfinite(v).all())
-    if bad:
-      raise UserError(f"export: {', '.join(bad)} hold non-finite values (the --data states, or the "
-                      "latent rollout from them, lie far outside what the model was trained on); nothing written")
-    meta = {"member": trained.members[member].name, "step": trained.step, "start": start,
-            "start_index": index, "steps": args.steps, "systems": list(trained.spec.systems)}
     with open(tmp, "wb") as f:
       np.savez(f, **out, meta=np.asarray(json.dumps(meta)))
   print(f"wrote {', '.join(sorted(out))} to {args.out}")

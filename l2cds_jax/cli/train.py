@@ -42,7 +42,9 @@ def run(args, extra):
     raise UserError("--config is required (unless --resume)")
   config = config_lib.validate(config_lib.apply_overrides(config, extra))
   files = dataset.parse_named_files(args.data, "--data")
-  datasets = dataset.load_named(files, {n: config.state_dims[n] for n in config.systems}, "--data")
+  # Resumed, the data must name their columns as the run's do (model.json).
+  names = rundir.state_names(args.workdir) if args.resume else None
+  datasets = dataset.load_named(files, {n: config.state_dims[n] for n in config.systems}, "--data", names=names)
   state = train_lib.train(config, args.workdir, datasets, force=args.force, resume=args.resume,
                 progress=not args.no_progress)
   step = int(np.asarray(sharding.to_host(state.step))[0])  # a collective: every process gathers
