@@ -35,7 +35,7 @@ def memory_bytes(spec, source, target, n_states, scored=False):
   `scored` (outlier scores), the codes of every state (float32 and the scores' float64 copy),
   their nearest neighbours' indices and distances and the scores."""
   widest = max(*spec.hidden, spec.latent_dim, spec.dim(source), spec.dim(target))
-  block = 4 * model_lib.BLOCK * 2 * (len(spec.hidden) + 1) * widest
+  block = 4 * min(model_lib.BLOCK, n_states) * 2 * (len(spec.hidden) + 1) * widest
   per_state = 4 * spec.dim(target)
   if scored:
     per_state += 12 * spec.latent_dim + 8 * 4

@@ -143,6 +143,7 @@ def interruptible(fn, *args, **kwargs):
     except BaseException as e:  # handed to the waiting thread
       result["error"] = e
   worker = threading.Thread(target=work, name="l2cds-computation", daemon=True)
+  _workers.append(worker)
   worker.start()
   deadline = None
   while worker.is_alive():
@@ -151,6 +152,25 @@ def interruptible(fn, *args, **kwargs):
       deadline = time.monotonic() + GRACE_S
     if deadline is not None and time.monotonic() > deadline and worker.is_alive():
       raise_if_signalled()
+  _workers.remove(worker)
   if "error" in result:
     raise result["error"]
   return result["value"]
+
+
+_workers = []  # interruptible()'s computations, while they run (or were left running)
+
+
+def end_if_abandoned(code):
+  """Ends the process at once with `code` (stdout and stderr flushed) when a computation that
+  interruptible() left is still running: every `finally` has run by now, and the interpreter's
+  own shutdown would meet that thread inside XLA and abort the process."""
+  import sys
+  if not any(w.is_alive() for w in _workers):
+    return
+  for stream in (sys.stdout, sys.stderr):
+    try:
+      stream.flush()
+    except (OSError, ValueError):
+      pass
+  os._exit(code)

@@ -29,7 +29,8 @@ def memory_bytes(spec, n_states, steps):
   peak by a slow test (tests/test_robustness.py), at many steps and at many states."""
   rollouts = len(spec.systems) if spec.tempo else 1
   per_step = 4 * (spec.latent_dim * rollouts + sum(spec.state_dims))
-  block = 4 * DECODE_BLOCK * (len(spec.hidden) + 2) * max(*spec.hidden, *spec.state_dims, spec.latent_dim)
+  rows = min(DECODE_BLOCK, max(steps + 1, n_states))
+  block = 4 * rows * (len(spec.hidden) + 2) * max(*spec.hidden, *spec.state_dims, spec.latent_dim)
   return (steps + 1) * per_step + 4 * n_states * spec.latent_dim + block
 
 

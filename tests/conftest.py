@@ -21,6 +21,9 @@ from l2cds_jax import cli, paths
 jax.config.update("jax_compilation_cache_dir",
                   os.environ.get("JAX_COMPILATION_CACHE_DIR", str(paths.REPO_DIR / ".jax_cache")))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+# The backend starts here, so that the CLI's check of the environment (sharding.check_backend,
+# which forks a child to start one) never forks the test process.
+jax.devices()
 
 
 # Fixtures of the CLI tests (test_cli_core, test_robustness). Plain helpers, which the sharding

@@ -745,3 +745,446 @@ def test_a_looping_symlink_as_data_is_named(files, tmp_path, refused):
   loop.symlink_to(loop)
   refused(["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress", "--data",
            f"wedges_a={loop}", "--data", f"wedges_b={files['wedges_b'][0]}", *TINY], "looping symbolic link")
+
+
+# ---------------------------------------------------------------------------------------------
+# Nothing hangs, nothing lies, fourth round (issue 46): full disks, stale temporaries, names that
+# do not match, races on --out, signals in long calls, integer flags, the environment
+
+
+def _cli(args, env=None, timeout=300, **kw):
+  """`l2cds ARGS` in a fresh process (this repository's package): the CompletedProcess."""
+  return subprocess.run([sys.executable, "-m", "l2cds_jax.cli", *map(str, args)], capture_output=True,
+                        text=True, cwd=paths.REPO_DIR, env=env or dict(os.environ), timeout=timeout, **kw)
+
+
+def _one_line(err, *needles):
+  lines = err.strip().splitlines()
+  assert len(lines) == 1 and "Traceback" not in err, err
+  for n in needles:
+    assert n in lines[0], lines[0]
+
+
+def _hidden(directory):
+  return sorted(p.name for p in pathlib.Path(directory).iterdir() if p.name.startswith("."))
+
+
+def _full_disk(*_, **__):
+  raise OSError(28, "No space left on device")
+
+
+def test_a_full_disk_in_train_is_one_line_and_resumable(files, tmp_path, run_cli, refused, monkeypatch):
+  """Class 1: ENOSPC where train writes its log ends in one line naming the file, exit 2, the
+  lock released, and --resume goes on once there is room (the tmpfs itself: a slow test)."""
+  work = tmp_path / "w"
+
+  def append_text(path, text):
+    raise paths.cannot_write(path, OSError(28, "No space left on device"))
+  monkeypatch.setattr(paths, "append_text", append_text)
+  refused(["train", "--config", "wedges", "--workdir", work, "--no-progress", *data_args(files), *TINY],
+          "metrics.jsonl", "No space left", "--resume continues")
+  assert not (work / paths.LOCK).exists()
+  monkeypatch.undo()
+  rc, out, err = run_cli(["train", "--workdir", work, "--resume", "--no-progress", *data_args(files)])
+  assert rc == 0 and "to step 10" in out and "starts over from step 0" in err, err
+
+
+def test_every_write_of_train_meets_a_full_disk_in_one_line(tmp_path, monkeypatch):
+  """Class 1, the other writers: TensorBoard's curves (written here, no thread to die and no
+  queue to block), a checkpoint the disk has no room for (refused before orbax starts), the
+  lock's holder line (only a refusal's message reads it: no error)."""
+  import shutil as shutil_lib
+  from l2cds_jax import curves, rundir
+  board = curves.Curves(tmp_path)
+
+  class Full:
+    def write(self, data):
+      _full_disk()
+  board._file = Full()
+  with pytest.raises(paths.WriteError, match="events.out.tfevents.*No space left"):
+    board.write(5, {"run": {"loss": 1.0}})
+  usage = shutil_lib.disk_usage(tmp_path)
+  monkeypatch.setattr(rundir.shutil, "disk_usage", lambda p: usage._replace(free=10_000))
+  with pytest.raises(UserError, match="no room for checkpoint step 5 .*KiB free.*--resume"):
+    rundir._check_room(tmp_path / "checkpoints", {"a": np.zeros(10_000, np.float32)}, 5)
+  real_write = os.write
+  monkeypatch.setattr(os, "write", lambda fd, data: _full_disk() if data.startswith(b"process ") else real_write(fd, data))
+  with paths.locked(tmp_path / "run", "l2cds train"):
+    assert (tmp_path / "run" / paths.LOCK).read_text() == ""
+  assert not (tmp_path / "run" / paths.LOCK).exists()
+
+
+def test_a_run_stopped_before_its_first_checkpoint_resumes_from_step_0(files, trained, tmp_path, run_cli, refused):
+  """Class 2: killed after config.json, or after model.json too, before any checkpoint: --resume
+  checks it is the same run and starts it over; with nothing of a run there, it is refused."""
+  for name, keep in (("both", ("config.json", "model.json", "metrics.jsonl")), ("config", ("config.json",))):
+    run = tmp_path / name
+    run.mkdir()
+    for f in keep:
+      shutil.copy(trained / f, run / f)
+    (run / "checkpoints").mkdir()
+    rc, out, err = run_cli(["train", "--workdir", run, "--resume", "--no-progress", *data_args(files)])
+    assert rc == 0 and "to step 10" in out and "starts over from step 0" in err, (name, err)
+    assert [json.loads(l)["step"] for l in (run / "metrics.jsonl").read_text().splitlines()] == [5, 10]
+  other = tmp_path / "other"  # an earlier version's kill: model.json alone
+  other.mkdir()
+  shutil.copy(trained / "model.json", other / "model.json")
+  refused(["train", "--workdir", other, "--resume", "--no-progress", *data_args(files)], "config.json",
+          "give --config")
+  refused(["train", "--workdir", other, "--resume", "--no-progress", *data_args(files), "--config", "wedges",
+           *TINY, "--config.model.latent_dim=3"], "another model")
+  shutil.copy(trained / "config.json", other / "config.json")
+  refused(["train", "--workdir", other, "--resume", "--no-progress", *data_args(files),
+           "--config", "wedges", *TINY, "--config.model.latent_dim=3"], "config differs")
+  refused(["train", "--workdir", tmp_path / "empty", "--resume", "--no-progress", *data_args(files),
+           "--config", "wedges", *TINY], "no run to resume")
+
+
+def test_temporaries_a_kill_left_block_nothing(files, trained, tmp_path, run_cli, capsys):
+  """Class 3: atomic_path's temporaries (this version's names and earlier ones) and the write
+  probe's, left by kill -9, are ours: --force, --resume, a fresh train and the pipeline remove
+  them; a user's hidden files are not taken for them."""
+  ours = [".config.json.abc1_xyz.json", ".model.json.k2j3h4g5.l2cds-tmp.json", ".write-check.a1b2c3d4",
+          ".a1b2c3d4.l2cds-tmp.npz"]
+  theirs = [".notes.txt.abc123", ".eval.json.bak", ".config.json.json", "notes.json", ".model.json.abcdefgh.npz"]
+  assert all(paths.is_temporary(n) for n in ours) and not any(paths.is_temporary(n) for n in theirs)
+  for flag in ("--force", "--resume"):
+    run = _copy(trained, tmp_path, f"run_{flag}")
+    for n in ours:
+      (run / n).write_text("half")
+    if flag == "--resume":
+      (run / "checkpoints" / "checksums" / ".5.json.qwertyui.l2cds-tmp.json").write_text("half")
+      (run / "checkpoints" / "10.orbax-checkpoint-tmp").mkdir()
+    argv = ["train", "--workdir", run, "--no-progress", *data_args(files), flag]
+    rc, out, err = run_cli(argv if flag == "--resume" else [*argv, "--config", "wedges", *TINY])
+    assert rc == 0, (flag, err)
+    assert _hidden(run) == [], (flag, _hidden(run))
+    assert not [p for p in (run / "checkpoints").rglob("*") if "tmp" in p.name], flag
+  fresh = tmp_path / "fresh"  # nothing but temporaries: no --force needed
+  fresh.mkdir()
+  for n in ours:
+    (fresh / n).write_text("half")
+  from l2cds_jax import rundir
+  assert [p.name for p in rundir.prepare(fresh, False, False)[1]] == sorted(ours)
+  # The pipeline: a temporary at the top of its workdir, and one in its model directory.
+  work = tmp_path / "pipe"
+  (work / "model").mkdir(parents=True)
+  (work / "pipeline.json").write_text("{}")
+  (work / stage_cache.MANIFEST).write_text("model\npipeline.json\n")
+  (work / ".summary.txt.zxcvbnm1.l2cds-tmp.txt").write_text("half")
+  (work / "model" / ".config.json.abc1_xyz.json").write_text("half")
+  assert {p.name for p in stage_cache.claim(work, force=True)} >= {".summary.txt.zxcvbnm1.l2cds-tmp.txt", "model"}
+  assert [p.name for p in rundir.prepare(work / "model", True, False)[1]] == [".config.json.abc1_xyz.json"]
+
+
+@pytest.mark.parametrize("verb", ["evaluate", "correspond", "export", "collect"])
+def test_a_file_that_appears_at_out_meanwhile_is_kept(files, trained, tmp_path, run_cli, refused, monkeypatch, verb):
+  """Class 4: --out is free at the start, and the user writes a file there while the verb runs:
+  it is kept (exit 2, one line), unless --force; a file system without hard links is checked too."""
+  from l2cds_jax import collect, correspond, evaluate, export
+  out = tmp_path / ("e.json" if verb == "evaluate" else "o.npz")
+  argv = {"evaluate": ["evaluate", "--workdir", trained, *evaluate_args(files)],
+          "correspond": ["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b",
+                         "--in", files["wedges_a"][1]],
+          "export": ["export", "--workdir", trained, "--data", f"wedges_a={files['wedges_a'][1]}", "--steps", 3],
+          "collect": ["collect", "--system", "wedges_a", "--episodes", 2, "--horizon", 5]}[verb] + ["--out", out]
+  module, name = {"evaluate": (evaluate, "evaluate"), "correspond": (correspond, "correspond"),
+                  "export": (export, "export"), "collect": (collect, "collect")}[verb]
+  real = getattr(module, name)
+
+  def meanwhile(*args, **kwargs):
+    result = real(*args, **kwargs)
+    out.write_text("the user's")
+    return result
+  monkeypatch.setattr(module, name, meanwhile)
+  line = refused(argv, str(out), "--force")
+  assert "appeared while this ran" in line or "exists" in line  # at the rename, or when the write begins
+  assert out.read_text() == "the user's" and _hidden(tmp_path) == []
+  if verb != "correspond":
+    return
+  monkeypatch.setattr(module, name, real)
+  real_savez = np.savez
+  monkeypatch.setattr(np, "savez", lambda f, **arrays: out.write_text("the user's") or np.save(f, 0))
+  out.unlink()
+  refused(argv, str(out), "appeared while this ran")  # between the temporary's start and the rename
+  assert out.read_text() == "the user's"
+  out.unlink()
+  real_link = os.link
+
+  def no_links(*_):
+    raise OSError(1, "Operation not permitted")
+  monkeypatch.setattr(os, "link", no_links)
+  refused(argv, "appeared while this ran")  # no hard links here: checked a moment before the rename
+  assert out.read_text() == "the user's"
+  monkeypatch.setattr(os, "link", real_link)
+  monkeypatch.setattr(np, "savez", real_savez)
+  rc, _, err = run_cli([*argv, "--force"])
+  assert rc == 0 and out.read_text(errors="replace") != "the user's", err
+
+
+def test_state_names_must_be_the_runs(files, trained, tmp_path, run_cli, refused):
+  """Class 5: a file whose columns are named otherwise than the run's (reversed and renamed,
+  or other names) is refused by every verb that reads states for a run; a bare file of `s`
+  is still taken."""
+  test_a = files["wedges_a"][1]
+  with np.load(test_a) as z:
+    s = z["s"]
+  rev = _variant(test_a, tmp_path / "rev.npz", s=s[:, ::-1].copy(), s_next=s[:, ::-1].copy(),
+                 state_names=np.asarray(["y", "x"]))
+  pq = _variant(test_a, tmp_path / "pq.npz", state_names=np.asarray(["p", "q"]))
+  np.savez(tmp_path / "bare.npz", s=s)
+  np.savez(tmp_path / "bare_pq.npz", s=s, state_names=np.asarray(["p", "q"]))
+  for bad, got in ((rev, "(y, x)"), (pq, "(p, q)")):
+    for argv in (["evaluate", "--workdir", trained, "--test", f"wedges_a={bad}", "--test",
+                  f"wedges_b={files['wedges_b'][1]}", "--out", tmp_path / "e.json"],
+                 ["evaluate", "--workdir", trained, *evaluate_args(files), "--reference", f"wedges_a={bad}",
+                  "--out", tmp_path / "e.json"],
+                 ["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b", "--in", bad,
+                  "--out", tmp_path / "c.npz"],
+                 ["export", "--workdir", trained, "--data", f"wedges_a={bad}", "--steps", 2, "--out", tmp_path / "x.npz"]):
+      refused(argv, str(bad), got, "(x, y)")
+  refused(["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b", "--in",
+           tmp_path / "bare_pq.npz", "--out", tmp_path / "c.npz"], "bare_pq.npz", "(p, q)")
+  # correspond's own output names the target's columns: fed back as the source, it is refused
+  rc, _, err = run_cli(["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b",
+                        "--in", tmp_path / "bare.npz", "--out", tmp_path / "mapped.npz"])
+  assert rc == 0, err
+  with np.load(tmp_path / "mapped.npz") as z:
+    assert list(z["state_names"]) == ["x", "y"]  # both wedges name theirs (x, y): taken back as wedges_b's
+  rc, _, err = run_cli(["correspond", "--workdir", trained, "--source", "wedges_b", "--target", "wedges_a",
+                        "--in", tmp_path / "mapped.npz", "--out", tmp_path / "back.npz"])
+  assert rc == 0, err
+  assert not (tmp_path / "e.json").exists() and not (tmp_path / "c.npz").exists()
+  # train --resume: the same transitions, their columns renamed
+  run = _copy(trained, tmp_path)
+  renamed = _variant(files["wedges_a"][0], tmp_path / "renamed.npz", state_names=np.asarray(["p", "q"]))
+  refused(["train", "--workdir", run, "--resume", "--no-progress", "--data", f"wedges_a={renamed}",
+           "--data", f"wedges_b={files['wedges_b'][0]}"], "renamed.npz", "(p, q)", "(x, y)")
+
+
+def test_reused_stage_outputs_are_checked(files, tmp_path, capsys):
+  """Class 6 (the pipeline's reuse, its parts): a dataset of another system, seed or size in the
+  place of one is collected again, one as the experiment collects it is reused; a stage's
+  output that parses but is not what it wrote is redone (Plan, in
+  test_a_stage_is_done_only_when_all_its_outputs_are; end to end in a slow test)."""
+  from l2cds_jax import protocol, systems
+  plan = protocol.Protocol(episodes=20, horizon=10, burn_in=0, seed=0)
+  system = systems.get("wedges_a")
+  data = tmp_path / "wedges_a_train.npz"
+  shutil.copy(files["wedges_b"][0], data)
+  assert stage_cache.reusable_data(data, system, plan) is None
+  shutil.copy(files["wedges_a"][0], data)  # core_helpers' data: no protocol meta, 20 x 10
+  assert stage_cache.reusable_data(data, system, plan) is not None
+  assert stage_cache.reusable_data(data, system, protocol.Protocol(episodes=21, horizon=10)) is None
+  with np.load(data) as z:
+    meta = json.loads(str(z["meta"]))
+  _variant(data, data, meta=np.asarray(json.dumps({**meta, "seed": 7})))
+  assert stage_cache.reusable_data(data, system, plan) is None
+  log = capsys.readouterr().out
+  assert "holds system 'wedges_b'" in log and "meta seed 7, not 0" in log
+
+
+def test_a_looping_link_as_out_or_workdir_is_one_line(files, trained, tmp_path, refused, capsys):
+  """Class 7: a link that loops, as --out or on the way to it, for every verb that writes."""
+  for name in ("loop.json", "loop.npz", "loop.mp4", "dir"):
+    (tmp_path / name).symlink_to(tmp_path / name)
+  for force in ([], ["--force"]):
+    for argv in (["evaluate", "--workdir", trained, *evaluate_args(files), "--out", tmp_path / "loop.json"],
+                 ["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b",
+                  "--in", files["wedges_a"][1], "--out", tmp_path / "loop.npz"],
+                 ["export", "--workdir", trained, "--data", f"wedges_a={files['wedges_a'][1]}", "--steps", 2,
+                  "--out", tmp_path / "dir" / "x.npz"],
+                 ["collect", "--system", "wedges_a", "--episodes", 2, "--out", tmp_path / "loop.npz"],
+                 ["policy", "evaluate", "--system", "walker2d", "--mp4", tmp_path / "loop.mp4"],
+                 ["train", "--config", "wedges", "--workdir", tmp_path / "dir", *data_args(files), *TINY]):
+      refused([*argv, *force], "symbolic link that loops")
+  _pipeline_refused(capsys, ["wedges", "--workdir", tmp_path / "dir" / "w", "--scale", "smoke"], "loops")
+
+
+def test_a_long_computation_stops_at_a_signal(monkeypatch):
+  """Class 8, the mechanism (errors.interruptible): a computation that blocks outside Python is
+  left at once when a signal raises, and after GRACE_S when one is held (a chunk that ends in
+  time is kept); the process then ends at once with the signal's code, not at the shutdown
+  that would meet the computation in XLA."""
+  import threading
+  import time
+  release = threading.Event()
+  monkeypatch.setattr(errors, "GRACE_S", 0.3)
+  threading.Timer(0.2, os.kill, (os.getpid(), signal.SIGTERM)).start()
+  start = time.monotonic()
+  with pytest.raises(errors.Interrupted):
+    with errors.sigterm_raises():
+      errors.interruptible(release.wait, 30)
+  assert time.monotonic() - start < 2
+  threading.Timer(0.2, os.kill, (os.getpid(), signal.SIGTERM)).start()
+  start = time.monotonic()
+  with pytest.raises(errors.Interrupted):
+    with errors.deferred_signals():
+      errors.interruptible(release.wait, 30)  # held: left after the grace
+      raise AssertionError("not stopped")
+  assert 0.45 < time.monotonic() - start < 3
+  threading.Timer(0.2, os.kill, (os.getpid(), signal.SIGTERM)).start()
+  with pytest.raises(errors.Interrupted):
+    with errors.deferred_signals():
+      assert errors.interruptible(time.sleep, 0.3) is None  # ends within the grace: kept
+      errors.raise_if_signalled()
+  exits = []
+  monkeypatch.setattr(os, "_exit", exits.append)
+  errors.end_if_abandoned(143)
+  assert exits == [143]  # the first wait is still running
+  release.set()
+  time.sleep(0.2)
+  errors.end_if_abandoned(143)
+  assert exits == [143]
+
+
+def test_export_and_correspond_write_nothing_while_they_compute(files, trained, tmp_path, run_cli, monkeypatch):
+  """Class 8, the files: the long work runs before the output's temporary exists, so a kill -9
+  then leaves nothing (and a Ctrl-C in it leaves nothing either)."""
+  from l2cds_jax import correspond, export
+  for module, name, argv in (
+      (export, "export", ["export", "--workdir", trained, "--data", f"wedges_a={files['wedges_a'][1]}", "--steps", 2]),
+      (correspond, "correspond", ["correspond", "--workdir", trained, "--source", "wedges_a", "--target",
+                                  "wedges_b", "--in", files["wedges_a"][1]])):
+    seen = []
+
+    def computing(*_, **__):
+      seen.append(_hidden(tmp_path))
+      raise KeyboardInterrupt
+    monkeypatch.setattr(module, name, computing)
+    rc, _, err = run_cli([*argv, "--out", tmp_path / "o.npz"])
+    assert rc == 130 and seen == [[]] and list(tmp_path.iterdir()) == [], err
+
+
+@pytest.mark.parametrize("argv, flag, bound", [
+    (["collect", "--system", "wedges_a", "--push-every", 2 ** 31], "--push-every", "at most 2^31 - 1"),
+    (["collect", "--system", "wedges_a", "--seed", 2 ** 64], "--seed", "at most 2^32 - 1"),
+    (["collect", "--system", "wedges_a", "--episodes", 10 ** 12], "--episodes", "at most 2^31 - 1"),
+    (["collect", "--system", "wedges_a", "--burn-in", -1], "--burn-in", "at least 0"),
+    (["collect", "--system", "wedges_a", "--chunk", "1e3"], "--chunk", "expected an integer"),
+    (["collect", "--system", "wedges_a", "--horizon", "9" * 5000], "--horizon", "expected an integer"),
+    (["policy", "evaluate", "--system", "walker2d", "--seed", "99999999999999999999"], "--seed", "2^32 - 1"),
+    (["policy", "evaluate", "--system", "walker2d", "--steps", 10 ** 12], "--steps", "at most 2^31 - 1"),
+    (["policy", "evaluate", "--system", "walker2d", "--steps", 80], "--steps", "at least 81"),
+    (["policy", "evaluate", "--system", "walker2d", "--push-every", 2 ** 40], "--push-every", "at most"),
+    (["export", "--workdir", "w", "--data", "a=b", "--steps", 2 ** 31], "--steps", "at most 2^31 - 1"),
+    (["evaluate", "--workdir", "w", "--n", 2 ** 63], "--n", "at most"),
+    (["collect", "--system", "wedges_a", "--num-processes", 2 ** 40], "--num-processes", "at most"),
+])
+def test_integer_flags_name_their_range(tmp_path, refused, argv, flag, bound):
+  """Class 9: every integer flag is parsed in one place (cli/args.integer), within what JAX's
+  32-bit counts and seeds hold."""
+  line = refused([*argv, "--out", tmp_path / "o.npz"] if "--out" not in argv and argv[0] != "policy" else argv,
+                 flag, bound)
+  assert "Traceback" not in line and list(tmp_path.iterdir()) == []
+
+
+def test_memory_guards_of_correspond_and_export(files, trained, tmp_path, refused, monkeypatch):
+  """Class 10: correspond has a memory guard and export's counts the given states (both now map
+  a block of rows at a time, which model.in_blocks does exactly)."""
+  import jax
+  from l2cds_jax import correspond, model, resources, rundir
+  x = np.arange(46, dtype=np.float32).reshape(23, 2)
+  double = jax.jit(lambda v: v * 2)
+  np.testing.assert_array_equal(model.in_blocks(double, x, block=5), 2 * x)
+  assert model.in_blocks(double, x[:0], block=5).shape == (0, 2)
+  spec = rundir.load_run(trained).spec  # the issue's 60 million states: well under a GiB, blockwise
+  assert correspond.memory_bytes(spec, "wedges_a", "wedges_b", 60_000_000) < 2 ** 30
+  monkeypatch.setattr(resources, "physical_bytes", lambda: 16 << 10)  # a 16 KiB machine
+  refused(["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b", "--in",
+           files["wedges_a"][1], "--out", tmp_path / "c.npz"], "correspond of 50 state(s)", "GiB")
+  refused(["export", "--workdir", trained, "--data", f"wedges_a={files['wedges_a'][1]}", "--steps", 2,
+           "--out", tmp_path / "x.npz"], "export of 50 state(s)", "GiB")
+  assert list(tmp_path.iterdir()) == []
+
+
+def test_policy_evaluate_writes_strict_json_and_checks_its_outputs_first(tmp_path, refused):
+  """Class 11: every episode fallen gives null figures with the reason, never NaN; an output of
+  an unknown format, or a request too large, is refused before any rollout or JSON is written."""
+  from l2cds_jax import systems
+  from l2cds_jax.policies import walk_eval
+  system = systems.get("walker2d")
+  e, t = 3, 90
+  fallen = np.ones((e, t + 1), bool)
+  m = walk_eval.metrics(system, np.zeros((e, t + 1, system.nq)), np.zeros((e, t + 1, system.nv)), fallen,
+                        np.zeros((e, t, system.action_dim)), 0.5)
+  json.dumps(m, allow_nan=False)
+  assert m["mean_speed"] is None and m["offset_mean_abs"] is None and "3 episode(s) fell" in m["undefined"]["mean_speed"]
+  base = ["policy", "evaluate", "--system", "walker2d", "--policy", "reference", "--json", tmp_path / "r.json"]
+  refused([*base, "--mp4", tmp_path / "vid"], "--mp4", "must end in .mp4 or .gif")
+  refused([*base, "--png", tmp_path / "strip.jpg"], "--png", ".png")
+  refused([*base, "--episodes", 64, "--steps", 2 * 10 ** 9], "GiB", "--steps")
+  assert list(tmp_path.iterdir()) == []
+
+
+def test_the_environment_is_checked_before_the_backend_starts(monkeypatch):
+  """Class 12: XLA_FLAGS that XLA refuses (an unknown flag, a value of the wrong type, a file
+  that is not there) and JAX_PLATFORMS naming what this machine lacks are one line naming them
+  (a forked child starts the backend first); a lone SLURM_JOB_ID, or a one-process MPI job, is a
+  single process that joins nothing. (The CLI with each: a slow test.)"""
+  from l2cds_jax import sharding
+  script = ("import os, sys, jax\n"
+            "from l2cds_jax import sharding\n"
+            "for flags in sys.argv[1:]:\n"
+            "  os.environ['XLA_FLAGS'] = flags\n"
+            "  print(sharding._probe_backend())\n"
+            "os.environ['JAX_PLATFORMS'] = 'cuda'\n"
+            "jax.config.update('jax_platforms', 'cuda')  # as jax reads JAX_PLATFORMS at its import\n"
+            "sharding.check_backend()\n")
+  done = subprocess.run([sys.executable, "-c", script, "--no_such_flag", "--xla_backend_optimization_level=abc",
+                         "--xla_cpu_enable_fast_math=maybe", "nofile", "--xla_backend_optimization_level=1"],
+                        capture_output=True, text=True, cwd=paths.REPO_DIR, timeout=120)
+  lines = done.stdout.splitlines()
+  assert len(lines) == 5, done.stderr
+  assert "Unknown flag in XLA_FLAGS: --no_such_flag" in lines[0]
+  assert "--xla_backend_optimization_level=abc: not a valid int32 value" in lines[1]
+  assert "--xla_cpu_enable_fast_math=maybe: not a valid bool value" in lines[2]
+  assert "XLA_FLAGS='nofile'" in lines[3] and lines[4] == "None"
+  assert "JAX_PLATFORMS='cuda'" in done.stderr and "set JAX_PLATFORMS=cpu" in done.stderr, done.stderr
+  for name in ("SLURM_JOB_ID", "SLURM_STEP_NODELIST", "SLURM_NTASKS", "SLURM_PROCID", "SLURM_LOCALID",
+               "OMPI_COMM_WORLD_SIZE", "OMPI_MCA_orte_hnp_uri", "JAX_COORDINATOR_ADDRESS"):
+    monkeypatch.delenv(name, raising=False)
+  monkeypatch.setenv("SLURM_JOB_ID", "123")
+  assert not sharding._cluster_run()
+  for k, v in (("SLURM_STEP_NODELIST", "node1"), ("SLURM_NTASKS", "1"), ("SLURM_PROCID", "0"), ("SLURM_LOCALID", "0")):
+    monkeypatch.setenv(k, v)
+  assert not sharding._cluster_run()  # a whole SLURM job, of one task
+  monkeypatch.setenv("SLURM_NTASKS", "2")
+  assert sharding._cluster_run()
+  monkeypatch.delenv("SLURM_JOB_ID")
+  monkeypatch.setenv("OMPI_COMM_WORLD_SIZE", "1")
+  assert not sharding._cluster_run()
+
+
+def test_a_closed_stdout_ends_a_verb_quietly(files, tmp_path, capsys, monkeypatch):
+  """Class 13: `l2cds ... | head` whose reader has gone: no BrokenPipeError traceback, exit
+  141 (SIGPIPE's code) after the output file is whole; --help too."""
+  from l2cds_jax import cli
+
+  def closed_pipe():
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    return os.fdopen(write_end, "w")
+  monkeypatch.setattr(sys, "stdout", closed_pipe())
+  out = tmp_path / "a.npz"
+  rc = cli.main(["collect", "--system", "wedges_a", "--episodes", "2", "--horizon", "5", "--out", str(out)])
+  monkeypatch.setattr(sys, "stdout", closed_pipe())
+  with pytest.raises(SystemExit) as e:
+    cli.main(["collect", "--help"])
+  monkeypatch.undo()
+  err = capsys.readouterr().err
+  assert rc == 141 and e.value.code == 0 and err == "", err
+  assert dataset.load(out).s.shape == (10, 2)
+
+
+def test_collect_memory_and_an_unresolvable_coordinator(tmp_path, refused, run_cli, monkeypatch):
+  """Class 14: the unrecorded burn-in costs time, not memory (no refusal); a coordinator host
+  that does not resolve is refused at once, naming it."""
+  from l2cds_jax import collect
+  monkeypatch.setattr(collect, "collect", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))
+  rc, _, err = run_cli(["collect", "--system", "wedges_a", "--episodes", 2, "--horizon", 5,
+                        "--burn-in", 10 ** 9, "--out", tmp_path / "a.npz"])
+  assert rc == 130 and "GiB" not in err, err
+  refused(["collect", "--system", "wedges_a", "--episodes", 2, "--out", tmp_path / "a.npz", "--coordinator",
+           "no-such-host.invalid:1234", "--num-processes", 2, "--process-id", 1], "no-such-host.invalid",
+          "does not resolve")

@@ -79,6 +79,7 @@ def run_reporting(label, fn, interrupted="interrupted"):
     return 2
   except KeyboardInterrupt as e:
     sys.stderr.write(f"{label}: {interrupted}\n")
+    errors.end_if_abandoned(errors.exit_code(e))  # a computation left running in XLA
     return errors.exit_code(e)
   except MemoryError:
     sys.stderr.write(f"{label}: error: out of memory; ask for less (fewer steps, "

@@ -54,8 +54,9 @@ def integer(low, high=INT32_MAX, why=JAX_BITS):
   def parse(text):
     try:
       value = int(text)
-    except ValueError:
-      raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    except ValueError:  # a long one: Python refuses over 4300 digits
+      shown = text if len(text) <= 24 else f"{text[:20]}... ({len(text)} characters)"
+      raise argparse.ArgumentTypeError(f"expected an integer, got {shown!r}") from None
     digits = str(value)
     shown = digits if len(digits) <= 24 else f"{digits[:20]}... ({len(digits)} digits)"
     if value < low:
