@@ -36,13 +36,15 @@ def run(args, extra):
   if args.config:
     config = config_lib.from_file(args.config)
   elif args.resume:
-    stored = rundir.read_json(pathlib.Path(args.workdir) / "config.json", "the run's config to resume with")
+    stored = rundir.read_json(pathlib.Path(args.workdir) / "config.json", "the run's config to resume with; or give --config")
     config = config_lib.to_configdict(run_config.from_json(json.dumps(stored)))
   else:
     raise UserError("--config is required (unless --resume)")
   config = config_lib.validate(config_lib.apply_overrides(config, extra))
   files = dataset.parse_named_files(args.data, "--data")
-  datasets = dataset.load_named(files, {n: config.state_dims[n] for n in config.systems}, "--data")
+  # Resumed, the data must name their columns as the run's do (model.json).
+  names = rundir.state_names(args.workdir) if args.resume else None
+  datasets = dataset.load_named(files, {n: config.state_dims[n] for n in config.systems}, "--data", names=names)
   state = train_lib.train(config, args.workdir, datasets, force=args.force, resume=args.resume,
                 progress=not args.no_progress)
   step = int(np.asarray(sharding.to_host(state.step))[0])  # a collective: every process gathers
