@@ -70,7 +70,7 @@ train-walker-pendulum: $(STAMP)
 train-walker-pendulum-tempo: $(STAMP)
 	$(PY) experiments/recipe_search.py --collect --data $(or $(WORKDIR),runs/tempo)/data \
 	  --out $(or $(WORKDIR),runs/tempo) --split test --table-out experiments/results/tempo.md \
-	  tempo16_plain tempo16 tempo25_plain tempo25
+	  $(if $(SEEDS),--seeds $(SEEDS),) tempo16_plain tempo16 tempo25_plain tempo25
 
 # Matching that tolerates outliers: the main pair on walker data with 10 % open-loop states, plain
 # against trimmed NN (six variants, about 20 min each on 2 cores), and the outlier flags'

@@ -214,6 +214,9 @@ def main(argv=None):
                  help="the states scored: validation (choosing), or test (reporting the choice)")
   p.add_argument("--collect", action="store_true",
                  help="collect the splits that --data lacks (shipped policies, the protocol's seeds)")
+  p.add_argument("--seeds", type=int, metavar="N",
+                 help="N seeds of each variant as the members s0 ... of one run (its own members "
+                      "replaced), in OUT/VARIANT_seedsN")
   p.add_argument("--table", action="store_true", help="print the table of scored variants")
   p.add_argument("--table-out", type=pathlib.Path, help="write that table to this file too")
   args = p.parse_args(argv)
@@ -222,21 +225,25 @@ def main(argv=None):
     if name not in VARIANTS:
       p.error(f"unknown variant {name!r}; known: {', '.join(VARIANTS)}")
   for name in args.variants:
-    run_dir = args.out / name
+    run_dir = args.out / (name if args.seeds is None else f"{name}_seeds{args.seeds}")
     if (run_dir / "score.json").exists():
-      print(f"{name}: scored already", flush=True)
+      print(f"{run_dir.name}: scored already", flush=True)
       continue
-    config = variants.variant_config(VARIANTS[name], args.steps, args.batch)
+    if args.seeds is None:
+      config = variants.variant_config(VARIANTS[name], args.steps, args.batch)
+    else:
+      one = variants.variant_config({**VARIANTS[name], "members": []}, args.steps, args.batch)
+      config = config_lib.validate(config_lib.with_seeds(config_lib.to_configdict(one), args.seeds))
     if args.collect:
       variants.collect_missing(args.data, config.systems)
     datasets = {n: dataset.load(args.data / f"{n}_train.npz", expect_system=n) for n in config.systems}
     start = time.time()
     train.train(config, run_dir, datasets, force=True, progress=False)
     minutes = (time.time() - start) / 60
-    result = {"variant": name, "overrides": VARIANTS[name], "train_min": minutes,
+    result = {"variant": run_dir.name, "overrides": VARIANTS[name], "train_min": minutes,
               **variants.score(run_dir, args.data, args.split)}
     paths.write_text(run_dir / "score.json", json.dumps(result, indent=1))
-    print(f"{name}: {json.dumps({k: result.get(k) for k in ('ratio', 'R', 'knn', 'tempo', 'train_min')})}",
+    print(f"{run_dir.name}: {json.dumps({k: result.get(k) for k in ('ratio', 'R', 'knn', 'tempo', 'train_min')})}",
           flush=True)
     for member, m in result.get("members", {}).items():
       print(f"  {member}: {json.dumps(m)}", flush=True)
