@@ -179,7 +179,7 @@ def table(out_dir):
         row += (f" {s['tempo'][b]:.3f} ({s['true_tempo'][b]:.3f}) |" if "tempo" in s else " 1 (fixed) |")
       rows.append(row)
     out.append("\n".join(rows))
-    seeded = [(name, s) for name, s in scored if "members" in s and "seam" in next(iter(s["members"].values()))]
+    seeded = [(name, s) for name, s in scored if "members" in s and "agreement" in next(iter(s["members"].values()))]
     if seeded:
       out.append(member_table(a, b, seeded, tempo))
   return "\n\n".join(out)
@@ -187,16 +187,16 @@ def table(out_dir):
 
 def member_table(a, b, scored, tempo):
   """One row per member of the variants that trained several together: each cross path over its
-  floor, R and the seam score each way, the decoded rollout's period, the learnt tempo."""
+  floor, R and the step agreement each way, the decoded rollout's period, the learnt tempo."""
   A, B = short(a), short(b)
-  rows = [f"| variant | member | {A}L{B} / floor | {B}L{A} / floor | R {A}→{B} | R {B}→{A} | seam {A}→{B} "
-          f"| seam {B}→{A} | rollout period {A} / {B} |" + (f" tempo {B} |" if tempo else ""),
+  rows = [f"| variant | member | {A}L{B} / floor | {B}L{A} / floor | R {A}→{B} | R {B}→{A} | agreement {A}→{B} "
+          f"| agreement {B}→{A} | rollout period {A} / {B} |" + (f" tempo {B} |" if tempo else ""),
           "|---|---|" + "---|" * (8 if tempo else 7)]
   ab, ba = f"{a}>{b}", f"{b}>{a}"
   for name, s in scored:
     for member, m in s["members"].items():
       row = (f"| {name} | {member} | {m['ratio'][ab]:.2f} | {m['ratio'][ba]:.2f} | {m['R'][ab]:.2f} | {m['R'][ba]:.2f} "
-             f"| {m['seam'][ab]:.2f} | {m['seam'][ba]:.2f} | {m['period'][a]:.1f} / {m['period'][b]:.1f} |")
+             f"| {m['agreement'][ab]:.2f} | {m['agreement'][ba]:.2f} | {m['period'][a]:.1f} / {m['period'][b]:.1f} |")
       if tempo:
         row += f" {m['tempo'][b]:.3f} |" if "tempo" in m else " |"
       rows.append(row)

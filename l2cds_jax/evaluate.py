@@ -14,10 +14,10 @@ import itertools
 import jax
 import numpy as np
 
-from l2cds_jax import rundir
+from l2cds_jax import rundir, tables
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
-from l2cds_jax.metrics import KNN_K, SEAM_TRUST, knn_accuracy, knn_defined, msnn, seam_score, subsample
+from l2cds_jax.metrics import KNN_K, knn_accuracy, knn_defined, msnn, step_agreement, subsample
 
 
 def all_paths(systems):
@@ -39,9 +39,9 @@ def _stats(values):
   return {"mean": float(v.mean()), "std": float(v.std()), "n": int(v.size)}
 
 
-def seams(run, transitions, n=1000):
-  """{"a>b": {mean, std, n, members: {name: seam score}}} for every ordered pair of systems:
-  metrics.seam_score of each member's cross map on the source's transitions against the
+def agreements(run, transitions, n=1000):
+  """{"a>b": {mean, std, n, members: {name: step agreement}}} for every ordered pair of systems:
+  metrics.step_agreement of each member's cross map on the source's transitions against the
   target's. transitions: {system: (raw s, raw s_next)}, up to `n` of each (a fixed subset)."""
   pairs = {k: np.split(subsample(np.concatenate([np.asarray(a, np.float32), np.asarray(b, np.float32)], 1), n), 2, axis=1)
            for k, (a, b) in transitions.items()}
@@ -53,7 +53,7 @@ def seams(run, transitions, n=1000):
     for i, m in enumerate(run.members):
       params = rundir.member_params(run, i)
       mapped, mapped_next = (np.asarray(fn(params, x, (a, b))) for x in pairs[a])
-      scores[m.name] = seam_score(mapped, mapped_next, *pairs[b], scale=np.asarray(run.scalers[b].std))
+      scores[m.name] = step_agreement(mapped, mapped_next, *pairs[b], scale=np.asarray(run.scalers[b].std))
     out[f"{a}>{b}"] = {**_stats(list(scores.values())), "members": scores}
   return out
 
@@ -61,12 +61,13 @@ def seams(run, transitions, n=1000):
 def evaluate(run, tests, n=1000, references=None, transitions=None):
   """MSNN per path and member. tests: {system: raw states (N, d)}; references: optional
   {system: raw states of other data} for the sampling floors; transitions: optional {system:
-  (raw s, raw s_next)} (the test sets' own) for the seam scores. Returns a JSON-able dict:
+  (raw s, raw s_next)} (the test sets' own) for the step agreements. Returns a JSON-able dict:
   paths[key] = {mean, std (population, over members), n, members: {name: value}} (cross paths
   with a floor also floor and ratio), the same statistics per member group (e.g. one
   ablation's seeds) under groups[group][key], floors[system], latent_overlap (the k-NN
   accuracy of telling the systems' test codes apart, per member; chance = 1/len(systems)), and
-  with transitions seam["a>b"] (seams(): how far each cross map tears trajectories apart)."""
+  with transitions step_agreement["a>b"] (agreements(): whether each cross map moves as the
+  target does)."""
   spec = run.spec
   tests = {k: subsample(np.asarray(v, np.float32), n) for k, v in tests.items()}
   floors = {}
@@ -112,7 +113,7 @@ def evaluate(run, tests, n=1000, references=None, transitions=None):
   for key, vals in per_member.items():
     out["paths"][key] = with_floor(key, {**_stats(list(vals.values())), "members": vals})
   if transitions is not None:
-    out["seam"] = seams(run, transitions, n)
+    out["step_agreement"] = agreements(run, transitions, n)
   for group in dict.fromkeys(m.group for m in run.members):
     names = [m.name for m in run.members if m.group == group]
     out["groups"][group] = {key: with_floor(key, _stats([vals[nm] for nm in names]))
@@ -131,7 +132,5 @@ def format_table(result):
   lo = result["latent_overlap"]
   value = f"undefined, {lo['undefined']}" if "undefined" in lo else f"{lo['mean']:.3f} ± {lo['std']:.3f}"
   lines.append(f"latent {lo['k']}-NN accuracy (chance {lo['chance']:.2f} = fused, 1 = disjoint): {value}")
-  for key, st in result.get("seam", {}).items():
-    lines.append(f"seam score {key}: {st['mean']:.2f} ± {st['std']:.2f} (about 1 = the map moves as the "
-                 f"target does; above {SEAM_TRUST}: its timing jumps, do not trust it)")
+  lines += tables.agreement_lines(result)
   return "\n".join(lines)

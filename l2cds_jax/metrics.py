@@ -9,8 +9,8 @@ how well the systems' latent codes can be told apart.
 * `knn_accuracy`: leave-one-out k-nearest-neighbour classification of pooled codes by system.
   1/len(systems) means the codes are fused (no neighbourhood tells the systems apart), 1.0 that
   they are disjoint.
-* `seam_score`: how far a cross map tears trajectories apart (largest mapped steps over the
-  target's own), which tells a run whose timing jumps without phase labels.
+* `step_agreement`: whether a cross map's steps point where the target's own motion goes, which
+  tells a run that did not find one map without phase labels.
 """
 
 import numpy as np
@@ -48,24 +48,28 @@ def subsample(s, n, seed=0):
   return s[idx]
 
 
-SEAM_QUANTILE = 0.99  # of the steps compared by seam_score
-SEAM_TRUST = 2.0  # PROVISIONAL, to be set from the runs' seam scores against R (docs/core.md)
+# Below this step agreement a run's cross map should not be trusted: chosen on the held-out
+# training episodes of the 35 ablation members (docs/core.md), where it passed 8 of the 9
+# member-directions with R >= 0.95 and none of the 61 below.
+AGREEMENT_TRUST = 0.88
 
 
-def seam_score(mapped, mapped_next, own, own_next, scale, quantile=SEAM_QUANTILE):
-  """How far a cross map tears trajectories apart, from states alone (no phase labels): the
-  `quantile` of the steps between consecutive mapped states (each transition s -> s' of the
-  source mapped on both sides) over the same quantile of the target's own steps (its
-  transitions), both measured in units of `scale` (the target's per-coordinate spread).
+def step_agreement(mapped, mapped_next, own, own_next, scale):
+  """Whether a cross map moves as the target does, from states alone (no phase labels): the
+  mean cosine between each mapped step (a source transition s -> s' mapped on both sides) and
+  the target's own step at the target state nearest the mapped s (`own`, `own_next`: the
+  target's transitions), both in units of `scale` (the target's per-coordinate spread).
 
-  A map that moves along the target's cycle as the target does scores about 1 (about the
-  tempo ratio T_target / T_source for systems of different tempo); where the map's timing jumps
-  between stretches of the cycle (a seam), consecutive source states land on far-apart target
-  states, a few times the target's own step, at every seam crossing: once a cycle is 1 step in
-  20, so the 99th percentile sees one seam. Pushes in both sets (the data protocol's) fall in
-  both quantiles alike."""
-  step = lambda a, b: np.linalg.norm((np.asarray(b, np.float64) - np.asarray(a, np.float64)) / scale, axis=1)
-  return float(np.quantile(step(mapped, mapped_next), quantile) / np.quantile(step(own, own_next), quantile))
+  1: every mapped step points where the target's own motion goes from there. A map whose phase
+  offset wanders, stalls (codes collapsed onto a few points) or jumps between stretches of the
+  cycle points its steps elsewhere, and scores lower; 0 is no relation. The step's length is
+  left out, so systems of different tempo are not penalised."""
+  sc = lambda x: np.asarray(x, np.float64) / scale
+  m0, m1, t0, t1 = sc(mapped), sc(mapped_next), sc(own), sc(own_next)
+  _, j = nearest(m0, t0)
+  dm, dt = m1 - m0, t1[j] - t0[j]
+  norms = np.linalg.norm(dm, axis=1) * np.linalg.norm(dt, axis=1)
+  return float(np.mean(np.sum(dm * dt, axis=1) / np.maximum(norms, 1e-12)))
 
 
 KNN_K = 5  # neighbours of the latent classifier

@@ -21,7 +21,7 @@ def falls(name, meta):
 
 def evaluation(config, run, data):
   """MSNN of every path with the sampling floors (the training states as their references), the
-  latent overlap and the seam scores, on the test states of `data` (evaluate.py)."""
+  latent overlap and the step agreements, on the test states of `data` (evaluate.py)."""
   return evaluate.evaluate(run, {n: data[n, "test"].s for n in config.systems},
                            references={n: data[n, "train"].s for n in config.systems},
                            transitions={n: (data[n, "test"].s, data[n, "test"].s_next) for n in config.systems})

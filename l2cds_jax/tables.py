@@ -3,7 +3,8 @@ figures, its note, and the summary of a run (pipeline.py writes them; this modul
 
 import numpy as np
 
-from l2cds_jax.metrics import SEAM_TRUST
+from l2cds_jax.metrics import AGREEMENT_TRUST
+
 
 # Paper Table 1 (DART states; ours are MuJoCo states, so only the pattern should carry over).
 PAPER = {
@@ -66,18 +67,18 @@ def ablation_note(scale, members, step, batch_size, n_train, n_test, test_seed):
 
 
 def member_rows(evaluation, result):
-  """{member: {"ratio": {"a>b": MSNN / floor}, "R": {"a>b": R}, "seam": {"a>b": seam score},
+  """{member: {"ratio": {"a>b": MSNN / floor}, "R": {"a>b": R}, "agreement": {"a>b": step agreement},
   "period": {system: the decoded rollout's period}}}: each member's own scores, as a run of
   several seeds reports them one row per seed (what is missing from the inputs is left out)."""
   names = list(next(iter(evaluation["paths"].values()))["members"])
-  rows = {m: {"ratio": {}, "R": {}, "seam": {}, "period": {}} for m in names}
+  rows = {m: {"ratio": {}, "R": {}, "agreement": {}, "period": {}} for m in names}
   for key, st in evaluation["paths"].items():
     if "floor" in st:
       for m, v in st["members"].items():
         rows[m]["ratio"][key] = v / st["floor"]
-  for key, st in evaluation.get("seam", {}).items():
+  for key, st in evaluation.get("step_agreement", {}).items():
     for m, v in st["members"].items():
-      rows[m]["seam"][key] = v
+      rows[m]["agreement"][key] = v
   for key, members in result.get("phase", {}).items():
     for m, v in members.items():
       rows[m]["R"][key] = v["R"]
@@ -86,11 +87,24 @@ def member_rows(evaluation, result):
   return rows
 
 
+def agreement_lines(result):
+  """The step agreements of an evaluation, a line per ordered pair, each with its verdict."""
+  lines = []
+  for key, st in result.get("step_agreement", {}).items():
+    low = [m for m, v in st["members"].items() if v < AGREEMENT_TRUST]
+    named = ", ".join(low) if len(low) <= 4 else f"{len(low)} of {len(st['members'])} members"
+    verdict = (f"below {AGREEMENT_TRUST:g} for {named}: do not trust that map" if low else
+               f"at or above {AGREEMENT_TRUST:g}: one map")
+    lines.append(f"step agreement {key}: {st['mean']:.2f} ± {st['std']:.2f} (1 = the mapped steps go where "
+                 f"the target's own go; {verdict})")
+  return lines
+
+
 def _member_lines(rows):
-  lines = ["per member (cross path / floor, R, seam score; decoded rollout's period):"]
+  lines = ["per member (cross path / floor, R, step agreement; decoded rollout's period):"]
   for m, row in rows.items():
-    cells = [f"{key} {row['ratio'][key]:.2f}x R {row['R'].get(key, float('nan')):.2f} seam "
-             f"{row['seam'].get(key, float('nan')):.2f}" for key in row["ratio"]]
+    cells = [f"{key} {row['ratio'][key]:.2f}x R {row['R'].get(key, float('nan')):.2f} agreement "
+             f"{row['agreement'].get(key, float('nan')):.2f}" for key in row["ratio"]]
     periods = ", ".join(f"{n} {p:.1f}" for n, p in row["period"].items())
     lines.append(f"  {m}: " + "; ".join(cells) + (f"; period {periods}" if periods else ""))
   return lines
@@ -125,9 +139,7 @@ def summary_text(config, name, data, evaluation, result):
     extra = "".join(f", {k} {g[k]:.2f}" for k in ("mean_vx", "min_height") if k in g)
     lines.append(f"latent rollout decoded into {n}: period {g['period']:.1f} steps, amplitude "
                  f"{g['amplitude']:.2f} of the data's{extra}")
-  for key, st in evaluation.get("seam", {}).items():
-    lines.append(f"seam score {key}: {st['mean']:.2f} ± {st['std']:.2f} (1 = the map moves as the target "
-                 f"does; above {SEAM_TRUST:g} its timing jumps: do not trust the run)")
+  lines += agreement_lines(evaluation)
   rows = member_rows(evaluation, result)
   if len(rows) > 1:
     lines += _member_lines(rows)

@@ -81,7 +81,7 @@ def score(run_dir, data_dir, split="val"):
          "paths": {k: v["mean"] for k, v in ev["paths"].items()},
          "ratio": {k: v["ratio"] for k, v in ev["paths"].items() if "ratio" in v},
          "floors": ev["floors"], "knn": ev["latent_overlap"]["mean"], "R": first["R"],
-         "seam": {k: v["members"][run.members[0].name] for k, v in ev.get("seam", {}).items()},
+         "agreement": {k: v["members"][run.members[0].name] for k, v in ev.get("step_agreement", {}).items()},
          "slope": {k: {s: reg["within_state"][s] for s in ("beta", "p")}
                    for k, reg in summary["perturbation"].items()}}
   if run.spec.tempo:
@@ -99,7 +99,7 @@ def member_scores(run, phase, metrics, tail=0.1, rows=None):
   """{member: its R each way, its learnt tempo ratios (model.tempo) and `final_loss`, the mean
   total training loss over the last `tail` of metrics.jsonl's lines (None without a log)}: what
   choosing among members trained together by their loss alone (no phase labels) would see.
-  `rows` (tables.member_rows): each member's cross ratios, seam scores and rollout periods too."""
+  `rows` (tables.member_rows): each member's cross ratios, step agreements and rollout periods too."""
   last = metrics[-max(1, int(len(metrics) * tail)):]
   out = {}
   for i, m in enumerate(run.members):
@@ -107,7 +107,7 @@ def member_scores(run, phase, metrics, tail=0.1, rows=None):
     out[m.name] = {"seed": m.seed, "R": {k: members[m.name]["R"] for k, members in phase.items()},
                    "final_loss": sum(losses) / len(losses) if losses else None}
     if rows is not None:
-      out[m.name].update({k: rows[m.name][k] for k in ("ratio", "seam", "period")})
+      out[m.name].update({k: rows[m.name][k] for k in ("ratio", "agreement", "period")})
     if run.spec.tempo:
       params = rundir.member_params(run, i)
       out[m.name]["tempo"] = {n: float(model_lib.tempo_ratio(run.spec, params, n)) for n in run.spec.systems}

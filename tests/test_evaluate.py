@@ -149,39 +149,42 @@ def _circle(phase, period, noise=0.0, seed=0):
   return np.stack([np.cos(angle), np.sin(angle)], 1) + noise * rng.normal(size=(len(angle), 2))
 
 
-def test_seam_score_tells_a_faithful_map_from_one_whose_timing_jumps():
-  # The target cycles at 20 steps. A faithful map of a 20-step source lands one target step
-  # on per source step; a map with a seam (its offset jumps by 0.4 of a cycle once a cycle)
-  # makes a jump across the cycle at every crossing; a map of a 16-step source moves
-  # 20/16 of a target step per source step.
+def test_step_agreement_tells_one_map_from_maps_that_wander_stall_or_jump():
+  # The target cycles at 20 steps (a unit circle). A faithful map of a 20-step source moves one
+  # target step per source step along the cycle; a map of a 16-step source moves faster but the
+  # same way; a map whose offset jumps by 0.4 of a cycle twice a cycle, one that runs the cycle
+  # backwards, and one collapsed onto a few points (its steps mostly zero or across the cycle)
+  # do not move as the target does.
   t = np.arange(1000)
   own, own_next = _circle(t, 20, 0.001), _circle(t + 1, 20, 0.001, seed=1)
   scale = np.ones(2)
-  seam = lambda phase, nxt: metrics.seam_score(_circle(phase, 20), _circle(nxt, 20), own, own_next, scale)
-  faithful = seam(t, t + 1)
-  offset = lambda p: p + 8.0 * ((p % 20) >= 10)  # +0.4 cycle over the second half of each cycle
-  torn = seam(offset(t), offset(t + 1))
-  tempo = seam(t * 20 / 16, (t + 1) * 20 / 16)
-  assert faithful == pytest.approx(1.0, abs=0.1)
-  assert tempo == pytest.approx(20 / 16, abs=0.1)
-  assert torn > 3.0 * faithful
+  agree = lambda phase, nxt, noise=0.0: metrics.step_agreement(_circle(phase, 20, noise, seed=2),
+                                                               _circle(nxt, 20, noise, seed=3), own, own_next, scale)
+  faithful = agree(t, t + 1, noise=0.01)
+  tempo = agree(t * 20 / 16, (t + 1) * 20 / 16)
+  offset = lambda p: p + 8.0 * ((p % 10) >= 5)
+  torn = agree(offset(t), offset(t + 1))
+  backwards = agree(-t, -(t + 1))
+  collapsed = agree(np.floor(t / 7) * 7, np.floor((t + 1) / 7) * 7, noise=0.01)
+  assert faithful > 0.95 and tempo > 0.95
+  assert torn < metrics.AGREEMENT_TRUST and collapsed < 0.5 and backwards < -0.9
 
 
-def test_evaluate_scores_the_seams_of_every_member_given_transitions(members_run):
+def test_evaluate_scores_the_step_agreement_of_every_member_given_transitions(members_run):
   run, _, _ = members_run
   sets = {n: core_helpers.wedges_dataset(n, episodes=5, seed=50 + i) for i, n in enumerate(run.spec.systems)}
   result = evaluate.evaluate(run, {n: d.s for n, d in sets.items()}, n=30,
                              transitions={n: (d.s, d.s_next) for n, d in sets.items()})
-  assert set(result["seam"]) == {"wedges_a>wedges_b", "wedges_b>wedges_a"}
-  st = result["seam"]["wedges_a>wedges_b"]
-  assert set(st["members"]) == {"s0", "s1", "nonn"} and all(np.isfinite(v) and v > 0 for v in st["members"].values())
-  # member s1's score is the seam score of its own map on the (subsampled) transitions
+  assert set(result["step_agreement"]) == {"wedges_a>wedges_b", "wedges_b>wedges_a"}
+  st = result["step_agreement"]["wedges_a>wedges_b"]
+  assert set(st["members"]) == {"s0", "s1", "nonn"} and all(-1 <= v <= 1 for v in st["members"].values())
+  # member s1's score is the step agreement of its own map on the (subsampled) transitions
   pairs = {n: np.split(metrics.subsample(np.concatenate([d.s, d.s_next], 1).astype(np.float32), 30), 2, axis=1)
            for n, d in sets.items()}
   mapped = [correspond.correspond(run, "wedges_a", "wedges_b", x, member=1) for x in pairs["wedges_a"]]
-  want = metrics.seam_score(*mapped, *pairs["wedges_b"], scale=np.asarray(run.scalers["wedges_b"].std))
+  want = metrics.step_agreement(*mapped, *pairs["wedges_b"], scale=np.asarray(run.scalers["wedges_b"].std))
   assert st["members"]["s1"] == pytest.approx(want, rel=1e-5)
-  assert "seam score wedges_a>wedges_b" in evaluate.format_table(result)
+  assert "step agreement wedges_a>wedges_b" in evaluate.format_table(result)
 
 
 def test_nearest_other_leaves_out_the_own_group():
