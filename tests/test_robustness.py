@@ -135,7 +135,7 @@ def test_unwritable_outputs_name_the_path(files, trained, tmp_path, refused, mon
 
 def test_requests_too_large_are_refused_with_the_figure(files, trained, tmp_path, refused):
   refused(["export", "--workdir", trained, "--data", f"wedges_a={files['wedges_a'][1]}",
-           "--steps", 10 ** 11, "--out", tmp_path / "x.npz"], "GiB", "--steps")
+           "--steps", 2 * 10 ** 9, "--out", tmp_path / "x.npz"], "GiB", "--steps")
   refused(["collect", "--system", "wedges_a", "--episodes", 10 ** 5, "--horizon", 10 ** 4,
            "--out", tmp_path / "a.npz"], "GiB")
   refused(["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress",
@@ -1188,3 +1188,187 @@ def test_collect_memory_and_an_unresolvable_coordinator(tmp_path, refused, run_c
   refused(["collect", "--system", "wedges_a", "--episodes", 2, "--out", tmp_path / "a.npz", "--coordinator",
            "no-such-host.invalid:1234", "--num-processes", 2, "--process-id", 1], "no-such-host.invalid",
           "does not resolve")
+
+
+# Slow checks of issue 46 with the real thing: a full file system, signals, a closed pipe, the
+# environment, kill -9, a pipeline whose outputs were changed.
+
+
+def _train_argv(files, workdir, *extra):
+  return ["train", "--config", "wedges", "--workdir", workdir, "--no-progress", *data_args(files), *TINY, *extra]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("unshare"), reason="mounts a tmpfs: needs root and unshare")
+def test_train_on_a_really_full_disk(files, tmp_path):
+  """Class 1 on a small tmpfs (the issue's recipe, at 2 MiB so that the resumed run fits):
+  filled once metrics.jsonl has a line, filled leaving about 40 KiB for the checkpoint, full
+  before the run starts. Each ends within 10 s of the fill in one line, exit 2, no traceback;
+  freed, --resume finishes the run."""
+  argv = " ".join(f"'{a}'" for a in [sys.executable, "-m", "l2cds_jax.cli", *map(str, _train_argv(
+      files, tmp_path / "full" / "w", "--config.train.steps=200", "--config.train.log_every=1",
+      "--config.train.checkpoint_every=50"))])
+  script = f"""
+set -u
+cd {paths.REPO_DIR}
+mkdir -p {tmp_path}/full && mount -t tmpfs -o size=2m tmpfs {tmp_path}/full || exit 99
+for case in log room before; do
+  rm -rf {tmp_path}/full/w {tmp_path}/full/f
+  if [ $case = before ]; then dd if=/dev/zero of={tmp_path}/full/f bs=4k 2>/dev/null; fi
+  {argv} > {tmp_path}/out.$case 2> {tmp_path}/err.$case &
+  pid=$!
+  if [ $case != before ]; then
+    for i in $(seq 1 600); do [ -s {tmp_path}/full/w/metrics.jsonl ] && break; sleep 0.05; done
+    if [ $case = log ]; then dd if=/dev/zero of={tmp_path}/full/f bs=4k 2>/dev/null
+    else dd if=/dev/zero of={tmp_path}/full/f bs=1k count=$(( $(df -k --output=avail {tmp_path}/full | tail -1) - 40 )) 2>/dev/null; fi
+  fi
+  start=$(date +%s)
+  for i in $(seq 1 300); do kill -0 $pid 2>/dev/null || break; sleep 0.1; done
+  if kill -0 $pid 2>/dev/null; then kill -9 $pid; echo "$case hung"; fi
+  wait $pid; echo "$case rc=$? after $(( $(date +%s) - start )) s"
+  rm -f {tmp_path}/full/f
+  if [ $case != before ]; then
+    {argv} --resume > /dev/null 2> {tmp_path}/resume.$case; echo "$case resume rc=$?"
+  fi
+done
+umount {tmp_path}/full
+"""
+  done = subprocess.run(["unshare", "-m", "bash", "-c", script], capture_output=True, text=True, timeout=900)
+  if "rc=" not in done.stdout and done.returncode == 99:
+    pytest.skip("no tmpfs mount here")
+  report = done.stdout
+  for case in ("log", "room", "before"):
+    assert f"{case} hung" not in report, report
+    rc, seconds = report.split(f"{case} rc=")[1].split("\n")[0].split(" after ")
+    err = (tmp_path / f"err.{case}").read_text()
+    assert rc == "2" and int(seconds.split()[0]) <= 10, (case, report, err)
+    _one_line(err)
+    assert "No space left" in err or "no room" in err, (case, err)
+  assert "log resume rc=0" in report and "room resume rc=0" in report, (report, done.stderr)
+
+
+def _signalled(argv, sig, after, env=None):
+  """Runs `l2cds ARGV`, sends `sig` `after` seconds in: (exit code, seconds from the signal to
+  the exit, stderr)."""
+  import time
+  proc = subprocess.Popen([sys.executable, "-m", "l2cds_jax.cli", *map(str, argv)], cwd=paths.REPO_DIR,
+                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+  time.sleep(after)
+  assert proc.poll() is None, "ended before the signal"
+  proc.send_signal(sig)
+  sent = time.monotonic()
+  try:
+    _, err = proc.communicate(timeout=30)
+  except subprocess.TimeoutExpired:
+    proc.kill()
+    raise AssertionError(f"{argv[0]} still running 30 s after signal {sig}")
+  return proc.returncode, time.monotonic() - sent, err
+
+
+@pytest.mark.slow
+def test_long_calls_stop_at_a_signal_within_seconds(files, trained, tmp_path):
+  """Class 8: export during a long latent rollout (SIGINT, SIGTERM) and train in one long chunk
+  (SIGTERM) end within 10 s of the signal, in one line, leaving no temporary and no lock."""
+  for sig in (signal.SIGINT, signal.SIGTERM):
+    out = tmp_path / f"x{sig}.npz"
+    rc, seconds, err = _signalled(["export", "--workdir", trained, "--data", f"wedges_a={files['wedges_a'][1]}",
+                                   "--steps", 10 ** 8, "--out", out], sig, 12)
+    assert rc == 128 + sig and seconds < 10, (sig, rc, seconds, err)
+    _one_line(err, "interrupted")
+  work = tmp_path / "w"
+  rc, seconds, err = _signalled(_train_argv(files, work, "--config.train.steps=4000000",
+                                            "--config.train.log_every=2000000", "--config.train.checkpoint_every=2000000",
+                                            "--config.train.eval_every=2000000"), signal.SIGTERM, 15)
+  assert rc == 128 + signal.SIGTERM and seconds < 10, (rc, seconds, err)
+  _one_line(err, "interrupted")
+  assert _hidden(tmp_path) == [] and not (work / paths.LOCK).exists()
+
+
+@pytest.mark.slow
+def test_kill_9_at_any_moment_leaves_a_run_that_resumes(files, tmp_path):
+  """Classes 2 and 3: train killed -9 as config.json, model.json, the first checkpoint or a
+  temporary of ours appears: --resume (from step 0 where no checkpoint was made) and --force
+  both finish it; so does a pipeline killed during its training stage, run again."""
+  import time
+  for moment in ("config.json", "model.json", "checkpoints/5", ".config.json."):
+    for then in ("--resume", "--force"):
+      work = tmp_path / f"w{moment.replace('/', '_')}{then}"
+      proc = subprocess.Popen([sys.executable, "-m", "l2cds_jax.cli", *map(str, _train_argv(files, work))],
+                              cwd=paths.REPO_DIR, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+      deadline = time.monotonic() + 120
+      while time.monotonic() < deadline and proc.poll() is None:
+        if moment.startswith(".") and work.is_dir():
+          if any(p.name.startswith(moment) for p in work.iterdir()):
+            break
+        elif (work / moment).exists():
+          break
+        time.sleep(0.002)
+      proc.kill()
+      proc.wait()
+      if not work.is_dir():
+        continue
+      argv = ["train", "--workdir", work, "--no-progress", *data_args(files)]
+      if then == "--resume" and not (work / "config.json").is_file():
+        then = ""  # killed before anything of the run was written: nothing to resume, nothing in the way
+      done = _cli([*argv, then] if then == "--resume" else [*argv, *filter(None, [then]), "--config", "wedges", *TINY])
+      assert done.returncode == 0 and "to step 10" in done.stdout, (moment, then, done.stderr)
+      assert _hidden(work) == [], (moment, then)
+
+
+@pytest.mark.slow
+def test_the_environment_in_the_cli(files, tmp_path):
+  """Class 12 in the command line: each spelling ends in one line naming the variable (or just
+  works), for collect and train."""
+  cases = [({"JAX_PLATFORMS": "cuda"}, "JAX_PLATFORMS='cuda'"), ({"JAX_PLATFORMS": "CUDA"}, "JAX_PLATFORMS='CUDA'"),
+           ({"JAX_PLATFORMS": "gpu"}, "JAX_PLATFORMS='gpu'"), ({"JAX_PLATFORMS": "cuda,cpu"}, None),
+           ({"XLA_FLAGS": "--no_such_flag"}, "--no_such_flag"),
+           ({"XLA_FLAGS": "--xla_cpu_enable_fast_math=false --xla_backend_optimization_level=abc"}, "level=abc"),
+           ({"SLURM_JOB_ID": "123"}, None), ({"OMPI_COMM_WORLD_SIZE": "1"}, None)]
+  for i, (extra, needle) in enumerate(cases):
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS")}
+    env.update(extra)
+    for argv in (["collect", "--system", "wedges_a", "--episodes", 2, "--horizon", 5, "--out", tmp_path / f"c{i}.npz"],
+                 _train_argv(files, tmp_path / f"w{i}")):
+      done = _cli(argv, env=env)
+      if needle is None:
+        assert done.returncode == 0, (extra, done.stderr)
+      else:
+        assert done.returncode == 2, (extra, done.stderr)
+        _one_line(done.stderr, needle)
+
+
+@pytest.mark.slow
+def test_a_closed_pipe_in_the_shell(files, trained, tmp_path):
+  """Class 13 with a real pipe whose reader has gone (`| true`): collect, evaluate, a usage
+  error and --help end quietly; their files are whole."""
+  for argv in (["collect", "--system", "wedges_a", "--episodes", 2, "--horizon", 5, "--out", tmp_path / "a.npz"],
+               ["evaluate", "--workdir", trained, *evaluate_args(files), "--out", tmp_path / "e.json"],
+               ["evaluate", "--help"]):
+    proc = subprocess.Popen([sys.executable, "-m", "l2cds_jax.cli", *map(str, argv)], cwd=paths.REPO_DIR,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()
+    err = proc.stderr.read()
+    proc.wait(timeout=300)
+    assert proc.returncode in (0, 128 + signal.SIGPIPE) and err == "", (argv, proc.returncode, err)
+  assert dataset.load(tmp_path / "a.npz").s.shape == (10, 2)
+  assert json.loads((tmp_path / "e.json").read_text())["step"] == 10
+
+
+@pytest.mark.slow
+def test_a_pipeline_redoes_outputs_that_parse_but_are_wrong(tmp_path, capsys):
+  """Class 6 end to end: `{}` as eval.json, `[]` as mirror.json and the other system's training
+  data copied over one's are not reused: redone, exit 0, with a line saying why."""
+  work = tmp_path / "w"
+  argv = ["wedges", "--workdir", str(work), "--scale", "smoke"]
+  assert pipeline.main(argv) == 0
+  good = json.loads((work / "eval.json").read_text())
+  (work / "eval.json").write_text("{}")
+  (work / "mirror.json").write_text("[]")
+  shutil.copy(work / "data" / "wedges_b_train.npz", work / "data" / "wedges_a_train.npz")
+  capsys.readouterr()
+  assert pipeline.main(argv) == 0
+  out = capsys.readouterr().out
+  assert "holds system 'wedges_b'" in out and "evaluate: " in out and "not as this stage wrote" in out, out
+  assert json.loads((work / "eval.json").read_text()).keys() == good.keys()
+  assert isinstance(json.loads((work / "mirror.json").read_text()), dict)
+  assert dataset.load(work / "data" / "wedges_a_train.npz").system == "wedges_a"

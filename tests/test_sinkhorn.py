@@ -47,14 +47,19 @@ def test_value_and_gradient_equal_a_converged_ott_solve_on_trained_looking_codes
 
 def test_far_apart_clouds_stay_finite_and_exact():
   # exp(-C/ε) underflows to 0 for every pair here (C/ε > 1000): a plain scaling-domain solver
-  # divides by zero; the log-stabilised one does not.
+  # divides by zero; the log-stabilised one does not. The exact value comes from the same clouds
+  # near each other, where any solver converges fast: with the squared Euclidean cost, moving x
+  # by a changes every cost by ‖a‖² + 2a·(x_i − y_j), so OT_ε (and S_ε, whose self terms do not
+  # move) grows by exactly ‖a‖² + 2a·(mean x − mean y).
   k1, k2 = jax.random.split(jax.random.PRNGKey(0))
-  x = 0.3 * jnp.tanh(jax.random.normal(k1, (256, 8))) + 3.0
-  y = 0.3 * jnp.tanh(jax.random.normal(k2, (256, 8))) - 3.0
+  x0 = 0.3 * jnp.tanh(jax.random.normal(k1, (256, 8)))
+  y0 = 0.3 * jnp.tanh(jax.random.normal(k2, (256, 8)))
+  shift = jnp.full((8,), 6.0)
   (value, _), grads = jax.value_and_grad(lambda a, b: sinkhorn.divergence(a, b, blur=BLUR),
-                                         argnums=(0, 1), has_aux=True)(x, y)
+                                         argnums=(0, 1), has_aux=True)(x0 + shift / 2, y0 - shift / 2)
   assert np.isfinite(_flat(grads)).all()
-  assert float(value) == pytest.approx(float(_converged_ott(x, y)), rel=1e-5)
+  exact = float(_converged_ott(x0, y0)) + float(shift @ shift + 2.0 * shift @ (x0.mean(0) - y0.mean(0)))
+  assert float(value) == pytest.approx(exact, rel=1e-5)
 
 
 def test_vmapped_solves_equal_lone_ones():
