@@ -15,7 +15,9 @@ is scored on clean `--split` states (the cross paths, their floors and R, by var
 on a mixed set: those clean walker states plus outside states from another seed, `--fraction`
 of the mix. A walker state is flagged when its outlier score in the ostrich is above 1, under
 each calibration of l2cds_jax/outliers.py ("combined", the default: new to the walker, farther from its
-own codes than all of its held-out codes, or "neighbour" at 3 × the median; "target": farther from the ostrich's codes than 99 % of the
+own codes than all of its held-out codes, or "neighbour" at 3 × the median, or reconstructed by the walker's
+own encoder and decoder worse than its held-out states; "reconstruction": that part alone, for a run whose
+reference holds the errors; "target": farther from the ostrich's codes than 99 % of the
 ostrich's own held-out codes; "pair": farther than 1 − nn_trim of the walker's training codes,
 99 % untrimmed, or than C × their median for a run trained with nn_trim_factor C; "neighbour":
 the walker's training state nearest to it is flagged by "pair"); precision and recall count the
@@ -108,13 +110,20 @@ def flag_scores(run_dir, clean_states, outside):
   of "pair" and "neighbour" at each multiple C of MEDIAN_FACTORS."""
   run = rundir.load_run(run_dir)
   reference = outliers.read(run)
-  codes = [correspond.encode(run, SOURCE, s) for s in (clean_states, outside)]  # once, for every score
+  sets = (clean_states, outside)
+  codes = [correspond.encode(run, SOURCE, s) for s in sets]  # once, for every score
+  # The reconstruction errors, where the reference holds the walker's (a run stored before it: none).
+  errors = ([correspond.reconstruction_errors(run, SOURCE, s) for s in sets] if SOURCE in reference.reconstruction
+            else [None, None])
 
   def scores(calibration, factor=None):
-    return [reference.scores(TARGET, z, calibration=calibration, source=SOURCE, factor=factor) for z in codes]
+    return [reference.scores(TARGET, z, calibration=calibration, source=SOURCE, factor=factor, errors=e)
+            for z, e in zip(codes, errors)]
 
   out = {}
   for calibration in outliers.CALIBRATIONS:
+    if calibration == "reconstruction" and errors[0] is None:
+      continue
     clean, far = scores(calibration)
     out[calibration] = {**flag_counts(clean, far), "clean": len(clean), "outside": len(far),
                         "median_score": {"clean": float(np.median(clean)), "outside": float(np.median(far))}}

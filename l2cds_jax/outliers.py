@@ -8,16 +8,26 @@ reference code to its nearest reference code of another episode (a neighbour in 
 the spread look smaller than a new episode's). Either way a calibration distance is what a new
 state of that system shows.
 
+It also stores each system's reconstruction errors (`reconstruction_error`: a state through its
+own encoder and decoder, s -> E -> D, in the units of the run's scaler) of the same held-out
+states, or of the reference states where none were held out.
+
 A code's score in system B is its distance to B's nearest reference code over a threshold;
-above 1, B has no counterpart for it. Four calibrations of the threshold:
-  "combined" (the default), for codes of a source system A: the larger of two scores, so a
-            state is flagged when either holds. Novelty: its distance to A's own nearest
+above 1, B has no counterpart for it. Five calibrations of the threshold:
+  "combined" (the default), for states of a source system A: the largest of three scores, so a
+            state is flagged when any holds. Novelty: its distance to A's own nearest
             reference code over the `quantile` (NOVELTY_QUANTILE) of A's calibration distances (a
             state new to the model, farther from A's codes than that fraction of A's held-out
             states: by default all of them).
             No counterpart: the "neighbour" score below at `factor` × the median (default
             NEIGHBOUR_FACTOR; the state is like A's training states, but those lie far from B).
             Where A is B it is "target".
+            Reconstruction: the "reconstruction" score below (a state the encoder squashes onto
+            the codes of A's own states, which the two code-space scores pass, comes back far
+            from itself). A reference stored before it lacks the errors: combined then has its
+            two code-space parts only (`l2cds train --resume` stores them).
+  "reconstruction" for states of A: its reconstruction error through A's own encoder and
+            decoder over the `quantile` (RECONSTRUCTION_QUANTILE) of A's held-out errors.
   "target"  the `quantile` (QUANTILE) of B's calibration distances: the code lies farther from
             B's codes than that fraction of B's own states' codes do;
   "pair"    for codes of a source system A: the `quantile` of the distances of A's reference
@@ -50,9 +60,11 @@ states without a counterpart matter and the model may meet states new to it that
 and "target" for a model whose codes are fused, where nearness to B's own codes is what counts.
 
 Keys of reference.npz (M members, R reference codes, C calibration distances):
-  codes_<system>        (M, R, latent) float32
-  calibration_<system>  (M, C) float32, each row sorted
-  meta                  JSON: step, members, systems, calibration {system: "holdout" | "training"},
+  codes_<system>          (M, R, latent) float32
+  calibration_<system>    (M, C) float32, each row sorted
+  reconstruction_<system> (M, C) float32, each row sorted: the errors of the same states as the
+                          calibration distances (absent in references stored before it)
+  meta                    JSON: step, members, systems, calibration {system: "holdout" | "training"},
                         nn_trim, nn_trim_factor (the run's loss.nn_trim and loss.nn_trim_factor;
                         the "pair" calibration's default)
 """
@@ -72,7 +84,7 @@ from l2cds_jax.errors import UserError
 REFERENCE = rundir.REFERENCE
 REFERENCE_SIZE = 2048   # codes per system: the file stays well under 1 MB per member
 QUANTILE = 0.99
-CALIBRATIONS = ("combined", "target", "pair", "neighbour")
+CALIBRATIONS = ("combined", "reconstruction", "target", "pair", "neighbour")
 DEFAULT_CALIBRATION = "combined"
 # The parts of "combined": novelty beyond the largest of the source's own calibration distances
 # (quantile 1), no counterpart beyond 3 x the median. Chosen on validation states of two runs
@@ -80,6 +92,9 @@ DEFAULT_CALIBRATION = "combined"
 # make outliers' median3_late run, trained on walker data 10 % fallen.
 NOVELTY_QUANTILE = 1.0
 NEIGHBOUR_FACTOR = 3.0
+# The reconstruction part: beyond this quantile of the source's held-out errors (PROVISIONAL
+# until measured on validation states, experiments/results/outliers.md).
+RECONSTRUCTION_QUANTILE = 1.0
 MIN_THRESHOLD = 1e-6    # codes collapsed to a point still give finite scores
 
 
@@ -97,6 +112,22 @@ def nearest_other(x, groups, block=1024):
     d2[groups[rows, None] == groups[None]] = np.inf
     out[rows] = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
   return out
+
+
+def reconstruction_error(spec, params, system, x):
+  """Per scaled state of x (N, d): the root mean square over coordinates of x - D(E(x)), the
+  system's own reconstruction, in its scaler's units (1: a coordinate's training spread)."""
+  back = model_lib.decode(spec, params, system, model_lib.encode(spec, params, system, x))
+  return jnp.sqrt(jnp.mean((back - x) ** 2, axis=-1))
+
+
+def member_reconstruction(spec, states):
+  """As member_encoder, for {system: (M, N)} reconstruction errors of the scaled `states`."""
+  if not states:
+    return lambda params: {}
+  xs = {n: jnp.asarray(x) for n, x in states.items()}
+  fn = jax.jit(jax.vmap(lambda p: {n: reconstruction_error(spec, p, n, x) for n, x in xs.items()}))
+  return lambda params: {n: np.asarray(c) for n, c in sharding.to_host(fn(params)).items()}
 
 
 def member_encoder(spec, states):
@@ -124,6 +155,8 @@ def build(spec, params, scalers, train_sets, held_sets, step, member_names, loss
     if held_sets[n] is not None:
       held[n] = np.asarray(scalers[n].scale(metrics.subsample(held_sets[n].s, size)), np.float32)
   codes, held_codes = member_encoder(spec, ref)(params), member_encoder(spec, held)(params)
+  # The reconstruction errors of the states the calibration distances come from.
+  errors = member_reconstruction(spec, {n: held.get(n, ref[n]) for n in spec.systems})(params)
   out, source = {}, {}
   for n in spec.systems:
     c = np.asarray(codes[n], np.float32)
@@ -135,6 +168,7 @@ def build(spec, params, scalers, train_sets, held_sets, step, member_names, loss
       source[n] = "training"
     out[f"codes_{n}"] = c
     out[f"calibration_{n}"] = np.sort(np.stack(cal), axis=1).astype(np.float32)
+    out[f"reconstruction_{n}"] = np.sort(np.asarray(errors[n]), axis=1).astype(np.float32)
   out["meta"] = np.asarray(json.dumps({"step": int(step), "members": list(member_names),
                                        "systems": list(spec.systems), "calibration": source,
                                        "nn_trim": loss.nn_trim, "nn_trim_factor": loss.nn_trim_factor}))
@@ -153,6 +187,7 @@ class Reference:
   codes: dict          # {system: (M, R, latent)}
   calibration: dict    # {system: (M, C)}, rows sorted
   meta: dict
+  reconstruction: dict = dataclasses.field(default_factory=dict)  # {system: (M, C)}, rows sorted; {}: not stored
 
   def threshold(self, system, member=0, quantile=QUANTILE):
     """The `quantile` of `system`'s calibration distances (the distance a score divides by)."""
@@ -162,6 +197,18 @@ class Reference:
       raise UserError(f"{REFERENCE}: system {system!r} has no calibration distances "
                       "(fewer than 2 training states)")
     return max(float(np.quantile(cal.astype(np.float64), quantile)), MIN_THRESHOLD)
+
+  def reconstruction_threshold(self, system, member=0, quantile=None):
+    """The `quantile` (None: RECONSTRUCTION_QUANTILE) of `system`'s stored reconstruction errors."""
+    if system not in self.reconstruction:
+      raise UserError(f"{REFERENCE}: stored before it held reconstruction errors; `l2cds train --workdir "
+                      "... --data ... --resume` with the run's data stores them without training further")
+    err = self.reconstruction[system][member]
+    err = err[np.isfinite(err)]
+    if not len(err):
+      raise UserError(f"{REFERENCE}: system {system!r} has no finite reconstruction errors")
+    q = RECONSTRUCTION_QUANTILE if quantile is None else quantile
+    return max(float(np.quantile(err.astype(np.float64), q)), MIN_THRESHOLD)
 
   def pair_quantile(self):
     """The "pair" calibration's default quantile: 1 − the run's nn_trim, or QUANTILE."""
@@ -196,17 +243,22 @@ class Reference:
   def calibrated(self, system, member=0, quantile=None, calibration=DEFAULT_CALIBRATION, source=None,
                  factor=None):
     """(quantile, threshold) of `calibration` for scores in `system`: "target" at `quantile`
-    (None: QUANTILE); "pair" and "neighbour", for codes of system `source`, at `factor` ×
-    the median (quantile None) or at `quantile` (None: pair_quantile(), or None itself where
-    the run's nn_trim_factor sets the threshold); "combined", for codes of `source`, a dict of
-    its two thresholds: "novelty" (of `source`'s spread at `quantile`, None: NOVELTY_QUANTILE) and,
-    where `source` is not `system`, "neighbour" (at `factor`, None: NEIGHBOUR_FACTOR, × the
-    median)."""
+    (None: QUANTILE); "reconstruction", of `source`'s (None: `system`'s) stored errors at
+    `quantile` (None: RECONSTRUCTION_QUANTILE); "pair" and "neighbour", for codes of system
+    `source`, at `factor` × the median (quantile None) or at `quantile` (None: pair_quantile(),
+    or None itself where the run's nn_trim_factor sets the threshold); "combined", for states
+    of `source`, a dict of its thresholds: "novelty" (of `source`'s spread at `quantile`, None:
+    NOVELTY_QUANTILE), where `source` is not `system` "neighbour" (at `factor`, None:
+    NEIGHBOUR_FACTOR, × the median), and where the reference holds `source`'s errors
+    "reconstruction" (at RECONSTRUCTION_QUANTILE)."""
     if calibration not in CALIBRATIONS:
       raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {calibration!r}")
-    if calibration == "target":
+    if calibration in ("target", "reconstruction"):
       if factor is not None:
-        raise ValueError("the target calibration takes a quantile, not a factor")
+        raise ValueError(f"the {calibration} calibration takes a quantile, not a factor")
+      if calibration == "reconstruction":
+        q = RECONSTRUCTION_QUANTILE if quantile is None else quantile
+        return q, self.reconstruction_threshold(source or system, member, q)
       q = QUANTILE if quantile is None else quantile
       return q, self.threshold(system, member, q)
     if source is None:
@@ -217,32 +269,53 @@ class Reference:
       if source != system:
         thresholds["neighbour"] = self.pair_threshold(source, system, member,
                                                       factor=NEIGHBOUR_FACTOR if factor is None else factor)
+      if source in self.reconstruction:
+        thresholds["reconstruction"] = self.reconstruction_threshold(source, member)
       return q, thresholds
     if quantile is None and factor is None and self.pair_factor() == 0:
       quantile = self.pair_quantile()
     return quantile, self.pair_threshold(source, system, member, quantile, factor)
 
   def scores(self, system, z, member=0, quantile=None, calibration=DEFAULT_CALIBRATION, source=None,
-             factor=None):
-    """Per code of z (N, latent) over the threshold of `calibrated`: its distance to `system`'s
-    nearest reference code, or with "neighbour" that of its nearest reference code of
-    `source`; with "combined", the larger of its novelty score (its distance to `source`'s
-    nearest reference code) and its neighbour score. A code that is not finite scores inf."""
-    finite = np.isfinite(np.asarray(z)).all(axis=1)
-    return np.where(finite, self._scores(system, z, member, quantile, calibration, source, factor), np.inf)
+             factor=None, errors=None):
+    """Per state, its score over the threshold of `calibrated`: the largest of `parts`."""
+    return np.max(np.stack(list(self.parts(system, z, member, quantile, calibration, source, factor,
+                                           errors).values())), axis=0)
 
-  def _scores(self, system, z, member, quantile, calibration, source, factor):
-    """`scores` of every code, finite or not."""
+  def parts(self, system, z, member=0, quantile=None, calibration=DEFAULT_CALIBRATION, source=None,
+            factor=None, errors=None):
+    """{part: per-state scores} of `calibration` for codes z (N, latent) and the states'
+    reconstruction errors `errors` (N,) (reconstruction_error; needed by "reconstruction", and by
+    "combined" where the reference holds the source's). The parts: a code's distance to
+    `system`'s nearest reference code ("target", "pair"); its nearest reference code of
+    `source`'s pair distance ("neighbour"); its error ("reconstruction"); "combined": its
+    novelty score (its distance to `source`'s nearest reference code), the neighbour score and
+    the reconstruction score, where each applies. A code or error that is not finite scores inf."""
     _, threshold = self.calibrated(system, member, quantile, calibration, source, factor)
+    if calibration != "combined":
+      threshold = {calibration: threshold}
+    if "reconstruction" in threshold:
+      if errors is None:
+        raise ValueError("give the states' reconstruction errors (errors): the reconstruction score needs them")
+      errors = np.asarray(errors, np.float64)
+      out = {"reconstruction": np.where(np.isfinite(errors), errors, np.inf) / threshold["reconstruction"]}
+    else:
+      out = {}
+    if calibration == "reconstruction":
+      return out
+    finite = np.isfinite(np.asarray(z)).all(axis=1)
     if calibration in ("target", "pair"):
-      return metrics.min_dists(z, self.codes[system][member]) / threshold
+      dist = metrics.min_dists(z, self.codes[system][member])
+      return {calibration: np.where(finite, dist / threshold[calibration], np.inf)}
     dist, index = metrics.nearest(z, self.codes[source][member])
+    code = {}
     if calibration == "neighbour":
-      return self.pair_distances(source, system, member)[index] / threshold
-    score = dist / threshold["novelty"]  # combined: novelty, and where source is not system, neighbour
-    if "neighbour" in threshold:
-      score = np.maximum(score, self.pair_distances(source, system, member)[index] / threshold["neighbour"])
-    return score
+      code["neighbour"] = self.pair_distances(source, system, member)[index] / threshold["neighbour"]
+    else:  # combined: novelty, and where source is not system, neighbour
+      code["novelty"] = dist / threshold["novelty"]
+      if "neighbour" in threshold:
+        code["neighbour"] = self.pair_distances(source, system, member)[index] / threshold["neighbour"]
+    return {**{k: np.where(finite, v, np.inf) for k, v in code.items()}, **out}
 
 
 def read(run):
@@ -258,6 +331,9 @@ def read(run):
       meta = json.loads(str(z["meta"]))
       codes = {n: np.asarray(z[f"codes_{n}"], np.float32) for n in run.spec.systems}
       cal = {n: np.asarray(z[f"calibration_{n}"], np.float32) for n in run.spec.systems}
+      # A reference stored before the reconstruction errors lacks them (combined: two parts).
+      recon = {n: np.asarray(z[f"reconstruction_{n}"], np.float32) for n in run.spec.systems
+               if f"reconstruction_{n}" in z.files}
     m, latent = len(run.members), run.spec.latent_dim
     if meta["systems"] != list(run.spec.systems) or meta["members"] != [x.name for x in run.members]:
       raise ValueError(f"it lists systems {meta['systems']} and members {meta['members']}")
@@ -266,6 +342,8 @@ def read(run):
         raise ValueError(f"codes of {n} have shape {codes[n].shape}")
       if cal[n].ndim != 2 or cal[n].shape[0] != m:
         raise ValueError(f"calibration of {n} has shape {cal[n].shape}")
+      if n in recon and (recon[n].ndim != 2 or recon[n].shape[0] != m):
+        raise ValueError(f"reconstruction errors of {n} have shape {recon[n].shape}")
     step = int(meta["step"])
     if "nn_trim" not in meta:  # written before the reference recorded it: the run's config has it
       meta["nn_trim"] = float(rundir.read_json(pathlib.Path(run.workdir) / "config.json",
@@ -279,4 +357,4 @@ def read(run):
   if step != run.step:
     raise UserError(f"{path}: holds the codes of step {step}, but the run's checkpoint is step "
                     f"{run.step} (a run stores them when its training ends: finish it with --resume)")
-  return Reference(codes=codes, calibration=cal, meta=meta)
+  return Reference(codes=codes, calibration=cal, meta=meta, reconstruction=recon)

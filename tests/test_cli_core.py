@@ -188,9 +188,14 @@ def test_correspond_outlier_scores(trained, files, tmp_path, run_cli, refused):
     assert flagged[-3:].any() and score[-3:].max() > score[:20].max()  # the far states stand out
     meta = json.loads(str(report["meta"]))["outliers"]
     assert meta["calibration"] == "combined" and meta["quantile"] == 1.0 and meta["median_factor"] == 3.0
-    assert set(meta["threshold"]) == {"novelty", "neighbour"}
+    assert set(meta["threshold"]) == set(meta["parts"]) == {"novelty", "neighbour", "reconstruction"}
+    parts = {k: report[f"outlier_score_{k}"] for k in meta["parts"]}
     mapped = report["s"]
   assert f"{int(flagged.sum())} of 23 wedges_a state(s) score above 1" in out
+  # Which part flagged each state: a line per flagged row (few here), naming the parts above 1.
+  for i in np.flatnonzero(flagged):
+    line = next(x for x in out.splitlines() if x.startswith(f"  row {i}: "))
+    assert all((f"{k} " in line) == bool(v[i] > 1) for k, v in parts.items()), line
   rc, out, err = run_cli([*base, "--out", tmp_path / "drop.npz", "--outliers", "drop"])
   assert rc == 0, err
   keep = np.flatnonzero(score <= 1)
@@ -214,16 +219,22 @@ def test_correspond_outlier_scores(trained, files, tmp_path, run_cli, refused):
     # Both divide the same distance (to the target's nearest code) by their own thresholds.
     np.testing.assert_allclose(pair["outlier_score"] * meta["threshold"],
                                target["outlier_score"] * target_meta["threshold"], rtol=1e-5)
-  # The default is the larger of the novelty and neighbour scores, each over its threshold.
-  codes = correspond.encode(run, "wedges_a", np.concatenate([src.s[:20], far]))
+  # The default is the largest of the novelty, neighbour and reconstruction scores, each over
+  # its threshold.
+  x = np.concatenate([src.s[:20], far])
+  codes = correspond.encode(run, "wedges_a", x)
   novelty = reference.scores("wedges_a", codes, calibration="target", quantile=1.0)  # A's own spread
   neighbour = reference.scores("wedges_b", codes, calibration="neighbour", source="wedges_a", factor=3.0)
-  np.testing.assert_allclose(score, np.maximum(novelty, neighbour), rtol=1e-5)
+  recon = correspond.outlier_scores(run, "wedges_a", "wedges_b", x, reference=reference,
+                                    calibration="reconstruction")
+  np.testing.assert_allclose(recon, parts["reconstruction"], rtol=1e-5)
+  np.testing.assert_allclose(score, np.maximum(np.maximum(novelty, neighbour), recon), rtol=1e-5)
   refused([*base, "--out", tmp_path / "q.npz", "--outlier-quantile", "0.9"], "--outlier-quantile", "--outliers")
   refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-quantile", "1.5"],
            "--outlier-quantile", "(0, 1]")
-  refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-calibration", "target",
-           "--outlier-factor", "3"], "--outlier-factor", "pair, neighbour or combined")
+  for calibration in ("target", "reconstruction"):
+    refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-calibration", calibration,
+             "--outlier-factor", "3"], "--outlier-factor", "pair, neighbour or combined")
   refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-calibration", "pair",
            "--outlier-factor", "3", "--outlier-quantile", "0.9"], "--outlier-factor", "--outlier-quantile")
   refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-calibration", "neighbour",
@@ -288,3 +299,15 @@ def test_correspond_outliers_refused_for_a_run_without_reference(trained, files,
   arrays["meta"] = np.asarray(json.dumps({**json.loads(str(arrays["meta"])), "step": 5}))
   np.savez(old / "reference.npz", **arrays)
   refused([*base, "--out", tmp_path / "d.npz", "--outliers", "drop"], "step 5", "step 10", "--resume")
+  # A reference stored before the reconstruction errors: the default scores its two code-space
+  # parts and says how to store the third; the reconstruction score alone is refused.
+  with np.load(trained / "reference.npz") as z:
+    arrays = {k: z[k] for k in z.files if not k.startswith("reconstruction_")}
+  np.savez(old / "reference.npz", **arrays)
+  rc, _, err = run_cli([*base, "--out", tmp_path / "e.npz", "--outliers", "report"])
+  assert rc == 0 and "reconstruction" in err and "--resume" in err, err
+  with np.load(tmp_path / "e.npz") as z:
+    assert json.loads(str(z["meta"]))["outliers"]["parts"] == ["novelty", "neighbour"]
+  refused([*base, "--out", tmp_path / "f.npz", "--outliers", "report", "--outlier-calibration", "reconstruction"],
+          "reconstruction errors", "--resume")
+  assert not (tmp_path / "f.npz").exists()

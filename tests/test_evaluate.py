@@ -1,5 +1,6 @@
 """MSNN against a plain loop and a hand value; evaluate() over paths and members."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -325,6 +326,45 @@ def test_combined_scores_are_the_larger_of_novelty_and_neighbour():
   np.testing.assert_allclose(ref.scores("a", z, source="a"), novelty, rtol=1e-5)
   with pytest.raises(ValueError, match="source"):
     ref.scores("b", z)
+
+
+def test_combined_scores_take_the_reconstruction_part_where_the_reference_holds_it():
+  """The reference of test_combined_scores_are_the_larger_of_novelty_and_neighbour, with A's
+  held-out reconstruction errors 0.1 ... 0.5: a code at 0.9 (neither new nor without
+  counterpart) whose state comes back 2.0 from itself is flagged by that part alone."""
+  source = np.asarray([[[0.0], [1.0], [10.0]]], np.float32)
+  target = np.asarray([[[0.5]]], np.float32)
+  cal = {"a": np.linspace(0.1, 0.2, 11, dtype=np.float32)[None], "b": np.ones((1, 3), np.float32)}
+  recon = {"a": np.linspace(0.1, 0.5, 5, dtype=np.float32)[None]}
+  ref = outliers.Reference(codes={"a": source, "b": target}, calibration=cal, meta={}, reconstruction=recon)
+  z, errors = np.asarray([[0.9], [0.9], [10.05]]), np.asarray([0.25, 2.0, np.nan])
+  _, thresholds = ref.calibrated("b", source="a")
+  assert thresholds["reconstruction"] == pytest.approx(0.5)  # the largest held-out error
+  parts = ref.parts("b", z, source="a", errors=errors)
+  assert list(parts) == ["novelty", "neighbour", "reconstruction"]
+  np.testing.assert_allclose(parts["reconstruction"], [0.5, 4.0, np.inf])  # a non-finite error: inf
+  scores = ref.scores("b", z, source="a", errors=errors)
+  assert (scores > 1).tolist() == [False, True, True]
+  assert (np.maximum(parts["novelty"], parts["neighbour"]) > 1).tolist() == [False, False, True]
+  # On its own, and at a lower quantile (the median error, 0.3).
+  np.testing.assert_allclose(ref.scores("a", None, calibration="reconstruction", errors=errors, quantile=0.5),
+                             [0.25 / 0.3, 2.0 / 0.3, np.inf], rtol=1e-6)
+  with pytest.raises(ValueError, match="reconstruction errors"):
+    ref.scores("b", z, source="a")
+  # A reference stored before the errors: combined is its two code-space parts; alone, refused.
+  old = outliers.Reference(codes={"a": source, "b": target}, calibration=cal, meta={})
+  assert list(old.parts("b", z, source="a", errors=errors)) == ["novelty", "neighbour"]
+  with pytest.raises(UserError, match="--resume"):
+    old.scores("a", None, calibration="reconstruction", errors=errors)
+
+
+def test_reconstruction_error_is_the_rms_of_the_own_round_trip():
+  run_spec = model_lib.Spec(systems=("a",), state_dims=(3,), latent_dim=2, hidden=(4,))
+  params = model_lib.init(run_spec, jax.random.PRNGKey(0))
+  x = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
+  back = model_lib.decode(run_spec, params, "a", model_lib.encode(run_spec, params, "a", x))
+  np.testing.assert_allclose(outliers.reconstruction_error(run_spec, params, "a", x),
+                             np.sqrt(np.mean((np.asarray(back) - x) ** 2, axis=1)), rtol=1e-5)
 
 
 def test_neighbour_scores_take_the_pair_score_of_the_nearest_source_code():

@@ -2,6 +2,7 @@
 those without a counterpart (correspond.py, outliers.py)."""
 
 import json
+import sys
 
 import numpy as np
 
@@ -25,14 +26,17 @@ def add_cli(subparsers):
                       "(above 1: no counterpart); report: write the scores (keys outlier_score, "
                       "outlier); drop: leave out states scoring above 1 (default: neither)")
   p.add_argument("--outlier-calibration", choices=outliers.CALIBRATIONS,
-                 help="what scores 1: combined (the default), the larger of SOURCE's novelty (a quantile "
-                      "of SOURCE's own spread) and the neighbour score; target, a quantile of TARGET's own "
+                 help="what scores 1: combined (the default), the largest of SOURCE's novelty (a quantile "
+                      "of SOURCE's own spread), the neighbour score and the reconstruction score; "
+                      "reconstruction, a state's error through SOURCE's own encoder and decoder over a "
+                      "quantile of SOURCE's held-out states' errors; target, a quantile of TARGET's own "
                       "spread; pair, a quantile of SOURCE's training states' distances to TARGET's codes (for "
                       "codes close to fused); neighbour, a state scores what SOURCE's training state nearest "
                       "to it scores under pair (outliers.py)")
   p.add_argument("--outlier-quantile", type=float, metavar="Q",
                  help=f"that quantile (default: {outliers.QUANTILE}; combined, of its novelty part: "
-                      f"{outliers.NOVELTY_QUANTILE:g}; with pair, 1 - the run's "
+                      f"{outliers.NOVELTY_QUANTILE:g}; reconstruction: {outliers.RECONSTRUCTION_QUANTILE:g}; "
+                      "with pair, 1 - the run's "
                       "loss.nn_trim when it trimmed; a run trained with loss.nn_trim_factor C "
                       "scores 1 at C x the median of those distances unless Q is given)")
   p.add_argument("--outlier-factor", type=float, metavar="C",
@@ -53,6 +57,13 @@ def run(args):
                          states=True, bare=True, names=trained.state_names)[args.source]
   # The reference is read before --out is touched: a run without one writes nothing.
   reference = outliers.read(trained) if args.outliers else None
+  if reference is not None and args.source not in reference.reconstruction:  # stored before the errors
+    if calibration == "reconstruction":
+      reference.reconstruction_threshold(args.source, index)  # refused, with how to store them
+    if calibration == "combined":
+      sys.stderr.write(f"{trained.workdir / outliers.REFERENCE}: stored before the reconstruction errors, so "
+                       "the flags leave out the reconstruction score; `l2cds train --workdir ... --data ... "
+                       "--resume` with the run's data stores them without training further\n")
   resources.check(correspond_lib.memory_bytes(trained.spec, args.source, args.target, len(s), reference is not None),
                   f"correspond of {len(s)} state(s)", "map fewer states at a time (split --in)")
   # The work before the output's temporary exists: a kill leaves nothing behind, and a signal
@@ -89,9 +100,9 @@ def _outlier_options(args):
   if q is not None and not 0.0 < q <= 1.0:  # NaN fails too
     raise UserError(f"--outlier-quantile {q}: must be in (0, 1]")
   if factor is not None:
-    if calibration == "target":
-      raise UserError("--outlier-factor: for --outlier-calibration pair, neighbour or combined (target takes "
-                      "a quantile)")
+    if calibration in ("target", "reconstruction"):
+      raise UserError(f"--outlier-factor: for --outlier-calibration pair, neighbour or combined ({calibration} "
+                      "takes a quantile)")
     if q is not None and calibration != "combined":  # combined: the quantile is its novelty part's
       raise UserError("--outlier-factor and --outlier-quantile: give one of them")
     if not 0.0 < factor < float("inf"):  # NaN fails too
@@ -101,27 +112,54 @@ def _outlier_options(args):
 
 def _score_outliers(args, trained, index, s, out, reference, calibration, q, factor):
   """(the mapped states kept, the npz's extra keys, how many were dropped, the meta's "outliers")
-  for --outliers report or drop."""
-  score = correspond_lib.outlier_scores(trained, args.source, args.target, s, member=index, quantile=q,
-                                        reference=reference, calibration=calibration, factor=factor)
+  for --outliers report or drop. Beside the score, each part's (outlier_score_<part>)."""
+  parts = correspond_lib.outlier_parts(trained, args.source, args.target, s, member=index, quantile=q,
+                                       reference=reference, calibration=calibration, factor=factor)
+  score = np.max(np.stack(list(parts.values())), axis=0)
   q, threshold = reference.calibrated(args.target, index, q, calibration, args.source, factor)
-  meta = {"mode": args.outliers, "calibration": calibration, "quantile": q, "threshold": threshold}
-  if calibration == "combined" and "neighbour" in threshold:  # threshold: its two parts' dict
+  meta = {"mode": args.outliers, "calibration": calibration, "quantile": q, "threshold": threshold,
+          "parts": list(parts)}
+  if calibration == "combined" and "neighbour" in threshold:  # threshold: its parts' dict
     meta["median_factor"] = outliers.NEIGHBOUR_FACTOR if factor is None else factor
-  elif q is None:  # --outlier-factor or the run's nn_trim_factor set the pair threshold
+  if calibration == "combined" and "reconstruction" in threshold:
+    meta["reconstruction_quantile"] = outliers.RECONSTRUCTION_QUANTILE
+  elif calibration not in ("combined", "reconstruction") and q is None:  # --outlier-factor or the run's nn_trim_factor
     meta["median_factor"] = reference.pair_factor() if factor is None else factor
+  rows = np.flatnonzero(score <= 1.0) if args.outliers == "drop" else np.arange(len(s))
+  extra = {"outlier_score": score[rows], **{f"outlier_score_{k}": v[rows] for k, v in parts.items()}}
   if args.outliers == "drop":
-    keep = np.flatnonzero(score <= 1.0)
-    return out[keep], {"index": keep, "outlier_score": score[keep]}, len(s) - len(keep), meta
-  return out, {"outlier_score": score, "outlier": score > 1.0}, 0, meta
+    return out[rows], {"index": rows, **extra}, len(s) - len(rows), meta
+  return out, {**extra, "outlier": score > 1.0}, 0, meta
+
+
+SHOWN = 10  # flagged states listed one by one; beyond, a count per part and its first rows
 
 
 def _report(args, n_states, dropped, extra):
-  """One line of what was dropped or flagged (with --outliers), one of what was mapped."""
+  """One line of what was dropped or flagged (with --outliers), then with report which part
+  flagged them; one line of what was mapped."""
   if args.outliers == "drop":
     print(f"left out {dropped} of {n_states} {args.source} state(s) with an outlier score above 1 "
           f"(no counterpart in {args.target})")
   elif args.outliers == "report":
-    print(f"{int(np.sum(extra['outlier']))} of {n_states} {args.source} state(s) score above 1 "
+    flagged = np.flatnonzero(extra["outlier"])
+    print(f"{len(flagged)} of {n_states} {args.source} state(s) score above 1 "
           f"(no counterpart in {args.target})")
+    parts = {k[len("outlier_score_"):]: v for k, v in extra.items() if k.startswith("outlier_score_")}
+    for line in flag_lines(flagged, parts):
+      print(line)
   print(f"mapped {n_states - dropped} {args.source} state(s) to {args.target}: {args.out}")
+
+
+def flag_lines(flagged, parts, shown=SHOWN):
+  """Which parts flagged the rows `flagged` (scores above 1), a line per row, or for more than
+  `shown` rows a line per part: its count and first rows."""
+  if len(flagged) <= shown:
+    return [f"  row {i}: " + ", ".join(f"{k} {v[i]:.3g}" for k, v in parts.items() if v[i] > 1.0)
+            for i in flagged]
+  lines = []
+  for k, v in parts.items():
+    rows = np.flatnonzero(v > 1.0)
+    first = ", ".join(str(i) for i in rows[:shown])
+    lines.append(f"  by {k}: {len(rows)}" + (f" (rows {first}{', ...' if len(rows) > shown else ''})" if len(rows) else ""))
+  return lines

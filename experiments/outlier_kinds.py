@@ -1,0 +1,191 @@
+"""The default outlier flags on kinds of walker outlier that no choice of theirs looked at, each
+built from clean held-out walking states, beside the fallen states they were chosen on.
+
+  python experiments/outlier_kinds.py --workdir experiments/models/walker_ostrich --data DIR
+      [--split val|test] [--out FILE.json]
+
+DIR holds walker2d_{train,val,test}.npz (the clean splits of variants.SPLITS, collected when
+missing; train: the run's own training data, for the joints' ranges and the dynamics residual's
+held-out states) and walker2d_fallen_{val,test}.npz (`l2cds collect --policy reference
+--record-falls --push-scale 3`, seeds FALLEN_SEEDS, collected when missing). The kinds (KINDS),
+each applied to s and to s_next alike so a transition stays one of a kind:
+  offset    one leg joint's angle (a random one per state) set beyond the training data's range
+            of it by OFFSET_MARGIN of that range, on a random side;
+  fast      every velocity × 3 (and the step's change of angle × 3);
+  phase_mix the leg joints' angles of a state a quarter cycle (5 steps) away in phase, with this
+            state's root and velocities;
+  noise     Gaussian noise of NOISE_SCALE × the scaler's std in every coordinate;
+  reversed  every velocity negated (and the step's change of angle), a walk run backwards;
+  mirror    the left and right legs swapped, angles and velocities (for a symmetric gait a state of
+            the other half cycle; this gait is not: half of them leave the training range).
+Each kind meets the same clean states it was built from (as
+many of each): precision and recall count its states as the positives. Per part of the default
+("combined") it also gives the area under the ROC curve of the raw score, and that of a
+dynamics residual, the RMS of scale(s_next) − D(E(s) + F(E(s))), beside it (measured, not in
+the flags). The reconstruction part's quantile is chosen on validation, on the clean and fallen
+states only (RECONSTRUCTION_GRID, best F1); the kinds choose nothing.
+"""
+
+import argparse
+import json
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from l2cds_jax import collect, correspond, dataset, outliers, protocol, rundir, systems, train, variants
+from l2cds_jax import model as model_lib
+
+SOURCE, TARGET = "walker2d", "ostrich2d"
+FALLEN_SEEDS = {"val": 7100, "test": 7400}
+KINDS = ("offset", "fast", "phase_mix", "noise", "reversed", "mirror")
+OFFSET_MARGIN = 0.25
+NOISE_SCALE = 0.5
+RECONSTRUCTION_GRID = (0.99, 0.995, 1.0)
+LEGS, VELOCITIES = np.arange(2, 8), np.arange(8, 17)  # walker2d: q_thigh_r .. q_foot_l; v_root_x .. v_foot_l
+
+
+def fallen_states(seed, episodes=5, horizon=200):
+  """The walker tracking its reference open loop under pushes of scale 3, recorded through falls."""
+  system = systems.get(SOURCE)
+  plan = protocol.Protocol(episodes=episodes, horizon=horizon, seed=seed, reset_on_fall=False, push_scale=3.0)
+  return collect.collect(system, system.controller, plan, policy_name="reference")
+
+
+def make_kind(kind, data, lo, hi, std, seed=0):
+  """(s, s_next) of `kind` (module doc) built from the clean dataset `data`; lo, hi: the
+  training data's range per coordinate; std: the scaler's."""
+  rng = np.random.default_rng(seed)
+  s, nxt = data.s.astype(np.float64).copy(), data.s_next.astype(np.float64).copy()
+  step = nxt - s
+  n = len(s)
+  if kind == "offset":
+    j = rng.choice(LEGS, n)
+    up = rng.random(n) < 0.5
+    margin = OFFSET_MARGIN * (hi[j] - lo[j])
+    s[np.arange(n), j] = np.where(up, hi[j] + margin, lo[j] - margin)
+    nxt = s + step
+  elif kind in ("fast", "reversed"):
+    k = 3.0 if kind == "fast" else -1.0
+    s[:, VELOCITIES] *= k
+    nxt = s + k * step  # the angles move k times as far; the velocities scale with them
+    nxt[:, VELOCITIES] = k * data.s_next[:, VELOCITIES]
+  elif kind == "phase_mix":
+    other = np.empty(n, int)
+    for i in range(n):  # a state of the same split a quarter cycle away
+      pool = np.flatnonzero(data.phase == (data.phase[i] + 5) % 20)
+      other[i] = rng.choice(pool)
+    s[:, LEGS], nxt[:, LEGS] = data.s[other][:, LEGS], data.s_next[other][:, LEGS]
+  elif kind == "noise":
+    eps = NOISE_SCALE * std * rng.normal(size=s.shape)
+    s, nxt = s + eps, nxt + eps
+  elif kind == "mirror":
+    for x in (s, nxt):
+      for a in (LEGS, VELOCITIES[3:]):
+        x[:, a] = np.concatenate([x[:, a[3:]], x[:, a[:3]]], axis=1)
+  else:
+    raise ValueError(kind)
+  return s.astype(np.float32), nxt.astype(np.float32)
+
+
+def dynamics_residual(run, s, s_next):
+  """Per transition: the RMS over coordinates of scale(s_next) − D(E(s) + F(E(s))), the source's
+  one-step prediction, in its scaler's units."""
+  params, scaler = rundir.member_params(run, 0), run.scalers[SOURCE]
+  spec = run.spec
+
+  @jax.jit
+  def fn(x):
+    z = model_lib.encode(spec, params, SOURCE, scaler.scale(x[:, :spec.dim(SOURCE)]))
+    pred = model_lib.decode(spec, params, SOURCE, z + model_lib.dynamics(spec, params, z))
+    return jnp.sqrt(jnp.mean((pred - scaler.scale(x[:, spec.dim(SOURCE):])) ** 2, axis=1))
+  return model_lib.in_blocks(fn, np.concatenate([s, s_next], axis=1).astype(np.float32))
+
+
+def raw_scores(run, reference, s, s_next):
+  """{name: per-state value}: the default's parts (scores), the raw reconstruction error and the
+  dynamics residual."""
+  errors = correspond.reconstruction_errors(run, SOURCE, s)
+  z = correspond.encode(run, SOURCE, s)
+  parts = reference.parts(TARGET, z, calibration="combined", source=SOURCE, errors=errors)
+  return {**parts, "error": errors, "residual": dynamics_residual(run, s, s_next)}
+
+
+def auc(clean, far):
+  """The area under the ROC curve of telling `far` from `clean` by a larger value (ties half)."""
+  values = np.concatenate([clean, far])
+  ranks = np.argsort(np.argsort(values, kind="stable"), kind="stable").astype(float) + 1
+  for v in np.unique(values):  # midranks for ties
+    tie = values == v
+    ranks[tie] = ranks[tie].mean()
+  return float((ranks[len(clean):].sum() - len(far) * (len(far) + 1) / 2) / (len(clean) * len(far)))
+
+
+def flags(scores, recon_threshold, base_threshold):
+  """The default's flags with its reconstruction part over `recon_threshold` instead of the
+  reference's own (base_threshold: the one the part's scores were divided by)."""
+  recon = scores["reconstruction"] * base_threshold / recon_threshold
+  return np.maximum(np.maximum(scores["novelty"], scores["neighbour"]), recon) > 1.0
+
+
+def counts(clean_flags, far_flags):
+  tp, fp = int(far_flags.sum()), int(clean_flags.sum())
+  return {"precision": tp / max(tp + fp, 1), "recall": tp / len(far_flags), "flagged": tp, "of": len(far_flags)}
+
+
+def main(argv=None):
+  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  p.add_argument("--workdir", type=pathlib.Path, default=pathlib.Path("experiments/models/walker_ostrich"))
+  p.add_argument("--data", type=pathlib.Path, required=True)
+  p.add_argument("--split", choices=("val", "test"), default="val")
+  p.add_argument("--out", type=pathlib.Path, help="write the figures to this JSON file too")
+  args = p.parse_args(argv)
+  variants.collect_missing(args.data, (SOURCE,))
+  for split, seed in FALLEN_SEEDS.items():
+    path = args.data / f"{SOURCE}_fallen_{split}.npz"
+    if not path.exists():
+      print(f"collecting fallen {SOURCE} states (seed {seed}) -> {path}", flush=True)
+      dataset.save(path, fallen_states(seed))
+  run = rundir.load_run(args.workdir)
+  reference = outliers.read(run)
+  training = dataset.load(args.data / f"{SOURCE}_train.npz", expect_system=SOURCE)
+  lo, hi, std = training.s.min(0), training.s.max(0), np.asarray(run.scalers[SOURCE].std)
+  clean = dataset.load(args.data / f"{SOURCE}_{args.split}.npz", expect_system=SOURCE)
+  fallen = dataset.load(args.data / f"{SOURCE}_fallen_{args.split}.npz", expect_system=SOURCE)
+  # The dynamics residual's calibration: the run's held-out episodes (those of its reference).
+  _, held = train.split_holdout(training, int(json.loads((args.workdir / "config.json").read_text())
+                                              ["train"]["holdout_episodes"]))
+  held_residual = dynamics_residual(run, held.s, held.s_next)
+  sets = {"clean": (clean.s, clean.s_next), "fallen": (fallen.s, fallen.s_next),
+          **{k: make_kind(k, clean, lo, hi, std, seed=i) for i, k in enumerate(KINDS)}}
+  scores = {k: raw_scores(run, reference, *v) for k, v in sets.items()}
+  base = reference.reconstruction_threshold(SOURCE)
+  out = {"split": args.split, "workdir": str(args.workdir), "reconstruction_threshold": base,
+         "reconstruction_quantile": outliers.RECONSTRUCTION_QUANTILE,
+         "clean_flagged": float(np.mean(flags(scores["clean"], base, base))), "kinds": {}, "grid": {}}
+  for q in RECONSTRUCTION_GRID:  # the choice: on the clean and fallen states only
+    t = reference.reconstruction_threshold(SOURCE, quantile=q)
+    out["grid"][str(q)] = {"threshold": t, "clean_flagged": float(np.mean(flags(scores["clean"], t, base))),
+                           **counts(flags(scores["clean"], t, base), flags(scores["fallen"], t, base))}
+  f1 = {q: 2 * g["precision"] * g["recall"] / max(g["precision"] + g["recall"], 1e-12) for q, g in out["grid"].items()}
+  out["chosen_quantile"] = max((v, float(q)) for q, v in f1.items())[1]  # best F1; of ties, the highest
+  clean_flags = flags(scores["clean"], base, base)
+  for kind in ("fallen",) + KINDS:
+    sc = scores[kind]
+    row = counts(clean_flags, flags(sc, base, base))
+    row["by_part"] = {part: float(np.mean(sc[part] > 1.0)) for part in ("novelty", "neighbour", "reconstruction")}
+    row["auc"] = {part: auc(scores["clean"][part], sc[part]) for part in ("novelty", "neighbour", "error", "residual")}
+    # The residual at the largest held-out one: what it would catch as a fourth part.
+    row["residual_recall"] = float(np.mean(sc["residual"] > held_residual.max()))
+    row["with_residual"] = counts(clean_flags | (scores["clean"]["residual"] > held_residual.max()),
+                                  flags(sc, base, base) | (sc["residual"] > held_residual.max()))
+    out["kinds"][kind] = row
+  print(json.dumps(out, indent=1))
+  if args.out:
+    args.out.write_text(json.dumps(out, indent=1))
+  return 0
+
+
+if __name__ == "__main__":
+  raise SystemExit(main())
