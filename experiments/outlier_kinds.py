@@ -134,6 +134,19 @@ def counts(clean_flags, far_flags):
   return {"precision": tp / max(tp + fp, 1), "recall": tp / len(far_flags), "flagged": tp, "of": len(far_flags)}
 
 
+def table(out):
+  """The figures of `main` as a markdown table, a row per kind."""
+  rows = [f"clean {out['split']} states flagged: {100 * out['clean_flagged']:.1f} %", "",
+          "| kind | precision / recall | recall by novelty / neighbour / reconstruction | AUC novelty / error "
+          "/ residual | residual's recall | with the residual as a fourth part |", "|---|---|---|---|---|---|"]
+  for kind, r in out["kinds"].items():
+    b, a, w = r["by_part"], r["auc"], r["with_residual"]
+    rows.append(f"| {kind} | {r['precision']:.2f} / {r['recall']:.2f} | {b['novelty']:.2f} / {b['neighbour']:.2f} / "
+                f"{b['reconstruction']:.2f} | {a['novelty']:.3f} / {a['error']:.3f} / {a['residual']:.3f} "
+                f"| {r['residual_recall']:.2f} | {w['precision']:.2f} / {w['recall']:.2f} |")
+  return "\n".join(rows)
+
+
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   p.add_argument("--workdir", type=pathlib.Path, default=pathlib.Path("experiments/models/walker_ostrich"))
@@ -181,7 +194,8 @@ def main(argv=None):
     row["with_residual"] = counts(clean_flags | (scores["clean"]["residual"] > held_residual.max()),
                                   flags(sc, base, base) | (sc["residual"] > held_residual.max()))
     out["kinds"][kind] = row
-  print(json.dumps(out, indent=1))
+  print(json.dumps({k: v for k, v in out.items() if k != "kinds"}, indent=1))
+  print(table(out))
   if args.out:
     args.out.write_text(json.dumps(out, indent=1))
   return 0

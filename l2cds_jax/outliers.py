@@ -10,7 +10,8 @@ state of that system shows.
 
 It also stores each system's reconstruction errors (`reconstruction_error`: a state through its
 own encoder and decoder, s -> E -> D, in the units of the run's scaler) of the same held-out
-states, or of the reference states where none were held out.
+states, or of the reference states where none were held out (states it trained on: their errors
+run smaller than a new state's, so the threshold is tighter).
 
 A code's score in system B is its distance to B's nearest reference code over a threshold;
 above 1, B has no counterpart for it. Five calibrations of the threshold:

@@ -10,6 +10,7 @@ import pytest
 import core_helpers
 from core_helpers import TINY, data_args, evaluate_args
 from l2cds_jax import cli, correspond, dataset, metrics, outliers, paths, rundir
+from l2cds_jax.cli import correspond as correspond_cli
 
 
 def _imports(path):
@@ -311,3 +312,14 @@ def test_correspond_outliers_refused_for_a_run_without_reference(trained, files,
   refused([*base, "--out", tmp_path / "f.npz", "--outliers", "report", "--outlier-calibration", "reconstruction"],
           "reconstruction errors", "--resume")
   assert not (tmp_path / "f.npz").exists()
+
+
+def test_correspond_report_lines_name_the_part_that_flagged_each_state():
+  parts = {"novelty": np.array([0.5, 2.0, 0.1, 3.0]), "reconstruction": np.array([0.2, 1.5, 4.0, 0.9])}
+  flagged = np.flatnonzero(np.maximum(*parts.values()) > 1)
+  assert correspond_cli.flag_lines(flagged, parts) == ["  row 1: novelty 2, reconstruction 1.5",
+                                                       "  row 2: reconstruction 4", "  row 3: novelty 3"]
+  # More rows than are shown one by one: a count per part and its first rows.
+  many = {"novelty": np.arange(30.0), "reconstruction": np.zeros(30)}
+  lines = correspond_cli.flag_lines(np.flatnonzero(many["novelty"] > 1), many, shown=3)
+  assert lines == ["  by novelty: 28 (rows 2, 3, 4, ...)", "  by reconstruction: 0"]

@@ -201,6 +201,11 @@ def test_outlier_scores_flag_states_far_from_the_training_data(tmp_path):
   ref = outliers.read(run)
   assert ref.meta["step"] == 200 and ref.meta["calibration"] == {"wedges_a": "holdout", "wedges_b": "holdout"}
   assert ref.codes["wedges_b"].shape == (2, 35 * 10, 2)  # every training state: fewer than 2048
+  # The reconstruction errors of the 5 held-out episodes, per member, sorted.
+  _, held = train.split_holdout(data["wedges_b"], 5)
+  for member in (0, 1):
+    want = np.sort(correspond.reconstruction_errors(run, "wedges_b", held.s, member=member))
+    np.testing.assert_allclose(ref.reconstruction["wedges_b"][member], want, rtol=1e-4, atol=1e-6)
   tests = {n: core_helpers.wedges_dataset(n, episodes=10, seed=50 + i).s for i, n in enumerate(run.spec.systems)}
   # states of A far outside its wedge (other quadrants, 3-7x its largest radius)
   angles = np.linspace(2.0, 6.0, 12)
