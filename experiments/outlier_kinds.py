@@ -53,7 +53,7 @@ def fallen_states(seed, episodes=5, horizon=200):
   return collect.collect(system, system.controller, plan, policy_name="reference")
 
 
-def make_kind(kind, data, lo, hi, std, seed=0):
+def make_kind(kind, data, lo, hi, std, seed=0, noise_scale=NOISE_SCALE):
   """(s, s_next) of `kind` (module doc) built from the clean dataset `data`; lo, hi: the
   training data's range per coordinate; std: the scaler's."""
   rng = np.random.default_rng(seed)
@@ -78,7 +78,7 @@ def make_kind(kind, data, lo, hi, std, seed=0):
       other[i] = rng.choice(pool)
     s[:, LEGS], nxt[:, LEGS] = data.s[other][:, LEGS], data.s_next[other][:, LEGS]
   elif kind == "noise":
-    eps = NOISE_SCALE * std * rng.normal(size=s.shape)
+    eps = noise_scale * std * rng.normal(size=s.shape)
     s, nxt = s + eps, nxt + eps
   elif kind == "mirror":
     for x in (s, nxt):
@@ -136,12 +136,15 @@ def counts(clean_flags, far_flags):
 
 def table(out):
   """The figures of `main` as a markdown table, a row per kind."""
-  rows = [f"clean {out['split']} states flagged: {100 * out['clean_flagged']:.1f} %", "",
-          "| kind | precision / recall | recall by novelty / neighbour / reconstruction | AUC novelty / error "
-          "/ residual | residual's recall | with the residual as a fourth part |", "|---|---|---|---|---|---|"]
+  rows = [f"clean {out['split']} states flagged: {100 * out['clean_flagged']:.1f} % (without the reconstruction "
+          f"part {100 * out['clean_flagged_without_reconstruction']:.1f} %)", "",
+          "| kind | precision / recall | without the reconstruction part | recall by novelty / neighbour / "
+          "reconstruction | AUC novelty / error / residual | residual's recall | with the residual as a fourth part |",
+          "|---|---|---|---|---|---|---|"]
   for kind, r in out["kinds"].items():
-    b, a, w = r["by_part"], r["auc"], r["with_residual"]
-    rows.append(f"| {kind} | {r['precision']:.2f} / {r['recall']:.2f} | {b['novelty']:.2f} / {b['neighbour']:.2f} / "
+    b, a, w, wo = r["by_part"], r["auc"], r["with_residual"], r["without_reconstruction"]
+    rows.append(f"| {kind} | {r['precision']:.2f} / {r['recall']:.2f} | {wo['precision']:.2f} / {wo['recall']:.2f} "
+                f"| {b['novelty']:.2f} / {b['neighbour']:.2f} / "
                 f"{b['reconstruction']:.2f} | {a['novelty']:.3f} / {a['error']:.3f} / {a['residual']:.3f} "
                 f"| {r['residual_recall']:.2f} | {w['precision']:.2f} / {w['recall']:.2f} |")
   return "\n".join(rows)
@@ -153,6 +156,7 @@ def main(argv=None):
   p.add_argument("--data", type=pathlib.Path, required=True)
   p.add_argument("--split", choices=("val", "test"), default="val")
   p.add_argument("--out", type=pathlib.Path, help="write the figures to this JSON file too")
+  p.add_argument("--noise-scale", type=float, default=NOISE_SCALE, help="the noise kind's, × the scaler's std")
   args = p.parse_args(argv)
   variants.collect_missing(args.data, (SOURCE,))
   for split, seed in FALLEN_SEEDS.items():
@@ -171,12 +175,16 @@ def main(argv=None):
                                               ["train"]["holdout_episodes"]))
   held_residual = dynamics_residual(run, held.s, held.s_next)
   sets = {"clean": (clean.s, clean.s_next), "fallen": (fallen.s, fallen.s_next),
-          **{k: make_kind(k, clean, lo, hi, std, seed=i) for i, k in enumerate(KINDS)}}
+          **{k: make_kind(k, clean, lo, hi, std, seed=i, noise_scale=args.noise_scale) for i, k in enumerate(KINDS)}}
   scores = {k: raw_scores(run, reference, *v) for k, v in sets.items()}
   base = reference.reconstruction_threshold(SOURCE)
-  out = {"split": args.split, "workdir": str(args.workdir), "reconstruction_threshold": base,
-         "reconstruction_quantile": outliers.RECONSTRUCTION_QUANTILE,
-         "clean_flagged": float(np.mean(flags(scores["clean"], base, base))), "kinds": {}, "grid": {}}
+  out = {"split": args.split, "workdir": str(args.workdir), "noise_scale": args.noise_scale,
+         "reconstruction_threshold": base, "reconstruction_quantile": outliers.RECONSTRUCTION_QUANTILE,
+         "clean_flagged": float(np.mean(flags(scores["clean"], base, base))),
+         "clean_flagged_by_part": {part: float(np.mean(scores["clean"][part] > 1.0))
+                                   for part in ("novelty", "neighbour", "reconstruction")},
+         "clean_flagged_without_reconstruction": float(np.mean(flags(scores["clean"], np.inf, base))),
+         "kinds": {}, "grid": {}}
   for q in RECONSTRUCTION_GRID:  # the choice: on the clean and fallen states only
     t = reference.reconstruction_threshold(SOURCE, quantile=q)
     out["grid"][str(q)] = {"threshold": t, "clean_flagged": float(np.mean(flags(scores["clean"], t, base))),
@@ -187,6 +195,7 @@ def main(argv=None):
   for kind in ("fallen",) + KINDS:
     sc = scores[kind]
     row = counts(clean_flags, flags(sc, base, base))
+    row["without_reconstruction"] = counts(flags(scores["clean"], np.inf, base), flags(sc, np.inf, base))
     row["by_part"] = {part: float(np.mean(sc[part] > 1.0)) for part in ("novelty", "neighbour", "reconstruction")}
     row["auc"] = {part: auc(scores["clean"][part], sc[part]) for part in ("novelty", "neighbour", "error", "residual")}
     # The residual at the largest held-out one: what it would catch as a fourth part.

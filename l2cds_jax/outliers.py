@@ -56,7 +56,8 @@ above 1, B has no counterpart for it. Five calibrations of the threshold:
   Both "pair" and "neighbour" take a `factor` instead of a quantile: the threshold is then
   factor × the median of A's reference codes' distances to B.
 Which to pick: "combined" needs no knowledge of which kind of outlier a set holds, and is right
-on both kinds measured (experiments/results/outliers.md); "neighbour" or "pair" alone when only
+on the kinds measured but small state noise (experiments/results/outliers.md); "reconstruction"
+alone for states off the learnt ones in state space; "neighbour" or "pair" alone when only
 states without a counterpart matter and the model may meet states new to it that still map well,
 and "target" for a model whose codes are fused, where nearness to B's own codes is what counts.
 
@@ -93,8 +94,9 @@ DEFAULT_CALIBRATION = "combined"
 # make outliers' median3_late run, trained on walker data 10 % fallen.
 NOVELTY_QUANTILE = 1.0
 NEIGHBOUR_FACTOR = 3.0
-# The reconstruction part: beyond this quantile of the source's held-out errors (PROVISIONAL
-# until measured on validation states, experiments/results/outliers.md).
+# The reconstruction part: beyond the largest of the source's held-out errors. Chosen on the
+# main job's clean model's validation states, clean and fallen only (best F1 of 0.99, 0.995 and
+# 1; the other kinds of experiments/outlier_kinds.py chose nothing).
 RECONSTRUCTION_QUANTILE = 1.0
 MIN_THRESHOLD = 1e-6    # codes collapsed to a point still give finite scores
 

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from l2cds_jax import cli, paths, rundir
+from l2cds_jax import cli, correspond, outliers, paths, rundir
 
 SHIPPED = paths.EXPERIMENTS_DIR / "models" / "walker_ostrich"
 SOURCE, TARGET = "walker2d", "ostrich2d"
@@ -68,3 +68,25 @@ def test_shipped_model_flags_hand_made_fallen_states_by_default(tmp_path):
     assert json.loads(str(z["meta"]))["outliers"]["calibration"] == "combined"
   tp, fp = int(flagged[len(states):].sum()), int(flagged[:len(states)].sum())
   assert tp / max(tp + fp, 1) >= 0.9 and tp / len(states) >= 0.9, (tp, fp)
+
+
+def test_shipped_model_reconstruction_flags_hand_made_outliers_of_two_kinds(run):
+  """The reconstruction part of the default on the clean main-job model: its 20 held-out walker
+  states, and two kinds made from them that no choice of the flags looked at: every velocity × 3,
+  and one leg joint's angle 4 of its training std beyond its training mean (a joint per state, in
+  turn, on alternate sides)."""
+  states = np.load(SHIPPED / f"example_{SOURCE}.npz")["s"]
+  mean, std = (np.asarray(x) for x in (run.scalers[SOURCE].mean, run.scalers[SOURCE].std))
+  fast = states.copy()
+  fast[:, 8:] *= 3.0
+  bent = states.copy()
+  rows, joints = np.arange(len(states)), 2 + np.arange(len(states)) % 6  # q_thigh_r .. q_foot_l
+  bent[rows, joints] = mean[joints] + np.where(rows % 2, 4.0, -4.0) * std[joints]
+  reference = outliers.read(run)
+  parts = {name: correspond.outlier_parts(run, SOURCE, TARGET, x, reference=reference)
+           for name, x in (("clean", states), ("fast", fast), ("bent", bent))}
+  assert set(parts["clean"]) == {"novelty", "neighbour", "reconstruction"}
+  assert np.sum(parts["clean"]["reconstruction"] > 1) <= 1, parts["clean"]["reconstruction"]
+  # All 20 fast states and 18 of the 20 bent ones score above 1 here.
+  for kind, recall in (("fast", 0.95), ("bent", 0.85)):
+    assert np.mean(parts[kind]["reconstruction"] > 1) >= recall, (kind, parts[kind]["reconstruction"])
