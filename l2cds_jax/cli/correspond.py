@@ -161,5 +161,6 @@ def flag_lines(flagged, parts, shown=SHOWN):
   for k, v in parts.items():
     rows = np.flatnonzero(v > 1.0)
     first = ", ".join(str(i) for i in rows[:shown])
-    lines.append(f"  by {k}: {len(rows)}" + (f" (rows {first}{', ...' if len(rows) > shown else ''})" if len(rows) else ""))
+    more = ", ..." if len(rows) > shown else ""
+    lines.append(f"  by {k}: {len(rows)}" + (f" (rows {first}{more})" if len(rows) else ""))
   return lines
