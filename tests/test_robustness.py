@@ -1241,7 +1241,9 @@ umount {tmp_path}/full
     assert f"{case} hung" not in report, report
     rc, seconds = report.split(f"{case} rc=")[1].split("\n")[0].split(" after ")
     err = (tmp_path / f"err.{case}").read_text()
-    assert rc == "2" and int(seconds.split()[0]) <= 10, (case, report, err)
+    # A disk full before the start is met while the interpreter and JAX still load (15 s on a
+    # loaded 2-core CPU): its bound counts from the start, not from a fault met mid-run.
+    assert rc == "2" and int(seconds.split()[0]) <= (10 if case != "before" else 60), (case, report, err)
     _one_line(err)
     assert "No space left" in err or "no room" in err, (case, err)
   assert "log resume rc=0" in report and "room resume rc=0" in report, (report, done.stderr)
