@@ -39,14 +39,15 @@ def _stats(values):
   return {"mean": float(v.mean()), "std": float(v.std()), "n": int(v.size)}
 
 
-def agreements(run, transitions, n=1000):
+def agreements(run, transitions, n=1000, mapper=None):
   """{"a>b": {mean, std, n, members: {name: step agreement}}} for every ordered pair of systems:
   metrics.step_agreement of each member's cross map on the source's transitions against the
-  target's. transitions: {system: (raw s, raw s_next)}, up to `n` of each (a fixed subset)."""
+  target's. transitions: {system: (raw s, raw s_next)}, up to `n` of each (a fixed subset).
+  mapper: evaluate's jitted map (params, s, path), so its programs are not compiled again."""
   pairs = {k: np.split(subsample(np.concatenate([np.asarray(a, np.float32), np.asarray(b, np.float32)], 1), n), 2, axis=1)
            for k, (a, b) in transitions.items()}
-  fn = jax.jit(lambda params, s, path: model_lib.map_along(run.spec, params, run.scalers, path, s),
-               static_argnums=2)
+  fn = mapper or jax.jit(lambda params, s, path: model_lib.map_along(run.spec, params, run.scalers, path, s),
+                         static_argnums=2)
   out = {}
   for a, b in itertools.permutations(run.spec.systems, 2):
     scores = {}
@@ -113,7 +114,7 @@ def evaluate(run, tests, n=1000, references=None, transitions=None):
   for key, vals in per_member.items():
     out["paths"][key] = with_floor(key, {**_stats(list(vals.values())), "members": vals})
   if transitions is not None:
-    out["step_agreement"] = agreements(run, transitions, n)
+    out["step_agreement"] = agreements(run, transitions, n, mapper=fn)
   for group in dict.fromkeys(m.group for m in run.members):
     names = [m.name for m in run.members if m.group == group]
     out["groups"][group] = {key: with_floor(key, _stats([vals[nm] for nm in names]))

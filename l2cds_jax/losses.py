@@ -233,14 +233,15 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, config=LossConfig(),
     terms["pv"] += pv_loss(z, z_next, over=over["pv"], rate=rate)[0] if spec.latent_dim % 2 == 0 else 0.0
     terms["speed"] += speed_loss(dz, config.speed_target)[0]
   iterations = 0.0  # the match term's Sinkhorn iterations, over every pair
+  blur = config.match_blur if match_blur is None else match_blur
+  match_on = jnp.asarray(weights.get("match", 1.0)) > 0
   for a, b in itertools.combinations(spec.systems, 2):
     terms["nn"] += nn_loss(codes[a], codes[b], block=config.nn_block, trim=config.nn_trim,
                            trim_factor=config.nn_trim_factor, trim_on=trim_on)[0]
     if with_match:
-      blur = config.match_blur if match_blur is None else match_blur
       value, match_metrics = match_loss(codes[a], codes[b], kind=config.match, blur=blur,
                                         points=config.match_points, iterations=config.match_iterations,
-                                        active=jnp.asarray(weights.get("match", 1.0)) > 0)
+                                        active=match_on)
       terms["match"] += value
       iterations += match_metrics["match_iterations"]
   total = sum(w * terms[k] for k, w in weights.items())

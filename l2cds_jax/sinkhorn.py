@@ -55,8 +55,8 @@ def _start(ce, symmetric):
   e = jnp.exp(shifted - top[:, None])
   rows = jnp.sum(e, axis=1)
   phi = -jnp.log(n) - top - jnp.log(rows)
-  if symmetric:
-    return phi, phi, jnp.exp(phi[:, None] + phi[None, :] - ce)
+  if symmetric:  # φ ≤ −log n (C_ii = 0), so _plan's cap changes nothing here
+    return phi, phi, _plan(phi, phi, ce)
   return phi, psi, e / (n * rows)[:, None]
 
 
