@@ -18,7 +18,10 @@ vmapped against 0.63 s one after another). Here, for the same tolerance:
   the scalings absorbed into the potentials every BLOCK iterations (Schmitzer's stabilisation,
   which ott's scaling mode lacks: far-apart clouds underflow its kernel);
 - they are over-relaxed (ω = RELAXATION): trained codes converge in about 40 iterations
-  instead of 130–260;
+  instead of 130–260. Over-relaxation can overshoot where the clouds are wide against ε and
+  apart (spread 0.6–0.9 and a unit apart: the old loop's marginal error grew to 10^3 and the value
+  fell to −60, the negative match values a chunk of training could log); a block that leaves the
+  marginals far worse is undone and the solve goes on at ω = 1 (plain Sinkhorn, which converges);
 - the gradient is Danskin's, which ott's default (`use_danskin`) also takes: with the couplings
   held fixed, ∂OT_ε/∂x_i = Σ_j P_ij ∂C_ij/∂x_i, through a surrogate Σ_ij P_ij C_ij(x, y).
 """
@@ -29,6 +32,10 @@ import jax.numpy as jnp
 RELAXATION = 1.8  # ω; 1.5 took 60-130 iterations on trained codes, 1.9 was less stable
 BLOCK = 10        # iterations between convergence checks (and absorptions)
 THRESHOLD = 1e-3  # L1 error of the coupling's marginals at which a solve stops (ott's default)
+# An over-relaxed block whose marginal error grows past this factor is undone (then ω = 1). A
+# converging solve may double its error in its first block (cycle-like codes: 0.30 -> 0.63, then
+# 0.09, 0.008, ...); one that overshoots grows it 150-600 times and never comes back.
+OVERSHOOT = 4.0
 _LOG_CLIP = 60.0  # bound on a block's log scalings, so exp() stays finite in float32
 _TINY = 1e-30     # floor of a marginal before its log
 
@@ -60,10 +67,10 @@ def _start(ce, symmetric):
   return phi, psi, e / (n * rows)[:, None]
 
 
-def _scalings(plan, symmetric):
+def _scalings(plan, symmetric, omega=RELAXATION):
   """BLOCK Sinkhorn iterations on `plan` in the scaling domain: log scalings (lu, lv) that move
-  it towards uniform marginals. Alternating and over-relaxed (ω = RELAXATION), or for a
-  symmetric plan ott's averaged update of one scaling, u ← (u · a / Pu)^½."""
+  it towards uniform marginals. Alternating and over-relaxed by `omega` (may be traced), or for
+  a symmetric plan ott's averaged update of one scaling, u ← (u · a / Pu)^½."""
   n, m = plan.shape
   log_a, log_b = -jnp.log(n), -jnp.log(m)
   clip = lambda l: jnp.clip(l, -_LOG_CLIP, _LOG_CLIP)
@@ -71,7 +78,7 @@ def _scalings(plan, symmetric):
 
   def alternating(_, s):
     lu, lv = s
-    w = RELAXATION
+    w = omega
     lv = clip((1 - w) * lv + w * (log_b - log_of(jnp.exp(lu) @ plan)))
     lu = clip((1 - w) * lu + w * (log_a - log_of(plan @ jnp.exp(lv))))
     return lu, lv
@@ -101,20 +108,26 @@ def _solve(cost, eps, max_blocks, symmetric):
   f and g the dual potentials (ott's convention: P_ij = exp((f_i + g_j − C_ij) / ε)) and P the
   coupling. Blocks of iterations run until the marginals' L1 error is at most THRESHOLD or
   `max_blocks` blocks ran; after each, the scalings are absorbed into the potentials and the plan
-  is made anew from them (so an entry that underflowed can grow back)."""
+  is made anew from them (so an entry that underflowed can grow back). An over-relaxed block
+  that leaves the marginals' error OVERSHOOT times higher (or not finite) is undone, and the
+  solve goes on at ω = 1; the undone block counts towards `max_blocks`."""
   ce = cost / eps
   phi, psi, plan = _start(ce, symmetric)
 
   def block(carry):
-    phi, psi, plan, blocks, _ = carry
-    lu, lv = _scalings(plan, symmetric)
-    phi, psi = phi + lu, psi + lv
-    plan = _plan(phi, psi, ce)
-    return phi, psi, plan, blocks + 1, _marginal_error(plan)
+    phi, psi, plan, blocks, error, omega = carry
+    lu, lv = _scalings(plan, symmetric, omega)
+    new_phi, new_psi = phi + lu, psi + lv
+    new_plan = _plan(new_phi, new_psi, ce)
+    new_error = _marginal_error(new_plan)
+    undo = (omega > 1.0) & ~(new_error <= OVERSHOOT * error)
+    keep = lambda old, new: jnp.where(undo, old, new)
+    return (keep(phi, new_phi), keep(psi, new_psi), keep(plan, new_plan), blocks + 1,
+            keep(error, new_error), jnp.where(undo, 1.0, omega))
 
-  phi, psi, plan, blocks, _ = jax.lax.while_loop(
+  phi, psi, plan, blocks, _, _ = jax.lax.while_loop(
       lambda c: (c[3] < max_blocks) & ~(c[4] <= THRESHOLD), block,
-      (phi, psi, plan, jnp.int32(0), _marginal_error(plan)))
+      (phi, psi, plan, jnp.int32(0), _marginal_error(plan), jnp.float32(RELAXATION)))
   return eps * phi, eps * psi, plan, 1 + blocks * BLOCK
 
 

@@ -62,6 +62,24 @@ def test_far_apart_clouds_stay_finite_and_exact():
   assert float(value) == pytest.approx(exact, rel=1e-5)
 
 
+def test_wide_clouds_apart_do_not_overshoot():
+  # Clouds wide against ε (spread 0.9 a coordinate, C/ε up to ~1000) and a unit and a half apart:
+  # an over-relaxed block overshoots there (without the undo the marginals' error grew to 1e3
+  # and S_ε came out at about −60). The exact value is the same clouds' on top of each other (a
+  # solve that converges at ω 1.8) plus the shift identity, as in the test above.
+  k1, k2 = jax.random.split(jax.random.PRNGKey(0))
+  x = 0.9 * jax.random.normal(k1, (512, 8))
+  y0 = 0.9 * jax.random.normal(k2, (512, 8))
+  shift = jnp.full((8,), 1.5)
+  near, _ = sinkhorn.divergence(x, y0, blur=BLUR)
+  (value, iterations), grads = jax.value_and_grad(lambda a, b: sinkhorn.divergence(a, b, blur=BLUR),
+                                                  argnums=(0, 1), has_aux=True)(x, y0 + shift)
+  exact = float(near) + float(shift @ shift - 2.0 * shift @ (x.mean(0) - y0.mean(0)))
+  assert float(value) == pytest.approx(exact, rel=1e-4)
+  assert float(value) > 0 and np.isfinite(_flat(grads)).all()
+  assert int(iterations) < 500  # converged, not stopped at the cap
+
+
 def test_vmapped_solves_equal_lone_ones():
   # Under vmap the convergence loop runs until every member converged; a member that converged
   # earlier keeps its own result.
