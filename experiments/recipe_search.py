@@ -141,6 +141,13 @@ VARIANTS = {
        for period in (16, 25)
        for suffix, extra in {"": {}, "_anneal": ANNEAL, "_target0.3": {"loss.speed_target": 0.3},
                              "_pdec5": {"loss.decoder_noise_scale": {f"pendulum{period}": 5.0}}}.items()},
+    # Round 13: the same levers on seeds 10 ... (run with --seeds N), so that the seeds 0 ... the
+    # make targets publish on test states are not the ones a choice was made on.
+    **based_on({**SINKHORN, "systems": ("walker2d", "pendulum"), "seed": 10}, {
+        "r13_wp": {},
+        "r13_wp_pdec5": {"loss.decoder_noise_scale": {"pendulum": 5.0}},
+        "r13_wp_anneal": ANNEAL,
+    }),
     # walker2d <-> pendulum's round-7 recipe (latent 4, σ 0.1), without and with the match term.
     **based_on({**WP_R7, "loss.dynamics_start": 4000}, {
         "wp_r10": {},
@@ -190,13 +197,20 @@ def member_table(a, b, scored, tempo):
   floor, R and the step agreement each way, the decoded rollout's period, the learnt tempo."""
   A, B = short(a), short(b)
   rows = [f"| variant | member | {A}L{B} / floor | {B}L{A} / floor | R {A}→{B} | R {B}→{A} | agreement {A}→{B} "
-          f"| agreement {B}→{A} | rollout period {A} / {B} |" + (f" tempo {B} |" if tempo else ""),
-          "|---|---|" + "---|" * (8 if tempo else 7)]
+          f"| agreement {B}→{A} | slope {A}→{B} (p) | slope {B}→{A} (p) | rollout period {A} / {B} |"
+          + (f" tempo {B} |" if tempo else ""),
+          "|---|---|" + "---|" * (10 if tempo else 9)]
   ab, ba = f"{a}>{b}", f"{b}>{a}"
+
+  def slope(m, key):  # members scored before the per-member slopes have none
+    w = m.get("slope", {}).get(key)
+    return f"{w['beta']:+.3f} ({w['p']:.0e})" if w else ""
+
   for name, s in scored:
     for member, m in s["members"].items():
       row = (f"| {name} | {member} | {m['ratio'][ab]:.2f} | {m['ratio'][ba]:.2f} | {m['R'][ab]:.2f} | {m['R'][ba]:.2f} "
-             f"| {m['agreement'][ab]:.2f} | {m['agreement'][ba]:.2f} | {m['period'][a]:.1f} / {m['period'][b]:.1f} |")
+             f"| {m['agreement'][ab]:.2f} | {m['agreement'][ba]:.2f} | {slope(m, ab)} | {slope(m, ba)} "
+             f"| {m['period'][a]:.1f} / {m['period'][b]:.1f} |")
       if tempo:
         row += f" {m['tempo'][b]:.3f} |" if "tempo" in m else " |"
       rows.append(row)

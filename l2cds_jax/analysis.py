@@ -3,7 +3,10 @@
 * `perturbation_regression` (paper appendix B): perturb the source's pushed velocity (root
   x-velocity) by uniform draws, correspond, and regress the target's root x-velocity on the
   source's, with and without intercept. A slope well above zero means a push on one system maps
-  to a push the same way on the other.
+  to a push the same way on the other. A system whose pushed velocity swings (the pendulum's θ̇
+  changes sign each half cycle) is read along its motion: each state's velocity times the sign
+  of its own unpushed one (the source's state, or the target's correspondence of it), so that
+  "faster" means faster along the swing in either half, and not a sign convention.
 * `phase_consistency` (not in the paper): map source test states to the target, take the phase
   of the nearest real target state, and measure how constant the offset Δφ is: the mean
   resultant length R = |mean exp(2πi·Δφ)|, 1 for a perfectly consistent timing, near 0 for
@@ -28,17 +31,32 @@ def ordered_pairs(systems):
 
 
 def perturbation_regression(run, source, target, s_source, *, push_index_source,
-                            push_index_target, width=1.0, draws=10, seed=0, member=0):
+                            push_index_target, width=1.0, draws=10, seed=0, member=0,
+                            swings_source=False, swings_target=False):
   """Target root x-velocity ~ source root x-velocity under perturbation (appendix B).
 
   Each state gets `draws` copies with U(-width, width) added to its root x-velocity; the fits
-  are those of `regression_statistics`, beside the regressed x and y."""
+  are those of `regression_statistics`, beside the regressed x and y. `swings_source` /
+  `swings_target` (System.swings): that side's velocity is read along the motion, times the
+  sign of the state's unpushed velocity (the target's: of the unpushed state's correspondence)."""
   rng = np.random.default_rng(seed)
-  s = np.repeat(np.asarray(s_source, np.float32), draws, axis=0)
+  s0 = np.asarray(s_source, np.float32)
+  s = np.repeat(s0, draws, axis=0)
   s[:, push_index_source] += rng.uniform(-width, width, len(s)).astype(np.float32)
   x = s[:, push_index_source].astype(np.float64)
   y = correspond(run, source, target, s, member=member)[:, push_index_target].astype(np.float64)
-  return {**regression_statistics(x, y, draws), "x": x, "y": y}
+  if swings_source:
+    x = x * np.repeat(_direction(s0[:, push_index_source]), draws)
+  if swings_target:
+    y0 = correspond(run, source, target, s0, member=member)[:, push_index_target]
+    y = y * np.repeat(_direction(y0), draws)
+  return {**regression_statistics(x, y, draws), "x": x, "y": y,
+          "along_motion": {"source": bool(swings_source), "target": bool(swings_target)}}
+
+
+def _direction(v):
+  """±1: the sign of each velocity (+1 at exactly 0)."""
+  return np.where(np.asarray(v, np.float64) < 0, -1.0, 1.0)
 
 
 def regression_statistics(x, y, draws):

@@ -47,11 +47,15 @@ def analyse(config, run, data, latents, rollout_steps):
       if i == 0:
         result.phase_offsets[key] = off
     result.summary["phase"][key] = per_member
-    reg = analysis.perturbation_regression(
+    regs = [analysis.perturbation_regression(
         run, src, dst, tests[src].s, push_index_source=systems.get(src).push_index,
         push_index_target=systems.get(dst).push_index,
-        width=protocol.Protocol().resolved(systems.get(src)).push_scale or 1.0)
+        width=protocol.Protocol().resolved(systems.get(src)).push_scale or 1.0,
+        swings_source=systems.get(src).swings, swings_target=systems.get(dst).swings, member=i)
+        for i in range(len(run.members))]
+    reg = regs[0]  # member 0's fits and points; every member's within-state slope beside them
     result.perturbation[key] = {"x": reg.pop("x"), "y": reg.pop("y")}
+    reg["members"] = {m.name: r["within_state"] for m, r in zip(run.members, regs)}
     result.summary["perturbation"][key] = reg
   def gaits(arrays):
     return {n: analysis.rollout_gait(arrays[f"rollout_{n}"], tests[n].state_names, tests[n].s,

@@ -68,10 +68,11 @@ def ablation_note(scale, members, step, batch_size, n_train, n_test, test_seed):
 
 def member_rows(evaluation, result):
   """{member: {"ratio": {"a>b": MSNN / floor}, "R": {"a>b": R}, "agreement": {"a>b": step agreement},
-  "period": {system: the decoded rollout's period}}}: each member's own scores, as a run of
+  "period": {system: the decoded rollout's period}, "slope": {"a>b": the within-state perturbation
+  slope and its p}}}: each member's own scores, as a run of
   several seeds reports them one row per seed (what is missing from the inputs is left out)."""
   names = list(next(iter(evaluation["paths"].values()))["members"])
-  rows = {m: {"ratio": {}, "R": {}, "agreement": {}, "period": {}} for m in names}
+  rows = {m: {"ratio": {}, "R": {}, "agreement": {}, "period": {}, "slope": {}} for m in names}
   for key, st in evaluation["paths"].items():
     if "floor" in st:
       for m, v in st["members"].items():
@@ -82,6 +83,9 @@ def member_rows(evaluation, result):
   for key, members in result.get("phase", {}).items():
     for m, v in members.items():
       rows[m]["R"][key] = v["R"]
+  for key, reg in result.get("perturbation", {}).items():
+    for m, w in reg.get("members", {}).items():
+      rows[m]["slope"][key] = w
   for m, gaits in result.get("rollout", {}).get("members", {}).items():
     rows[m]["period"] = {n: g["period"] for n, g in gaits.items()}
   return rows
@@ -101,13 +105,19 @@ def agreement_lines(result):
 
 
 def _member_lines(rows):
-  lines = ["per member (cross path / floor, R, step agreement; decoded rollout's period):"]
+  lines = ["per member (cross path / floor, R, step agreement, within-state perturbation slope; "
+           "decoded rollout's period):"]
   for m, row in rows.items():
     cells = [f"{key} {row['ratio'][key]:.2f}x R {row['R'].get(key, float('nan')):.2f} agreement "
-             f"{row['agreement'].get(key, float('nan')):.2f}" for key in row["ratio"]]
+             f"{row['agreement'].get(key, float('nan')):.2f}" + _slope_cell(row, key) for key in row["ratio"]]
     periods = ", ".join(f"{n} {p:.1f}" for n, p in row["period"].items())
     lines.append(f"  {m}: " + "; ".join(cells) + (f"; period {periods}" if periods else ""))
   return lines
+
+
+def _slope_cell(row, key):
+  w = row.get("slope", {}).get(key)
+  return f" slope {w['beta']:+.3f} (p {w['p']:.0e})" if w else ""
 
 
 def summary_text(config, name, data, evaluation, result):
@@ -132,9 +142,11 @@ def summary_text(config, name, data, evaluation, result):
     lines.append(f"phase consistency {key}: R = {np.mean(rs):.3f} (1 = constant timing)")
   for key, r in result.get("perturbation", {}).items():
     w = r["within_state"]
+    along = [side for side, on in r.get("along_motion", {}).items() if on]
     lines.append(f"perturbation {key}: within-state slope {w['beta']:.3f} (p = {w['p']:.1e}, "
                  f"{w['n_states']} states); pooled beta = {r['no_intercept']['beta']:.3f}, "
-                 f"beta1 = {r['intercept']['beta1']:.3f}")
+                 f"beta1 = {r['intercept']['beta1']:.3f}"
+                 + (f"; {' and '.join(along)} velocity read along its swing" if along else ""))
   for n, g in result.get("rollout", {}).get("systems", {}).items():
     extra = "".join(f", {k} {g[k]:.2f}" for k in ("mean_vx", "min_height") if k in g)
     lines.append(f"latent rollout decoded into {n}: period {g['period']:.1f} steps, amplitude "

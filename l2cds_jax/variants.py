@@ -99,7 +99,8 @@ def member_scores(run, phase, metrics, tail=0.1, rows=None):
   """{member: its R each way, its learnt tempo ratios (model.tempo) and `final_loss`, the mean
   total training loss over the last `tail` of metrics.jsonl's lines (None without a log)}: what
   choosing among members trained together by their loss alone (no phase labels) would see.
-  `rows` (tables.member_rows): each member's cross ratios, step agreements and rollout periods too."""
+  `rows` (tables.member_rows): each member's cross ratios, step agreements, rollout periods and
+  within-state perturbation slopes too."""
   last = metrics[-max(1, int(len(metrics) * tail)):]
   out = {}
   for i, m in enumerate(run.members):
@@ -107,7 +108,7 @@ def member_scores(run, phase, metrics, tail=0.1, rows=None):
     out[m.name] = {"seed": m.seed, "R": {k: members[m.name]["R"] for k, members in phase.items()},
                    "final_loss": sum(losses) / len(losses) if losses else None}
     if rows is not None:
-      out[m.name].update({k: rows[m.name][k] for k in ("ratio", "agreement", "period")})
+      out[m.name].update({k: rows[m.name][k] for k in ("ratio", "agreement", "period", "slope")})
     if run.spec.tempo:
       params = rundir.member_params(run, i)
       out[m.name]["tempo"] = {n: float(model_lib.tempo_ratio(run.spec, params, n)) for n in run.spec.systems}

@@ -110,7 +110,30 @@ def test_perturbation_regression_perturbs_the_push_index_and_fits(monkeypatch):
   assert got["within_state"]["beta"] == pytest.approx(3.0, rel=1e-5)
   assert got["intercept"]["beta1"] == pytest.approx(3.0, rel=1e-5)
   assert got["intercept"]["beta0"] == pytest.approx(1.0, rel=1e-5)
-  assert {k: v for k, v in got.items() if k not in ("x", "y")} == analysis.regression_statistics(x, got["y"], 4)
+  assert {k: v for k, v in got.items() if k not in ("x", "y", "along_motion")} == \
+      analysis.regression_statistics(x, got["y"], 4)
+  assert got["along_motion"] == {"source": False, "target": False}
+
+
+def test_a_swinging_target_is_read_along_its_motion(monkeypatch):
+  # A stand-in pendulum whose swing speed grows with the source's velocity: |θ̇| = 2 + v, its
+  # sign the half of the swing (column 1 of the source). Read raw, half the states slope +1 and
+  # half −1 (the within-state slope cancels to 0); read along the swing, every state slopes +1.
+  monkeypatch.setattr(analysis, "correspond", lambda run, source, target, s, member=0:
+                      np.stack([np.sign(s[:, 1]) * (2 + s[:, 0]), s[:, 1]], axis=1))
+  states = np.array([[1.0, 1.0], [1.2, -1.0], [0.8, 1.0], [1.1, -1.0]] * 5)
+  kw = dict(push_index_source=0, push_index_target=0, width=0.3, draws=6, seed=1)
+  raw = analysis.perturbation_regression(None, "a", "p", states, **kw)
+  along = analysis.perturbation_regression(None, "a", "p", states, swings_target=True, **kw)
+  assert abs(raw["within_state"]["beta"]) < 0.2
+  assert along["within_state"]["beta"] == pytest.approx(1.0, rel=1e-5)
+  assert along["within_state"]["p"] < 1e-6 and along["along_motion"] == {"source": False, "target": True}
+  # A swinging source: its push read along its own motion, the same slope with the sides swapped.
+  monkeypatch.setattr(analysis, "correspond", lambda run, source, target, s, member=0:
+                      np.stack([np.sign(s[:, 1]) * s[:, 0] + 3, s[:, 1]], axis=1))
+  pend = np.array([[2.0, 1.0], [-2.5, -1.0]] * 10)
+  got = analysis.perturbation_regression(None, "p", "a", pend, swings_source=True, **kw)
+  assert got["within_state"]["beta"] == pytest.approx(1.0, rel=1e-5)
 
 
 def test_phase_offsets_are_cycle_fractions_of_each_systems_own_cycle(monkeypatch):

@@ -7,6 +7,8 @@ import shutil
 import numpy as np
 import pytest
 
+import l2cds_jax
+
 import core_helpers
 from core_helpers import TINY, data_args, evaluate_args
 from l2cds_jax import cli, correspond, dataset, metrics, outliers, paths, rundir
@@ -49,6 +51,13 @@ def test_help(verb, capsys):
     cli.main([verb, "--help"])
   assert e.value.code == 0
   assert "--workdir" in capsys.readouterr().out
+
+
+def test_version(capsys):
+  with pytest.raises(SystemExit) as e:
+    cli.main(["--version"])
+  assert e.value.code == 0
+  assert capsys.readouterr().out.strip() == f"l2cds-jax {l2cds_jax.__version__}"
 
 
 def test_train_evaluate_correspond_export(trained, files, tmp_path, run_cli, refused):

@@ -10,6 +10,8 @@ import signal
 import sys
 import traceback
 
+import l2cds_jax
+
 from l2cds_jax import cache, sharding
 from l2cds_jax import errors
 from l2cds_jax.errors import UserError
@@ -35,6 +37,7 @@ class Parser(argparse.ArgumentParser):
 
 def build_parser():
   parser = Parser(prog="l2cds", description="Learning to Correspond Dynamical Systems, in JAX.")
+  parser.add_argument("--version", action="version", version=f"l2cds-jax {l2cds_jax.__version__}")
   sub = parser.add_subparsers(dest="verb", required=True, parser_class=Parser)
   for name in VERB_MODULES:
     importlib.import_module(name).add_cli(sub)

@@ -39,6 +39,10 @@ class System(abc.ABC):
   push_scale: float = 0.0
   # Index into `s` of the velocity that a push changes (root x-velocity, or θ̇).
   push_index: int = 0
+  # Whether that velocity changes sign within a cycle (a swing: the pendulum's θ̇), so that its
+  # sign says which half of the cycle a state is in, not faster or slower. The appendix-B
+  # regression then reads it along the motion (analysis.perturbation_regression).
+  swings: bool = False
   # Size of the actuators' filter state (State.data.act): the bipeds' low-passed PD targets.
   filter_dim: int = 0
 

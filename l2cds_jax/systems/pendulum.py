@@ -30,6 +30,7 @@ class Pendulum(MjxSystem):
   joint_names = ("theta",)
   action_noise = 10.0
   push_scale = 4.0
+  swings = True  # θ̇ > 0 on one half of the swing, < 0 on the other
 
   def __init__(self, name="pendulum", cycle_steps=CYCLE_STEPS):
     # Every variant is the same body (pendulum.xml) on another cycle.
