@@ -347,6 +347,14 @@ def read(run):
         raise ValueError(f"calibration of {n} has shape {cal[n].shape}")
       if n in recon and (recon[n].ndim != 2 or recon[n].shape[0] != m):
         raise ValueError(f"reconstruction errors of {n} have shape {recon[n].shape}")
+      # Every score divides by or compares with these: a NaN gives a verdict without a warning.
+      # (A calibration distance may be inf: a training state with no other episode to meet.)
+      if not np.isfinite(codes[n]).all():
+        raise ValueError(f"codes_{n} holds {np.size(codes[n]) - np.isfinite(codes[n]).sum()} values "
+                         "that are not finite")
+      for key, a in ((f"calibration_{n}", cal[n]), (f"reconstruction_{n}", recon.get(n))):
+        if a is not None and (np.isnan(a).any() or (a < 0).any()):
+          raise ValueError(f"{key} holds NaN or negative distances")
     step = int(meta["step"])
     if "nn_trim" not in meta:  # written before the reference recorded it: the run's config has it
       meta["nn_trim"] = float(rundir.read_json(pathlib.Path(run.workdir) / "config.json",

@@ -1374,3 +1374,49 @@ def test_a_pipeline_redoes_outputs_that_parse_but_are_wrong(tmp_path, capsys):
   assert json.loads((work / "eval.json").read_text()).keys() == good.keys()
   assert isinstance(json.loads((work / "mirror.json").read_text()), dict)
   assert dataset.load(work / "data" / "wedges_a_train.npz").system == "wedges_a"
+
+
+@pytest.mark.parametrize("key, value", [("codes_wedges_b", np.nan), ("codes_wedges_a", np.inf),
+                                        ("calibration_wedges_b", np.nan), ("reconstruction_wedges_a", np.nan),
+                                        ("calibration_wedges_a", -1.0)])
+def test_a_reference_with_values_that_cannot_score_is_refused(files, trained, tmp_path, refused, key, value):
+  """Issue 54, class 3: NaN codes once gave "0 of 20 flagged" (report) and dropped every state
+  (drop), exit 0. Any array the scores use that holds NaN (codes: anything not finite), or a
+  negative distance, is refused by every calibration before a score is made."""
+  run = _copy(trained, tmp_path)
+  with np.load(trained / "reference.npz") as z:
+    arrays = dict(z)
+  arrays[key] = arrays[key].copy()
+  arrays[key].flat[3] = value
+  np.savez(run / "reference.npz", **arrays)
+  states = tmp_path / "s.npz"
+  np.savez(states, s=dataset.load(files["wedges_a"][1]).s[:20])
+  base = ["correspond", "--workdir", run, "--source", "wedges_a", "--target", "wedges_b", "--in", states]
+  for i, extra in enumerate([["--outliers", "report"], ["--outliers", "drop"],
+                             ["--outliers", "report", "--outlier-calibration", "target"],
+                             ["--outliers", "drop", "--outlier-calibration", "neighbour"]]):
+    refused([*base, "--out", tmp_path / f"o{i}.npz", *extra], "reference.npz", key)
+    assert not (tmp_path / f"o{i}.npz").exists()
+
+
+def test_no_verb_writes_over_its_own_input(files, trained, tmp_path, refused):
+  """Issue 54, class 7: `correspond --in a.npz --out a.npz --force` replaced its input with its
+  output. Every verb's output is checked against its inputs (the same path, through a link, or
+  a hard link), --force or not, and the input is left as it was."""
+  states = tmp_path / "a.npz"
+  np.savez(states, s=dataset.load(files["wedges_a"][1]).s[:5])
+  link, hard = tmp_path / "link.npz", tmp_path / "hard.npz"
+  link.symlink_to(states)
+  os.link(states, hard)
+  before = states.read_bytes()
+  for out in (states, link, hard):
+    refused(["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b", "--in", states,
+             "--out", out, "--force"], f"--out {out}", "is the input --in")
+    refused(["export", "--workdir", trained, "--data", f"wedges_a={states}", "--start", "wedges_a:0",
+             "--steps", "3", "--out", out, "--force"], "is the input --data")
+  test_file = files["wedges_b"][1]
+  copy = tmp_path / "test_b.json"
+  shutil.copy(test_file, copy)
+  refused(["evaluate", "--workdir", trained, "--test", f"wedges_a={files['wedges_a'][1]}",
+           "--test", f"wedges_b={copy}", "--out", copy, "--force"], "is the input --test")
+  assert states.read_bytes() == before and copy.read_bytes() == pathlib.Path(test_file).read_bytes()

@@ -84,10 +84,42 @@ def check_suffix(flag, path, suffixes):
     raise UserError(f"{flag} {path}: must end in {' or '.join(suffixes)}")
 
 
+# The input flags of the verbs, as argparse stores them: a file or directory, or NAME=FILE lists.
+INPUT_FLAGS = {"inp": "--in", "policy": "--policy", "data": "--data", "test": "--test",
+               "reference": "--reference"}
+
+
+def _inputs(args):
+  """[(flag, path)] of every input `args` names."""
+  out = []
+  for field, flag_name in INPUT_FLAGS.items():
+    value = getattr(args, field, None)
+    if isinstance(value, (list, tuple)):  # NAME=FILE, once per system (parsed with messages later)
+      out += [(flag_name, v.split("=", 1)[1]) for v in value if isinstance(v, str) and "=" in v]
+    elif isinstance(value, (str, os.PathLike)):
+      out.append((flag_name, value))
+  return out
+
+
+def not_an_input(out_flag, out, args):
+  """Refuses an output (`out_flag` `out`) that is one of the verb's own inputs (the same path
+  after links, or a hard link to it), `--force` or not: writing it would replace what the verb
+  reads. (A new file inside an input directory, a policy's evaluation beside it, is allowed.)"""
+  if out is None:
+    return
+  target = pathlib.Path(os.path.realpath(out))
+  for flag_name, path in _inputs(args):
+    source = pathlib.Path(os.path.realpath(path))
+    if target == source or (target.exists() and source.exists() and os.path.samefile(target, source)):
+      raise UserError(f"{out_flag} {out}: is the input {flag_name} {path}; write it elsewhere "
+                      "(--force does not overwrite a verb's own input)")
+
+
 def open_run(args, suffix):
   """The trained run of `--workdir`, once `--out` is checked (paths.check_output) to end in
-  `suffix` and to be writable."""
+  `suffix`, to be writable and to be none of the verb's inputs."""
   check_suffix("--out", args.out, (suffix,))
+  not_an_input("--out", args.out, args)
   paths.check_output(args.out, args.force)
   run = rundir.load_run(args.workdir)
   out, workdir = pathlib.Path(os.path.realpath(args.out)), pathlib.Path(args.workdir).resolve()

@@ -42,6 +42,7 @@ def run(args):
   out = pathlib.Path(args.out)
   if out.suffix != ".npz":
     raise UserError(f"--out {out}: a dataset file must end in .npz")
+  args_lib.not_an_input("--out", out, args)
   paths.refuse_existing([out], args.force)  # a link too: with --force, written where it points
   args_lib.join_processes(args)
   system = systems.get(args.system)

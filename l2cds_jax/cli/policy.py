@@ -61,6 +61,8 @@ def _evaluate(args):
                                 ("--mp4", args.mp4, (".mp4", ".gif"))):
     if value:
       args_lib.check_suffix(flag, value, suffixes)
+  for flag_name in ("--json", "--png", "--mp4"):
+    args_lib.not_an_input(flag_name, getattr(args, flag_name[2:]), args)
   paths.refuse_existing([args.json, args.png, args.mp4], force)  # before minutes of rollouts
   system = systems.get(args.system)
   # What run_episodes holds: qpos, qvel, falls and offsets of every step, on the device and the host.
