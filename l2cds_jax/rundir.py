@@ -386,10 +386,30 @@ def read_model_json(workdir):
   return spec, members, scalers, saved
 
 
+def _check_against_config(workdir, spec):
+  """Refuses a model.json whose spec is not the one config.json gives (`train --resume` checks the
+  same): an edited activation or output layer would map with the checkpoint's weights through
+  other functions and no error. A run without config.json (written before it) is not checked."""
+  if not (workdir / "config.json").is_file():
+    return
+  try:
+    want = model_lib.Spec.from_config(run_config.from_json(json.dumps(read_json(workdir / "config.json",
+                                                                                "the run's config"))))
+  except (AttributeError, KeyError, TypeError, ValueError) as e:
+    raise UserError(f"{workdir / 'config.json'}: damaged or from another version ({type(e).__name__}: {e})") from None
+  differ = [f.name for f in dataclasses.fields(spec) if getattr(spec, f.name) != getattr(want, f.name)]
+  if differ:
+    raise UserError(f"{workdir / 'model.json'}: its spec differs from config.json's in "
+                    + ", ".join(f"{k} ({getattr(spec, k)!r} against {getattr(want, k)!r})" for k in differ)
+                    + "; the two were edited apart: restore model.json, or retrain")
+
+
 def load_run(workdir) -> Run:
-  """The spec, scalers and parameters of the newest intact checkpoint of a run in `workdir`."""
+  """The spec, scalers and parameters of the newest intact checkpoint of a run in `workdir`,
+  its model.json checked against its config.json."""
   workdir = pathlib.Path(workdir)
   spec, members, scalers, saved = read_model_json(workdir)
+  _check_against_config(workdir, spec)
   target = jax.tree_util.tree_map(
       lambda *xs: np.stack(xs), *[model_lib.init(spec, jax.random.PRNGKey(0)) for _ in members])
   restored, step = restore_intact(workdir)

@@ -1420,3 +1420,23 @@ def test_no_verb_writes_over_its_own_input(files, trained, tmp_path, refused):
   refused(["evaluate", "--workdir", trained, "--test", f"wedges_a={files['wedges_a'][1]}",
            "--test", f"wedges_b={copy}", "--out", copy, "--force"], "is the input --test")
   assert states.read_bytes() == before and copy.read_bytes() == pathlib.Path(test_file).read_bytes()
+
+
+@pytest.mark.parametrize("field, value", [("activation", "tanh"), ("encoder_out", "none"), ("latent_dim", 3)])
+def test_every_reader_checks_model_json_against_config_json(files, trained, tmp_path, refused, field, value):
+  """Issue 54, class 5: with model.json's activation edited to tanh and its encoder output to
+  none, correspond mapped through other functions with exit 0. Every verb that reads a run now
+  checks model.json's spec against config.json's, as `train --resume` does."""
+  run = _copy(trained, tmp_path)
+  model = json.loads((run / "model.json").read_text())
+  model["spec"][field] = value
+  (run / "model.json").write_text(json.dumps(model))
+  states = tmp_path / "a.npz"
+  np.savez(states, s=dataset.load(files["wedges_a"][1]).s[:5])
+  needles = ("model.json", field, "config.json")
+  refused(["correspond", "--workdir", run, "--source", "wedges_a", "--target", "wedges_b", "--in", states,
+           "--out", tmp_path / "c.npz"], *needles)
+  refused(["export", "--workdir", run, "--data", f"wedges_a={states}", "--start", "wedges_a:0", "--steps", "3",
+           "--out", tmp_path / "e.npz"], *needles)
+  refused(["evaluate", "--workdir", run, *evaluate_args(files), "--out", tmp_path / "e.json"], *needles)
+  assert not any((tmp_path / n).exists() for n in ("c.npz", "e.npz", "e.json"))
