@@ -3,6 +3,7 @@ overwrite what appeared meanwhile, our temporaries, claimed and locked directori
 
 import contextlib
 import errno
+import hashlib
 import os
 import pathlib
 import re
@@ -279,3 +280,11 @@ def append_text(path, text):
       f.write(text)
   except OSError as e:
     raise cannot_write(path, e) from None
+
+
+def file_digests(directory):
+  """{relative path: sha256} of every file under `directory`: what a checkpoint's integrity
+  check compares (a run's, rundir.py; a policy's, policies/checkpoint.py)."""
+  directory = pathlib.Path(directory)
+  return {str(f.relative_to(directory)): hashlib.sha256(f.read_bytes()).hexdigest()
+          for f in sorted(p for p in directory.rglob("*") if p.is_file())}

@@ -15,7 +15,6 @@ write side is here too (model.json, metrics, checkpoints), TensorBoard curves in
 
 import contextlib
 import dataclasses
-import hashlib
 import json
 import logging
 import pathlib
@@ -134,14 +133,6 @@ def checkpointer(workdir):
       options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True, enable_async_checkpointing=False))
 
 
-def _digest(step_dir):
-  """{relative path: sha256} of every file of a checkpoint step directory."""
-  out = {}
-  for f in sorted(p for p in step_dir.rglob("*") if p.is_file()):
-    out[str(f.relative_to(step_dir))] = hashlib.sha256(f.read_bytes()).hexdigest()
-  return out
-
-
 def save(mngr, state, step):
   """Saves a stacked TrainState at its step (synchronously), then the checksums of its files
   (checkpoints/checksums/<step>.json), by which readers tell an intact checkpoint from a
@@ -226,7 +217,7 @@ def _quiet_threads():
 
 def record_checksums(root, step):
   """Writes the checksums of checkpoint `step` under the checkpoints directory `root`."""
-  paths.write_text(pathlib.Path(root) / CHECKSUMS / f"{step}.json", json.dumps(_digest(pathlib.Path(root) / str(step))))
+  paths.write_text(pathlib.Path(root) / CHECKSUMS / f"{step}.json", json.dumps(paths.file_digests(pathlib.Path(root) / str(step))))
 
 
 def checkpoint_steps(workdir):
@@ -246,7 +237,7 @@ def _check_intact(root, step):
     want = json.loads(sums.read_text())
   except (json.JSONDecodeError, OSError):
     return "its checksum file is damaged"
-  have = _digest(root / str(step))
+  have = paths.file_digests(root / str(step))
   missing = sorted(set(want) - set(have))
   if missing:
     return f"{missing[0]} is missing"

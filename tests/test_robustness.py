@@ -217,6 +217,32 @@ def test_a_damaged_policy_directory_is_one_line(tmp_path, refused):
            "--episodes", 1, "--steps", 100], "damaged or incomplete policy")
 
 
+def test_a_policy_whose_checkpoint_changed_is_refused_by_every_reader(tmp_path, refused):
+  """Issue 54, class 6: a bit-flipped copy of the shipped walker2d policy evaluated with exit 0
+  and other numbers. The checkpoint's checksums (written by policy train; the shipped policies
+  carry theirs) are checked by every verb that loads a policy: one flipped bit or a missing file
+  is one line naming the file."""
+  shipped = paths.EXPERIMENTS_DIR / "policies" / "walker2d"
+  assert (shipped / "checksums.json").is_file() and (shipped / "walk" / "checksums.json").is_file()
+  flipped = tmp_path / "flipped"
+  shutil.copytree(shipped, flipped)
+  biggest = max((p for p in (flipped / "checkpoint").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+  raw = bytearray(biggest.read_bytes())
+  raw[len(raw) // 2] ^= 0x10
+  biggest.write_bytes(bytes(raw))
+  name = str(biggest.relative_to(flipped / "checkpoint"))
+  refused(["policy", "evaluate", "--system", "walker2d", "--policy", flipped, "--episodes", 1, "--steps", 100],
+          "damaged policy", name, "differs from its checksum")
+  refused(["collect", "--system", "walker2d", "--policy", flipped, "--episodes", 1, "--horizon", 5,
+           "--out", tmp_path / "c.npz"], "damaged policy", name)
+  gone = tmp_path / "gone"
+  shutil.copytree(shipped, gone)
+  (gone / "checkpoint" / "_sharding").unlink()
+  refused(["policy", "evaluate", "--system", "walker2d", "--policy", gone, "--episodes", 1, "--steps", 100],
+          "checkpoint/_sharding is missing")
+  assert not (tmp_path / "c.npz").exists()
+
+
 # ---------------------------------------------------------------------------------------------
 # Fuzz: random damage to data files, run directories and overrides, fed to every verb
 

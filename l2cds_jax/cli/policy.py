@@ -20,8 +20,8 @@ from l2cds_jax.policies.resolve import resolve_policy
 # What `policy train` writes in --out (policies/ppo.py, policies/checkpoint.py), and the
 # evaluations `make policies` writes beside it (stale once the policy is retrained, so --force
 # removes them too).
-OURS = ("checkpoint", ".checkpoint.tmp", ".checkpoint.old", "config.json", "progress.jsonl",
-        "summary.json", "COMMAND.txt", "walk", "evaluation.json", "evaluation_walk.json")
+OURS = ("checkpoint", ".checkpoint.tmp", ".checkpoint.old", "checksums.json", "config.json",
+        "progress.jsonl", "summary.json", "COMMAND.txt", "walk", "evaluation.json", "evaluation_walk.json")
 
 
 def _ours(path):

@@ -1,6 +1,8 @@
 """A policy directory on disk: `checkpoint/` (brax's orbax PPO checkpoint: normaliser, policy
-and value params, plus the network config), `config.json` (the training config). Writing goes
-to a temporary sibling that is renamed into place, so a reader never sees half a checkpoint."""
+and value params, plus the network config), `checksums.json` (the sha256 of each of its files,
+by which every reader tells an intact checkpoint from a damaged or edited one) and `config.json`
+(the training config). Writing goes to a temporary sibling that is renamed into place, so a
+reader never sees half a checkpoint."""
 
 import functools
 import json
@@ -12,9 +14,11 @@ from brax.training.acme import running_statistics
 from brax.training.agents.ppo import checkpoint as ppo_checkpoint
 from brax.training.agents.ppo import networks as ppo_networks
 
+from l2cds_jax import paths
 from l2cds_jax.errors import UserError
 
 CKPT = "checkpoint"
+CHECKSUMS = "checksums.json"
 
 
 def network_factory(cfg):
@@ -45,14 +49,41 @@ def save(policy_dir, params, step, obs_size, action_size, cfg):
   (tmp / f"{step:012d}").rename(policy_dir / CKPT)
   shutil.rmtree(tmp, ignore_errors=True)
   shutil.rmtree(old, ignore_errors=True)
+  record_checksums(policy_dir)
   (policy_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str) + "\n")
 
 
+def record_checksums(policy_dir):
+  """Writes checksums.json for the checkpoint in `policy_dir` (policy train does, after saving)."""
+  paths.write_text(pathlib.Path(policy_dir) / CHECKSUMS,
+                   json.dumps(paths.file_digests(pathlib.Path(policy_dir) / CKPT), indent=1) + "\n")
+
+
+def check_intact(policy_dir):
+  """A UserError naming the first file of the checkpoint that is missing or differs from
+  checksums.json; a policy saved before checksums were kept (no file) is not checked."""
+  sums = pathlib.Path(policy_dir) / CHECKSUMS
+  if not sums.is_file():
+    return
+  try:
+    want = json.loads(sums.read_text())
+  except (json.JSONDecodeError, OSError, UnicodeDecodeError) as e:
+    raise UserError(f"{sums}: damaged ({type(e).__name__}); retrain the policy or restore the file") from None
+  have = paths.file_digests(pathlib.Path(policy_dir) / CKPT)
+  bad = sorted(set(want) - set(have)) or sorted(k for k in want if have[k] != want[k])
+  if bad:
+    what = "is missing" if bad[0] not in have else "differs from its checksum"
+    raise UserError(f"{policy_dir}: damaged policy: {CKPT}/{bad[0]} {what} ({CHECKSUMS}); "
+                    "retrain it or pick another")
+
+
 def restore(policy_dir):
-  """(params, ppo_networks, train config dict) of a saved policy; a UserError if absent."""
+  """(params, ppo_networks, train config dict) of a saved policy, its checksums checked; a
+  UserError if absent or damaged."""
   path = pathlib.Path(policy_dir).resolve() / CKPT
   if not path.is_dir():
     raise UserError(f"{policy_dir}: no policy checkpoint (expected {path})")
+  check_intact(policy_dir)
   # The networks are rebuilt from our own config: brax 0.14.2's load_config fails on the
   # None-valued kernel-init entries that its own save writes.
   try:
