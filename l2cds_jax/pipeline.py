@@ -250,6 +250,7 @@ def main(argv=None):
   cache.enable()
 
   def pipeline():
+    cli_args.check_encodable(args)
     sharding.check_backend()
     cli_args.join_processes(args)
     policies = {system: str(path)

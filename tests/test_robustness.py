@@ -1466,3 +1466,20 @@ def test_every_reader_checks_model_json_against_config_json(files, trained, tmp_
            "--out", tmp_path / "e.npz"], *needles)
   refused(["evaluate", "--workdir", run, *evaluate_args(files), "--out", tmp_path / "e.json"], *needles)
   assert not any((tmp_path / n).exists() for n in ("c.npz", "e.npz", "e.json"))
+
+
+def test_arguments_that_are_not_utf8_are_refused_before_any_work(files, trained, tmp_path, refused, capsys):
+  """Issue 54, class 4: `--workdir $'wd\\xff'` trained to its first checkpoint, then failed with a
+  pybind11 cast message that advised freeing disk space. Such bytes reach Python as surrogates;
+  every verb and the pipeline refuse them first, naming the flag, and create nothing."""
+  bad = str(tmp_path) + "/wd\udcff"
+  refused(["train", "--config", "wedges", "--workdir", bad, "--no-progress", *data_args(files), *TINY],
+          "--workdir", "not valid UTF-8")
+  states = tmp_path / "a.npz"
+  np.savez(states, s=dataset.load(files["wedges_a"][1]).s[:5])
+  refused(["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b", "--in", states,
+           "--out", str(tmp_path) + "/c\udcff.npz"], "--out", "not valid UTF-8")
+  refused(["export", "--workdir", trained, "--data", f"wedges_a={tmp_path}/s\udcff.npz", "--start", "wedges_a:0",
+           "--steps", "3", "--out", tmp_path / "e.npz"], "--data", "not valid UTF-8")
+  _pipeline_refused(capsys, ["wedges", "--workdir", bad, "--scale", "smoke"], "--workdir", "not valid UTF-8")
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npz"]

@@ -14,6 +14,7 @@ import l2cds_jax
 
 from l2cds_jax import cache, sharding
 from l2cds_jax import errors
+from l2cds_jax.cli import args as args_lib
 from l2cds_jax.errors import UserError
 
 # Modules that define verbs, in the order `l2cds --help` lists them.
@@ -56,6 +57,7 @@ def main(argv=None):
     parser.error(f"unrecognized arguments: {' '.join(extra)}")
 
   def verb():
+    args_lib.check_encodable(args)
     sharding.check_backend()  # JAX_PLATFORMS and XLA_FLAGS, before any verb starts the backend
     rc = args.func(args, extra) if getattr(args, "accepts_overrides", False) else args.func(args)
     if rc == 0:

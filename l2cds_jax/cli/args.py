@@ -115,6 +115,20 @@ def not_an_input(out_flag, out, args):
                       "(--force does not overwrite a verb's own input)")
 
 
+def check_encodable(args):
+  """Refuses, before any work, an argument that is not valid UTF-8 (bytes that the shell passed
+  through as surrogates, `--workdir $'wd\\xff'`): orbax and MuJoCo take paths as UTF-8 strings
+  and fail on them late, at the first checkpoint, with a message that blames something else."""
+  for field, value in sorted(vars(args).items()):
+    for item in value if isinstance(value, (list, tuple)) else [value]:
+      if isinstance(item, (str, os.PathLike)):
+        try:
+          os.fspath(item).encode("utf-8")
+        except UnicodeEncodeError:
+          raise UserError(f"{flag(field)} {os.fspath(item)!a}: not valid UTF-8; name it in UTF-8 "
+                          "(the checkpoint and model libraries need that)") from None
+
+
 def open_run(args, suffix):
   """The trained run of `--workdir`, once `--out` is checked (paths.check_output) to end in
   `suffix`, to be writable and to be none of the verb's inputs."""
