@@ -94,17 +94,35 @@ def sigterm_raises():
 
 
 _pending = []  # signals that arrived while deferred_signals held them
+_label = ["l2cds"]  # how the line of a second signal begins (run_reporting's label)
+
+
+def set_label(label):
+  _label[0] = label
+
+
+def _stop_now(signum):
+  """Ends the process at once with the signal's code and one line: what a second signal does
+  while the first is held. Raising instead unwound through XLA's or orbax's C++ frames, which
+  aborted the process (exit 134, `terminate called after throwing ...`). Like a kill -9 it may
+  leave temporaries, which the next --resume (or the same pipeline command) removes; finished
+  checkpoints are whole (each is written to a temporary directory and renamed)."""
+  try:
+    os.write(2, f"{_label[0]}: interrupted again: stopped at once (finished checkpoints are kept; "
+                "--resume, or the same pipeline command, continues)\n".encode("utf-8", "replace"))
+  finally:
+    os._exit(128 + int(signum))
 
 
 @contextlib.contextmanager
 def deferred_signals():
   """While the body runs, SIGINT, SIGTERM and SIGHUP only mark that they came: the body calls
   raise_if_signalled() where stopping is safe (between training chunks), so shutdown never runs
-  inside a library's thread or queue. A second signal raises at once (the user insists); one
-  that came during the body is raised when it ends."""
+  inside a library's thread or queue. A second signal ends the process at once (the user
+  insists: _stop_now); one that came during the body is raised when it ends."""
   def handler(signum, frame):
     if _pending:
-      raise Interrupted(signum) if signum != signal.SIGINT else KeyboardInterrupt
+      _stop_now(signum)
     _pending.append(signum)
   _pending.clear()
   with _handling((signal.SIGINT, *RAISED_SIGNALS), handler):

@@ -1064,6 +1064,34 @@ def test_a_long_computation_stops_at_a_signal(monkeypatch):
   assert exits == [143]
 
 
+SECOND_SIGNAL = """
+import os, signal, sys, threading, time
+from l2cds_jax import errors
+errors.set_label("l2cds train")
+with errors.deferred_signals():
+  threading.Timer(0.3, os.kill, (os.getpid(), signal.SIG{first})).start()
+  threading.Timer(0.9, os.kill, (os.getpid(), signal.SIG{second})).start()
+  errors.interruptible(time.sleep, 3.0)  # a computation the first signal lets finish (grace 4 s)
+sys.exit(99)
+"""
+
+
+@pytest.mark.parametrize("first, second", [("TERM", "TERM"), ("INT", "INT"), ("INT", "TERM")])
+def test_a_second_signal_in_the_grace_period_stops_at_once(first, second):
+  """Issue 54, class 1: a second SIGTERM or Ctrl-C while train held the first raised through
+  XLA's frames and aborted the process (exit 134, `terminate called after throwing ...`). It
+  now ends the process at once with the second signal's code and one line."""
+  import time
+  start = time.monotonic()
+  done = subprocess.run([sys.executable, "-c", SECOND_SIGNAL.format(first=first, second=second)],
+                        capture_output=True, text=True, timeout=60)
+  assert done.returncode == 128 + getattr(signal, f"SIG{second}"), done.stderr
+  assert done.stderr.strip().splitlines() == [
+      "l2cds train: interrupted again: stopped at once (finished checkpoints are kept; --resume, "
+      "or the same pipeline command, continues)"]
+  assert time.monotonic() - start < 30
+
+
 def test_export_and_correspond_write_nothing_while_they_compute(files, trained, tmp_path, run_cli, monkeypatch):
   """Class 8, the files: the long work runs before the output's temporary exists, so a kill -9
   then leaves nothing (and a Ctrl-C in it leaves nothing either)."""

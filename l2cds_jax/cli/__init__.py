@@ -73,6 +73,7 @@ def run_reporting(label, fn, interrupted="interrupted"):
   (code 2), Ctrl-C or SIGTERM as `interrupted` (the signal's code; temporary files are gone by
   then), a bug as an internal error after its traceback (code 1). A reader of stdout that went
   away (`| head`) ends it quietly, with the code of the SIGPIPE that would end a C tool."""
+  errors.set_label(label)
   try:
     with errors.sigterm_raises():
       rc = fn()
