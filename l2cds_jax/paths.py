@@ -183,12 +183,30 @@ def refuse_existing(outputs, force):
     check_output(path, force)
 
 
+def _first_foreign(top, root, ours):
+  """The first file or link under entry `top` of `root` (itself, if it is not a directory),
+  by its path relative to `root`, that is neither ours(relative path) nor a temporary of ours;
+  None when there is none. Directories are not judged: only what they hold."""
+  if top.is_symlink() or not top.is_dir():
+    rel = top.relative_to(root)
+    return None if ours(rel) or is_temporary(top) else rel
+  for here, dirs, names in os.walk(top):  # links to directories are listed, not followed
+    dirs.sort()
+    links = [d for d in dirs if os.path.islink(os.path.join(here, d))]
+    for name in sorted(names + links):
+      full = pathlib.Path(here) / name
+      if not (ours(full.relative_to(root)) or is_temporary(full)):
+        return full.relative_to(root)
+  return None
+
+
 def claim_dir(path, force, ours, verb, hint="pass --force to start over"):
   """Checks output directory `path` before anything is written there, and returns the entries
   that `force` is to remove. A file (or a path below one) is refused; a non-empty directory
-  needs `force`; and `force` removes only what `ours(entry)` says the verb wrote, so a
-  directory holding anything else is refused whole. Our temporaries (is_temporary) are
-  returned to be removed either way."""
+  needs `force`; and `force` removes only what the verb wrote: `ours(relative path)` judges
+  every file at every depth (a path relative to `path`), and one it does not claim, anywhere,
+  refuses the directory whole, by name. Our temporaries (is_temporary) are returned to be
+  removed either way."""
   path = pathlib.Path(path)
   refuse_loop(path, "directory")
   blocker = next((p for p in (path, *path.parents) if p.exists() or p.is_symlink()), None)
@@ -201,10 +219,11 @@ def claim_dir(path, force, ours, verb, hint="pass --force to start over"):
   # A temporary of ours is no one's content: removed (once the lock is held), never refused.
   if [p for p in entries if not is_temporary(p)] and not force:
     raise UserError(f"{path}: not empty; {hint}")
-  foreign = [p for p in entries if not (ours(p) or is_temporary(p))]
-  if foreign:
-    raise UserError(f"{path}: holds {foreign[0].name}, which {verb} did not write; --force "
-                    f"removes only what {verb} wrote, so move it away or choose another directory")
+  for entry in entries:
+    foreign = _first_foreign(entry, path, ours)
+    if foreign is not None:
+      raise UserError(f"{path}: holds {foreign}, which {verb} did not write; --force removes only "
+                      f"what {verb} wrote, so move it away or choose another directory")
   return entries
 
 

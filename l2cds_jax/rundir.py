@@ -68,8 +68,25 @@ def prepare(workdir, force, resume):
       raise UserError(f"{workdir}: no run to resume (no config.json or model.json); train it "
                       "without --resume")
     return workdir, leftovers(workdir)
-  return workdir, paths.claim_dir(workdir, force, is_ours, "l2cds train",
+  return workdir, paths.claim_dir(workdir, force, writes, "l2cds train",
                                   hint="pass --force to start over or --resume to continue")
+
+
+def writes(relative):
+  """Whether a run writes the file at `relative` (a path inside its directory): its own files
+  at the top; under checkpoints/, orbax's step directories (and their unfinished temporaries)
+  and checksums/STEP.json; whatever it set aside in damaged_checkpoints/. What else a user put
+  there (checkpoints/NOTES.txt, a copied checkpoints/best_backup/) is not the run's."""
+  parts = pathlib.PurePath(relative).parts
+  if len(parts) == 1:
+    return is_ours(pathlib.Path(parts[0]))
+  if parts[0] == DAMAGED_DIR:
+    return True
+  if parts[0] != CHECKPOINT_DIR:
+    return False
+  if parts[1].isdigit() or ".orbax-checkpoint-tmp" in parts[1]:
+    return True
+  return parts[1] == CHECKSUMS and len(parts) == 3 and parts[2].endswith(".json") and parts[2][:-5].isdigit()
 
 
 def leftovers(workdir):

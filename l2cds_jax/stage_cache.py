@@ -8,6 +8,7 @@ refused) and what the pipeline wrote there (MANIFEST: all that --force may remov
 import contextlib
 import hashlib
 import json
+import os
 import pathlib
 import zipfile
 
@@ -21,44 +22,71 @@ STAGES = ".pipeline-stages.json"  # {stage: {file: sha256}} of what each finishe
 
 
 class Manifest:
-  """The top-level entries of a workdir that the pipeline wrote, one name a line in MANIFEST:
-  all that --force may remove. An entry is recorded when it appears during a run (which holds
-  the workdir's lock), so what the user put there is never taken for the pipeline's."""
+  """What the pipeline wrote in a workdir, one path a line in MANIFEST: all that --force may
+  remove. Each file is recorded by its path relative to the workdir when it appears during a
+  run (which holds the workdir's lock), so what the user put there, at any depth and at any
+  time, is never taken for the pipeline's. A stage about to write records its outputs first as
+  PATH/** (everything below PATH, until the stage's files are recorded), so that a run killed
+  mid-stage (kill -9) still owns what it began. A line naming a directory claims what is below
+  it (manifests of earlier versions named only top-level entries)."""
 
   def __init__(self, workdir):
     self.workdir, self.path = workdir, workdir / MANIFEST
     if self.path.is_file():
-      self.names = set(self.path.read_text(errors="replace").splitlines()) - {""}
+      lines = set(self.path.read_text(errors="replace").splitlines()) - {""}
     elif Files(workdir).record.is_file():  # made before the manifest: adopt what is ours
-      self.names = {n for n in self._names() if names_an_entry(n)}
+      lines = {p.parts[0] for p in self._files() if names_an_entry(p.parts[0])}
     else:
-      self.names = set()
-    self.found = self._names() - self.names  # the user's, as the run found them
+      lines = set()
+    self.claims = {line[:-3] if line.endswith("/**") else line for line in lines}
+    self.found = {p for p in self._files() if not self._claimed(p)}  # the user's, as the run found them
 
-  def _names(self):
+  def _files(self):
+    """Every file and link under the workdir (relative paths), but the manifest's own files,
+    the lock and temporaries."""
     if not self.workdir.is_dir():
       return set()
-    return {p.name for p in self.workdir.iterdir()} - {MANIFEST, STAGES, paths.LOCK}
+    out = set()
+    for here, dirs, names in os.walk(self.workdir):
+      links = [d for d in dirs if os.path.islink(os.path.join(here, d))]
+      for name in names + links:
+        full = pathlib.Path(here) / name
+        rel = full.relative_to(self.workdir)
+        if not paths.is_temporary(full) and str(rel) not in (MANIFEST, STAGES, paths.LOCK):
+          out.add(pathlib.PurePosixPath(rel.as_posix()))
+    return out
 
-  def ours(self, path):
-    name = path.name
-    # A temporary that a killed run left: paths' (is_temporary), or of one of ours (".NAME.xxxx").
-    temporary = paths.is_temporary(path) or (name.startswith(".") and any(name.startswith(f".{n}.") for n in self.names))
-    return name in self.names or name in (MANIFEST, STAGES) or temporary
+  def _claimed(self, rel):
+    rel = pathlib.PurePosixPath(pathlib.PurePath(rel).as_posix())
+    return any(str(p) in self.claims for p in (rel, *list(rel.parents)[:-1]))
+
+  def ours(self, rel):
+    """Whether the pipeline wrote the file at `rel` (a path inside the workdir)."""
+    rel = pathlib.PurePath(rel)
+    if str(rel.as_posix()) in (MANIFEST, STAGES):
+      return True
+    # A temporary that a killed run left beside a file of ours (".NAME.xxxx").
+    if rel.name.startswith("."):
+      for claim in map(pathlib.PurePosixPath, self.claims):
+        if claim.parent == pathlib.PurePosixPath(rel.parent.as_posix()) and rel.name.startswith(f".{claim.name}."):
+          return True
+    return self._claimed(rel)
 
   def record(self):
-    self._update(self._names() - self.found)
+    """Records each file the workdir now holds that the user did not put there; what a stage
+    expected is now recorded file by file."""
+    self._write({str(p) for p in self._files() - self.found})
 
   def expect(self, *entries):
-    """Records the top-level names of `entries` (paths in the workdir) before a stage writes
-    them, so that a run killed mid-stage (kill -9) still owns what it began."""
-    self._update({pathlib.Path(e).relative_to(self.workdir).parts[0] for e in entries} - self.found)
+    """Records `entries` (paths in the workdir) as PATH/** before a stage writes them."""
+    new = {pathlib.Path(e).relative_to(self.workdir).as_posix() for e in entries}
+    self._write(self.claims | new, pending=new)
 
-  def _update(self, new):
-    names = self.names | new
-    if names != self.names or not self.path.is_file():
-      self.names = names
-      paths.write_text(self.path, "".join(f"{n}\n" for n in sorted(names)))
+  def _write(self, claims, pending=()):
+    lines = sorted({f"{c}/**" if c in pending else c for c in claims})
+    if set(claims) != self.claims or pending or not self.path.is_file():
+      self.claims = set(claims)
+      paths.write_text(self.path, "".join(f"{line}\n" for line in lines))
 
 
 def intact(files):

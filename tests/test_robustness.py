@@ -16,7 +16,7 @@ import pytest
 import l2cds_jax
 from core_helpers import TINY, data_args, evaluate_args
 from l2cds_jax import config as config_lib
-from l2cds_jax import dataset, paths, pipeline, render, stage_cache
+from l2cds_jax import cli, dataset, paths, pipeline, render, stage_cache
 from l2cds_jax import errors
 from l2cds_jax.errors import UserError
 
@@ -691,12 +691,13 @@ def test_a_pipeline_killed_mid_stage_still_owns_what_it_began(tmp_path, capsys, 
   monkeypatch.setattr(pipeline, "stage_train", killed_in_training)
   assert pipeline.main(["wedges", "--workdir", str(work), "--scale", "smoke"]) == 130
   monkeypatch.undo()
-  assert "model" in (work / stage_cache.MANIFEST).read_text().split()
+  assert "model/**" in (work / stage_cache.MANIFEST).read_text().split()
   assert {p.name for p in stage_cache.claim(work, force=True)} == {"model", "data", "pipeline.json", stage_cache.MANIFEST}
   manifest = stage_cache.Manifest(work)
   (work / "eval.json").write_text("{}")
   manifest.record()
-  assert manifest.ours(work / ".eval.json.abc123.json") and not manifest.ours(work / ".notes.txt.abc123")
+  assert manifest.ours(pathlib.Path(".eval.json.abc123.json")) and not manifest.ours(pathlib.Path(".notes.txt.abc123"))
+  assert "model/**" not in (work / stage_cache.MANIFEST).read_text().split()  # recorded file by file now
   capsys.readouterr()
 
 
@@ -1511,3 +1512,54 @@ def test_arguments_that_are_not_utf8_are_refused_before_any_work(files, trained,
            "--steps", "3", "--out", tmp_path / "e.npz"], "--data", "not valid UTF-8")
   _pipeline_refused(capsys, ["wedges", "--workdir", bad, "--scale", "smoke"], "--workdir", "not valid UTF-8")
   assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npz"]
+
+
+def test_force_removes_only_the_tools_own_files_at_every_depth(files, tmp_path, refused, capsys):
+  """Issue 54, class 2: the pipeline's manifest claimed data/, model/ and plots/ whole, so a
+  user's pw/data/mine.npz, pw/model/notes.txt or pw/plots/my/k.txt vanished under --force, and
+  `train --force` removed a user's checkpoints/NOTES.txt and a copied checkpoints/best_backup/.
+  Each verb now judges every file at every depth: one it did not write is refused by name, and
+  nothing is removed."""
+  work = tmp_path / "pw"
+  assert pipeline.main(["wedges", "--workdir", str(work), "--scale", "smoke"]) == 0
+  for mine in ("data/mine.npz", "model/notes.txt", "plots/my/k.txt", "model/checkpoints/NOTES.txt"):
+    (work / mine).parent.mkdir(parents=True, exist_ok=True)
+    (work / mine).write_text("the user's")
+    before = _snapshot(tmp_path)
+    _pipeline_refused(capsys, ["wedges", "--workdir", work, "--scale", "smoke", "--force"], mine, "did not write")
+    assert _snapshot(tmp_path) == before
+    (work / mine).unlink()
+  (work / "plots" / "my").rmdir()
+  # train --force, on its own run directory: a note and a copied checkpoint beside orbax's
+  run = tmp_path / "run"
+  argv = ["train", "--config", "wedges", "--workdir", run, "--no-progress", *data_args(files), *TINY]
+  assert cli.main([str(a) for a in argv]) == 0
+  argv.append("--force")
+  (run / "checkpoints" / "NOTES.txt").write_text("the user's")
+  refused(argv, "checkpoints/NOTES.txt", "did not write")
+  (run / "checkpoints" / "NOTES.txt").unlink()
+  step = next(p for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+  shutil.copytree(step, run / "checkpoints" / "best_backup")
+  refused(argv, "checkpoints/best_backup/", "did not write")
+  assert (run / "checkpoints" / "best_backup").is_dir()
+  shutil.rmtree(run / "checkpoints" / "best_backup")
+  assert cli.main([str(a) for a in argv]) == 0
+  capsys.readouterr()
+  # What the tools wrote alone: --force starts over.
+  assert pipeline.main(["wedges", "--workdir", str(work), "--scale", "smoke", "--force"]) == 0
+
+
+def test_policy_train_force_claims_only_its_own_files(tmp_path):
+  """Class 2 for `policy train --force`: its checkpoint's content and its files, at the top and
+  in walk/ (the walking stage), are its own; a user's note anywhere among them is refused."""
+  from l2cds_jax.cli import policy as policy_cli
+  out = tmp_path / "p"
+  shutil.copytree(paths.EXPERIMENTS_DIR / "policies" / "walker2d", out)
+  (out / "train.log").unlink()  # the shipped policy's console log, kept by hand: not policy train's
+  assert {p.name for p in paths.claim_dir(out, True, policy_cli._ours, "policy train")} == {p.name for p in out.iterdir()}
+  for mine in ("walk/notes.txt", "checkpoint_backup/x", "walk/walk/config.json"):
+    (out / mine).parent.mkdir(parents=True, exist_ok=True)
+    (out / mine).write_text("the user's")
+    with pytest.raises(UserError, match=mine):
+      paths.claim_dir(out, True, policy_cli._ours, "policy train")
+    (out / mine).unlink()

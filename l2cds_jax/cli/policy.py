@@ -24,8 +24,15 @@ OURS = ("checkpoint", ".checkpoint.tmp", ".checkpoint.old", "checksums.json", "c
         "progress.jsonl", "summary.json", "COMMAND.txt", "walk", "evaluation.json", "evaluation_walk.json")
 
 
-def _ours(path):
-  return path.name in OURS or path.name.startswith("events.out.tfevents.")
+def _ours(relative):
+  """Whether policy train writes the file at `relative` (inside its --out): its own files, the
+  checkpoint's content, and the same one level down in walk/ (the walking stage's policy)."""
+  parts = pathlib.PurePath(relative).parts
+  if parts[0] == "walk" and len(parts) > 1:
+    parts = parts[1:]
+  if parts[0] in ("checkpoint", ".checkpoint.tmp", ".checkpoint.old"):
+    return True
+  return len(parts) == 1 and (parts[0] in OURS or parts[0].startswith("events.out.tfevents."))
 
 
 def _train(args, extra):
