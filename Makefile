@@ -1,7 +1,6 @@
 # l2cds-jax: every target builds .venv from pyproject.toml when it is missing or stale.
 PY      := .venv/bin/python
 STAMP   := .venv/.installed
-export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
 export MUJOCO_GL ?= egl
 
 # WORKDIR=DIR overrides an experiment's run directory; FULL=1 runs the paper's scale; SEEDS=N
@@ -98,15 +97,22 @@ policies: $(STAMP)
 	for s in walker2d ostrich2d; do \
 	  .venv/bin/l2cds policy train --force --system $$s --out experiments/policies/$$s \
 	    --command "make policies (l2cds policy train --system $$s --out experiments/policies/$$s)" || exit 1; \
-	  $(MAKE) --no-print-directory evaluate-policy SYSTEM=$$s || exit 1; \
+	  $(MAKE) --no-print-directory evaluate-policy SYSTEM=$$s REPUBLISH=1 || exit 1; \
 	done
 
-# The evaluations of one shipped policy (SYSTEM=walker2d|ostrich2d), as `make policies` writes them.
+# The evaluations of one shipped policy (SYSTEM=walker2d|ostrich2d): without pushes (JSON,
+# filmstrip, video) and with them (JSON), into runs/policy_eval/SYSTEM/ (each run replaces the
+# last there). REPUBLISH=1 (what `make policies` passes) writes them over the shipped ones instead:
+# experiments/policies/SYSTEM/evaluation{_walk,}.json and docs/SYSTEM_walking.{png,mp4}.
+EVAL_JSON = $(if $(REPUBLISH),experiments/policies/$(SYSTEM),runs/policy_eval/$(SYSTEM))
+EVAL_FIGS = $(if $(REPUBLISH),docs,runs/policy_eval/$(SYSTEM))
 evaluate-policy: $(STAMP)
+	@test -n "$(SYSTEM)" || { echo "make evaluate-policy: give SYSTEM=walker2d or SYSTEM=ostrich2d" >&2; exit 2; }
+	mkdir -p $(EVAL_JSON) $(EVAL_FIGS)
 	.venv/bin/l2cds policy evaluate --system $(SYSTEM) --push-every 0 --force \
-	  --json experiments/policies/$(SYSTEM)/evaluation_walk.json \
-	  --png docs/$(SYSTEM)_walking.png --mp4 docs/$(SYSTEM)_walking.mp4
-	.venv/bin/l2cds policy evaluate --system $(SYSTEM) --force --json experiments/policies/$(SYSTEM)/evaluation.json
+	  --json $(EVAL_JSON)/evaluation_walk.json \
+	  --png $(EVAL_FIGS)/$(SYSTEM)_walking.png --mp4 $(EVAL_FIGS)/$(SYSTEM)_walking.mp4
+	.venv/bin/l2cds policy evaluate --system $(SYSTEM) --force --json $(EVAL_JSON)/evaluation.json
 
 # Every published result, one experiment after another (about 70 minutes on a 2-core CPU).
 results: train-walker-ostrich train-walker-pendulum train-walker-ostrich-pendulum ablation wedges

@@ -15,12 +15,10 @@ import jax
 import pytest
 
 import core_helpers
-from l2cds_jax import cli, paths
+from l2cds_jax import cache, cli
 
 # Compiles dominate the fast tests on a CPU: persist them across runs.
-jax.config.update("jax_compilation_cache_dir",
-                  os.environ.get("JAX_COMPILATION_CACHE_DIR", str(paths.REPO_DIR / ".jax_cache")))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+cache.enable()
 # The backend starts here, so that the CLI's check of the environment (sharding.check_backend,
 # which forks a child to start one) never forks the test process.
 jax.devices()

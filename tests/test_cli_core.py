@@ -332,3 +332,15 @@ def test_correspond_report_lines_name_the_part_that_flagged_each_state():
   many = {"novelty": np.arange(30.0), "reconstruction": np.zeros(30)}
   lines = correspond_cli.flag_lines(np.flatnonzero(many["novelty"] > 1), many, shown=3)
   assert lines == ["  by novelty: 28 (rows 2, 3, 4, ...)", "  by reconstruction: 0"]
+
+
+def test_the_compile_cache_goes_to_the_users_cache_directory(monkeypatch, tmp_path):
+  from l2cds_jax import cache
+  monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+  monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+  assert cache.directory() == str(tmp_path / "xdg" / "l2cds-jax" / "xla")
+  monkeypatch.delenv("XDG_CACHE_HOME")
+  monkeypatch.setenv("HOME", str(tmp_path / "home"))
+  assert cache.directory() == str(tmp_path / "home" / ".cache" / "l2cds-jax" / "xla")
+  monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "mine"))
+  assert cache.directory() == str(tmp_path / "mine")
