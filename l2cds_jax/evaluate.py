@@ -19,6 +19,10 @@ from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
 from l2cds_jax.metrics import KNN_K, knn_accuracy, knn_defined, msnn, step_agreement, subsample
 
+# The layout of evaluate's result (eval.json); docs/usage.md lists its keys. Bumped when a key
+# changes meaning or goes.
+SCHEMA = 1
+
 
 def all_paths(systems):
   """Self, cross and round-trip paths, in a fixed order."""
@@ -104,7 +108,7 @@ def evaluate(run, tests, n=1000, references=None, transitions=None):
       st = {**st, "floor": floors[path[1]], "ratio": st["mean"] / floors[path[1]]}
     return st
 
-  out = {"step": run.step, "n": {k: int(len(v)) for k, v in tests.items()}, "floors": floors,
+  out = {"schema": SCHEMA, "step": run.step, "n": {k: int(len(v)) for k, v in tests.items()}, "floors": floors,
          "paths": {}, "groups": {},
          "latent_overlap": {**_stats(list(overlap.values())), "members": overlap, "k": KNN_K,
                             "chance": 1.0 / len(spec.systems)}}

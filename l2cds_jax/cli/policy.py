@@ -80,7 +80,7 @@ def _evaluate(args):
   qp, qv, fl, off = errors.interruptible(walk_eval.run_episodes, system, policy, jax.random.PRNGKey(args.seed),
                                          args.episodes, args.steps, push_every=args.push_every)
   plan = protocol.Protocol().resolved(system)  # the protocol's noise and push of the system
-  result = {"system": args.system, "policy": name, "seed": args.seed,
+  result = {"schema": walk_eval.SCHEMA, "system": args.system, "policy": name, "seed": args.seed,
             "action_noise": plan.action_noise, "push_scale": plan.push_scale,
             "push_period": args.push_every,
             **walk_eval.metrics(system, qp, qv, fl, off, getattr(policy, "action_scale", None))}

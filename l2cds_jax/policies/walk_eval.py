@@ -20,6 +20,10 @@ import numpy as np
 from l2cds_jax import protocol
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 
+# The layout of `policy evaluate`'s JSON; docs/policies.md lists its keys. Bumped when a key
+# changes meaning or goes.
+SCHEMA = 1
+
 
 def run_episodes(system, policy, rng, episodes, steps, action_noise=None, push_scale=None,
                  push_every=protocol.PUSH_EVERY):
