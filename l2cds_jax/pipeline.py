@@ -188,7 +188,7 @@ def _stages(config, files, policies, manifest):
   """The stages in their order; `manifest` records what each is about to write (a kill -9
   during it leaves them the pipeline's), then what appeared in the workdir since."""
   start = time.time()
-  manifest.expect(files.data(config.systems[0], "train"))
+  manifest.expect(files.data(config.systems[0], "train").parent)  # data/: every system's splits
   data = stage_data(config, files, policies)
   manifest.record()
   manifest.expect(files.model)
