@@ -344,3 +344,16 @@ def test_the_compile_cache_goes_to_the_users_cache_directory(monkeypatch, tmp_pa
   assert cache.directory() == str(tmp_path / "home" / ".cache" / "l2cds-jax" / "xla")
   monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "mine"))
   assert cache.directory() == str(tmp_path / "mine")
+
+
+@pytest.mark.parametrize("verb", [["collect"], ["train"], ["evaluate"], ["correspond"], ["export"],
+                                  ["policy", "train"], ["policy", "evaluate"]])
+def test_every_verb_takes_no_progress(verb):
+  parser = cli.build_parser()
+  with pytest.raises(SystemExit):  # parses --no-progress, then stops at the missing required flags
+    parser.parse_args([*verb, "--no-progress", "--help"])
+  actions = parser._subparsers._group_actions[0].choices
+  sub = actions[verb[0]]
+  if len(verb) > 1:
+    sub = sub._subparsers._group_actions[0].choices[verb[1]]
+  assert any("--no-progress" in a.option_strings for a in sub._actions)

@@ -4,6 +4,7 @@ reads a trained run, the file it writes, the member of a batched run, files of n
 import argparse
 import os
 import pathlib
+import sys
 
 from l2cds_jax import paths, rundir, sharding
 from l2cds_jax.errors import UserError
@@ -18,6 +19,7 @@ def run_reader(subparsers, name, help, description):
   """The parser of a verb that reads a trained run (`--workdir`)."""
   p = subparsers.add_parser(name, help=help, description=description)
   p.add_argument("--workdir", required=True, help="a trained run directory")
+  progress(p)
   return p
 
 
@@ -76,6 +78,17 @@ def seed(p, default, help=None):
   """`--seed`: an integer in [0, 2^32 - 1]."""
   p.add_argument("--seed", type=integer(0, SEED_MAX, " (a PRNG key holds 32 bits)"), default=default,
                  help=help)
+
+
+def progress(p):
+  """`--no-progress`, which every verb takes: no progress bar or status lines on stderr."""
+  p.add_argument("--no-progress", action="store_true",
+                 help="no progress bar or status lines on stderr (also off when stderr is not a terminal)")
+
+
+def show_progress(args):
+  """Whether a verb shows its progress: asked for (no --no-progress) and seen (stderr a terminal)."""
+  return not getattr(args, "no_progress", False) and sys.stderr.isatty()
 
 
 def check_suffix(flag, path, suffixes):

@@ -1,6 +1,7 @@
 """`l2cds collect`: a transition dataset of one system, by batched rollouts (collect.py)."""
 
 import pathlib
+import sys
 import time
 
 from l2cds_jax import collect as collect_lib
@@ -34,6 +35,7 @@ def add_cli(subparsers):
                  help="record through falls instead of resetting the episode (the data then hold fallen states)")
   p.add_argument("--chunk", type=args_lib.at_least(1), default=collect_lib.CHUNK, help="episodes per compiled batch")
   p.add_argument("--force", action="store_true", help="overwrite an existing --out")
+  args_lib.progress(p)
   args_lib.several_processes(p)
   p.set_defaults(func=run)
 
@@ -58,7 +60,11 @@ def run(args):
                   "ask for fewer episodes or a shorter horizon (or a smaller --chunk)")
   policy, name = resolve_policy(system, args.policy)
   start = time.time()
-  data = collect_lib.collect(system, policy, plan, chunk=args.chunk, policy_name=name)
+  shown = args_lib.show_progress(args)
+  if shown:  # the first chunk compiles the rollout first: a minute or two for a biped on a CPU
+    sys.stderr.write(f"collect: {plan.episodes} episodes x {plan.burn_in} + {plan.horizon} steps of "
+                     f"{system.name} (compiling the rollout first)\n")
+  data = collect_lib.collect(system, policy, plan, chunk=args.chunk, policy_name=name, progress=shown)
   if not sharding.is_writer():  # every process collected its share; process 0 writes
     return 0
   dataset.save(out, data, force=args.force)

@@ -112,6 +112,7 @@ def add_cli(subparsers):
   t.add_argument("--config", help="config file with get_config() "
                                   "(default experiments/policies/ppo_<system>.py)")
   t.add_argument("--force", action="store_true", help="train over a policy already in --out")
+  args_lib.progress(t)
   t.add_argument("--command", help=argparse.SUPPRESS, default=None)
   t.set_defaults(func=_train, accepts_overrides=True)
 
@@ -127,4 +128,5 @@ def add_cli(subparsers):
   e.add_argument("--png", help="also write a filmstrip .png of episode 0")
   e.add_argument("--mp4", help="also write a video of episode 0 (.mp4, or .gif)")
   e.add_argument("--force", action="store_true", help="overwrite existing --json/--png/--mp4 files")
+  args_lib.progress(e)
   e.set_defaults(func=_evaluate)

@@ -24,7 +24,7 @@ def add_cli(subparsers):
   args_lib.named_files(p, "--data", "training data of one system; once per system")
   p.add_argument("--force", action="store_true", help="start over in a non-empty workdir")
   p.add_argument("--resume", action="store_true", help="continue from the workdir's last checkpoint")
-  p.add_argument("--no-progress", action="store_true", help="no progress bar")
+  args_lib.progress(p)
   args_lib.several_processes(p)
   p.set_defaults(func=run, accepts_overrides=True)
 
@@ -46,7 +46,7 @@ def run(args, extra):
   names = rundir.state_names(args.workdir) if args.resume else None
   datasets = dataset.load_named(files, {n: config.state_dims[n] for n in config.systems}, "--data", names=names)
   state = train_lib.train(config, args.workdir, datasets, force=args.force, resume=args.resume,
-                progress=not args.no_progress)
+                progress=args_lib.show_progress(args))
   step = int(np.asarray(sharding.to_host(state.step))[0])  # a collective: every process gathers
   if sharding.is_writer():
     print(f"trained {len(config.runs)} member(s) to step {step} in {args.workdir}")
