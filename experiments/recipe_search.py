@@ -231,6 +231,8 @@ def main(argv=None):
   p.add_argument("--seeds", type=int, metavar="N",
                  help="N seeds of each variant as the members s0 ... of one run (its own members "
                       "replaced), in OUT/VARIANT_seedsN")
+  p.add_argument("--rescore", action="store_true",
+                 help="score the variants' trained runs again (after a change to the scores), without training")
   p.add_argument("--table", action="store_true", help="print the table of scored variants")
   p.add_argument("--table-out", type=pathlib.Path, help="write that table to this file too")
   args = p.parse_args(argv)
@@ -240,6 +242,13 @@ def main(argv=None):
       p.error(f"unknown variant {name!r}; known: {', '.join(VARIANTS)}")
   for name in args.variants:
     run_dir = args.out / (name if args.seeds is None else f"{name}_seeds{args.seeds}")
+    if args.rescore:
+      if not (run_dir / "score.json").exists():
+        p.error(f"--rescore: {run_dir} has not been trained and scored")
+      result = {**json.loads((run_dir / "score.json").read_text()), **variants.score(run_dir, args.data, args.split)}
+      paths.write_text(run_dir / "score.json", json.dumps(result, indent=1))
+      print(f"{run_dir.name}: scored again", flush=True)
+      continue
     if (run_dir / "score.json").exists():
       print(f"{run_dir.name}: scored already", flush=True)
       continue

@@ -55,8 +55,9 @@ def qpos_from_states(system, s, root_x=None):
   return np.concatenate([x, s[:, : system.nq - 1]], axis=1)
 
 
-def save_filmstrip(frames, path, labels=None, row_labels=None, force=True):
-  """Writes frames side by side into one PNG, with optional labels above each frame.
+def save_filmstrip(frames, path, labels=None, row_labels=None, force=True, title=None):
+  """Writes frames side by side into one PNG, with optional labels above each frame, a label
+  beside each row and a title above all.
 
   `frames` is (T, H, W, 3) for one row, or a list of such arrays for several rows. An existing
   `path` is overwritten only with `force` (a verb passes its --force)."""
@@ -77,6 +78,8 @@ def save_filmstrip(frames, path, labels=None, row_labels=None, force=True):
     if row_labels is not None:
       axes[r][0].text(-0.05, 0.5, row_labels[r], transform=axes[r][0].transAxes, rotation=90,
                       ha="right", va="center", fontsize=8)
+  if title:
+    fig.suptitle(title, fontsize=9)
   fig.tight_layout(pad=0.2)
   with paths.atomic_path(path, force=force) as tmp:
     fig.savefig(tmp, dpi=110, format="png")

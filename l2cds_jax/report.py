@@ -90,7 +90,9 @@ def draw_figures(config, files, run, data, evaluation, result, latents):
   frames = min(60, int(config.outputs.video_frames))
   decoded = {n: viz.render_states(systems.get(n), latents[f"rollout_{n}"][:frames]) for n in names}
   render.save_filmstrip([decoded[n][::6][:10] for n in names], plots / "latent_rollout.png",
-                        labels=[f"t={t}" for t in range(0, frames, 6)], row_labels=list(names))
+                        labels=[f"t={t}" for t in range(0, frames, 6)], row_labels=list(names),
+                        title="the latent dynamics F run from one encoded state, decoded into each system "
+                              "(t: control steps)")
   files.videos.mkdir(exist_ok=True)
   render.save_video(viz.side_by_side([decoded[n] for n in names]), files.videos / "latent_rollout.mp4")
   # Qualitative: the first system under its policy, with pushes, beside its correspondences.
@@ -102,5 +104,11 @@ def draw_figures(config, files, run, data, evaluation, result, latents):
                                for b in names[1:]])
   target = "_".join(names[1:])
   render.save_video(frames, files.videos / f"{a}_to_{target}.mp4")
-  shown = list(range(0, min(len(frames), 100), 10))
-  render.save_filmstrip(frames[shown], plots / f"{a}_to_{target}.png", labels=[f"t={t}" for t in shown])
+  # One cycle's phases: 10 frames 2 control steps apart (a gait of 20), a row per body.
+  shown = list(range(0, min(len(s_src), systems.cycle_steps(a)), 2))
+  rows = [viz.render_states(systems.get(a), s_src[shown])]
+  rows += [viz.render_states(systems.get(b), correspond.correspond(run, a, b, s_src[shown])) for b in names[1:]]
+  render.save_filmstrip(rows, plots / f"{a}_to_{target}.png", labels=[f"t={t}" for t in shown],
+                        row_labels=[f"{a} (source)"] + [f"{b} (mapped)" for b in names[1:]],
+                        title=f"{a} walking under its policy (top) and its correspondence in "
+                              f"{', '.join(names[1:])} (t: control steps, one cycle)")

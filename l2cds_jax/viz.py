@@ -104,6 +104,7 @@ def plot_phase_offsets(offsets, path):
     ax.hist(off, bins=(np.arange(CYCLE_STEPS + 1) - 0.5) / CYCLE_STEPS, color="tab:green")
     ax.set_title(f"{label}: R = {phase_consistency(off)['R']:.2f}", fontsize=9)
     ax.set_xlabel("phase offset Δφ (cycle fraction)")
+    ax.set_ylabel("test states")
   fig.tight_layout()
   _save(fig, path)
 

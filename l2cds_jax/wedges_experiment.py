@@ -69,6 +69,7 @@ def _draw_systems(ax, data_a, data_b, rng):
       ax.plot(tr[:, 0], tr[:, 1], "-", c=color, lw=1.2)
       ax.plot(tr[0, 0], tr[0, 1], "o", c=color, ms=5, mec="k")
   ax.set_title("the two systems (3 episodes each, ● start)")
+  ax.set(xlabel="state x", ylabel="state y")
   ax.set_aspect("equal")
   ax.legend(loc="lower left", fontsize=8, markerscale=4)
 
@@ -90,6 +91,7 @@ def _draw_latents(ax, spec, params, scalers, data_a, data_b):
   ax.quiver(grid[:, 0], grid[:, 1], dz[:, 0], dz[:, 1], angles="xy", scale_units="xy", scale=1,
             color="k", width=0.003, alpha=0.7)
   ax.set_title("latent codes, F(s') as arrows")
+  ax.set(xlabel="latent s'_1", ylabel="latent s'_2")
   ax.set_aspect("equal")
   ax.legend(loc="lower left", fontsize=8, markerscale=4)
 
@@ -107,6 +109,7 @@ def _draw_correspondence(ax, run, data_b, test_a, member, n_lines, rng):
   mir = src * MIRROR
   ax.scatter(mir[:, 0], mir[:, 1], s=14, facecolors="none", edgecolors="k", lw=0.5, label="true mirror(s)")
   ax.set_title("correspondence A -> B vs true mirror")
+  ax.set(xlabel="state x", ylabel="state y")
   ax.set_aspect("equal")
   ax.legend(loc="lower left", fontsize=8, markerscale=2)
 
