@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from l2cds_jax import collect, correspond, dataset, outliers, protocol, rundir, systems, train, variants
+from l2cds_jax import collect, correspond, dataset, outlier_defaults, outliers, protocol, rundir, systems, train, variants
 from l2cds_jax import model as model_lib
 
 SOURCE, TARGET = "walker2d", "ostrich2d"
@@ -179,7 +179,7 @@ def main(argv=None):
   scores = {k: raw_scores(run, reference, *v) for k, v in sets.items()}
   base = reference.reconstruction_threshold(SOURCE)
   out = {"split": args.split, "workdir": str(args.workdir), "noise_scale": args.noise_scale,
-         "reconstruction_threshold": base, "reconstruction_quantile": outliers.RECONSTRUCTION_QUANTILE,
+         "reconstruction_threshold": base, "reconstruction_quantile": outlier_defaults.RECONSTRUCTION_QUANTILE,
          "clean_flagged": float(np.mean(flags(scores["clean"], base, base))),
          "clean_flagged_by_part": {part: float(np.mean(scores["clean"][part] > 1.0))
                                    for part in ("novelty", "neighbour", "reconstruction")},

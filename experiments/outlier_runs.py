@@ -40,7 +40,7 @@ import time
 
 import numpy as np
 
-from l2cds_jax import cache, collect, correspond, dataset, outliers, paths, protocol, rundir, systems, train
+from l2cds_jax import cache, collect, correspond, dataset, outlier_defaults, outliers, paths, protocol, rundir, systems, train
 from l2cds_jax import config as config_lib
 from l2cds_jax import variants
 
@@ -105,7 +105,7 @@ def flag_counts(clean, far, above=1.0):
 
 
 def flag_scores(run_dir, clean_states, outside):
-  """Per calibration (outliers.CALIBRATIONS), the precision and recall of the outlier flags
+  """Per calibration (outlier_defaults.CALIBRATIONS), the precision and recall of the outlier flags
   (score in TARGET > 1) on clean + outside states, the outside states the positives; and those
   of "pair" and "neighbour" at each multiple C of MEDIAN_FACTORS."""
   run = rundir.load_run(run_dir)
@@ -121,7 +121,7 @@ def flag_scores(run_dir, clean_states, outside):
             for z, e in zip(codes, errors)]
 
   out = {}
-  for calibration in outliers.CALIBRATIONS:
+  for calibration in outlier_defaults.CALIBRATIONS:
     if calibration == "reconstruction" and errors[0] is None:
       continue
     clean, far = scores(calibration)

@@ -26,3 +26,30 @@ if os.environ["MUJOCO_GL"].lower().strip() not in GL_CHOICES:
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 __version__ = "0.1.0"
+
+# The Python API a notebook needs (docs/api.md), each name the library function it stands for,
+# loaded when first used so that importing the package (and so the CLI's --help) loads no JAX.
+_API = {
+    "load_run": ("l2cds_jax.rundir", "load_run"),        # a trained run directory -> Run
+    "load_dataset": ("l2cds_jax.dataset", "load"),       # a transition dataset (.npz) -> Dataset
+    "map_states": ("l2cds_jax.correspond", "correspond"),  # raw states of one system -> another's
+    "encode": ("l2cds_jax.correspond", "encode"),        # raw states -> latent codes
+    "rollout": ("l2cds_jax.export", "export"),           # codes and a decoded latent rollout
+    "evaluate_run": ("l2cds_jax.evaluate", "evaluate"),  # MSNN of every path, the floors, R
+}
+__all__ = ["__version__", *_API]
+
+
+def __getattr__(name):
+  if name not in _API:
+    raise AttributeError(f"module 'l2cds_jax' has no attribute {name!r}")
+  import importlib
+
+  module, attr = _API[name]
+  value = getattr(importlib.import_module(module), attr)
+  globals()[name] = value
+  return value
+
+
+def __dir__():
+  return sorted(__all__)

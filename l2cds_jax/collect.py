@@ -30,7 +30,6 @@ from l2cds_jax import __version__, dataset, protocol, sharding
 from l2cds_jax.errors import UserError
 from l2cds_jax.systems.base import CONTROL_DT
 
-CHUNK = 256  # episodes per compiled batch
 
 
 def _pick(tree, i):
@@ -102,7 +101,7 @@ def run_chunk(keys, action_noise, push_scale, *, system, policy, **static):
   return jax.vmap(run)(keys)
 
 
-def collect(system, policy, plan: protocol.Protocol, chunk=CHUNK, policy_name="controller",
+def collect(system, policy, plan: protocol.Protocol, chunk=protocol.CHUNK, policy_name="controller",
             progress=True, pad=False) -> dataset.Dataset:
   """Runs the protocol `plan` for `system` under `policy` (State -> action) and returns the
   dataset. `pad`: a collection of fewer than `chunk` episodes runs a padded chunk all the same,

@@ -19,7 +19,7 @@ writes the scores beside every mapped state (keys `outlier_score` and `outlier`,
 import jax
 import numpy as np
 
-from l2cds_jax import outliers, rundir
+from l2cds_jax import outlier_defaults, outliers, rundir
 from l2cds_jax import model as model_lib
 
 
@@ -46,7 +46,7 @@ def memory_bytes(spec, source, target, n_states, scored=False):
 
 
 def outlier_scores(run, source, target, s, member=0, quantile=None, reference=None,
-                   calibration=outliers.DEFAULT_CALIBRATION, factor=None):
+                   calibration=outlier_defaults.DEFAULT_CALIBRATION, factor=None):
   """Per raw `source` state of s (N, d): its outlier score in `target` under `calibration` at
   `quantile` or `factor` (outliers.py; None: each one's default; reference: outliers.read(run),
   read here when None), the largest of outlier_parts. Above 1: no counterpart in `target`."""
@@ -55,7 +55,7 @@ def outlier_scores(run, source, target, s, member=0, quantile=None, reference=No
 
 
 def outlier_parts(run, source, target, s, member=0, quantile=None, reference=None,
-                  calibration=outliers.DEFAULT_CALIBRATION, factor=None):
+                  calibration=outlier_defaults.DEFAULT_CALIBRATION, factor=None):
   """{part: per-state scores} of outlier_scores (Reference.parts: which score flags a state)."""
   reference = outliers.read(run) if reference is None else reference
   errors = None

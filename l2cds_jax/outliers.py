@@ -82,22 +82,11 @@ import numpy as np
 from l2cds_jax import metrics, paths, rundir, sharding
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
+from l2cds_jax.outlier_defaults import (CALIBRATIONS, DEFAULT_CALIBRATION, NEIGHBOUR_FACTOR, NOVELTY_QUANTILE,
+                                        QUANTILE, RECONSTRUCTION_QUANTILE)
 
 REFERENCE = rundir.REFERENCE
 REFERENCE_SIZE = 2048   # codes per system: the file stays well under 1 MB per member
-QUANTILE = 0.99
-CALIBRATIONS = ("combined", "reconstruction", "target", "pair", "neighbour")
-DEFAULT_CALIBRATION = "combined"
-# The parts of "combined": novelty beyond the largest of the source's own calibration distances
-# (quantile 1), no counterpart beyond 3 x the median. Chosen on validation states of two runs
-# (experiments/results/outliers.md): the main job's clean model with fallen walker states, and
-# make outliers' median3_late run, trained on walker data 10 % fallen.
-NOVELTY_QUANTILE = 1.0
-NEIGHBOUR_FACTOR = 3.0
-# The reconstruction part: beyond the largest of the source's held-out errors. Chosen on the
-# main job's clean model's validation states, clean and fallen only (best F1 of 0.99, 0.995 and
-# 1; the other kinds of experiments/outlier_kinds.py chose nothing).
-RECONSTRUCTION_QUANTILE = 1.0
 MIN_THRESHOLD = 1e-6    # codes collapsed to a point still give finite scores
 
 

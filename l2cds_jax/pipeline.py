@@ -43,7 +43,7 @@ def stage_data(config, files, policies):
         continue
       log(f"data: collecting {name} {split} ({plan.episodes} episodes x {plan.horizon} steps, seed {plan.seed})")
       # Both splits run chunks of one size, so the test split reuses the training one's program.
-      chunk = min(collect.CHUNK, int(config.data.train_episodes))
+      chunk = min(protocol.CHUNK, int(config.data.train_episodes))
       collected = collect.collect(system, policy, plan, chunk=chunk, pad=True, policy_name=policy_name)
       if sharding.is_writer():
         dataset.save(path, collected, force=True)  # a damaged one of ours goes

@@ -14,8 +14,6 @@ written: mean -p, std p, so about half of the pushes are -p and most are backwar
 
 import dataclasses
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from l2cds_jax.errors import UserError
@@ -32,6 +30,9 @@ MAX_RESETS = 5
 # one N(0, σ) draw added to every joint at once (docs/systems.md says why "joint").
 NOISE_SHAPE = "joint"
 NOISE_SHAPES = ("joint", "scalar")
+# Episodes per compiled batch of a collection: a chunk is one program, its progress step and
+# its memory bound. The data do not depend on it (each episode has its own key).
+CHUNK = 256
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,9 +96,12 @@ def for_split(data, split, index=0, seed=None):
 
 def push_delta(rng, scale):
   """The original's push: clip(N(-scale, scale), -scale, scale)."""
+  import jax  # here, not at the top: the CLI's parsers read this module's constants before jax loads
+  import jax.numpy as jnp
   return jnp.clip(-scale + scale * jax.random.normal(rng, ()), -scale, scale)
 
 
 def push_due(t, every=PUSH_EVERY):
   """Is a push due before control step t (t steps since the reset)? Never at the reset."""
+  import jax.numpy as jnp
   return (every > 0) & (t > 0) & (t % jnp.maximum(every, 1) == 0)

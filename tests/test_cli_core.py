@@ -60,6 +60,51 @@ def test_version(capsys):
   assert capsys.readouterr().out.strip() == f"l2cds-jax {l2cds_jax.__version__}"
 
 
+HEAVY = ("jax", "jaxlib", "mujoco", "flax", "orbax", "brax", "optax")
+
+
+def test_help_loads_no_heavy_library():
+  """`l2cds --help` and every verb's --help build their parsers without importing JAX, MuJoCo
+  or Flax (seconds of import on a CPU): checked in a fresh interpreter, on the modules it
+  loaded. The same interpreter then imports jax, so a module named here that is not loaded is
+  known to be importable: the check can fail."""
+  import subprocess
+  import sys
+  code = ("import sys\n"
+          "from l2cds_jax import cli\n"
+          "cli.build_parser()\n"
+          f"heavy = [m for m in {HEAVY!r} if m in sys.modules]\n"
+          "import jax\n"
+          "print(','.join(heavy) + '|' + str('jax' in sys.modules))\n")
+  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+  heavy, jax_after = out.split("|")
+  assert heavy == "", f"building the CLI's parsers imported {heavy}"
+  assert jax_after == "True"
+
+
+def test_the_api_example_runs(monkeypatch, capsys):
+  """docs/api.md's example runs as written, from the repository root, and says what it shows."""
+  import re
+  text = (paths.REPO_DIR / "docs" / "api.md").read_text()
+  blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+  assert len(blocks) == 1
+  monkeypatch.chdir(paths.REPO_DIR)
+  exec(compile(blocks[0], "docs/api.md", "exec"), {})
+  lines = capsys.readouterr().out.splitlines()
+  assert lines[0] == "(20, 21) (20, 8) (41, 21)"
+  assert float(lines[1].split()[-1]) < 1.0  # a round trip about the walker's own states
+  assert "walker2d>ostrich2d" in lines[2]
+
+
+def test_the_api_is_curated():
+  assert set(l2cds_jax.__all__) == {"__version__", "load_run", "load_dataset", "map_states", "encode",
+                                    "rollout", "evaluate_run"}
+  assert dir(l2cds_jax) == sorted(l2cds_jax.__all__)
+  assert l2cds_jax.map_states is correspond.correspond and l2cds_jax.load_run is rundir.load_run
+  with pytest.raises(AttributeError, match="no attribute 'nope'"):
+    l2cds_jax.nope
+
+
 def test_train_evaluate_correspond_export(trained, files, tmp_path, run_cli, refused):
   assert json.loads((trained / "config.json").read_text())["train"]["steps"] == 10
   test_args = evaluate_args(files)

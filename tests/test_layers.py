@@ -14,8 +14,9 @@ PACKAGE_DIR = pathlib.Path(__file__).resolve().parent.parent / PACKAGE
 FLOORS = (
     # The ground: errors, files, the process; no domain knowledge.
     ("__init__", "errors", "paths", "resources", "cache", "curves"),
-    # Plain numbers and rules: the networks, metrics, the match term's solver, the data protocol, devices.
-    ("model", "metrics", "sinkhorn", "tables", "protocol", "sharding"),
+    # Plain numbers and rules: the networks, metrics, the match term's solver, the data protocol,
+    # devices, the outlier rule's defaults.
+    ("model", "metrics", "sinkhorn", "tables", "protocol", "sharding", "outlier_defaults"),
     # The dynamical systems.
     ("systems",),
     # What is read and written: datasets, configs, frames.

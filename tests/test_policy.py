@@ -12,6 +12,7 @@ from l2cds_jax import systems
 from l2cds_jax.errors import UserError
 from l2cds_jax.policies import checkpoint, inference, obs, reward
 from l2cds_jax.policies.env import BipedEnv
+from l2cds_jax.systems.base import State
 from l2cds_jax import protocol
 from l2cds_jax.protocol import push_delta
 
@@ -67,7 +68,7 @@ def _state(phase, dim=17, nu=6):
   """A State whose physics data is only the filter state: observation and targets read s,
   the phase and data.act."""
   key = jax.random.PRNGKey(phase)
-  return systems.State(data=_Filter(act=jax.random.normal(jax.random.fold_in(key, 1), (nu,))),
+  return State(data=_Filter(act=jax.random.normal(jax.random.fold_in(key, 1), (nu,))),
                        s=jax.random.normal(key, (dim,)),
                        phase=jnp.asarray(phase, jnp.int32), t=jnp.asarray(0, jnp.int32))
 
@@ -203,7 +204,7 @@ def test_inference_round_trip(tmp_path):
   policy = inference.load_policy("walker2d", tmp_path)
   # The policy reads only s, the phase and the filter state: a State without the rest of the
   # physics data keeps this test fast.
-  states = systems.State(data=_Filter(act=jax.random.normal(jax.random.PRNGKey(3), (3, 6))),
+  states = State(data=_Filter(act=jax.random.normal(jax.random.PRNGKey(3), (3, 6))),
                          s=jax.random.normal(jax.random.PRNGKey(2), (3, 17)),
                          phase=jnp.array([0, 9, 19], jnp.int32), t=jnp.zeros(3, jnp.int32))
   got = jax.jit(jax.vmap(policy))(states)

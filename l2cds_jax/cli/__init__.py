@@ -2,7 +2,10 @@
 `add_cli(subparsers)` and parses, checks and reports around the library function it calls
 (cli/train.py around train.train, ...); the library modules know nothing of argparse. This
 file only dispatches and turns a UserError into one line on stderr and exit code 2
-(run_reporting, which `python -m l2cds_jax.pipeline` shares)."""
+(run_reporting, which `python -m l2cds_jax.pipeline` shares).
+
+Building the parsers loads no JAX, MuJoCo or Flax (tests/test_cli.py checks it), so that
+`--help` answers at once: the verb modules import them in their `run` functions."""
 
 import argparse
 import importlib
@@ -12,7 +15,7 @@ import traceback
 
 import l2cds_jax
 
-from l2cds_jax import cache, sharding
+from l2cds_jax import cache
 from l2cds_jax import errors
 from l2cds_jax.cli import args as args_lib
 from l2cds_jax.errors import UserError
@@ -28,8 +31,23 @@ VERB_MODULES = (
 )
 
 
+class HelpFormatter(argparse.HelpFormatter):
+  """argparse's help, each flag's default appended where its help does not say it already."""
+
+  def _get_help_string(self, action):
+    text = action.help or ""
+    if (not action.option_strings or "default" in text or any(action.default is v for v in (None, False, argparse.SUPPRESS))
+        or action.default == [] or text == argparse.SUPPRESS):  # `is`: a default of 0 is shown
+      return text
+    return f"{text} (default: %(default)s)"
+
+
 class Parser(argparse.ArgumentParser):
-  """argparse, but a usage error is one line on stderr (and exit code 2)."""
+  """argparse, but a usage error is one line on stderr (and exit code 2), and every flag's
+  help gives its default."""
+
+  def __init__(self, *args, formatter_class=HelpFormatter, **kwargs):
+    super().__init__(*args, formatter_class=formatter_class, **kwargs)
 
   def error(self, message):
     sys.stderr.write(f"{self.prog}: error: {message} (see --help)\n")
@@ -47,7 +65,6 @@ def build_parser():
 
 def main(argv=None):
   parser = build_parser()
-  cache.enable()
   try:
     args, extra = parser.parse_known_args(argv)
   except SystemExit:  # --help, or a usage error: its text may meet a closed pipe
@@ -57,7 +74,10 @@ def main(argv=None):
     parser.error(f"unrecognized arguments: {' '.join(extra)}")
 
   def verb():
+    from l2cds_jax import sharding  # JAX: after the parse
+
     args_lib.check_encodable(args)
+    cache.enable()
     sharding.check_backend()  # JAX_PLATFORMS and XLA_FLAGS, before any verb starts the backend
     rc = args.func(args, extra) if getattr(args, "accepts_overrides", False) else args.func(args)
     if rc == 0:

@@ -4,36 +4,37 @@ import pathlib
 import sys
 import time
 
-from l2cds_jax import collect as collect_lib
-from l2cds_jax import dataset, paths, protocol, resources, sharding, systems
+from l2cds_jax import paths, protocol, resources, systems
 from l2cds_jax.cli import args as args_lib
 from l2cds_jax.errors import UserError
-from l2cds_jax.policies.resolve import resolve_policy
 
 
 def add_cli(subparsers):
   p = subparsers.add_parser("collect", help="collect a transition dataset (npz) by batched rollouts",
-                            description=collect_lib.__doc__.split("\n\n")[0])
+                            description="Batched collection of a transition dataset: jax.vmap over the episodes of one loop, "
+                            "under the data protocol (noise, pushes, burn-in; reset on a fall).")
   p.add_argument("--system", required=True, help=f"one of {', '.join(systems.NAMES)}")
   p.add_argument("--episodes", type=args_lib.at_least(1), default=protocol.Protocol.episodes,
-                 help="episodes R (resets)")
+                 help="episodes R, each from a reset")
   p.add_argument("--horizon", type=args_lib.at_least(1), default=protocol.Protocol.horizon,
-                 help="recorded steps H per episode")
-  args_lib.seed(p, protocol.Protocol.seed)
+                 help="recorded control steps H per episode (0.05 s each; a gait cycle is 20)")
+  args_lib.seed(p, protocol.Protocol.seed, "PRNG seed of the resets, noise and pushes (episode e: fold_in(seed, e))")
   p.add_argument("--out", required=True, help="output .npz file")
   p.add_argument("--policy", default=None,
                  help="policy directory, or 'reference' for open-loop PD tracking (default: the shipped policy)")
-  p.add_argument("--action-noise", type=float, default=None, help="σ of Gaussian action noise (default: per system)")
+  p.add_argument("--action-noise", type=float, default=None, help="σ of the Gaussian action noise, in the action's units (rad on a biped's servo targets, N·m on the "
+                      "pendulum's torque) (default: the system's own, 0.05 / 10)")
   p.add_argument("--push-every", type=args_lib.at_least(0), default=protocol.Protocol.push_every,
-                 help="steps between pushes (0: none)")
-  p.add_argument("--push-scale", type=float, default=None, help="push scale p (default: per system)")
+                 help="control steps between pushes, counted from the reset (0: none)")
+  p.add_argument("--push-scale", type=float, default=None, help="push scale p, in the pushed velocity's units (m/s of a biped's root, rad/s of the pendulum's "
+                      "θ̇) (default: the system's own, 1 / 4)")
   p.add_argument("--burn-in", type=args_lib.at_least(0), default=protocol.Protocol.burn_in,
-                 help="unrecorded steps after each reset")
+                 help="control steps run but not recorded after each reset")
   p.add_argument("--noise-shape", choices=protocol.NOISE_SHAPES, default=protocol.Protocol.noise_shape,
                  help="action noise: an independent draw per joint, or one scalar for all (the original's)")
   p.add_argument("--record-falls", action="store_true",
                  help="record through falls instead of resetting the episode (the data then hold fallen states)")
-  p.add_argument("--chunk", type=args_lib.at_least(1), default=collect_lib.CHUNK, help="episodes per compiled batch")
+  p.add_argument("--chunk", type=args_lib.at_least(1), default=protocol.CHUNK, help="episodes per compiled batch")
   p.add_argument("--force", action="store_true", help="overwrite an existing --out")
   args_lib.progress(p)
   args_lib.several_processes(p)
@@ -41,6 +42,10 @@ def add_cli(subparsers):
 
 
 def run(args):
+  from l2cds_jax import collect as collect_lib  # JAX and MJX: after the parse
+  from l2cds_jax import dataset, sharding
+  from l2cds_jax.policies.resolve import resolve_policy
+
   out = pathlib.Path(args.out)
   if out.suffix != ".npz":
     raise UserError(f"--out {out}: a dataset file must end in .npz")

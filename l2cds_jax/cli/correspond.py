@@ -6,8 +6,7 @@ import sys
 
 import numpy as np
 
-from l2cds_jax import correspond as correspond_lib
-from l2cds_jax import dataset, errors, outliers, paths, resources, rundir
+from l2cds_jax import errors, outlier_defaults, paths, resources
 from l2cds_jax.cli import args as args_lib
 from l2cds_jax.errors import UserError
 
@@ -25,7 +24,7 @@ def add_cli(subparsers):
                  help="score each state by how far its code lies from TARGET's training codes "
                       "(above 1: no counterpart); report: write the scores (keys outlier_score, "
                       "outlier); drop: leave out states scoring above 1 (default: neither)")
-  p.add_argument("--outlier-calibration", choices=outliers.CALIBRATIONS,
+  p.add_argument("--outlier-calibration", choices=outlier_defaults.CALIBRATIONS,
                  help="what scores 1: combined (the default), the largest of SOURCE's novelty (a quantile "
                       "of SOURCE's own spread), the neighbour score and the reconstruction score; "
                       "reconstruction, a state's error through SOURCE's own encoder and decoder over a "
@@ -34,19 +33,22 @@ def add_cli(subparsers):
                       "codes close to fused); neighbour, a state scores what SOURCE's training state nearest "
                       "to it scores under pair (outliers.py)")
   p.add_argument("--outlier-quantile", type=float, metavar="Q",
-                 help=f"that quantile (default: {outliers.QUANTILE}; combined, of its novelty part: "
-                      f"{outliers.NOVELTY_QUANTILE:g}; reconstruction: {outliers.RECONSTRUCTION_QUANTILE:g}; "
+                 help=f"that quantile (default: {outlier_defaults.QUANTILE}; combined, of its novelty part: "
+                      f"{outlier_defaults.NOVELTY_QUANTILE:g}; reconstruction: {outlier_defaults.RECONSTRUCTION_QUANTILE:g}; "
                       "with pair, 1 - the run's "
                       "loss.nn_trim when it trimmed; a run trained with loss.nn_trim_factor C "
                       "scores 1 at C x the median of those distances unless Q is given)")
   p.add_argument("--outlier-factor", type=float, metavar="C",
                  help="with pair, neighbour or combined: score 1 at C x the median of SOURCE's training "
                       "states' distances to TARGET's codes, instead of a quantile (combined: its neighbour "
-                      f"part, default {outliers.NEIGHBOUR_FACTOR:g})")
+                      f"part, default {outlier_defaults.NEIGHBOUR_FACTOR:g})")
   p.set_defaults(func=run)
 
 
 def run(args):
+  from l2cds_jax import correspond as correspond_lib  # JAX: after the parse
+  from l2cds_jax import dataset, outliers, rundir
+
   trained = args_lib.open_run(args, ".npz")
   for flag, name in (("--source", args.source), ("--target", args.target)):
     if name not in trained.spec.systems:
@@ -95,7 +97,7 @@ def _outlier_options(args):
                                                             args.outlier_factor)):
     raise UserError("--outlier-quantile, --outlier-factor and --outlier-calibration need --outliers report "
                     "or --outliers drop")
-  calibration = args.outlier_calibration or outliers.DEFAULT_CALIBRATION
+  calibration = args.outlier_calibration or outlier_defaults.DEFAULT_CALIBRATION
   q, factor = args.outlier_quantile, args.outlier_factor
   if q is not None and not 0.0 < q <= 1.0:  # NaN fails too
     raise UserError(f"--outlier-quantile {q}: must be in (0, 1]")
@@ -113,6 +115,8 @@ def _outlier_options(args):
 def _score_outliers(args, trained, index, s, out, reference, calibration, q, factor):
   """(the mapped states kept, the npz's extra keys, how many were dropped, the meta's "outliers")
   for --outliers report or drop. Beside the score, each part's (outlier_score_<part>)."""
+  from l2cds_jax import correspond as correspond_lib
+
   parts = correspond_lib.outlier_parts(trained, args.source, args.target, s, member=index, quantile=q,
                                        reference=reference, calibration=calibration, factor=factor)
   score = np.max(np.stack(list(parts.values())), axis=0)
@@ -120,9 +124,9 @@ def _score_outliers(args, trained, index, s, out, reference, calibration, q, fac
   meta = {"mode": args.outliers, "calibration": calibration, "quantile": q, "threshold": threshold,
           "parts": list(parts)}
   if calibration == "combined" and "neighbour" in threshold:  # threshold: its parts' dict
-    meta["median_factor"] = outliers.NEIGHBOUR_FACTOR if factor is None else factor
+    meta["median_factor"] = outlier_defaults.NEIGHBOUR_FACTOR if factor is None else factor
   if calibration == "combined" and "reconstruction" in threshold:
-    meta["reconstruction_quantile"] = outliers.RECONSTRUCTION_QUANTILE
+    meta["reconstruction_quantile"] = outlier_defaults.RECONSTRUCTION_QUANTILE
   elif calibration not in ("combined", "reconstruction") and q is None:  # --outlier-factor or the run's nn_trim_factor
     meta["median_factor"] = reference.pair_factor() if factor is None else factor
   rows = np.flatnonzero(score <= 1.0) if args.outliers == "drop" else np.arange(len(s))

@@ -2,14 +2,15 @@
 
 import json
 
-from l2cds_jax import dataset, paths
-from l2cds_jax import evaluate as evaluate_lib
+from l2cds_jax import paths
 from l2cds_jax.cli import args as args_lib
 
 
 def add_cli(subparsers):
   p = args_lib.run_reader(subparsers, "evaluate", "MSNN of every projection path of a trained run",
-                          evaluate_lib.__doc__.split("\n\n")[0])
+                          "MSNN (paper Eq. 9) of every projection path of a trained run, over its members, "
+                          "beside the sampling floor of each target system, and how well the systems' "
+                          "codes can be told apart.")
   args_lib.named_files(p, "--test", "test data of one system; once per system")
   args_lib.named_files(p, "--reference", "other data of one system (e.g. its training set) for "
                        "the sampling floor of the cross paths into it; once per system")
@@ -20,6 +21,9 @@ def add_cli(subparsers):
 
 
 def run(args):
+  from l2cds_jax import dataset  # JAX: after the parse
+  from l2cds_jax import evaluate as evaluate_lib
+
   trained = args_lib.open_run(args, ".json")
   test_sets = dataset.load_named(dataset.parse_named_files(args.test, "--test"), trained.spec.dims, "--test",
                                  what="test data", names=trained.state_names)

@@ -4,8 +4,7 @@ import json
 
 import numpy as np
 
-from l2cds_jax import dataset, errors, paths, resources, rundir
-from l2cds_jax import export as export_lib
+from l2cds_jax import errors, paths, resources
 from l2cds_jax.cli import args as args_lib
 from l2cds_jax.errors import UserError
 
@@ -24,6 +23,9 @@ def add_cli(subparsers):
 
 
 def run(args):
+  from l2cds_jax import dataset, rundir  # JAX: after the parse
+  from l2cds_jax import export as export_lib
+
   trained = args_lib.open_run(args, ".npz")
   files = dataset.parse_named_files(args.data, "--data")
   if not files:

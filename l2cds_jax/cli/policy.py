@@ -7,15 +7,9 @@ import shlex
 import sys
 import time
 
-import jax
-import numpy as np
-
-from l2cds_jax import config as config_lib
-from l2cds_jax import errors, paths, protocol, render, resources, systems
+from l2cds_jax import errors, paths, protocol, resources, systems
 from l2cds_jax.cli import args as args_lib
 from l2cds_jax.errors import UserError
-from l2cds_jax.policies import walk_eval
-from l2cds_jax.policies.resolve import resolve_policy
 
 # What `policy train` writes in --out (policies/ppo.py, policies/checkpoint.py), and the
 # evaluations `make policies` writes beside it (stale once the policy is retrained, so --force
@@ -36,7 +30,8 @@ def _ours(relative):
 
 
 def _train(args, extra):
-  from l2cds_jax.policies import ppo  # brax: imported when a policy trains, not to build the CLI
+  from l2cds_jax import config as config_lib  # JAX, brax: after the parse
+  from l2cds_jax.policies import ppo
 
   config_path = pathlib.Path(args.config) if args.config else ppo.default_config_path(args.system)
   cfg = config_lib.apply_overrides(config_lib.from_file(str(config_path)), extra)
@@ -63,6 +58,13 @@ def _train(args, extra):
 
 
 def _evaluate(args):
+  import jax  # JAX, MJX and MuJoCo's renderer: after the parse
+  import numpy as np
+
+  from l2cds_jax import render
+  from l2cds_jax.policies import walk_eval
+  from l2cds_jax.policies.resolve import resolve_policy
+
   force = args.force
   for flag, value, suffixes in (("--json", args.json, (".json",)), ("--png", args.png, (".png",)),
                                 ("--mp4", args.mp4, (".mp4", ".gif"))):
@@ -119,9 +121,10 @@ def add_cli(subparsers):
   e = sub.add_parser("evaluate", help="fall rate, speed and gait period under noise and pushes")
   e.add_argument("--system", required=True, choices=("walker2d", "ostrich2d"))
   e.add_argument("--policy", help="policy directory (default: the shipped one), or 'reference'")
-  e.add_argument("--episodes", type=args_lib.at_least(1), default=64)
-  e.add_argument("--steps", type=args_lib.at_least(2 * protocol.BURN_IN + 1), default=1000)
-  args_lib.seed(e, 1)
+  e.add_argument("--episodes", type=args_lib.at_least(1), default=64, help="episodes, each from a reset")
+  e.add_argument("--steps", type=args_lib.at_least(2 * protocol.BURN_IN + 1), default=1000,
+                 help="control steps per episode (0.05 s each)")
+  args_lib.seed(e, 1, "PRNG seed of the resets, noise and pushes")
   e.add_argument("--push-every", type=args_lib.at_least(0), default=protocol.PUSH_EVERY,
                  help=f"control steps between pushes (default {protocol.PUSH_EVERY}, the protocol's; 0: none)")
   e.add_argument("--json", help="also write the result to this .json file")

@@ -3,12 +3,6 @@
 import json
 import pathlib
 
-import numpy as np
-
-from l2cds_jax import config as config_lib
-from l2cds_jax import run_config
-from l2cds_jax import dataset, rundir, sharding
-from l2cds_jax import train as train_lib
 from l2cds_jax.cli import args as args_lib
 from l2cds_jax.errors import UserError
 
@@ -30,6 +24,12 @@ def add_cli(subparsers):
 
 
 def run(args, extra):
+  import numpy as np
+
+  from l2cds_jax import config as config_lib  # JAX and Flax: after the parse
+  from l2cds_jax import dataset, rundir, run_config, sharding
+  from l2cds_jax import train as train_lib
+
   if args.force and args.resume:
     raise UserError("--force and --resume exclude each other")
   args_lib.join_processes(args)

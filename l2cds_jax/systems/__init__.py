@@ -1,10 +1,11 @@
-"""Registry of systems by name. Systems are built on first use (an XML load, an MJX put)."""
+"""Registry of systems by name. Systems are built on first use (an XML load, an MJX put); this
+file imports no JAX or MuJoCo (the CLI's parsers read its names before any heavy import). The
+system classes and their constants live in base.py."""
 
 import functools
 import importlib
 
 from l2cds_jax.errors import UserError
-from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS, State, System
 
 # name -> (module in this package, class, keyword arguments): the one list of systems.
 _REGISTRY = {
@@ -25,7 +26,7 @@ STATE_DIMS = {"walker2d": 17, "ostrich2d": 21, "pendulum": 2, "pendulum16": 2, "
 
 
 @functools.cache
-def get(name: str) -> System:
+def get(name: str):
   """The system registered as `name`; an unknown name is a UserError listing the known ones."""
   if name not in _REGISTRY:
     raise UserError(f"unknown system {name!r}; known systems: {', '.join(NAMES)}")
@@ -44,8 +45,8 @@ def cycle_steps(name: str) -> int:
   """Control steps per cycle of system `name`, without building it."""
   if name not in _REGISTRY:
     raise UserError(f"unknown system {name!r}; known systems: {', '.join(NAMES)}")
+  from l2cds_jax.systems.base import CYCLE_STEPS  # after the parsers: base imports JAX
   return int(_REGISTRY[name][2].get("cycle_steps", CYCLE_STEPS))
 
 
-__all__ = ["CONTROL_DT", "CYCLE_STEPS", "NAMES", "STATE_DIMS", "State", "System", "cycle_steps", "get",
-           "state_dim"]
+__all__ = ["NAMES", "STATE_DIMS", "cycle_steps", "get", "state_dim"]
