@@ -339,7 +339,7 @@ def read(run):
       # Every score divides by or compares with these: a NaN gives a verdict without a warning.
       # (A calibration distance may be inf: a training state with no other episode to meet.)
       if not np.isfinite(codes[n]).all():
-        raise ValueError(f"codes_{n} holds {np.size(codes[n]) - np.isfinite(codes[n]).sum()} values "
+        raise ValueError(f"codes_{n} holds {np.size(codes[n]) - np.isfinite(codes[n]).sum()} value(s) "
                          "that are not finite")
       for key, a in ((f"calibration_{n}", cal[n]), (f"reconstruction_{n}", recon.get(n))):
         if a is not None and (np.isnan(a).any() or (a < 0).any()):

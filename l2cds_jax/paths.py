@@ -15,9 +15,13 @@ from l2cds_jax.errors import UserError
 
 PACKAGE_DIR = pathlib.Path(__file__).resolve().parent
 REPO_DIR = PACKAGE_DIR.parent
-XML_DIR = pathlib.Path(os.environ.get("L2CDS_XML_DIR", REPO_DIR / "envs_xml"))
+# Run from a clone (an editable install), the package reads the MJCF models and experiments/
+# beside its source tree; installed from a wheel, the copy its build put inside it (setup.py).
+IN_CLONE = (REPO_DIR / "pyproject.toml").is_file() and (REPO_DIR / "envs_xml").is_dir()
+SHIPPED_DIR = REPO_DIR if IN_CLONE else PACKAGE_DIR / "_shipped"
+XML_DIR = pathlib.Path(os.environ.get("L2CDS_XML_DIR", SHIPPED_DIR / "envs_xml"))
 DATA_DIR = PACKAGE_DIR / "data"
-EXPERIMENTS_DIR = REPO_DIR / "experiments"
+EXPERIMENTS_DIR = SHIPPED_DIR / "experiments"
 
 
 def display(path) -> str:

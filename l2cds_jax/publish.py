@@ -29,6 +29,9 @@ def publish(name, workdir, ship=True):
   scale = rundir.read_json(files.record, "the pipeline's record of this workdir").get("scale")
   if scale == "smoke":
     raise UserError(f"{files.root}: a smoke run (a test of the pipeline, not a result) is not published")
+  if not paths.IN_CLONE:
+    raise UserError("--publish writes into a clone's experiments/results/; this l2cds-jax is installed "
+                    "from a wheel: run without --publish (the results stay in the workdir)")
   target = paths.EXPERIMENTS_DIR / "results" / name
   target.mkdir(parents=True, exist_ok=True)
   for src in [files.eval, files.analysis, files.mirror, files.summary, *sorted(files.plots.glob("*.png"))]:

@@ -105,6 +105,31 @@ def test_the_api_is_curated():
     l2cds_jax.nope
 
 
+@pytest.mark.slow
+def test_a_wheel_maps_states_outside_the_clone(tmp_path):
+  """`pip wheel .` (setup.py copies envs_xml/ and experiments/ into it), unpacked apart from the
+  clone and run from elsewhere: correspond maps with the shipped model inside the wheel. (The
+  venv's own packages stand in for the dependencies a `pip install` would fetch.)"""
+  import subprocess
+  import sys
+  wheels, target, work = tmp_path / "wheels", tmp_path / "site", tmp_path / "work"
+  work.mkdir()
+  subprocess.run([sys.executable, "-m", "pip", "wheel", str(paths.REPO_DIR), "--no-deps", "-q", "-w", str(wheels)],
+                 check=True, capture_output=True)
+  subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target),
+                  *map(str, wheels.glob("*.whl"))], check=True, capture_output=True)
+  code = ("import sys, l2cds_jax.paths as p\n"
+          f"assert p.PACKAGE_DIR.parent == __import__('pathlib').Path({str(target)!r}).resolve(), p.PACKAGE_DIR\n"
+          "m = p.EXPERIMENTS_DIR / 'models' / 'walker_ostrich'\n"
+          "from l2cds_jax import cli\n"
+          "sys.exit(cli.main(['correspond', '--workdir', str(m), '--source', 'walker2d', '--target', 'ostrich2d',\n"
+          "                   '--in', str(m / 'example_walker2d.npz'), '--out', 'o.npz']))\n")
+  env = {**__import__("os").environ, "PYTHONPATH": str(target)}
+  done = subprocess.run([sys.executable, "-c", code], cwd=work, env=env, capture_output=True, text=True)
+  assert done.returncode == 0, done.stderr
+  assert np.load(work / "o.npz")["s"].shape == (20, 21)
+
+
 def test_train_evaluate_correspond_export(trained, files, tmp_path, run_cli, refused):
   assert json.loads((trained / "config.json").read_text())["train"]["steps"] == 10
   test_args = evaluate_args(files)
