@@ -130,6 +130,25 @@ def test_a_wheel_maps_states_outside_the_clone(tmp_path):
   assert np.load(work / "o.npz")["s"].shape == (20, 21)
 
 
+def test_each_verb_says_what_it_does_and_what_it_wrote(trained, files, tmp_path, run_cli, monkeypatch):
+  """Shown progress (a terminal's stderr, patched here) begins each verb's work with a line that
+  says what it does; each says what it wrote on stdout; --no-progress silences the former."""
+  from l2cds_jax.cli import args as cli_args
+  monkeypatch.setattr(cli_args.sys.stderr, "isatty", lambda: True)
+  a = files["wedges_a"][1]
+  for verb, argv, said, wrote in (
+      ("evaluate", ["evaluate", "--workdir", trained, *evaluate_args(files), "--out", tmp_path / "e.json"],
+       "evaluate: every path of", f"wrote {tmp_path / 'e.json'}"),
+      ("correspond", ["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b",
+                      "--in", a, "--out", tmp_path / "c.npz"], "correspond: ", str(tmp_path / "c.npz")),
+      ("export", ["export", "--workdir", trained, "--data", f"wedges_a={a}", "--steps", 3,
+                  "--out", tmp_path / "x.npz"], "export: codes of", str(tmp_path / "x.npz"))):
+    rc, out, err = run_cli(argv)
+    assert rc == 0 and err.startswith(said) and wrote in out.splitlines()[-1], (verb, out, err)
+    rc, out, err = run_cli([*argv, "--force", "--no-progress"])
+    assert rc == 0 and said not in err, (verb, err)
+
+
 def test_train_evaluate_correspond_export(trained, files, tmp_path, run_cli, refused):
   assert json.loads((trained / "config.json").read_text())["train"]["steps"] == 10
   test_args = evaluate_args(files)

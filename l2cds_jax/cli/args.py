@@ -91,6 +91,13 @@ def show_progress(args):
   return not getattr(args, "no_progress", False) and sys.stderr.isatty()
 
 
+def status(args, text):
+  """One status line on stderr before long work (`VERB: what it does`), when progress is shown."""
+  if show_progress(args):
+    sys.stderr.write(f"{text}\n")
+    sys.stderr.flush()
+
+
 def check_suffix(flag, path, suffixes):
   """An output file's name ends in one of `suffixes` (its format), checked before any work."""
   if not str(path).endswith(tuple(suffixes)):

@@ -1,7 +1,6 @@
 """`l2cds collect`: a transition dataset of one system, by batched rollouts (collect.py)."""
 
 import pathlib
-import sys
 import time
 
 from l2cds_jax import paths, protocol, resources, systems
@@ -65,11 +64,11 @@ def run(args):
                   "ask for fewer episodes or a shorter horizon (or a smaller --chunk)")
   policy, name = resolve_policy(system, args.policy)
   start = time.time()
-  shown = args_lib.show_progress(args)
-  if shown:  # the first chunk compiles the rollout first: a minute or two for a biped on a CPU
-    sys.stderr.write(f"collect: {plan.episodes} episodes x {plan.burn_in} + {plan.horizon} steps of "
-                     f"{system.name} (compiling the rollout first)\n")
-  data = collect_lib.collect(system, policy, plan, chunk=args.chunk, policy_name=name, progress=shown)
+  # The first chunk compiles the rollout first: a minute or two for a biped on a CPU.
+  args_lib.status(args, f"collect: {plan.episodes} episodes x {plan.burn_in} + {plan.horizon} steps of "
+                  f"{system.name} (compiling the rollout first)")
+  data = collect_lib.collect(system, policy, plan, chunk=args.chunk, policy_name=name,
+                             progress=args_lib.show_progress(args))
   if not sharding.is_writer():  # every process collected its share; process 0 writes
     return 0
   dataset.save(out, data, force=args.force)

@@ -68,6 +68,8 @@ def run(args):
                        "--resume` with the run's data stores them without training further\n")
   resources.check(correspond_lib.memory_bytes(trained.spec, args.source, args.target, len(s), reference is not None),
                   f"correspond of {len(s)} state(s)", "map fewer states at a time (split --in)")
+  args_lib.status(args, f"correspond: {len(s)} {args.source} state(s) to {args.target}"
+                        + (", with outlier scores" if reference is not None else "") + " (compiling first)")
   # The work before the output's temporary exists: a kill leaves nothing behind, and a signal
   # stops it within moments (errors.interruptible).
   out = errors.interruptible(correspond_lib.correspond, trained, args.source, args.target, s, member=index)

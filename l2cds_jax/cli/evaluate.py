@@ -32,9 +32,12 @@ def run(args):
   references = (dataset.load_named(refs, trained.spec.dims, "--reference", require_all=False, states=True,
                                    names=trained.state_names)
                 if refs else None)
+  args_lib.status(args, f"evaluate: every path of {len(trained.members)} member(s) on up to {args.n} test "
+                        "states per system (compiling first)")
   with paths.atomic_path(args.out, force=args.force) as tmp:
     result = evaluate_lib.evaluate(trained, tests, n=args.n, references=references,
                                    transitions={n: (d.s, d.s_next) for n, d in test_sets.items()})
     tmp.write_text(json.dumps(result, indent=1, allow_nan=False))  # strict JSON: evaluate refuses NaN
   print(evaluate_lib.format_table(result))
+  print(f"wrote {args.out}")
   return 0

@@ -47,6 +47,8 @@ def run(args):
   n_states = sum(len(s) for s in states.values())
   resources.check(export_lib.memory_bytes(trained.spec, n_states, args.steps) + sum(s.nbytes for s in states.values()),
                   f"export of {n_states} state(s) and --steps {args.steps}", "ask for fewer --steps or states")
+  args_lib.status(args, f"export: codes of {n_states} state(s) and a {args.steps}-step latent rollout "
+                        "(compiling first)")
   # The work before the output's temporary exists: a kill leaves nothing behind, and a signal
   # stops it within moments (errors.interruptible).
   out = errors.interruptible(export_lib.export, trained, states, args.steps, start, index, member=member)

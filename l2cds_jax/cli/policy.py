@@ -79,6 +79,8 @@ def _evaluate(args):
   resources.check(2 * 4 * floats, f"policy evaluate --episodes {args.episodes} --steps {args.steps}",
                   "ask for fewer --episodes or --steps")
   policy, name = resolve_policy(system, args.policy)
+  args_lib.status(args, f"policy evaluate: {args.episodes} episodes x {args.steps} steps of {args.system} "
+                        "(compiling the rollout first: a minute or two on a CPU)")
   qp, qv, fl, off = errors.interruptible(walk_eval.run_episodes, system, policy, jax.random.PRNGKey(args.seed),
                                          args.episodes, args.steps, push_every=args.push_every)
   plan = protocol.Protocol().resolved(system)  # the protocol's noise and push of the system
@@ -100,6 +102,9 @@ def _evaluate(args):
       render.save_video(render.render_qpos(system, qp[ep, : min(len(qp[ep]), 301)]), args.mp4,
                         force=force)
   print(text)
+  for path in (args.json, args.png, args.mp4):  # stderr: stdout holds the JSON alone
+    if path:
+      sys.stderr.write(f"wrote {path}\n")
   return 0
 
 
