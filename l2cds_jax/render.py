@@ -86,6 +86,19 @@ def save_filmstrip(frames, path, labels=None, row_labels=None, force=True, title
   plt.close(fig)
 
 
+def caption(frames, text, height=24):
+  """Frames (T, H, W, 3) under a white band that says `text` (a video's caption; a panel's
+  before render side by side). Text wider than the frame is cut at its edge."""
+  from PIL import Image, ImageDraw, ImageFont
+
+  frames = np.asarray(frames)
+  band = Image.new("RGB", (frames.shape[2], height), "white")
+  font = ImageFont.load_default(size=int(height * 0.6))
+  ImageDraw.Draw(band).text((6, height // 2), text, fill="black", anchor="lm", font=font)
+  band = np.asarray(band, dtype=frames.dtype)
+  return np.concatenate([np.broadcast_to(band, (len(frames), *band.shape)), frames], axis=1)
+
+
 def save_video(frames, path, fps=20, force=True):
   """Writes an mp4 (imageio-ffmpeg's bundled ffmpeg) or a GIF, by the suffix of `path`; an
   existing `path` is overwritten only with `force`."""

@@ -94,14 +94,16 @@ def draw_figures(config, files, run, data, evaluation, result, latents):
                         title="the latent dynamics F run from one encoded state, decoded into each system "
                               "(t: control steps)")
   files.videos.mkdir(exist_ok=True)
-  render.save_video(viz.side_by_side([decoded[n] for n in names]), files.videos / "latent_rollout.mp4")
+  render.save_video(viz.side_by_side([render.caption(decoded[n], f"{n}: decoded latent rollout") for n in names]),
+                    files.videos / "latent_rollout.mp4")
   # Qualitative: the first system under its policy, with pushes, beside its correspondences.
   a = names[0]
   test = data[a, "test"]
   s_src = test.s[test.episode == test.episode[0]][:int(config.outputs.video_frames)]
-  frames = viz.side_by_side([viz.render_states(systems.get(a), s_src)]
-                            + [viz.render_states(systems.get(b), correspond.correspond(run, a, b, s_src))
-                               for b in names[1:]])
+  frames = viz.side_by_side(
+      [render.caption(viz.render_states(systems.get(a), s_src), f"{a} (source, test states)")]
+      + [render.caption(viz.render_states(systems.get(b), correspond.correspond(run, a, b, s_src)),
+                        f"{b} (mapped from {a})") for b in names[1:]])
   target = "_".join(names[1:])
   render.save_video(frames, files.videos / f"{a}_to_{target}.mp4")
   # One cycle's phases: 10 frames 2 control steps apart (a gait of 20), a row per body.

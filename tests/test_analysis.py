@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from l2cds_jax import analysis
+from l2cds_jax import analysis, render
 
 NAMES = ("q_root_z", "q_thigh_r", "q_thigh_l", "v_root_x")
 
@@ -151,3 +151,13 @@ def test_phase_offsets_are_cycle_fractions_of_each_systems_own_cycle(monkeypatch
                                 s_target, np.arange(25))
   np.testing.assert_allclose(late, 0.75, atol=1e-6)
   assert analysis.phase_consistency(late)["R"] == pytest.approx(1.0)
+
+
+def test_a_caption_sits_above_the_frames_and_says_something():
+  frames = np.full((4, 60, 200, 3), 90, np.uint8)
+  out = render.caption(frames, "walker2d (source)", height=20)
+  assert out.shape == (4, 80, 200, 3) and out.dtype == np.uint8
+  assert (out[:, 20:] == frames).all()  # the frames below are untouched
+  band = out[0, :20]
+  assert (band == 255).mean() > 0.8 and (band < 128).any()  # white, with dark text in it
+  assert (out[0, :20] == out[3, :20]).all()

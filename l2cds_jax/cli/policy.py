@@ -99,8 +99,10 @@ def _evaluate(args):
       render.save_filmstrip(render.render_qpos(system, qp[ep, shown], 240, 320), args.png,
                             labels=[f"t={t}" for t in shown], force=force)
     if args.mp4:  # 15 s in real time (20 control steps per second)
-      render.save_video(render.render_qpos(system, qp[ep, : min(len(qp[ep]), 301)]), args.mp4,
-                        force=force)
+      frames = render.render_qpos(system, qp[ep, : min(len(qp[ep]), 301)])
+      pushes = f"pushes every {args.push_every} steps" if args.push_every else "no pushes"
+      render.save_video(render.caption(frames, f"{args.system}, policy {name}: action noise, {pushes}"),
+                        args.mp4, force=force)
   print(text)
   for path in (args.json, args.png, args.mp4):  # stderr: stdout holds the JSON alone
     if path:
