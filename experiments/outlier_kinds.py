@@ -18,8 +18,10 @@ each applied to s and to s_next alike so a transition stays one of a kind:
   reversed  every velocity negated (and the step's change of angle), a walk run backwards;
   mirror    the left and right legs swapped, angles and velocities (for a symmetric gait a state of
             the other half cycle; this gait is not: half of them leave the training range).
-Each kind meets the same clean states it was built from (as
-many of each): precision and recall count its states as the positives. Per part of the default
+Each kind meets the same clean states it was built from: all of them (1,000 of a split),
+beside PER_KIND of the kind's states (--per-kind; a fixed random draw of the kind's, one per
+clean state; 0: all of them), and precision and recall count the kind's states as the
+positives. Per part of the default
 ("combined") it also gives the area under the ROC curve of the raw score, and that of a
 dynamics residual, the RMS of scale(s_next) − D(E(s) + F(E(s))), beside it (measured, not in
 the flags). The reconstruction part's quantile is chosen on validation, on the clean and fallen
@@ -43,6 +45,7 @@ KINDS = ("offset", "fast", "phase_mix", "noise", "reversed", "mirror")
 OFFSET_MARGIN = 0.25
 NOISE_SCALE = 0.5
 RECONSTRUCTION_GRID = (0.99, 0.995, 1.0)
+PER_KIND = 200  # outlier states of a kind beside the 1,000 clean ones of a split (the flags' bars are set at that)
 LEGS, VELOCITIES = np.arange(2, 8), np.arange(8, 17)  # walker2d: q_thigh_r .. q_foot_l; v_root_x .. v_foot_l
 
 
@@ -157,6 +160,8 @@ def main(argv=None):
   p.add_argument("--split", choices=("val", "test"), default="val")
   p.add_argument("--out", type=pathlib.Path, help="write the figures to this JSON file too")
   p.add_argument("--noise-scale", type=float, default=NOISE_SCALE, help="the noise kind's, × the scaler's std")
+  p.add_argument("--per-kind", type=int, default=PER_KIND,
+                 help="states of each kind (and of the fallen ones) beside the clean ones, a fixed random draw; 0: all")
   args = p.parse_args(argv)
   variants.collect_missing(args.data, (SOURCE,))
   for split, seed in FALLEN_SEEDS.items():
@@ -176,9 +181,14 @@ def main(argv=None):
   held_residual = dynamics_residual(run, held.s, held.s_next)
   sets = {"clean": (clean.s, clean.s_next), "fallen": (fallen.s, fallen.s_next),
           **{k: make_kind(k, clean, lo, hi, std, seed=i, noise_scale=args.noise_scale) for i, k in enumerate(KINDS)}}
+  if args.per_kind:  # the outlier sets only; the clean states stay whole
+    draw = np.random.default_rng(len(KINDS))
+    sets = {k: v if k == "clean" or len(v[0]) <= args.per_kind else
+            tuple(x[np.sort(draw.choice(len(v[0]), args.per_kind, replace=False))] for x in v) for k, v in sets.items()}
   scores = {k: raw_scores(run, reference, *v) for k, v in sets.items()}
   base = reference.reconstruction_threshold(SOURCE)
   out = {"split": args.split, "workdir": str(args.workdir), "noise_scale": args.noise_scale,
+         "clean_states": len(sets["clean"][0]), "per_kind": {k: len(v[0]) for k, v in sets.items() if k != "clean"},
          "reconstruction_threshold": base, "reconstruction_quantile": outlier_defaults.RECONSTRUCTION_QUANTILE,
          "clean_flagged": float(np.mean(flags(scores["clean"], base, base))),
          "clean_flagged_by_part": {part: float(np.mean(scores["clean"][part] > 1.0))

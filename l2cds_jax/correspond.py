@@ -5,8 +5,8 @@ or a bare npz with just `s`), in the same order, including states the model neve
 
 With --outliers, each state also gets an outlier score (outliers.py). The default ("combined")
 is the largest of three: its code E_A(s_A) over A's own spread (a state new to the model), the
-"neighbour" score (A's training state nearest to it lies far from B's codes: a regime A's data
-held and B's did not) and its reconstruction error through A's own encoder and decoder over
+"neighbour" score (the A training states nearest to it, most of outlier_defaults.NEIGHBOUR_K, lie
+far from B's codes: a regime A's data held and B's did not) and its reconstruction error through A's own encoder and decoder over
 that of A's held-out states ("reconstruction" alone: a state the encoder squashes onto A's
 codes). The others are "target" (the distance to the nearest of B's training
 codes, over B's own spread), "pair" (that distance over A's own training states' typical

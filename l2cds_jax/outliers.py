@@ -21,8 +21,11 @@ above 1, B has no counterpart for it. Five calibrations of the threshold:
             state new to the model, farther from A's codes than that fraction of A's held-out
             states: by default all of them).
             No counterpart: the "neighbour" score below at `factor` × the median (default
-            NEIGHBOUR_FACTOR; the state is like A's training states, but those lie far from B).
-            Where A is B it is "target".
+            NEIGHBOUR_FACTOR; the state is like A's training states, but those lie far from B),
+            but of the median pair distance of A's NEIGHBOUR_K reference codes nearest to the
+            code, not of the nearest one alone: a regime without counterpart must span more
+            than half of them, so one training code far from B does not flag the clean states
+            next to it. Where A is B it is "target".
             Reconstruction: the "reconstruction" score below (a state the encoder squashes onto
             the codes of A's own states, which the two code-space scores pass, comes back far
             from itself). A reference stored before it lacks the errors: combined then has its
@@ -82,8 +85,8 @@ import numpy as np
 from l2cds_jax import metrics, paths, rundir, sharding
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
-from l2cds_jax.outlier_defaults import (CALIBRATIONS, DEFAULT_CALIBRATION, NEIGHBOUR_FACTOR, NOVELTY_QUANTILE,
-                                        QUANTILE, RECONSTRUCTION_QUANTILE)
+from l2cds_jax.outlier_defaults import (CALIBRATIONS, DEFAULT_CALIBRATION, NEIGHBOUR_FACTOR, NEIGHBOUR_K,
+                                        NOVELTY_QUANTILE, QUANTILE, RECONSTRUCTION_QUANTILE)
 
 REFERENCE = rundir.REFERENCE
 REFERENCE_SIZE = 2048   # codes per system: the file stays well under 1 MB per member
@@ -103,6 +106,21 @@ def nearest_other(x, groups, block=1024):
     d2 = sq[rows, None] - 2.0 * x[rows] @ x.T + sq[None]
     d2[groups[rows, None] == groups[None]] = np.inf
     out[rows] = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
+  return out
+
+
+def median_of_nearest(x, y, values, k, block=1024):
+  """For each row of x, the median of `values` (one per row of y) over its k nearest rows of y
+  (all of them where y has no more than k), blockwise (float64)."""
+  x, y, values = np.asarray(x, np.float64), np.asarray(y, np.float64), np.asarray(values, np.float64)
+  k = min(int(k), len(y))
+  y_sq = np.sum(y ** 2, axis=1)
+  out = np.empty(len(x))
+  for i in range(0, len(x), block):
+    xb = x[i:i + block]
+    d2 = np.sum(xb ** 2, axis=1, keepdims=True) - 2.0 * xb @ y.T + y_sq[None]
+    index = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < len(y) else np.broadcast_to(np.arange(len(y)), d2.shape)
+    out[i:i + block] = np.median(values[index], axis=1)
   return out
 
 
@@ -281,8 +299,9 @@ class Reference:
     "combined" where the reference holds the source's). The parts: a code's distance to
     `system`'s nearest reference code ("target", "pair"); its nearest reference code of
     `source`'s pair distance ("neighbour"); its error ("reconstruction"); "combined": its
-    novelty score (its distance to `source`'s nearest reference code), the neighbour score and
-    the reconstruction score, where each applies. A code or error that is not finite scores inf."""
+    novelty score (its distance to `source`'s nearest reference code), the neighbour score (the
+    median pair distance of `source`'s NEIGHBOUR_K nearest reference codes) and the
+    reconstruction score, where each applies. A code or error that is not finite scores inf."""
     _, threshold = self.calibrated(system, member, quantile, calibration, source, factor)
     if calibration != "combined":
       threshold = {calibration: threshold}
@@ -303,10 +322,11 @@ class Reference:
     code = {}
     if calibration == "neighbour":
       code["neighbour"] = self.pair_distances(source, system, member)[index] / threshold["neighbour"]
-    else:  # combined: novelty, and where source is not system, neighbour
+    else:  # combined: novelty, and where source is not system, neighbour over NEIGHBOUR_K codes
       code["novelty"] = dist / threshold["novelty"]
       if "neighbour" in threshold:
-        code["neighbour"] = self.pair_distances(source, system, member)[index] / threshold["neighbour"]
+        pair = self.pair_distances(source, system, member)
+        code["neighbour"] = median_of_nearest(z, self.codes[source][member], pair, NEIGHBOUR_K) / threshold["neighbour"]
     return {**{k: np.where(finite, v, np.inf) for k, v in code.items()}, **out}
 
 

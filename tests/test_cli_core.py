@@ -11,7 +11,7 @@ import l2cds_jax
 
 import core_helpers
 from core_helpers import TINY, data_args, evaluate_args
-from l2cds_jax import cli, correspond, dataset, metrics, outliers, paths, rundir
+from l2cds_jax import cli, correspond, dataset, metrics, outlier_defaults, outliers, paths, rundir
 from l2cds_jax.cli import correspond as correspond_cli
 
 
@@ -287,6 +287,7 @@ def test_correspond_outlier_scores(trained, files, tmp_path, run_cli, refused):
     assert flagged[-3:].any() and score[-3:].max() > score[:20].max()  # the far states stand out
     meta = json.loads(str(report["meta"]))["outliers"]
     assert meta["calibration"] == "combined" and meta["quantile"] == 1.0 and meta["median_factor"] == 3.0
+    assert meta["neighbours"] == outlier_defaults.NEIGHBOUR_K
     assert set(meta["threshold"]) == set(meta["parts"]) == {"novelty", "neighbour", "reconstruction"}
     parts = {k: report[f"outlier_score_{k}"] for k in meta["parts"]}
     mapped = report["s"]
@@ -319,11 +320,16 @@ def test_correspond_outlier_scores(trained, files, tmp_path, run_cli, refused):
     np.testing.assert_allclose(pair["outlier_score"] * meta["threshold"],
                                target["outlier_score"] * target_meta["threshold"], rtol=1e-5)
   # The default is the largest of the novelty, neighbour and reconstruction scores, each over
-  # its threshold.
+  # its threshold; its neighbour part takes the median pair distance of A's NEIGHBOUR_K
+  # reference codes nearest to a code ("neighbour" alone: the nearest one's).
   x = np.concatenate([src.s[:20], far])
   codes = correspond.encode(run, "wedges_a", x)
   novelty = reference.scores("wedges_a", codes, calibration="target", quantile=1.0)  # A's own spread
-  neighbour = reference.scores("wedges_b", codes, calibration="neighbour", source="wedges_a", factor=3.0)
+  pair = reference.pair_distances("wedges_a", "wedges_b")
+  gap = np.linalg.norm(codes.astype(np.float64)[:, None] - reference.codes["wedges_a"][0][None], axis=-1)
+  nearest_k = np.argsort(gap, axis=1)[:, :outlier_defaults.NEIGHBOUR_K]
+  neighbour = np.median(pair[nearest_k], axis=1) / (3.0 * np.median(pair))
+  np.testing.assert_allclose(neighbour, parts["neighbour"], rtol=1e-5)
   recon = correspond.outlier_scores(run, "wedges_a", "wedges_b", x, reference=reference,
                                     calibration="reconstruction")
   np.testing.assert_allclose(recon, parts["reconstruction"], rtol=1e-5)

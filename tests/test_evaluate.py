@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import core_helpers
-from l2cds_jax import correspond, dataset, evaluate, metrics, outliers, rundir, train
+from l2cds_jax import correspond, dataset, evaluate, metrics, outlier_defaults, outliers, rundir, train
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
 
@@ -309,43 +309,65 @@ def test_pair_threshold_is_a_quantile_of_the_sources_distances():
   assert np.all(scores[:20] > 1) and np.all(scores[20:] <= 1)
 
 
-def test_combined_scores_are_the_larger_of_novelty_and_neighbour():
-  """Source codes at 0, 1 and 10 on a line (A's own calibration distances 0.1 ... 0.2), one
-  target code at 0.5: pair distances 0.5, 0.5 and 9.5, median 0.5. A code at 0.9 is neither new
-  nor without counterpart; one at 10.05 is like A's code at 10, which lies far from B; one at 30
-  is new to A."""
-  source = np.asarray([[[0.0], [1.0], [10.0]]], np.float32)
+def _regime_reference(reconstruction=None):
+  """A reference on a line (A's own calibration distances 0.1 ... 0.2), one target code at 0.5.
+  A's codes: a walking cluster of 20 at 0 ... 0.19 (pair distances 0.31 ... 0.5), a regime of
+  NEIGHBOUR_K codes at 10 ... 10.1 without counterpart (pair distances about 9.5), and one lone
+  code at -5 (pair distance 5.5), the walker's lone training state far from the ostrich."""
+  k = outlier_defaults.NEIGHBOUR_K
+  source = np.concatenate([np.linspace(0.0, 0.19, 20), np.linspace(10.0, 10.1, k), [-5.0]])[None, :, None]
   target = np.asarray([[[0.5]]], np.float32)
   cal = {"a": np.linspace(0.1, 0.2, 11, dtype=np.float32)[None], "b": np.ones((1, 3), np.float32)}
-  ref = outliers.Reference(codes={"a": source, "b": target}, calibration=cal, meta={})
-  z = np.asarray([[0.9], [10.05], [30.0]])
+  return outliers.Reference(codes={"a": source.astype(np.float32), "b": target}, calibration=cal, meta={},
+                            reconstruction=reconstruction or {})
+
+
+def test_combined_scores_are_the_larger_of_novelty_and_neighbour():
+  """A code at 0.1 is neither new nor without counterpart; one at 10.05 is like A's regime far
+  from B; one at 30 is new to A. One at -5 sits on A's lone code far from B: "neighbour" alone
+  (its nearest code's verdict) flags it, the combined part (the median of the NEIGHBOUR_K
+  nearest codes' pair distances, 10 of them in the cluster) does not."""
+  ref = _regime_reference()
+  z = np.asarray([[0.1], [10.05], [30.0], [-5.0]])
+  pair = np.abs(ref.codes["a"][0, :, 0].astype(np.float64) - 0.5)
   q, thresholds = ref.calibrated("b", source="a")  # the default
-  assert q == 1.0 and thresholds["neighbour"] == pytest.approx(3 * 0.5)
+  assert q == 1.0 and thresholds["neighbour"] == pytest.approx(3 * np.median(pair))
   assert thresholds["novelty"] == pytest.approx(0.2, rel=1e-5)  # the largest calibration distance
-  novelty = np.asarray([0.1, 0.05, 20.0]) / 0.2
-  neighbour = np.asarray([0.5, 9.5, 9.5]) / 1.5
+  gap = np.abs(z - ref.codes["a"][0, :, 0][None])
+  novelty = gap.min(axis=1) / 0.2
+  nearest_k = np.argsort(gap, axis=1, kind="stable")[:, :outlier_defaults.NEIGHBOUR_K]
+  neighbour = np.median(pair[nearest_k], axis=1) / thresholds["neighbour"]
+  parts = ref.parts("b", z, source="a")
+  np.testing.assert_allclose(parts["neighbour"], neighbour, rtol=1e-5)
   scores = ref.scores("b", z, source="a")
-  np.testing.assert_allclose(scores, np.maximum(novelty, neighbour), rtol=1e-5)
-  assert (scores > 1).tolist() == [False, True, True]
+  np.testing.assert_allclose(scores, np.maximum(novelty, neighbour), rtol=1e-5, atol=1e-5)
+  assert (scores > 1).tolist() == [False, True, True, False]
+  alone = ref.scores("b", z, calibration="neighbour", source="a", factor=3.0)
+  assert (alone > 1).tolist() == [False, True, True, True]
   # A factor sets the neighbour part, a quantile the novelty part.
-  assert ref.calibrated("b", source="a", factor=20.0)[1]["neighbour"] == pytest.approx(10.0)
+  assert ref.calibrated("b", source="a", factor=20.0)[1]["neighbour"] == pytest.approx(20 * np.median(pair))
   assert ref.calibrated("b", source="a", quantile=0.0)[1]["novelty"] == pytest.approx(0.1)
   # Within one system it is the novelty score alone; it needs a source.
-  np.testing.assert_allclose(ref.scores("a", z, source="a"), novelty, rtol=1e-5)
+  np.testing.assert_allclose(ref.scores("a", z, source="a"), novelty, rtol=1e-5, atol=1e-5)
   with pytest.raises(ValueError, match="source"):
     ref.scores("b", z)
 
 
+def test_median_of_nearest_takes_the_k_nearest_rows_values():
+  y = np.asarray([[0.0], [1.0], [2.0], [10.0], [11.0]])
+  values = np.asarray([1.0, 2.0, 30.0, 40.0, 50.0])
+  x = np.asarray([[0.4], [10.6], [1.9]])
+  np.testing.assert_allclose(outliers.median_of_nearest(x, y, values, 1), [1.0, 50.0, 30.0])
+  np.testing.assert_allclose(outliers.median_of_nearest(x, y, values, 3, block=2), [2.0, 40.0, 2.0])
+  np.testing.assert_allclose(outliers.median_of_nearest(x, y, values, 9), [30.0] * 3)  # k > rows: all
+
+
 def test_combined_scores_take_the_reconstruction_part_where_the_reference_holds_it():
   """The reference of test_combined_scores_are_the_larger_of_novelty_and_neighbour, with A's
-  held-out reconstruction errors 0.1 ... 0.5: a code at 0.9 (neither new nor without
+  held-out reconstruction errors 0.1 ... 0.5: a code at 0.1 (neither new nor without
   counterpart) whose state comes back 2.0 from itself is flagged by that part alone."""
-  source = np.asarray([[[0.0], [1.0], [10.0]]], np.float32)
-  target = np.asarray([[[0.5]]], np.float32)
-  cal = {"a": np.linspace(0.1, 0.2, 11, dtype=np.float32)[None], "b": np.ones((1, 3), np.float32)}
-  recon = {"a": np.linspace(0.1, 0.5, 5, dtype=np.float32)[None]}
-  ref = outliers.Reference(codes={"a": source, "b": target}, calibration=cal, meta={}, reconstruction=recon)
-  z, errors = np.asarray([[0.9], [0.9], [10.05]]), np.asarray([0.25, 2.0, np.nan])
+  ref = _regime_reference({"a": np.linspace(0.1, 0.5, 5, dtype=np.float32)[None]})
+  z, errors = np.asarray([[0.1], [0.1], [10.05]]), np.asarray([0.25, 2.0, np.nan])
   _, thresholds = ref.calibrated("b", source="a")
   assert thresholds["reconstruction"] == pytest.approx(0.5)  # the largest held-out error
   parts = ref.parts("b", z, source="a", errors=errors)
@@ -360,7 +382,7 @@ def test_combined_scores_take_the_reconstruction_part_where_the_reference_holds_
   with pytest.raises(ValueError, match="reconstruction errors"):
     ref.scores("b", z, source="a")
   # A reference stored before the errors: combined is its two code-space parts; alone, refused.
-  old = outliers.Reference(codes={"a": source, "b": target}, calibration=cal, meta={})
+  old = _regime_reference()
   assert list(old.parts("b", z, source="a", errors=errors)) == ["novelty", "neighbour"]
   with pytest.raises(UserError, match="--resume"):
     old.scores("a", None, calibration="reconstruction", errors=errors)

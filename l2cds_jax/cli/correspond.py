@@ -26,7 +26,8 @@ def add_cli(subparsers):
                       "outlier); drop: leave out states scoring above 1 (default: neither)")
   p.add_argument("--outlier-calibration", choices=outlier_defaults.CALIBRATIONS,
                  help="what scores 1: combined (the default), the largest of SOURCE's novelty (a quantile "
-                      "of SOURCE's own spread), the neighbour score and the reconstruction score; "
+                      "of SOURCE's own spread), the neighbour score (of the median over SOURCE's "
+                      f"{outlier_defaults.NEIGHBOUR_K} training states nearest) and the reconstruction score; "
                       "reconstruction, a state's error through SOURCE's own encoder and decoder over a "
                       "quantile of SOURCE's held-out states' errors; target, a quantile of TARGET's own "
                       "spread; pair, a quantile of SOURCE's training states' distances to TARGET's codes (for "
@@ -127,6 +128,7 @@ def _score_outliers(args, trained, index, s, out, reference, calibration, q, fac
           "parts": list(parts)}
   if calibration == "combined" and "neighbour" in threshold:  # threshold: its parts' dict
     meta["median_factor"] = outlier_defaults.NEIGHBOUR_FACTOR if factor is None else factor
+    meta["neighbours"] = outlier_defaults.NEIGHBOUR_K
   if calibration == "combined" and "reconstruction" in threshold:
     meta["reconstruction_quantile"] = outlier_defaults.RECONSTRUCTION_QUANTILE
   elif calibration not in ("combined", "reconstruction") and q is None:  # --outlier-factor or the run's nn_trim_factor
