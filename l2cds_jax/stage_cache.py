@@ -38,6 +38,7 @@ class Manifest:
       lines = {p.parts[0] for p in self._files() if names_an_entry(p.parts[0])}
     else:
       lines = set()
+    self.lines = lines  # as on disk: a pending claim keeps its /** until it is recorded
     self.claims = {line[:-3] if line.endswith("/**") else line for line in lines}
     self.found = {p for p in self._files() if not self._claimed(p)}  # the user's, as the run found them
 
@@ -83,10 +84,12 @@ class Manifest:
     self._write(self.claims | new, pending=new)
 
   def _write(self, claims, pending=()):
-    lines = sorted({f"{c}/**" if c in pending else c for c in claims})
-    if set(claims) != self.claims or pending or not self.path.is_file():
-      self.claims = set(claims)
-      paths.write_text(self.path, "".join(f"{line}\n" for line in lines))
+    lines = {f"{c}/**" if c in pending else c for c in claims}
+    # Compared as written: a pending PATH/** that is now recorded as the file PATH changes no
+    # claim, but its line must lose the /**.
+    if lines != self.lines or not self.path.is_file():
+      self.claims, self.lines = set(claims), lines
+      paths.write_text(self.path, "".join(f"{line}\n" for line in sorted(lines)))
 
 
 def intact(files):

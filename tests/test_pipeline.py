@@ -112,7 +112,9 @@ def test_wedges_pipeline_smoke_scores_the_mirror(tmp_path, capsys):
   assert "train: reusing" in capsys.readouterr().out
   # --force removes what the pipeline wrote (its manifest), and nothing else.
   written = set((workdir / stage_cache.MANIFEST).read_text().split())
-  assert {"data", "model", "eval.json", "mirror.json", "plots", "pipeline.json"} <= written
+  assert {"data/wedges_a_train.npz", "model/config.json", "eval.json", "mirror.json", "plots/wedges.png",
+          "pipeline.json"} <= written
+  assert not [line for line in written if line.endswith("/**")]  # every pending claim recorded file by file
   (workdir / "notes.txt").write_text("mine")
   assert pipeline.main(["wedges", "--workdir", str(workdir), "--scale", "smoke", "--force"]) == 2
   assert "notes.txt" in capsys.readouterr().err
