@@ -146,6 +146,8 @@ VARIANTS = {
     **based_on({**SINKHORN, "systems": ("walker2d", "pendulum"), "seed": 10}, {
         "r13_wp": {},
         "r13_wp_pdec5": {"loss.decoder_noise_scale": {"pendulum": 5.0}},
+        # ... the other way (round 13's pdec5 doubled PLP and every seed's WLP): less noise there.
+        "r13_wp_pdec0.2": {"loss.decoder_noise_scale": {"pendulum": 0.2}},
         "r13_wp_anneal": ANNEAL,
     }),
     # walker2d <-> pendulum's round-7 recipe (latent 4, σ 0.1), without and with the match term.
