@@ -14,7 +14,7 @@ import itertools
 import jax
 import numpy as np
 
-from l2cds_jax import rundir, tables
+from l2cds_jax import rundir
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
 from l2cds_jax.metrics import KNN_K, knn_accuracy, knn_defined, msnn, step_agreement, subsample
@@ -63,6 +63,20 @@ def agreements(run, transitions, n=1000, mapper=None):
   return out
 
 
+def sampling_floors(tests, references):
+  """{system: the MSNN between its test states and as many of its `references` (other data of
+  the system)}: the floor a cross path into it is read against."""
+  floors = {}
+  for name, ref in references.items():
+    floors[name] = msnn(tests[name], subsample(np.asarray(ref, np.float32), len(tests[name]), seed=1))
+    # Rounding leaves a floor of about 1e-8 where the reference states are the test states.
+    if not floors[name] > 1e-6 * float(np.std(tests[name])):  # NaN too
+      raise UserError(f"the sampling floor of {name} is {floors[name]:.3g}: its reference states "
+                      f"{'are not finite' if not np.isfinite(floors[name]) else 'are its test states'} "
+                      "(the floor needs other data of the system, e.g. its training set)")
+  return floors
+
+
 def evaluate(run, tests, n=1000, references=None, transitions=None):
   """MSNN per path and member. tests: {system: raw states (N, d)}; references: optional
   {system: raw states of other data} for the sampling floors; transitions: optional {system:
@@ -75,14 +89,7 @@ def evaluate(run, tests, n=1000, references=None, transitions=None):
   target does)."""
   spec = run.spec
   tests = {k: subsample(np.asarray(v, np.float32), n) for k, v in tests.items()}
-  floors = {}
-  for name, ref in (references or {}).items():
-    floors[name] = msnn(tests[name], subsample(np.asarray(ref, np.float32), len(tests[name]), seed=1))
-    # Rounding leaves a floor of about 1e-8 where the reference states are the test states.
-    if not floors[name] > 1e-6 * float(np.std(tests[name])):  # NaN too
-      raise UserError(f"the sampling floor of {name} is {floors[name]:.3g}: its reference states "
-                      f"{'are not finite' if not np.isfinite(floors[name]) else 'are its test states'} "
-                      "(the floor needs other data of the system, e.g. its training set)")
+  floors = sampling_floors(tests, references or {})
   fn = jax.jit(lambda params, s, path: model_lib.map_along(spec, params, run.scalers, path, s),
                static_argnums=2)
   enc = jax.jit(lambda params, s, name: model_lib.encode(spec, params, name, run.scalers[name].scale(s)),
@@ -125,17 +132,3 @@ def evaluate(run, tests, n=1000, references=None, transitions=None):
                             for key, vals in per_member.items()}
     out["groups"][group]["latent_overlap"] = _stats([overlap[nm] for nm in names if nm in overlap])
   return out
-
-
-def format_table(result):
-  """A plain-text table: one row per path, mean ± std over members, cross paths beside their
-  floor; then the latent classifier's accuracy."""
-  lines = [f"{'path':40s} {'MSNN':>18s}   {'floor':>6s} {'ratio':>6s}"]
-  for key, st in result["paths"].items():
-    tail = f"   {st['floor']:6.3f} {st['ratio']:6.2f}" if "ratio" in st else ""
-    lines.append(f"{key:40s} {st['mean']:9.4f} ± {st['std']:.4f}{tail}")
-  lo = result["latent_overlap"]
-  value = f"undefined, {lo['undefined']}" if "undefined" in lo else f"{lo['mean']:.3f} ± {lo['std']:.3f}"
-  lines.append(f"latent {lo['k']}-NN accuracy (chance {lo['chance']:.2f} = fused, 1 = disjoint): {value}")
-  lines += tables.agreement_lines(result)
-  return "\n".join(lines)

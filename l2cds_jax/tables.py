@@ -1,5 +1,6 @@
 """The pipeline's text: the ablation table (paper Table 1) as markdown beside the paper's own
-figures, its note, and the summary of a run (pipeline.py writes them; this module formats)."""
+figures, its note, and the summary of a run (pipeline.py writes them; this module formats);
+and `l2cds evaluate`'s table of an evaluation."""
 
 import numpy as np
 
@@ -89,6 +90,21 @@ def member_rows(evaluation, result):
   for m, gaits in result.get("rollout", {}).get("members", {}).items():
     rows[m]["period"] = {n: g["period"] for n, g in gaits.items()}
   return rows
+
+
+def evaluation_table(result):
+  """`l2cds evaluate`'s plain-text table of an evaluation (evaluate.evaluate): one row per path,
+  mean ± std over members, cross paths beside their floor; then the latent classifier's
+  accuracy and the step agreements."""
+  lines = [f"{'path':40s} {'MSNN':>18s}   {'floor':>6s} {'ratio':>6s}"]
+  for key, st in result["paths"].items():
+    tail = f"   {st['floor']:6.3f} {st['ratio']:6.2f}" if "ratio" in st else ""
+    lines.append(f"{key:40s} {st['mean']:9.4f} ± {st['std']:.4f}{tail}")
+  lo = result["latent_overlap"]
+  value = f"undefined, {lo['undefined']}" if "undefined" in lo else f"{lo['mean']:.3f} ± {lo['std']:.3f}"
+  lines.append(f"latent {lo['k']}-NN accuracy (chance {lo['chance']:.2f} = fused, 1 = disjoint): {value}")
+  lines += agreement_lines(result)
+  return "\n".join(lines)
 
 
 def agreement_lines(result):

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import core_helpers
-from l2cds_jax import correspond, dataset, evaluate, metrics, outliers, rundir, train
+from l2cds_jax import correspond, dataset, evaluate, metrics, outliers, rundir, tables, train
 from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
 
@@ -140,7 +140,7 @@ def test_floors_and_ratios(members_run):
   # without references there are no floors, and the table still prints
   plain = evaluate.evaluate(run, tests, n=30)
   assert plain["floors"] == {} and "ratio" not in plain["paths"]["wedges_a>wedges_b"]
-  assert "5-NN accuracy" in evaluate.format_table(result)
+  assert "5-NN accuracy" in tables.evaluation_table(result)
 
 
 def _circle(phase, period, noise=0.0, seed=0):
@@ -185,7 +185,7 @@ def test_evaluate_scores_the_step_agreement_of_every_member_given_transitions(me
   mapped = [correspond.correspond(run, "wedges_a", "wedges_b", x, member=1) for x in pairs["wedges_a"]]
   want = metrics.step_agreement(*mapped, *pairs["wedges_b"], scale=np.asarray(run.scalers["wedges_b"].std))
   assert st["members"]["s1"] == pytest.approx(want, rel=1e-5)
-  assert "step agreement wedges_a>wedges_b" in evaluate.format_table(result)
+  assert "step agreement wedges_a>wedges_b" in tables.evaluation_table(result)
 
 
 def test_nearest_other_leaves_out_the_own_group():

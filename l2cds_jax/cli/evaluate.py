@@ -23,6 +23,7 @@ def add_cli(subparsers):
 def run(args):
   from l2cds_jax import dataset  # JAX: after the parse
   from l2cds_jax import evaluate as evaluate_lib
+  from l2cds_jax import tables
 
   trained = args_lib.open_run(args, ".json")
   test_sets = dataset.load_named(dataset.parse_named_files(args.test, "--test"), trained.spec.dims, "--test",
@@ -38,6 +39,6 @@ def run(args):
     result = evaluate_lib.evaluate(trained, tests, n=args.n, references=references,
                                    transitions={n: (d.s, d.s_next) for n, d in test_sets.items()})
     tmp.write_text(json.dumps(result, indent=1, allow_nan=False))  # strict JSON: evaluate refuses NaN
-  print(evaluate_lib.format_table(result))
+  print(tables.evaluation_table(result))
   print(f"wrote {args.out}")
   return 0
