@@ -29,7 +29,7 @@ test-slow: $(STAMP)
 	$(PY) -m pytest -m slow
 
 train-walker-ostrich: $(STAMP)
-	$(PY) -m l2cds_jax.pipeline walker_ostrich --workdir $(or $(WORKDIR),runs/walker_ostrich) $(PIPELINE_FLAGS) --publish
+	.venv/bin/l2cds pipeline walker_ostrich --workdir $(or $(WORKDIR),runs/walker_ostrich) $(PIPELINE_FLAGS) --publish
 
 bench: $(STAMP)
 	$(PY) benchmarks/collect.py
@@ -41,7 +41,7 @@ clean-venv:
 
 # The wedges experiment (paper appendix C): writes runs/wedges/ and docs/wedges.png.
 wedges: $(STAMP)
-	$(PY) -m l2cds_jax.pipeline wedges --workdir $(or $(WORKDIR),runs/wedges) $(PIPELINE_FLAGS) --publish
+	.venv/bin/l2cds pipeline wedges --workdir $(or $(WORKDIR),runs/wedges) $(PIPELINE_FLAGS) --publish
 	cp $(or $(WORKDIR),runs/wedges)/plots/wedges.png docs/wedges.png
 
 bench-train: $(STAMP)
@@ -61,7 +61,7 @@ bench-ppo: $(STAMP)
 	$(PY) benchmarks/ppo_env.py
 
 train-walker-pendulum: $(STAMP)
-	$(PY) -m l2cds_jax.pipeline walker_pendulum --workdir $(or $(WORKDIR),runs/walker_pendulum) $(PIPELINE_FLAGS) --publish
+	.venv/bin/l2cds pipeline walker_pendulum --workdir $(or $(WORKDIR),runs/walker_pendulum) $(PIPELINE_FLAGS) --publish
 
 # Systems of another tempo: walker2d (20 steps a cycle) <-> pendulum16 and pendulum25, each with
 # and without the per-system tempo (model.tempo), on the walker <-> pendulum recipe; collects what
@@ -83,10 +83,10 @@ outliers: $(STAMP)
 	  || exit 1; done
 
 train-walker-ostrich-pendulum: $(STAMP)
-	$(PY) -m l2cds_jax.pipeline walker_ostrich_pendulum --workdir $(or $(WORKDIR),runs/walker_ostrich_pendulum) $(PIPELINE_FLAGS) --publish
+	.venv/bin/l2cds pipeline walker_ostrich_pendulum --workdir $(or $(WORKDIR),runs/walker_ostrich_pendulum) $(PIPELINE_FLAGS) --publish
 
 ablation: $(STAMP)
-	$(PY) -m l2cds_jax.pipeline ablation --workdir $(or $(WORKDIR),runs/ablation) $(PIPELINE_FLAGS) --publish
+	.venv/bin/l2cds pipeline ablation --workdir $(or $(WORKDIR),runs/ablation) $(PIPELINE_FLAGS) --publish
 
 # Walking policies for the bipeds (brax PPO on native MuJoCo, two stages: walking, then the
 # protocol's pushes), from scratch, then their evaluation on MJX without pushes

@@ -1,6 +1,6 @@
 """One experiment end to end: collect -> train -> evaluate -> export -> analyses -> figures.
 
-  python -m l2cds_jax.pipeline walker_ostrich --workdir runs/walker_ostrich [--scale cpu|full|smoke] [--force] [--publish]
+  l2cds pipeline walker_ostrich --workdir runs/walker_ostrich [--scale cpu|full|smoke] [--force] [--publish]
 
 The experiment is a config in experiments/ (its `get_config(scale)` holds the model, the
 objective, the data protocol and what to report, at each scale). Every stage writes into the
@@ -8,18 +8,17 @@ workdir and is skipped when its output is already there (stage_cache.py), so an 
 continues where it stopped and nothing finished is redone or lost; `--force` starts the workdir
 over. Stages hand their results to later ones as values; artefacts.py names the files, report.py
 computes and draws. `--publish` (the make targets pass it) then copies the small results into
-experiments/results/ (publish.py); without it a run writes nothing outside its workdir.
+experiments/results/ (publish.py); without it a run writes nothing outside its workdir. The
+command line is cli/pipeline.py; this module knows nothing of it.
 """
 
-import sys
 import time
 
 import numpy as np
 
-from l2cds_jax import cache, cli, collect, dataset, export, paths, protocol, publish
-from l2cds_jax import report, rundir, run_config, sharding, stage_cache, systems, tables, train, wedges_experiment
+from l2cds_jax import collect, dataset, export, paths, protocol, publish
+from l2cds_jax import report, rundir, sharding, stage_cache, systems, tables, train, wedges_experiment
 from l2cds_jax.artefacts import Analysis, Files, save_array, save_json
-from l2cds_jax.cli import args as cli_args
 from l2cds_jax import config as config_lib
 from l2cds_jax.errors import UserError
 from l2cds_jax.policies.resolve import resolve_policy
@@ -221,50 +220,3 @@ def _stages(config, files, policies, manifest):
   print(text)
   log(f"done in {time.time() - start:.0f} s")
   return evaluation, summary
-
-
-def main(argv=None):
-  parser = cli.Parser(prog="python -m l2cds_jax.pipeline", description=__doc__.split("\n\n")[0])
-  parser.add_argument("experiment", help=", ".join(config_lib.experiment_names()))
-  parser.add_argument("--workdir", required=True)
-  parser.add_argument("--scale", choices=run_config.SCALES, default="cpu",
-                      help="cpu: sized for a 2-core CPU (default); full: the paper's scale (hours "
-                           "on a CPU); smoke: a few steps of every stage, to test the pipeline")
-  parser.add_argument("--force", action="store_true",
-                      help="start the workdir over (removes only what the pipeline wrote there)")
-  parser.add_argument("--policy", action="append", default=[], metavar="SYSTEM=DIR",
-                      help="collect SYSTEM with the policy in DIR (default: the shipped one)")
-  parser.add_argument("--publish", action="store_true",
-                      help="when the run is done, copy its small results into experiments/results/ "
-                           "(the make targets do; not a smoke run)")
-  parser.add_argument("--seeds", type=cli_args.at_least(1, ""), metavar="N",
-                      help="train N seeds of the experiment's runs together (members s0 ... or "
-                           "GROUP/s0 ...), each scored on its own; published to experiments/results/"
-                           "NAME_seedsN/, without shipping a model")
-  cli_args.several_processes(parser)
-  parser.epilog = ("Config values can be overridden with --config.a.b=v (as with `l2cds train`), e.g. "
-                   "--config.loss.weights.match=0.0; such a run is not published.")
-  args, overrides = parser.parse_known_args(argv)
-  if not all(arg.startswith("--config.") for arg in overrides):
-    parser.error(f"unrecognized arguments: {' '.join(a for a in overrides if not a.startswith('--config.'))}")
-  cache.enable()
-
-  def pipeline():
-    cli_args.check_encodable(args)
-    sharding.check_backend()
-    cli_args.join_processes(args)
-    policies = {system: str(path)
-                for system, path in dataset.parse_named_files(args.policy, "--policy").items()}
-    if args.publish and args.scale == "smoke":
-      raise UserError("--publish: a smoke run is a test of the pipeline, not a result to publish")
-    run_experiment(args.experiment, args.workdir, scale=args.scale, force=args.force,
-                   policies=policies, publish_results=args.publish, overrides=overrides, seeds=args.seeds)
-    sharding.finish()
-    return 0
-  # Ctrl-C or SIGTERM: what is finished stays, temporaries go.
-  return cli.run_reporting(f"pipeline {args.experiment}", pipeline,
-                           interrupted="interrupted; run it again to continue")
-
-
-if __name__ == "__main__":
-  sys.exit(main())

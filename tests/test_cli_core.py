@@ -29,23 +29,20 @@ def _imports(path):
 
 def test_the_library_knows_nothing_of_the_command_line():
   """Arrows run one way: cli/ calls the library; no library module imports argparse or a verb
-  module (the pipeline, an entry point of its own, takes only cli.Parser and the flags that
-  several commands share, cli/args.py)."""
+  module (the pipeline's flags too are a verb's, cli/pipeline.py)."""
   package = paths.REPO_DIR / "l2cds_jax"
   library = [f for f in package.rglob("*.py") if "cli" not in f.relative_to(package).parts]
   assert len(library) > 30
   for f in library:
     imported = _imports(f)
-    verbs = {n for n in imported if n.startswith("l2cds_jax.cli.")}
-    if f.name == "pipeline.py":
-      verbs -= {"l2cds_jax.cli.args"}
+    verbs = {n for n in imported if n == "l2cds_jax.cli" or n.startswith("l2cds_jax.cli.")}
     assert not verbs and "argparse" not in imported, (f, verbs)
   verb_modules = {f"l2cds_jax.cli.{f.stem}" for f in (package / "cli").glob("*.py")
                   if f.stem not in ("__init__", "__main__", "args")}
   assert set(cli.VERB_MODULES) == verb_modules
 
 
-@pytest.mark.parametrize("verb", ["train", "evaluate", "correspond", "export"])
+@pytest.mark.parametrize("verb", ["train", "evaluate", "correspond", "export", "pipeline"])
 def test_help(verb, capsys):
   with pytest.raises(SystemExit) as e:
     cli.main([verb, "--help"])

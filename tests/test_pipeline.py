@@ -8,13 +8,13 @@ import json
 import numpy as np
 import pytest
 
-from l2cds_jax import analysis, correspond, paths, pipeline, publish, rundir, stage_cache, tables
+from l2cds_jax import analysis, cli, correspond, paths, pipeline, publish, rundir, stage_cache, tables
 from l2cds_jax.errors import UserError
 
 
 def test_pipeline_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
   workdir = tmp_path / "wp"
-  assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "smoke"]) == 0
+  assert cli.main(["pipeline", "walker_pendulum", "--workdir", str(workdir), "--scale", "smoke"]) == 0
   for name in ("eval.json", "analysis.json", "latents.npz", "summary.txt",
                "plots/latent_pca.png", "plots/perturbation.png", "plots/phase_offsets.png",
                "plots/latent_rollout.png", "videos/walker2d_to_pendulum.mp4"):
@@ -33,17 +33,17 @@ def test_pipeline_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
   mapped = correspond.correspond(rundir.load_run(shipped), "walker2d", "pendulum", example)
   assert mapped.shape == (publish.EXAMPLE_STATES, 2) and np.isfinite(mapped).all()
   capsys.readouterr()
-  assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "smoke"]) == 0
+  assert cli.main(["pipeline", "walker_pendulum", "--workdir", str(workdir), "--scale", "smoke"]) == 0
   second = capsys.readouterr().out
   assert "reusing" in second and "collecting" not in second
   assert "evaluate:" not in second and "analysis:" not in second and "figures:" not in second
   # A smoke run is a test, never a published result.
-  assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "smoke", "--publish"]) == 2
+  assert cli.main(["pipeline", "walker_pendulum", "--workdir", str(workdir), "--scale", "smoke", "--publish"]) == 2
   assert "smoke" in capsys.readouterr().err
   with pytest.raises(UserError, match="smoke run"):
     publish.publish("walker_pendulum", workdir)
   # A workdir made at one scale is not silently reused at another.
-  assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "cpu"]) == 2
+  assert cli.main(["pipeline", "walker_pendulum", "--workdir", str(workdir), "--scale", "cpu"]) == 2
   err = capsys.readouterr().err
   assert "was made with" in err and "--force" in err and err.count("\n") == 1
 
@@ -68,7 +68,7 @@ def test_publish_copies_a_finished_runs_small_results(tmp_path, monkeypatch):
 
 
 def test_pipeline_refuses_an_unknown_experiment(tmp_path, capsys):
-  assert pipeline.main(["nope", "--workdir", str(tmp_path / "x")]) == 2
+  assert cli.main(["pipeline", "nope", "--workdir", str(tmp_path / "x")]) == 2
   err = capsys.readouterr().err
   assert "unknown experiment 'nope'" in err and err.count("\n") == 1
 
@@ -98,7 +98,7 @@ def test_ablation_table_layout():
 
 def test_wedges_pipeline_smoke_scores_the_mirror(tmp_path, capsys):
   workdir = tmp_path / "wedges"
-  assert pipeline.main(["wedges", "--workdir", str(workdir), "--scale", "smoke"]) == 0
+  assert cli.main(["pipeline", "wedges", "--workdir", str(workdir), "--scale", "smoke"]) == 0
   mirror = json.loads((workdir / "mirror.json").read_text())
   assert len(mirror["members"]) == 4 and (workdir / "plots" / "wedges.png").stat().st_size > 0
   evaluation = json.loads((workdir / "eval.json").read_text())
@@ -107,17 +107,17 @@ def test_wedges_pipeline_smoke_scores_the_mirror(tmp_path, capsys):
   assert "latent 5-NN accuracy" in capsys.readouterr().out
   # A stage is done only when all its outputs are: a lost figure redoes the mirror stage.
   (workdir / "plots" / "wedges.png").unlink()
-  assert pipeline.main(["wedges", "--workdir", str(workdir), "--scale", "smoke"]) == 0
+  assert cli.main(["pipeline", "wedges", "--workdir", str(workdir), "--scale", "smoke"]) == 0
   assert (workdir / "plots" / "wedges.png").stat().st_size > 0
   assert "train: reusing" in capsys.readouterr().out
   # --force removes what the pipeline wrote (its manifest), and nothing else.
   written = set((workdir / stage_cache.MANIFEST).read_text().split())
   assert {"data", "model", "eval.json", "mirror.json", "plots", "pipeline.json"} <= written
   (workdir / "notes.txt").write_text("mine")
-  assert pipeline.main(["wedges", "--workdir", str(workdir), "--scale", "smoke", "--force"]) == 2
+  assert cli.main(["pipeline", "wedges", "--workdir", str(workdir), "--scale", "smoke", "--force"]) == 2
   assert "notes.txt" in capsys.readouterr().err
   (workdir / "notes.txt").unlink()
-  assert pipeline.main(["wedges", "--workdir", str(workdir), "--scale", "smoke", "--force"]) == 0
+  assert cli.main(["pipeline", "wedges", "--workdir", str(workdir), "--scale", "smoke", "--force"]) == 0
   assert "collecting" in capsys.readouterr().out
 
 

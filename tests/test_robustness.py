@@ -331,7 +331,7 @@ def _snapshot(root):
 
 def _pipeline_refused(capsys, argv, *needles):
   capsys.readouterr()
-  rc = pipeline.main([str(a) for a in argv])
+  rc = cli.main(["pipeline", *map(str, argv)])
   err = capsys.readouterr().err
   assert rc == 2 and "Traceback" not in err and err.count("\n") == 1, err
   for n in needles:
@@ -493,7 +493,7 @@ def test_ctrl_c_in_the_pipeline_is_one_line(tmp_path, capsys, monkeypatch):
     raise KeyboardInterrupt
   monkeypatch.setattr(pipeline, "stage_data", interrupted)
   capsys.readouterr()
-  assert pipeline.main(["wedges", "--workdir", str(tmp_path / "w"), "--scale", "smoke"]) == 130
+  assert cli.main(["pipeline", "wedges", "--workdir", str(tmp_path / "w"), "--scale", "smoke"]) == 130
   err = capsys.readouterr().err
   assert "interrupted" in err and "Traceback" not in err and err.count("\n") == 1, err
   assert not (tmp_path / "w" / paths.LOCK).exists()
@@ -559,7 +559,7 @@ def test_fuzz_policy_train_and_the_pipeline_end_in_2(tmp_path, run_cli, capsys):
             "--scale", "smoke", *extras[int(rng.integers(len(extras)))]]
     capsys.readouterr()
     try:
-      rc = pipeline.main([str(a) for a in argv])
+      rc = cli.main(["pipeline", *map(str, argv)])
     except SystemExit as e:  # argparse's usage errors: one line, code 2
       rc = e.code
     err = capsys.readouterr().err
@@ -689,7 +689,7 @@ def test_a_pipeline_killed_mid_stage_still_owns_what_it_began(tmp_path, capsys, 
     (files.model / "checkpoints").mkdir(parents=True)
     raise KeyboardInterrupt
   monkeypatch.setattr(pipeline, "stage_train", killed_in_training)
-  assert pipeline.main(["wedges", "--workdir", str(work), "--scale", "smoke"]) == 130
+  assert cli.main(["pipeline", "wedges", "--workdir", str(work), "--scale", "smoke"]) == 130
   monkeypatch.undo()
   assert "model/**" in (work / stage_cache.MANIFEST).read_text().split()
   assert {p.name for p in stage_cache.claim(work, force=True)} == {"model", "data", "pipeline.json", stage_cache.MANIFEST}
@@ -1417,13 +1417,13 @@ def test_a_pipeline_redoes_outputs_that_parse_but_are_wrong(tmp_path, capsys):
   data copied over one's are not reused: redone, exit 0, with a line saying why."""
   work = tmp_path / "w"
   argv = ["wedges", "--workdir", str(work), "--scale", "smoke"]
-  assert pipeline.main(argv) == 0
+  assert cli.main(["pipeline", *argv]) == 0
   good = json.loads((work / "eval.json").read_text())
   (work / "eval.json").write_text("{}")
   (work / "mirror.json").write_text("[]")
   shutil.copy(work / "data" / "wedges_b_train.npz", work / "data" / "wedges_a_train.npz")
   capsys.readouterr()
-  assert pipeline.main(argv) == 0
+  assert cli.main(["pipeline", *argv]) == 0
   out = capsys.readouterr().out
   assert "holds system 'wedges_b'" in out and "evaluate: " in out and "not as this stage wrote" in out, out
   assert json.loads((work / "eval.json").read_text()).keys() == good.keys()
@@ -1521,7 +1521,7 @@ def test_force_removes_only_the_tools_own_files_at_every_depth(files, tmp_path, 
   Each verb now judges every file at every depth: one it did not write is refused by name, and
   nothing is removed."""
   work = tmp_path / "pw"
-  assert pipeline.main(["wedges", "--workdir", str(work), "--scale", "smoke"]) == 0
+  assert cli.main(["pipeline", "wedges", "--workdir", str(work), "--scale", "smoke"]) == 0
   for mine in ("data/mine.npz", "model/notes.txt", "plots/my/k.txt", "model/checkpoints/NOTES.txt"):
     (work / mine).parent.mkdir(parents=True, exist_ok=True)
     (work / mine).write_text("the user's")
@@ -1546,7 +1546,7 @@ def test_force_removes_only_the_tools_own_files_at_every_depth(files, tmp_path, 
   assert cli.main([str(a) for a in argv]) == 0
   capsys.readouterr()
   # What the tools wrote alone: --force starts over.
-  assert pipeline.main(["wedges", "--workdir", str(work), "--scale", "smoke", "--force"]) == 0
+  assert cli.main(["pipeline", "wedges", "--workdir", str(work), "--scale", "smoke", "--force"]) == 0
 
 
 def test_policy_train_force_claims_only_its_own_files(tmp_path):

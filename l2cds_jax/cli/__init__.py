@@ -2,7 +2,7 @@
 `add_cli(subparsers)` and parses, checks and reports around the library function it calls
 (cli/train.py around train.train, ...); the library modules know nothing of argparse. This
 file only dispatches and turns a UserError into one line on stderr and exit code 2
-(run_reporting, which `python -m l2cds_jax.pipeline` shares).
+(run_reporting).
 
 Building the parsers loads no JAX, MuJoCo or Flax (tests/test_cli.py checks it), so that
 `--help` answers at once: the verb modules import them in their `run` functions."""
@@ -28,6 +28,7 @@ VERB_MODULES = (
     "l2cds_jax.cli.correspond",
     "l2cds_jax.cli.export",
     "l2cds_jax.cli.policy",
+    "l2cds_jax.cli.pipeline",
 )
 
 
@@ -84,12 +85,13 @@ def main(argv=None):
       sharding.finish()
     return rc
   sub = getattr(args, "policy_verb", None)  # `l2cds policy train|evaluate`
-  return run_reporting(f"l2cds {args.verb}" + (f" {sub}" if sub else ""), verb)
+  return run_reporting(f"l2cds {args.verb}" + (f" {sub}" if sub else ""), verb,
+                       interrupted=getattr(args, "interrupted", "interrupted"))
 
 
 def run_reporting(label, fn, interrupted="interrupted"):
   """fn()'s exit code, with what ends it early reported on one line of stderr that begins with
-  `label` (`l2cds VERB`, `pipeline NAME`): the user's mistake or the machine's as an error
+  `label` (`l2cds VERB`): the user's mistake or the machine's as an error
   (code 2), Ctrl-C or SIGTERM as `interrupted` (the signal's code; temporary files are gone by
   then), a bug as an internal error after its traceback (code 1). A reader of stdout that went
   away (`| head`) ends it quietly, with the code of the SIGPIPE that would end a C tool."""
