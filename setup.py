@@ -1,7 +1,7 @@
 """The wheel's one build step beyond pyproject.toml: a copy of the files the package reads at run
 time from beside its source tree (the systems' MJCF models, the experiment configs, the shipped
 walking policies and trained model) inside the built package, as l2cds_jax/_shipped/, where
-l2cds_jax/paths.py finds them when the package is not run from a clone. An editable install
+l2cds_jax/io/paths.py finds them when the package is not run from a clone. An editable install
 (`make setup`) builds nothing: it reads the clone's own folders."""
 
 import pathlib

@@ -22,7 +22,9 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
-from l2cds_jax import cache, collect, protocol, systems
+from l2cds_jax import systems
+from l2cds_jax.runtime import compile_cache
+from l2cds_jax.data import collect, protocol
 
 
 def action_noise(system):
@@ -87,7 +89,7 @@ def main():
   parser.add_argument("--repeats", type=int, default=3)
   parser.add_argument("--threads", type=int, default=os.cpu_count())
   args = parser.parse_args()
-  cache.enable()
+  compile_cache.enable()
   system = systems.get("walker2d")
   print(f"walker2d, {args.steps} control steps x {system.substeps} physics steps of "
         f"{system.mj_model.opt.timestep} s, native with {args.threads} threads, "

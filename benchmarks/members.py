@@ -18,8 +18,8 @@ import sys
 import jax
 import numpy as np
 
-from l2cds_jax import config as config_lib
-from l2cds_jax import train_step
+from l2cds_jax.config import loader as config_lib
+from l2cds_jax.core import train_step
 from timing import chunk_runner, round_robin
 
 SHAPES = {"ablation": dict(members=30, batch=256), "seeds": dict(members=5, batch=2048)}

@@ -18,7 +18,8 @@ import sys
 
 import jax
 
-from l2cds_jax import cache, protocol
+from l2cds_jax.runtime import compile_cache
+from l2cds_jax.data import protocol
 from l2cds_jax.policies.env import BipedEnv
 from timing import round_robin, warm
 
@@ -50,7 +51,7 @@ def main(argv=None):
   p.add_argument("--steps", type=int, default=20)
   p.add_argument("--repeats", type=int, default=5)
   args = p.parse_args(argv)
-  cache.enable()
+  compile_cache.enable()
   print(f"jax {jax.__version__}, {os.cpu_count()} cores; {args.system}, {args.envs} envs x {args.steps} "
         f"control steps per call, noise 0.05, pushes 1 m/s at 1/{protocol.PUSH_EVERY}; "
         f"medians of {args.repeats}")

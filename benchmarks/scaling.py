@@ -26,10 +26,11 @@ def child(n_members, batch, steps, repeats):
   import jax
   import numpy as np
 
-  from l2cds_jax import cache, sharding, train_step
-  from l2cds_jax import config as config_lib
+  from l2cds_jax.runtime import compile_cache, sharding
+  from l2cds_jax.core import train_step
+  from l2cds_jax.config import loader as config_lib
 
-  cache.enable()
+  compile_cache.enable()
   config = config_lib.from_file("walker_ostrich")
   config.train.batch_size = batch
   config.members = [dict(name=f"s{s}", seed=s) for s in range(n_members)]

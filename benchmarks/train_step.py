@@ -42,10 +42,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from l2cds_jax import config as config_lib
-from l2cds_jax import losses, paths, rundir, run_config, train_step
-from l2cds_jax import model as model_lib
-from l2cds_jax.artefacts import save_json
+from l2cds_jax.io import paths
+from l2cds_jax.config import schema
+from l2cds_jax.config import loader as config_lib
+from l2cds_jax.core import losses, rundir, train_step
+from l2cds_jax.core import model as model_lib
+from l2cds_jax.pipeline.artefacts import save_json
 from timing import chunk_runner, round_robin, warm
 
 SIZES = {"walker2d": 17, "ostrich2d": 21}
@@ -318,7 +320,7 @@ def main(argv=None):
   lone = [jax_runner(data, args.batch, args.steps, (s,)) for s in seeds]
   runners["sequential"] = lambda: [go() for go in lone]
   runners["vmapped"] = jax_runner(data, args.batch, args.steps, seeds)
-  defaults = run_config.LossConfig()
+  defaults = schema.LossConfig()
   more, out = match_runners(args, defaults)
   runners.update(more)
   # PyTorch at 1 thread and at all cores: OpenMP threads on cores shared with other jobs can

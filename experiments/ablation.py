@@ -5,10 +5,10 @@ each: 30 members trained together in one vmapped program (`make ablation`).
 WITH_MATCH_ROW adds a row, the full model with the match term (5 members more), as the main job
 trains it (not in the paper). With ott-jax's solver it was off: every member then ran its
 Sinkhorn iterations to the slowest member's count, and a try of the 35 members ran at 1.3 s or
-more a step. The project's own solver (l2cds_jax/sinkhorn.py) skips the members that weigh the
+more a step. The project's own solver (l2cds_jax/core/sinkhorn.py) skips the members that weigh the
 term 0 and converges in a few dozen cheap iterations (docs/benchmarks.md)."""
 
-from l2cds_jax import config as config_lib
+from l2cds_jax.config import loader as config_lib
 
 WITH_MATCH_ROW = True
 CPU = {"train.steps": 4500, "train.batch_size": 256, "train.checkpoint_every": 500,

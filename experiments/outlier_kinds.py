@@ -34,8 +34,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from l2cds_jax import collect, correspond, dataset, outlier_defaults, outliers, protocol, rundir, systems, train, variants
-from l2cds_jax import model as model_lib
+from l2cds_jax import systems
+from l2cds_jax.data import collect, dataset, protocol
+from l2cds_jax.core import correspond, outlier_defaults, outliers, rundir, train
+from l2cds_jax.core import model as model_lib
+from l2cds_jax.pipeline import variants
 
 SOURCE, TARGET = "walker2d", "ostrich2d"
 FALLEN_SEEDS = {"val": 7100, "test": 7400}

@@ -14,7 +14,7 @@ ostrich's data are unchanged. Every variant trains the recipe of recipe_search's
 is scored on clean `--split` states (the cross paths, their floors and R, by variants.score) and
 on a mixed set: those clean walker states plus outside states from another seed, `--fraction`
 of the mix. A walker state is flagged when its outlier score in the ostrich is above 1, under
-each calibration of l2cds_jax/outliers.py ("combined", the default: new to the walker, farther from its
+each calibration of l2cds_jax/core/outliers.py ("combined", the default: new to the walker, farther from its
 own codes than all of its held-out codes, or "neighbour" at 3 × the median, or reconstructed by the walker's
 own encoder and decoder worse than its held-out states; "reconstruction": that part alone, for a run whose
 reference holds the errors; "target": farther from the ostrich's codes than 99 % of the
@@ -40,9 +40,13 @@ import time
 
 import numpy as np
 
-from l2cds_jax import cache, collect, correspond, dataset, outlier_defaults, outliers, paths, protocol, rundir, systems, train
-from l2cds_jax import config as config_lib
-from l2cds_jax import variants
+from l2cds_jax import systems
+from l2cds_jax.io import writing
+from l2cds_jax.runtime import compile_cache
+from l2cds_jax.data import collect, dataset, protocol
+from l2cds_jax.config import loader as config_lib
+from l2cds_jax.core import correspond, outlier_defaults, outliers, rundir, train
+from l2cds_jax.pipeline import variants
 
 SOURCE, TARGET = "walker2d", "ostrich2d"
 # recipe_search's `original_warmup`, as these runs trained it: the original code's reductions
@@ -198,7 +202,7 @@ def main(argv=None):
       p.error(f"unknown variant {name!r}; known: {', '.join(VARIANTS)}")
   if not 0 < args.fraction < 1:
     p.error(f"--fraction must lie in (0, 1), got {args.fraction}")
-  cache.enable()
+  compile_cache.enable()
   variants.collect_missing(args.data, (SOURCE, TARGET))
   clean = {n: dataset.load(args.data / f"{n}_train.npz", expect_system=n) for n in (SOURCE, TARGET)}
   outside = {}
@@ -233,15 +237,15 @@ def main(argv=None):
       data = {SOURCE: dirty if contaminated else clean[SOURCE], TARGET: clean[TARGET]}
       start = time.time()
       train.train(config, run_dir, data, force=True, progress=False)
-      paths.write_text(run_dir / "trained.txt", f"{(time.time() - start) / 60:.2f} min\n")
+      writing.write_text(run_dir / "trained.txt", f"{(time.time() - start) / 60:.2f} min\n")
     if not done.exists():
       result = {"variant": name, "contaminated": contaminated, **loss, "fraction": args.fraction,
                 **variants.score(run_dir, args.data, args.split)}
-      paths.write_text(done, json.dumps(result, indent=1))
+      writing.write_text(done, json.dumps(result, indent=1))
       print(f"{name}: {json.dumps({k: result[k] for k in ('ratio', 'R', 'knn')})}", flush=True)
     # The flags are cheap (1,111 codes): scored again on every call, both calibrations.
     flags = flag_scores(run_dir, test_clean, test_outside)
-    paths.write_text(run_dir / f"flags_{args.split}.json", json.dumps(flags, indent=1))
+    writing.write_text(run_dir / f"flags_{args.split}.json", json.dumps(flags, indent=1))
     print(f"{name} flags: {json.dumps(flags)}", flush=True)
   variants.emit_table(table(args.out, args.split), args.table_out)
   return 0

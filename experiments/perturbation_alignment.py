@@ -23,8 +23,11 @@ import pathlib
 
 import numpy as np
 
-from l2cds_jax import analysis, dataset, rundir, systems
-from l2cds_jax.correspond import correspond
+from l2cds_jax import systems
+from l2cds_jax.data import dataset
+from l2cds_jax.core import rundir
+from l2cds_jax.core.correspond import correspond
+from l2cds_jax.evaluation import analysis
 
 WIDTHS = (1.0, 0.3, 0.1, 0.03)
 

@@ -20,8 +20,12 @@ import pathlib
 import sys
 import time
 
-from l2cds_jax import cache, dataset, paths, train, variants
-from l2cds_jax import config as config_lib
+from l2cds_jax.io import writing
+from l2cds_jax.runtime import compile_cache
+from l2cds_jax.data import dataset
+from l2cds_jax.config import loader as config_lib
+from l2cds_jax.core import train
+from l2cds_jax.pipeline import variants
 
 # The main pair's variants ran at the paper's σ, the experiment's default until round 8 chose
 # 0.02: those that name no σ keep the one they ran at.
@@ -236,7 +240,7 @@ def main(argv=None):
   p.add_argument("--table", action="store_true", help="print the table of scored variants")
   p.add_argument("--table-out", type=pathlib.Path, help="write that table to this file too")
   args = p.parse_args(argv)
-  cache.enable()
+  compile_cache.enable()
   for name in args.variants:
     if name not in VARIANTS:
       p.error(f"unknown variant {name!r}; known: {', '.join(VARIANTS)}")
@@ -246,7 +250,7 @@ def main(argv=None):
       if not (run_dir / "score.json").exists():
         p.error(f"--rescore: {run_dir} has not been trained and scored")
       result = {**json.loads((run_dir / "score.json").read_text()), **variants.score(run_dir, args.data, args.split)}
-      paths.write_text(run_dir / "score.json", json.dumps(result, indent=1))
+      writing.write_text(run_dir / "score.json", json.dumps(result, indent=1))
       print(f"{run_dir.name}: scored again", flush=True)
       continue
     if (run_dir / "score.json").exists():
@@ -265,7 +269,7 @@ def main(argv=None):
     minutes = (time.time() - start) / 60
     result = {"variant": run_dir.name, "overrides": VARIANTS[name], "train_min": minutes,
               **variants.score(run_dir, args.data, args.split)}
-    paths.write_text(run_dir / "score.json", json.dumps(result, indent=1))
+    writing.write_text(run_dir / "score.json", json.dumps(result, indent=1))
     print(f"{run_dir.name}: {json.dumps({k: result.get(k) for k in ('ratio', 'R', 'knn', 'tempo', 'train_min')})}",
           flush=True)
     for member, m in result.get("members", {}).items():

@@ -15,10 +15,11 @@ import pathlib
 
 import numpy as np
 
-from l2cds_jax import render, systems
-from l2cds_jax.policies import walk_eval as evaluate
+from l2cds_jax import systems
+from l2cds_jax.io import render
 from l2cds_jax.systems import gaits, servo
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
+from l2cds_jax.policies import walk_eval as evaluate
 
 
 def measure(name):

@@ -12,7 +12,7 @@ to their floors.
 trains them all at once). By default one full-model run.
 """
 
-from l2cds_jax import config as config_lib
+from l2cds_jax.config import loader as config_lib
 
 FULL = dict(ae=1.0, nn=1.0, fd=1e3, pv=1e3, speed=1.0, match=0.0)  # the paper's terms
 # The full model with the match term beside NN (Sinkhorn, the default loss.match), weight

@@ -2,7 +2,7 @@
 three encoder/decoder pairs; the NN loss runs over all three pairs. The method claims more
 than pairs of systems; this checks it, with all six cross paths."""
 
-from l2cds_jax import config as config_lib
+from l2cds_jax.config import loader as config_lib
 
 # Half the main job's CPU steps (a third system costs a third more per step); FD/PV from halfway.
 CPU = {"train.steps": 8000, "train.batch_size": 2048, "train.checkpoint_every": 2000,

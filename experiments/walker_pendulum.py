@@ -12,7 +12,7 @@ The round-7 recipe: --config.model.latent_dim=4 --config.loss.weights.fd=1 --con
 --config.loss.dynamics_start=0.
 """
 
-from l2cds_jax import config as config_lib
+from l2cds_jax.config import loader as config_lib
 
 # The CPU default: the length the recipe was chosen at (8,000 steps at batch 2048).
 CPU = {"train.steps": 8000, "train.batch_size": 2048, "train.checkpoint_every": 1000,

@@ -1,6 +1,6 @@
 """The aperiodic wedges pair of the paper's appendix C: two mirror-image contracting swirls."""
 
-from l2cds_jax import config as config_lib
+from l2cds_jax.config import loader as config_lib
 
 
 def get_config(scale="full"):

@@ -15,10 +15,11 @@ import jax
 import pytest
 
 import core_helpers
-from l2cds_jax import cache, cli
+from l2cds_jax import cli
+from l2cds_jax.runtime import compile_cache
 
 # Compiles dominate the fast tests on a CPU: persist them across runs.
-cache.enable()
+compile_cache.enable()
 # The backend starts here, so that the CLI's check of the environment (sharding.check_backend,
 # which forks a child to start one) never forks the test process.
 jax.devices()

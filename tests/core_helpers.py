@@ -4,8 +4,9 @@ CLI); the CLI tests' fixtures are in conftest.py."""
 import jax
 import numpy as np
 
-from l2cds_jax import config as config_lib
-from l2cds_jax import dataset, systems
+from l2cds_jax import systems
+from l2cds_jax.data import dataset
+from l2cds_jax.config import loader as config_lib
 
 
 def wedges_dataset(name, episodes=20, horizon=10, seed=0):

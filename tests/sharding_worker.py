@@ -12,7 +12,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 
 import l2cds_jax  # noqa: F401,E402
-from l2cds_jax import sharding  # noqa: E402
+from l2cds_jax.runtime import sharding  # noqa: E402
 
 
 def main():
@@ -28,7 +28,7 @@ def main():
   import numpy as np
 
   import core_helpers
-  from l2cds_jax import rundir, train
+  from l2cds_jax.core import rundir, train
 
   data = {n: core_helpers.wedges_dataset(n, seed=i) for i, n in enumerate(("wedges_a", "wedges_b"))}
   result = {"devices": jax.device_count(), "processes": jax.process_count()}

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from l2cds_jax import analysis, render
+from l2cds_jax.io import render
+from l2cds_jax.evaluation import analysis
 
 NAMES = ("q_root_z", "q_thigh_r", "q_thigh_l", "v_root_x")
 

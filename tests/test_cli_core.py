@@ -11,7 +11,10 @@ import l2cds_jax
 
 import core_helpers
 from core_helpers import TINY, data_args, evaluate_args
-from l2cds_jax import cli, correspond, dataset, metrics, outliers, paths, rundir
+from l2cds_jax import cli
+from l2cds_jax.io import paths
+from l2cds_jax.data import dataset
+from l2cds_jax.core import correspond, metrics, outliers, rundir
 from l2cds_jax.cli import correspond as correspond_cli
 
 
@@ -115,7 +118,7 @@ def test_a_wheel_maps_states_outside_the_clone(tmp_path):
                  check=True, capture_output=True)
   subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target),
                   *map(str, wheels.glob("*.whl"))], check=True, capture_output=True)
-  code = ("import sys, l2cds_jax.paths as p\n"
+  code = ("import sys, l2cds_jax.io.paths as p\n"
           f"assert p.PACKAGE_DIR.parent == __import__('pathlib').Path({str(target)!r}).resolve(), p.PACKAGE_DIR\n"
           "m = p.EXPERIMENTS_DIR / 'models' / 'walker_ostrich'\n"
           "from l2cds_jax import cli\n"
@@ -421,15 +424,15 @@ def test_correspond_report_lines_name_the_part_that_flagged_each_state():
 
 
 def test_the_compile_cache_goes_to_the_users_cache_directory(monkeypatch, tmp_path):
-  from l2cds_jax import cache
+  from l2cds_jax.runtime import compile_cache
   monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
   monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-  assert cache.directory() == str(tmp_path / "xdg" / "l2cds-jax" / "xla")
+  assert compile_cache.directory() == str(tmp_path / "xdg" / "l2cds-jax" / "xla")
   monkeypatch.delenv("XDG_CACHE_HOME")
   monkeypatch.setenv("HOME", str(tmp_path / "home"))
-  assert cache.directory() == str(tmp_path / "home" / ".cache" / "l2cds-jax" / "xla")
+  assert compile_cache.directory() == str(tmp_path / "home" / ".cache" / "l2cds-jax" / "xla")
   monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "mine"))
-  assert cache.directory() == str(tmp_path / "mine")
+  assert compile_cache.directory() == str(tmp_path / "mine")
 
 
 @pytest.mark.parametrize("verb", [["collect"], ["train"], ["evaluate"], ["correspond"], ["export"],

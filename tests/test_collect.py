@@ -11,9 +11,10 @@ import jax
 import numpy as np
 import pytest
 
-from l2cds_jax import cli, collect, dataset, protocol, systems
+from l2cds_jax import cli, systems
 from l2cds_jax.errors import UserError
 from l2cds_jax.systems.wedges import Wedges
+from l2cds_jax.data import collect, dataset, protocol
 
 SMALL = dict(episodes=5, horizon=30, burn_in=7, push_every=11)
 

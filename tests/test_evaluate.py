@@ -5,9 +5,12 @@ import numpy as np
 import pytest
 
 import core_helpers
-from l2cds_jax import correspond, dataset, evaluate, metrics, outliers, rundir, tables, train
-from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
+from l2cds_jax.data import dataset
+from l2cds_jax.core import correspond, metrics, outliers, rundir, train
+from l2cds_jax.core import model as model_lib
+from l2cds_jax.evaluation import evaluate
+from l2cds_jax.pipeline import tables
 
 
 def _msnn_loop(real, recon):

@@ -8,8 +8,11 @@ import inspect
 import numpy as np
 import pytest
 
-from l2cds_jax import config as config_lib
-from l2cds_jax import paths, run_config, systems, variants
+from l2cds_jax import systems
+from l2cds_jax.io import paths
+from l2cds_jax.config import schema
+from l2cds_jax.config import loader as config_lib
+from l2cds_jax.pipeline import variants
 
 
 def _cases():
@@ -17,7 +20,7 @@ def _cases():
   config.from_file reads it: one without a `scale` argument has only "full")."""
   for name in config_lib.experiment_names():
     get_config = config_lib.load_module(name).get_config
-    scales = run_config.SCALES if "scale" in inspect.signature(get_config).parameters else ("full",)
+    scales = schema.SCALES if "scale" in inspect.signature(get_config).parameters else ("full",)
     for scale in scales:
       yield name, scale
 
@@ -64,7 +67,7 @@ def test_experiment_loads_and_validates(name, scale):
   assert d.train_episodes >= 1 and d.test_episodes >= 1 and not seeds["train"] & seeds["test"]
 
 
-SCRIPTS = ("recipe_search", "outlier_runs")  # the scripts that train variants (l2cds_jax.variants)
+SCRIPTS = ("recipe_search", "outlier_runs")  # the scripts that train variants (l2cds_jax.pipeline.variants)
 
 
 def _script(name):
@@ -113,7 +116,7 @@ def test_member_scores_average_the_last_tenth_of_the_log():
   """variants.member_scores: each member's R from the analysis' phase block, and its final loss
   as the mean total of the last tenth of metrics.jsonl's lines (one line at least)."""
   from types import SimpleNamespace
-  members = [run_config.Member(name=n, group="g", seed=s, weights={}, noise=0.0) for n, s in (("a", 3), ("b", 7))]
+  members = [schema.Member(name=n, group="g", seed=s, weights={}, noise=0.0) for n, s in (("a", 3), ("b", 7))]
   run = SimpleNamespace(members=members, spec=SimpleNamespace(tempo=False, systems=("x", "y")))
   phase = {"x>y": {"a": {"R": 0.9}, "b": {"R": 0.4}}, "y>x": {"a": {"R": 0.8}, "b": {"R": 0.5}}}
   lines = [{"step": i, "members": {"a": {"loss": float(i)}, "b": {"loss": 2.0 * i}}} for i in range(1, 21)]

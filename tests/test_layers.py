@@ -12,29 +12,24 @@ PACKAGE_DIR = pathlib.Path(__file__).resolve().parent.parent / PACKAGE
 # floor with all its modules ("__init__": the package's own __init__.py). A new module needs a
 # floor here, chosen on purpose: the test names any module the map does not place.
 FLOORS = (
-    # The ground: errors, files, the process; no domain knowledge.
-    ("__init__", "errors", "paths", "resources", "cache", "curves"),
-    # Plain numbers and rules: the networks, metrics, the match term's solver, the data protocol,
-    # devices, the outlier rule's defaults.
-    ("model", "metrics", "sinkhorn", "tables", "protocol", "sharding", "outlier_defaults"),
-    # The dynamical systems.
-    ("systems",),
-    # What is read and written: datasets, configs, frames.
-    ("dataset", "config", "run_config", "render"),
-    # A run and the parts of training: run directories, losses, walking policies, collection.
-    ("rundir", "losses", "policies", "collect"),
-    # What works on a run: the jitted step, outlier scores, evaluation, export, artefacts.
-    ("train_step", "outliers", "evaluate", "export", "artefacts"),
-    # Training a run and mapping states through it.
-    ("train", "correspond"),
-    # Experiments on trained runs and their figures.
-    ("analysis", "wedges_experiment", "viz"),
-    # The pipeline's parts: what a workdir holds, what the stages make, publishing, progress lines.
-    ("stage_cache", "report", "publish", "progress"),
-    # The entry points.
-    ("cli", "pipeline"),
-    # Harnesses over the whole pipeline (for experiments/ scripts).
-    ("variants",),
+    # The ground: errors, and the package's own __init__ (its lazy API names modules as strings).
+    ("__init__", "errors"),
+    # Files: writing them, where the shipped ones live, rendering, TensorBoard curves.
+    ("io",),
+    # The process and its devices; the dynamical systems.
+    ("runtime", "systems"),
+    # The data protocol, collection, datasets.
+    ("data",),
+    # Experiment configs: the typed settings and the files and overrides that make them.
+    ("config",),
+    # L2CDS itself (model, losses, training, the run directory, what reads a run); walking policies.
+    ("core", "policies"),
+    # What is measured on a trained run.
+    ("evaluation",),
+    # One experiment end to end.
+    ("pipeline",),
+    # The `l2cds` command.
+    ("cli",),
 )
 
 def _module_names():
@@ -215,17 +210,17 @@ def test_no_module_uses_another_modules_private_names():
 
 def test_the_private_name_finder_finds_each_kind_of_use():
   source = ("import l2cds_jax.systems\n"
-            "import l2cds_jax.paths as paths_lib\n"
-            "from l2cds_jax import config as config_lib\n"
-            "from l2cds_jax.rundir import _hidden, load_run\n"
+            "import l2cds_jax.io.writing as writing_lib\n"
+            "from l2cds_jax.config import loader as config_lib\n"
+            "from l2cds_jax.core.rundir import _hidden, load_run\n"
             "def f():\n"
             "  from l2cds_jax.systems import base\n"
-            "  return (config_lib._coerce, l2cds_jax.systems._REGISTRY, base._x, paths_lib._z,\n"
+            "  return (config_lib._coerce, l2cds_jax.systems._REGISTRY, base._x, writing_lib._z,\n"
             "          base.__name__, load_run._y)\n")
-  assert sorted(_private_uses("l2cds_jax.dataset", source)) == [
-      "l2cds_jax.dataset: from l2cds_jax.rundir import _hidden",
-      "l2cds_jax.dataset: l2cds_jax.config._coerce",
-      "l2cds_jax.dataset: l2cds_jax.paths._z",
-      "l2cds_jax.dataset: l2cds_jax.systems._REGISTRY",
-      "l2cds_jax.dataset: l2cds_jax.systems.base._x"]
-  assert _private_uses("l2cds_jax.config", "from l2cds_jax import config\nconfig._coerce\n") == {}
+  assert sorted(_private_uses("l2cds_jax.data.dataset", source)) == [
+      "l2cds_jax.data.dataset: from l2cds_jax.core.rundir import _hidden",
+      "l2cds_jax.data.dataset: l2cds_jax.config.loader._coerce",
+      "l2cds_jax.data.dataset: l2cds_jax.io.writing._z",
+      "l2cds_jax.data.dataset: l2cds_jax.systems._REGISTRY",
+      "l2cds_jax.data.dataset: l2cds_jax.systems.base._x"]
+  assert _private_uses("l2cds_jax.config.loader", "from l2cds_jax.config import loader\nloader._coerce\n") == {}

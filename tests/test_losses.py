@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from l2cds_jax import losses
-from l2cds_jax.run_config import LossConfig
-from l2cds_jax import model as model_lib
+from l2cds_jax.config.schema import LossConfig
+from l2cds_jax.core import losses
+from l2cds_jax.core import model as model_lib
 
 
 def test_ae_hand_value():

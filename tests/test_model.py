@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from l2cds_jax import model as model_lib
+from l2cds_jax.core import model as model_lib
 
 
 def test_scaler_roundtrip_and_constant_column():

@@ -8,8 +8,12 @@ import json
 import numpy as np
 import pytest
 
-from l2cds_jax import analysis, cli, correspond, paths, pipeline, publish, rundir, stage_cache, tables
+from l2cds_jax import cli
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import paths
+from l2cds_jax.core import correspond, rundir
+from l2cds_jax.evaluation import analysis
+from l2cds_jax.pipeline import stages, publish, stage_cache, tables
 
 
 def test_pipeline_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
@@ -25,7 +29,7 @@ def test_pipeline_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
   assert "MSNN" in first and "phase consistency" in first
   # What --publish ships of a main job's model: what correspond reads, one checkpoint, examples.
   shipped = tmp_path / "models" / "wp"
-  publish.ship_model(pipeline.Files(workdir), shipped)
+  publish.ship_model(stages.Files(workdir), shipped)
   assert not (shipped / "metrics.jsonl").exists() and (shipped / "README.md").is_file()
   assert rundir.checkpoint_steps(shipped) == rundir.checkpoint_steps(workdir / "model")[:1]
   example = np.load(shipped / "example_walker2d.npz")["s"]
@@ -124,17 +128,17 @@ def test_wedges_pipeline_smoke_scores_the_mirror(tmp_path, capsys):
 def test_a_workdir_made_before_later_config_keys_is_still_recognised():
   """A workdir's record holds the digest of the config's dict as it was then, without the keys
   added since: the fingerprint of today's config, those keys at their defaults, is that digest."""
-  from l2cds_jax import config as config_lib
-  from l2cds_jax import run_config
+  from l2cds_jax.config import loader as config_lib
+  from l2cds_jax.config import schema
   config = config_lib.validate(config_lib.from_file("walker_ostrich", "cpu"))
   older = config_lib.from_file("walker_ostrich", "cpu").to_dict()  # as a config from before those keys
-  for (*parents, key), default in run_config.later_keys().items():
+  for (*parents, key), default in schema.later_keys().items():
     node = older
     for part in parents:
       node = node[part]
     if node[key] == default:  # a key the experiment sets away from its default was never absent
       del node[key]
-  recorded = hashlib.sha1(run_config.dict_to_json(older).encode()).hexdigest()[:12]
+  recorded = hashlib.sha1(schema.dict_to_json(older).encode()).hexdigest()[:12]
   assert stage_cache.fingerprint(config) == recorded
   # a later key away from its default does change the fingerprint
   trimmed = dataclasses.replace(config, loss=dataclasses.replace(config.loss, nn_trim=0.1))

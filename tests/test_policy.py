@@ -10,11 +10,11 @@ from flax import struct
 
 from l2cds_jax import systems
 from l2cds_jax.errors import UserError
+from l2cds_jax.systems.base import State
+from l2cds_jax.data import protocol
+from l2cds_jax.data.protocol import push_delta
 from l2cds_jax.policies import checkpoint, inference, obs, reward
 from l2cds_jax.policies.env import BipedEnv
-from l2cds_jax.systems.base import State
-from l2cds_jax import protocol
-from l2cds_jax.protocol import push_delta
 
 
 @pytest.fixture(scope="module")
@@ -289,7 +289,7 @@ def test_shipped_policy_meets_the_quality_bar(name):
 def test_shipped_policy_collects_walking_data(name):
   """The collection itself (500 episodes of 40 + 200 steps, seed 0): at most 3 % of the episodes
   need a reset after a fall, none is dropped, and the recorded states move at 0.8-1.2 m/s."""
-  from l2cds_jax import collect
+  from l2cds_jax.data import collect
 
   system = systems.get(name)
   data = collect.collect(system, inference.load_policy(name, inference.default_policy_dir(name)),
@@ -349,11 +349,11 @@ def test_action_rate_penalty_charges_the_change_of_the_offsets():
 
 
 def test_stages_walk_without_the_action_rate_penalty_then_push_with_it(tmp_path):
-  from l2cds_jax import config
+  from l2cds_jax.config import loader
   from l2cds_jax.policies import ppo as train
 
   # The shipped configs charge no action rate; a user's may, in the pushed stage only.
-  cfg = config.from_file(str(train.default_config_path("walker2d")))
+  cfg = loader.from_file(str(train.default_config_path("walker2d")))
   assert cfg.reward_action_rate == cfg.walk_reward_action_rate == 0.0
   cfg.reward_action_rate = 2.0
   (walk, walk_dir), (push, push_dir) = train.stages(cfg, tmp_path)

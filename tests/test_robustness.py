@@ -15,10 +15,12 @@ import pytest
 
 import l2cds_jax
 from core_helpers import TINY, data_args, evaluate_args
-from l2cds_jax import config as config_lib
-from l2cds_jax import cli, dataset, paths, pipeline, render, stage_cache
-from l2cds_jax import errors
+from l2cds_jax import cli, errors
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import paths, writing, render
+from l2cds_jax.data import dataset
+from l2cds_jax.config import loader as config_lib
+from l2cds_jax.pipeline import stages, stage_cache
 
 def _copy(trained, tmp_path, name="copy"):
   target = tmp_path / name
@@ -351,7 +353,7 @@ def test_pipeline_force_removes_only_what_the_pipeline_wrote(tmp_path, capsys):
                     "notes.txt", "did not write")
   assert _snapshot(tmp_path) == before
   (work / "notes.txt").unlink()
-  paths.remove(stage_cache.claim(work, force=True))
+  writing.remove(stage_cache.claim(work, force=True))
   assert list(work.iterdir()) == []
   # A folder that is no pipeline's workdir (the current folder, say) is refused with or
   # without --force, and left as it was.
@@ -377,17 +379,17 @@ def test_a_workdir_that_is_a_file_or_below_one(files, tmp_path, refused, capsys)
 def test_a_run_directory_has_one_writer(files, trained, tmp_path, refused, capsys):
   run = _copy(trained, tmp_path)
   before = _snapshot(run)
-  with paths.locked(run, "l2cds train"):
+  with writing.locked(run, "l2cds train"):
     refused(["train", "--workdir", run, "--resume", "--no-progress", *data_args(files)],
             "in use by another l2cds train", f"process {os.getpid()}")
     _pipeline_refused(capsys, ["wedges", "--workdir", run / "..", "--scale", "smoke"], "not empty")
-  assert _snapshot(run) == before and not (run / paths.LOCK).exists()  # released
+  assert _snapshot(run) == before and not (run / writing.LOCK).exists()  # released
   work = tmp_path / "pipe"
-  with paths.locked(work, "pipeline run"):
+  with writing.locked(work, "pipeline run"):
     _pipeline_refused(capsys, ["wedges", "--workdir", work, "--scale", "smoke"], "in use")
   # A lock file left by a killed process holds no lock: the next writer goes ahead.
-  (work / paths.LOCK).write_text("process 999999 on elsewhere\n")
-  with paths.locked(work, "pipeline run"):
+  (work / writing.LOCK).write_text("process 999999 on elsewhere\n")
+  with writing.locked(work, "pipeline run"):
     pass
   assert list(work.iterdir()) == []
 
@@ -491,17 +493,17 @@ def test_ctrl_c_in_the_pipeline_is_one_line(tmp_path, capsys, monkeypatch):
 
   def interrupted(*_):
     raise KeyboardInterrupt
-  monkeypatch.setattr(pipeline, "stage_data", interrupted)
+  monkeypatch.setattr(stages, "stage_data", interrupted)
   capsys.readouterr()
   assert cli.main(["pipeline", "wedges", "--workdir", str(tmp_path / "w"), "--scale", "smoke"]) == 130
   err = capsys.readouterr().err
   assert "interrupted" in err and "Traceback" not in err and err.count("\n") == 1, err
-  assert not (tmp_path / "w" / paths.LOCK).exists()
+  assert not (tmp_path / "w" / writing.LOCK).exists()
 
 
 def test_a_bad_mujoco_gl_breaks_only_rendering(tmp_path, monkeypatch):
   env = dict(os.environ, MUJOCO_GL="bogus")
-  done = subprocess.run([sys.executable, "-c", "import l2cds_jax, mujoco, l2cds_jax.render; "
+  done = subprocess.run([sys.executable, "-c", "import l2cds_jax, mujoco, l2cds_jax.io.render; "
                          "print(l2cds_jax.BAD_MUJOCO_GL)"], env=env, capture_output=True, text=True,
                         cwd=paths.REPO_DIR, timeout=120)
   assert done.returncode == 0 and done.stdout.strip() == "bogus", done.stderr
@@ -517,7 +519,7 @@ def test_a_full_disk_during_a_checkpoint_save_is_one_line(files, tmp_path, refus
   monkeypatch.setattr(ocp.CheckpointManager, "save", full)
   refused(["train", "--config", "wedges", "--workdir", tmp_path / "w", "--no-progress",
            *data_args(files), *TINY], "cannot write checkpoint step 5", "No space left")
-  assert not (tmp_path / "w" / paths.LOCK).exists()
+  assert not (tmp_path / "w" / writing.LOCK).exists()
 
 
 def test_resume_names_the_setting_that_changed_the_optimiser(files, trained, tmp_path, refused):
@@ -688,7 +690,7 @@ def test_a_pipeline_killed_mid_stage_still_owns_what_it_began(tmp_path, capsys, 
     monkeypatch.setattr(stage_cache.Manifest, "record", lambda self: None)  # kill -9: nothing after
     (files.model / "checkpoints").mkdir(parents=True)
     raise KeyboardInterrupt
-  monkeypatch.setattr(pipeline, "stage_train", killed_in_training)
+  monkeypatch.setattr(stages, "stage_train", killed_in_training)
   assert cli.main(["pipeline", "wedges", "--workdir", str(work), "--scale", "smoke"]) == 130
   monkeypatch.undo()
   assert "model/**" in (work / stage_cache.MANIFEST).read_text().split()
@@ -725,7 +727,7 @@ def test_sigterm_at_many_points_of_training_exits_cleanly(files, tmp_path):
     # shell shows 143 for both).
     assert proc.returncode in (128 + signal.SIGTERM, -signal.SIGTERM, 0), (delay, proc.returncode, err)
     assert "Traceback" not in err, (delay, err)
-    assert not (workdir / paths.LOCK).exists(), delay
+    assert not (workdir / writing.LOCK).exists(), delay
 
 
 def _status_bytes(key):
@@ -741,7 +743,7 @@ def _status_bytes(key):
 def test_export_memory_estimate_holds_against_measured_peak(files, trained):
   """What export() adds to the process's resident memory at its peak (VmHWM, reset just before
   the call) lies within 2x of export.memory_bytes, at 2e6 and 8e6 steps. About a minute."""
-  from l2cds_jax import export, rundir
+  from l2cds_jax.core import export, rundir
   run = rundir.load_run(trained)
   states = {"wedges_a": dataset.load(files["wedges_a"][1]).s}
   export.export(run, states, 1000, "wedges_a")  # the first call's imports and set-up
@@ -806,11 +808,11 @@ def test_a_full_disk_in_train_is_one_line_and_resumable(files, tmp_path, run_cli
   work = tmp_path / "w"
 
   def append_text(path, text):
-    raise paths.cannot_write(path, OSError(28, "No space left on device"))
-  monkeypatch.setattr(paths, "append_text", append_text)
+    raise writing.cannot_write(path, OSError(28, "No space left on device"))
+  monkeypatch.setattr(writing, "append_text", append_text)
   refused(["train", "--config", "wedges", "--workdir", work, "--no-progress", *data_args(files), *TINY],
           "metrics.jsonl", "No space left", "--resume continues")
-  assert not (work / paths.LOCK).exists()
+  assert not (work / writing.LOCK).exists()
   monkeypatch.undo()
   rc, out, err = run_cli(["train", "--workdir", work, "--resume", "--no-progress", *data_args(files)])
   assert rc == 0 and "to step 10" in out and "starts over from step 0" in err, err
@@ -821,14 +823,15 @@ def test_every_write_of_train_meets_a_full_disk_in_one_line(tmp_path, monkeypatc
   queue to block), a checkpoint the disk has no room for (refused before orbax starts), the
   lock's holder line (only a refusal's message reads it: no error)."""
   import shutil as shutil_lib
-  from l2cds_jax import curves, rundir
-  board = curves.Curves(tmp_path)
+  from l2cds_jax.io import tensorboard
+  from l2cds_jax.core import rundir
+  board = tensorboard.Curves(tmp_path)
 
   class Full:
     def write(self, data):
       _full_disk()
   board._file = Full()
-  with pytest.raises(paths.WriteError, match="events.out.tfevents.*No space left"):
+  with pytest.raises(writing.WriteError, match="events.out.tfevents.*No space left"):
     board.write(5, {"run": {"loss": 1.0}})
   usage = shutil_lib.disk_usage(tmp_path)
   monkeypatch.setattr(rundir.shutil, "disk_usage", lambda p: usage._replace(free=10_000))
@@ -836,9 +839,9 @@ def test_every_write_of_train_meets_a_full_disk_in_one_line(tmp_path, monkeypatc
     rundir._check_room(tmp_path / "checkpoints", {"a": np.zeros(10_000, np.float32)}, 5)
   real_write = os.write
   monkeypatch.setattr(os, "write", lambda fd, data: _full_disk() if data.startswith(b"process ") else real_write(fd, data))
-  with paths.locked(tmp_path / "run", "l2cds train"):
-    assert (tmp_path / "run" / paths.LOCK).read_text() == ""
-  assert not (tmp_path / "run" / paths.LOCK).exists()
+  with writing.locked(tmp_path / "run", "l2cds train"):
+    assert (tmp_path / "run" / writing.LOCK).read_text() == ""
+  assert not (tmp_path / "run" / writing.LOCK).exists()
 
 
 def test_a_run_stopped_before_its_first_checkpoint_resumes_from_step_0(files, trained, tmp_path, run_cli, refused):
@@ -874,7 +877,7 @@ def test_temporaries_a_kill_left_block_nothing(files, trained, tmp_path, run_cli
   ours = [".config.json.abc1_xyz.json", ".model.json.k2j3h4g5.l2cds-tmp.json", ".write-check.a1b2c3d4",
           ".a1b2c3d4.l2cds-tmp.npz"]
   theirs = [".notes.txt.abc123", ".eval.json.bak", ".config.json.json", "notes.json", ".model.json.abcdefgh.npz"]
-  assert all(paths.is_temporary(n) for n in ours) and not any(paths.is_temporary(n) for n in theirs)
+  assert all(writing.is_temporary(n) for n in ours) and not any(writing.is_temporary(n) for n in theirs)
   for flag in ("--force", "--resume"):
     run = _copy(trained, tmp_path, f"run_{flag}")
     for n in ours:
@@ -891,7 +894,7 @@ def test_temporaries_a_kill_left_block_nothing(files, trained, tmp_path, run_cli
   fresh.mkdir()
   for n in ours:
     (fresh / n).write_text("half")
-  from l2cds_jax import rundir
+  from l2cds_jax.core import rundir
   assert [p.name for p in rundir.prepare(fresh, False, False)[1]] == sorted(ours)
   # The pipeline: a temporary at the top of its workdir, and one in its model directory.
   work = tmp_path / "pipe"
@@ -908,7 +911,9 @@ def test_temporaries_a_kill_left_block_nothing(files, trained, tmp_path, run_cli
 def test_a_file_that_appears_at_out_meanwhile_is_kept(files, trained, tmp_path, run_cli, refused, monkeypatch, verb):
   """Class 4: --out is free at the start, and the user writes a file there while the verb runs:
   it is kept (exit 2, one line), unless --force; a file system without hard links is checked too."""
-  from l2cds_jax import collect, correspond, evaluate, export
+  from l2cds_jax.data import collect
+  from l2cds_jax.core import correspond, export
+  from l2cds_jax.evaluation import evaluate
   out = tmp_path / ("e.json" if verb == "evaluate" else "o.npz")
   argv = {"evaluate": ["evaluate", "--workdir", trained, *evaluate_args(files)],
           "correspond": ["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b",
@@ -994,7 +999,8 @@ def test_reused_stage_outputs_are_checked(files, tmp_path, capsys):
   place of one is collected again, one as the experiment collects it is reused; a stage's
   output that parses but is not what it wrote is redone (Plan, in
   test_a_stage_is_done_only_when_all_its_outputs_are; end to end in a slow test)."""
-  from l2cds_jax import protocol, systems
+  from l2cds_jax.data import protocol
+  from l2cds_jax import systems
   plan = protocol.Protocol(episodes=20, horizon=10, burn_in=0, seed=0)
   system = systems.get("wedges_a")
   data = tmp_path / "wedges_a_train.npz"
@@ -1096,7 +1102,7 @@ def test_a_second_signal_in_the_grace_period_stops_at_once(first, second):
 def test_export_and_correspond_write_nothing_while_they_compute(files, trained, tmp_path, run_cli, monkeypatch):
   """Class 8, the files: the long work runs before the output's temporary exists, so a kill -9
   then leaves nothing (and a Ctrl-C in it leaves nothing either)."""
-  from l2cds_jax import correspond, export
+  from l2cds_jax.core import correspond, export
   for module, name, argv in (
       (export, "export", ["export", "--workdir", trained, "--data", f"wedges_a={files['wedges_a'][1]}", "--steps", 2]),
       (correspond, "correspond", ["correspond", "--workdir", trained, "--source", "wedges_a", "--target",
@@ -1138,14 +1144,15 @@ def test_memory_guards_of_correspond_and_export(files, trained, tmp_path, refuse
   """Class 10: correspond has a memory guard and export's counts the given states (both now map
   a block of rows at a time, which model.in_blocks does exactly)."""
   import jax
-  from l2cds_jax import correspond, model, resources, rundir
+  from l2cds_jax.core import correspond, model, rundir
+  from l2cds_jax.runtime import memory
   x = np.arange(46, dtype=np.float32).reshape(23, 2)
   double = jax.jit(lambda v: v * 2)
   np.testing.assert_array_equal(model.in_blocks(double, x, block=5), 2 * x)
   assert model.in_blocks(double, x[:0], block=5).shape == (0, 2)
   spec = rundir.load_run(trained).spec  # the issue's 60 million states: well under a GiB, blockwise
   assert correspond.memory_bytes(spec, "wedges_a", "wedges_b", 60_000_000) < 2 ** 30
-  monkeypatch.setattr(resources, "physical_bytes", lambda: 16 << 10)  # a 16 KiB machine
+  monkeypatch.setattr(memory, "physical_bytes", lambda: 16 << 10)  # a 16 KiB machine
   refused(["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b", "--in",
            files["wedges_a"][1], "--out", tmp_path / "c.npz"], "correspond of 50 state(s)", "GiB")
   refused(["export", "--workdir", trained, "--data", f"wedges_a={files['wedges_a'][1]}", "--steps", 2,
@@ -1177,7 +1184,7 @@ def test_the_environment_is_checked_before_the_backend_starts(monkeypatch):
   that is not there) and JAX_PLATFORMS naming what this machine lacks are one line naming them
   (a forked child starts the backend first); a lone SLURM_JOB_ID, or a one-process MPI job, is a
   single process that joins nothing. (The CLI with each: a slow test.)"""
-  from l2cds_jax import sharding
+  from l2cds_jax.runtime import sharding
   script = ("import os, sys, jax\n"
             "from l2cds_jax import sharding\n"
             "for flags in sys.argv[1:]:\n"
@@ -1235,7 +1242,7 @@ def test_a_closed_stdout_ends_a_verb_quietly(files, tmp_path, capsys, monkeypatc
 def test_collect_memory_and_an_unresolvable_coordinator(tmp_path, refused, run_cli, monkeypatch):
   """Class 14: the unrecorded burn-in costs time, not memory (no refusal); a coordinator host
   that does not resolve is refused at once, naming it."""
-  from l2cds_jax import collect
+  from l2cds_jax.data import collect
   monkeypatch.setattr(collect, "collect", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))
   rc, _, err = run_cli(["collect", "--system", "wedges_a", "--episodes", 2, "--horizon", 5,
                         "--burn-in", 10 ** 9, "--out", tmp_path / "a.npz"])
@@ -1338,7 +1345,7 @@ def test_long_calls_stop_at_a_signal_within_seconds(files, trained, tmp_path):
                                             "--config.train.eval_every=2000000"), signal.SIGTERM, 15)
   assert rc == 128 + signal.SIGTERM and seconds < 10, (rc, seconds, err)
   _one_line(err, "interrupted")
-  assert _hidden(tmp_path) == [] and not (work / paths.LOCK).exists()
+  assert _hidden(tmp_path) == [] and not (work / writing.LOCK).exists()
 
 
 @pytest.mark.slow
@@ -1556,10 +1563,10 @@ def test_policy_train_force_claims_only_its_own_files(tmp_path):
   out = tmp_path / "p"
   shutil.copytree(paths.EXPERIMENTS_DIR / "policies" / "walker2d", out)
   (out / "train.log").unlink()  # the shipped policy's console log, kept by hand: not policy train's
-  assert {p.name for p in paths.claim_dir(out, True, policy_cli._ours, "policy train")} == {p.name for p in out.iterdir()}
+  assert {p.name for p in writing.claim_dir(out, True, policy_cli._ours, "policy train")} == {p.name for p in out.iterdir()}
   for mine in ("walk/notes.txt", "checkpoint_backup/x", "walk/walk/config.json"):
     (out / mine).parent.mkdir(parents=True, exist_ok=True)
     (out / mine).write_text("the user's")
     with pytest.raises(UserError, match=mine):
-      paths.claim_dir(out, True, policy_cli._ours, "policy train")
+      writing.claim_dir(out, True, policy_cli._ours, "policy train")
     (out / mine).unlink()

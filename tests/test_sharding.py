@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 import core_helpers
-from l2cds_jax import rundir, sharding, train
+from l2cds_jax.runtime import sharding
+from l2cds_jax.core import rundir, train
 
 WORKER = pathlib.Path(__file__).with_name("sharding_worker.py")
 

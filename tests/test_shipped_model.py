@@ -6,7 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from l2cds_jax import cli, correspond, outliers, paths, rundir
+from l2cds_jax import cli
+from l2cds_jax.io import paths
+from l2cds_jax.core import correspond, outliers, rundir
 
 SHIPPED = paths.EXPERIMENTS_DIR / "models" / "walker_ostrich"
 SOURCE, TARGET = "walker2d", "ostrich2d"

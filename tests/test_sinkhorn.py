@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from ott.tools import sinkhorn_divergence as ott_divergence
 
-from l2cds_jax import losses, sinkhorn
+from l2cds_jax.core import losses, sinkhorn
 
 BLUR = 0.3  # the default loss.match_blur: ε = 0.09
 

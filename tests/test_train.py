@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 import core_helpers
-from l2cds_jax import config as config_lib
-from l2cds_jax import run_config
-from l2cds_jax import model as model_lib
-from l2cds_jax import metrics, rundir, train, train_step
 from l2cds_jax.errors import UserError
+from l2cds_jax.config import schema
+from l2cds_jax.config import loader as config_lib
+from l2cds_jax.core import metrics, rundir, train, train_step
+from l2cds_jax.core import model as model_lib
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +88,7 @@ def test_same_seed_same_result_and_loss_falls(wedges, tmp_path):
   first, last = lines[0]["members"]["run"], lines[-1]["members"]["run"]
   assert set(first) == {"loss", "ae", "nn", "fd", "pv", "speed", "match"}
   assert last["loss"] < first["loss"]
-  stored = run_config.from_json((tmp_path / "a" / "config.json").read_text())
+  stored = schema.from_json((tmp_path / "a" / "config.json").read_text())
   assert stored.train.steps == 40 and tuple(stored.systems) == ("wedges_a", "wedges_b")
 
 
@@ -303,7 +303,7 @@ def test_nn_trim_reaches_the_step(wedges):
 def test_a_run_with_the_per_system_tempo_learns_its_rate_and_reads_back(wedges, tmp_path):
   """model.tempo through training, the checkpoint and the reader: each system's log τ is a
   trained parameter (it moves from 0), and the export's rollouts run at each tempo."""
-  from l2cds_jax import export
+  from l2cds_jax.core import export
 
   config = core_helpers.tiny_config(steps=20)
   config.model.tempo = True

@@ -3,11 +3,11 @@ for the system and its reward weights."""
 
 import pathlib
 
-from l2cds_jax import config
+from l2cds_jax.config import loader
 
 
 def get_config():
-  c = config.from_file(str(pathlib.Path(__file__).with_name("ppo_walker2d.py")))
+  c = loader.from_file(str(pathlib.Path(__file__).with_name("ppo_walker2d.py")))
   c.system = "ostrich2d"
   # Reward weights (velocity, orientation, pose). The original's (0.05, 0.15, 0.8) stepped in
   # place; the walker's 0.25 on velocity still gave v_x ~ 0 after 3M steps, so 0.35 here, taken

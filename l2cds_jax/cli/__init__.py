@@ -15,10 +15,10 @@ import traceback
 
 import l2cds_jax
 
-from l2cds_jax import cache
 from l2cds_jax import errors
-from l2cds_jax.cli import args as args_lib
 from l2cds_jax.errors import UserError
+from l2cds_jax.runtime import compile_cache
+from l2cds_jax.cli import args as args_lib
 
 # Modules that define verbs, in the order `l2cds --help` lists them.
 VERB_MODULES = (
@@ -75,10 +75,10 @@ def main(argv=None):
     parser.error(f"unrecognized arguments: {' '.join(extra)}")
 
   def verb():
-    from l2cds_jax import sharding  # JAX: after the parse
+    from l2cds_jax.runtime import sharding  # JAX: after the parse
 
     args_lib.check_encodable(args)
-    cache.enable()
+    compile_cache.enable()
     sharding.check_backend()  # JAX_PLATFORMS and XLA_FLAGS, before any verb starts the backend
     rc = args.func(args, extra) if getattr(args, "accepts_overrides", False) else args.func(args)
     if rc == 0:

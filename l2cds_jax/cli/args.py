@@ -6,8 +6,8 @@ import os
 import pathlib
 import sys
 
-from l2cds_jax import paths
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import writing
 
 
 def flag(field):
@@ -152,11 +152,11 @@ def check_encodable(args):
 def open_run(args, suffix):
   """The trained run of `--workdir`, once `--out` is checked (paths.check_output) to end in
   `suffix`, to be writable and to be none of the verb's inputs."""
-  from l2cds_jax import rundir  # orbax and JAX: after the parse
+  from l2cds_jax.core import rundir  # orbax and JAX: after the parse
 
   check_suffix("--out", args.out, (suffix,))
   not_an_input("--out", args.out, args)
-  paths.check_output(args.out, args.force)
+  writing.check_output(args.out, args.force)
   run = rundir.load_run(args.workdir)
   out, workdir = pathlib.Path(os.path.realpath(args.out)), pathlib.Path(args.workdir).resolve()
   if out.exists() and workdir in out.parents and rundir.is_ours(workdir / out.relative_to(workdir).parts[0]):
@@ -179,7 +179,7 @@ def several_processes(parser):
 def join_processes(args):
   """Joins the multi-process run the flags of several_processes ask for (sharding.initialize),
   a bad combination of them named by flag."""
-  from l2cds_jax import sharding  # JAX: after the parse
+  from l2cds_jax.runtime import sharding  # JAX: after the parse
 
   given = (args.coordinator, args.num_processes, args.process_id)
   if any(v is not None for v in given):

@@ -3,9 +3,12 @@
 import pathlib
 import time
 
-from l2cds_jax import paths, protocol, resources, systems
-from l2cds_jax.cli import args as args_lib
+from l2cds_jax import systems
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import writing
+from l2cds_jax.runtime import memory
+from l2cds_jax.data import protocol
+from l2cds_jax.cli import args as args_lib
 
 
 def add_cli(subparsers):
@@ -41,15 +44,16 @@ def add_cli(subparsers):
 
 
 def run(args):
-  from l2cds_jax import collect as collect_lib  # JAX and MJX: after the parse
-  from l2cds_jax import dataset, sharding
+  from l2cds_jax.data import collect as collect_lib  # JAX and MJX: after the parse
+  from l2cds_jax.data import dataset
+  from l2cds_jax.runtime import sharding
   from l2cds_jax.policies.resolve import resolve_policy
 
   out = pathlib.Path(args.out)
   if out.suffix != ".npz":
     raise UserError(f"--out {out}: a dataset file must end in .npz")
   args_lib.not_an_input("--out", out, args)
-  paths.refuse_existing([out], args.force)  # a link too: with --force, written where it points
+  writing.refuse_existing([out], args.force)  # a link too: with --force, written where it points
   args_lib.join_processes(args)
   system = systems.get(args.system)
   plan = protocol.Protocol(episodes=args.episodes, horizon=args.horizon, burn_in=args.burn_in,
@@ -59,7 +63,7 @@ def run(args):
   # The recorded rows: the burn-in is run, not kept, so it costs time and no memory.
   chunk = min(args.chunk, plan.episodes)
   floats = 2 * system.state_dim + 2
-  resources.check(4 * floats * (plan.episodes * plan.horizon * 2 + chunk * plan.horizon * 3),
+  memory.check(4 * floats * (plan.episodes * plan.horizon * 2 + chunk * plan.horizon * 3),
                   f"collect --episodes {plan.episodes} --horizon {plan.horizon}",
                   "ask for fewer episodes or a shorter horizon (or a smaller --chunk)")
   policy, name = resolve_policy(system, args.policy)

@@ -6,9 +6,12 @@ import sys
 
 import numpy as np
 
-from l2cds_jax import errors, outlier_defaults, paths, resources
-from l2cds_jax.cli import args as args_lib
+from l2cds_jax import errors
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import writing
+from l2cds_jax.runtime import memory
+from l2cds_jax.core import outlier_defaults
+from l2cds_jax.cli import args as args_lib
 
 
 def add_cli(subparsers):
@@ -46,8 +49,9 @@ def add_cli(subparsers):
 
 
 def run(args):
-  from l2cds_jax import correspond as correspond_lib  # JAX: after the parse
-  from l2cds_jax import dataset, outliers, rundir
+  from l2cds_jax.core import correspond as correspond_lib  # JAX: after the parse
+  from l2cds_jax.data import dataset
+  from l2cds_jax.core import outliers, rundir
 
   trained = args_lib.open_run(args, ".npz")
   for flag, name in (("--source", args.source), ("--target", args.target)):
@@ -66,7 +70,7 @@ def run(args):
       sys.stderr.write(f"{trained.workdir / outliers.REFERENCE}: stored before the reconstruction errors, so "
                        "the flags leave out the reconstruction score; `l2cds train --workdir ... --data ... "
                        "--resume` with the run's data stores them without training further\n")
-  resources.check(correspond_lib.memory_bytes(trained.spec, args.source, args.target, len(s), reference is not None),
+  memory.check(correspond_lib.memory_bytes(trained.spec, args.source, args.target, len(s), reference is not None),
                   f"correspond of {len(s)} state(s)", "map fewer states at a time (split --in)")
   args_lib.status(args, f"correspond: {len(s)} {args.source} state(s) to {args.target}"
                         + (", with outlier scores" if reference is not None else "") + " (compiling first)")
@@ -85,7 +89,7 @@ def run(args):
     out, extra, dropped, meta["outliers"] = errors.interruptible(
         _score_outliers, args, trained, index, s, out, reference, calibration, q, factor)
   names = trained.state_names.get(args.target, [])
-  with paths.atomic_path(args.out, force=args.force) as tmp:
+  with writing.atomic_path(args.out, force=args.force) as tmp:
     with open(tmp, "wb") as f:
       np.savez(f, s=out, state_names=np.asarray(names, dtype=str), meta=np.asarray(json.dumps(meta)), **extra)
   _report(args, len(s), dropped, extra)
@@ -117,7 +121,7 @@ def _outlier_options(args):
 def _score_outliers(args, trained, index, s, out, reference, calibration, q, factor):
   """(the mapped states kept, the npz's extra keys, how many were dropped, the meta's "outliers")
   for --outliers report or drop. Beside the score, each part's (outlier_score_<part>)."""
-  from l2cds_jax import correspond as correspond_lib
+  from l2cds_jax.core import correspond as correspond_lib
 
   parts = correspond_lib.outlier_parts(trained, args.source, args.target, s, member=index, quantile=q,
                                        reference=reference, calibration=calibration, factor=factor)

@@ -2,7 +2,7 @@
 
 import json
 
-from l2cds_jax import paths
+from l2cds_jax.io import writing
 from l2cds_jax.cli import args as args_lib
 
 
@@ -21,9 +21,9 @@ def add_cli(subparsers):
 
 
 def run(args):
-  from l2cds_jax import dataset  # JAX: after the parse
-  from l2cds_jax import evaluate as evaluate_lib
-  from l2cds_jax import tables
+  from l2cds_jax.data import dataset  # JAX: after the parse
+  from l2cds_jax.evaluation import evaluate as evaluate_lib
+  from l2cds_jax.pipeline import tables
 
   trained = args_lib.open_run(args, ".json")
   test_sets = dataset.load_named(dataset.parse_named_files(args.test, "--test"), trained.spec.dims, "--test",
@@ -35,7 +35,7 @@ def run(args):
                 if refs else None)
   args_lib.status(args, f"evaluate: every path of {len(trained.members)} member(s) on up to {args.n} test "
                         "states per system (compiling first)")
-  with paths.atomic_path(args.out, force=args.force) as tmp:
+  with writing.atomic_path(args.out, force=args.force) as tmp:
     result = evaluate_lib.evaluate(trained, tests, n=args.n, references=references,
                                    transitions={n: (d.s, d.s_next) for n, d in test_sets.items()})
     tmp.write_text(json.dumps(result, indent=1, allow_nan=False))  # strict JSON: evaluate refuses NaN

@@ -4,9 +4,11 @@ import json
 
 import numpy as np
 
-from l2cds_jax import errors, paths, resources
-from l2cds_jax.cli import args as args_lib
+from l2cds_jax import errors
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import writing
+from l2cds_jax.runtime import memory
+from l2cds_jax.cli import args as args_lib
 
 
 def add_cli(subparsers):
@@ -23,8 +25,9 @@ def add_cli(subparsers):
 
 
 def run(args):
-  from l2cds_jax import dataset, rundir  # JAX: after the parse
-  from l2cds_jax import export as export_lib
+  from l2cds_jax.data import dataset  # JAX: after the parse
+  from l2cds_jax.core import rundir
+  from l2cds_jax.core import export as export_lib
 
   trained = args_lib.open_run(args, ".npz")
   files = dataset.parse_named_files(args.data, "--data")
@@ -45,7 +48,7 @@ def run(args):
     raise UserError(f"--start {args.start!r}: index out of range (0..{len(states[start]) - 1})")
   member = rundir.member_index(trained, args.member, "--member")
   n_states = sum(len(s) for s in states.values())
-  resources.check(export_lib.memory_bytes(trained.spec, n_states, args.steps) + sum(s.nbytes for s in states.values()),
+  memory.check(export_lib.memory_bytes(trained.spec, n_states, args.steps) + sum(s.nbytes for s in states.values()),
                   f"export of {n_states} state(s) and --steps {args.steps}", "ask for fewer --steps or states")
   args_lib.status(args, f"export: codes of {n_states} state(s) and a {args.steps}-step latent rollout "
                         "(compiling first)")
@@ -58,7 +61,7 @@ def run(args):
                     "latent rollout from them, lie far outside what the model was trained on); nothing written")
   meta = {"member": trained.members[member].name, "step": trained.step, "start": start,
           "start_index": index, "steps": args.steps, "systems": list(trained.spec.systems)}
-  with paths.atomic_path(args.out, force=args.force) as tmp:
+  with writing.atomic_path(args.out, force=args.force) as tmp:
     with open(tmp, "wb") as f:
       np.savez(f, **out, meta=np.asarray(json.dumps(meta)))
   print(f"wrote {', '.join(sorted(out))} to {args.out}")

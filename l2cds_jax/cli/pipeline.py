@@ -1,9 +1,9 @@
-"""`l2cds pipeline`: one experiment end to end, every stage reused when already done (pipeline.py)."""
+"""`l2cds pipeline`: one experiment end to end, every stage reused when already done (pipeline/stages.py)."""
 
-from l2cds_jax import config as config_lib
-from l2cds_jax import run_config
-from l2cds_jax.cli import args as args_lib
 from l2cds_jax.errors import UserError
+from l2cds_jax.config import schema
+from l2cds_jax.config import loader as config_lib
+from l2cds_jax.cli import args as args_lib
 
 
 def add_cli(subparsers):
@@ -15,7 +15,7 @@ def add_cli(subparsers):
              "--config.loss.weights.match=0.0; such a run is not published.")
   p.add_argument("experiment", help=", ".join(config_lib.experiment_names()))
   p.add_argument("--workdir", required=True)
-  p.add_argument("--scale", choices=run_config.SCALES, default="cpu",
+  p.add_argument("--scale", choices=schema.SCALES, default="cpu",
                  help="cpu: sized for a 2-core CPU (default); full: the paper's scale (hours "
                       "on a CPU); smoke: a few steps of every stage, to test the pipeline")
   p.add_argument("--force", action="store_true",
@@ -35,7 +35,8 @@ def add_cli(subparsers):
 
 
 def run(args, extra):
-  from l2cds_jax import dataset, pipeline  # JAX: after the parse
+  from l2cds_jax.data import dataset  # JAX: after the parse
+  from l2cds_jax.pipeline import stages
 
   unknown = [arg for arg in extra if not arg.startswith("--config.")]
   if unknown:
@@ -45,7 +46,7 @@ def run(args, extra):
               for system, path in dataset.parse_named_files(args.policy, "--policy").items()}
   if args.publish and args.scale == "smoke":
     raise UserError("--publish: a smoke run is a test of the pipeline, not a result to publish")
-  pipeline.run_experiment(args.experiment, args.workdir, scale=args.scale, force=args.force,
+  stages.run_experiment(args.experiment, args.workdir, scale=args.scale, force=args.force,
                           policies=policies, publish_results=args.publish, overrides=extra,
                           seeds=args.seeds)
   return 0

@@ -7,9 +7,12 @@ import shlex
 import sys
 import time
 
-from l2cds_jax import errors, paths, protocol, resources, systems
-from l2cds_jax.cli import args as args_lib
+from l2cds_jax import errors, systems
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import writing
+from l2cds_jax.runtime import memory
+from l2cds_jax.data import protocol
+from l2cds_jax.cli import args as args_lib
 
 # What `policy train` writes in --out (policies/ppo.py, policies/checkpoint.py), and the
 # evaluations `make policies` writes beside it (stale once the policy is retrained, so --force
@@ -30,7 +33,7 @@ def _ours(relative):
 
 
 def _train(args, extra):
-  from l2cds_jax import config as config_lib  # JAX, brax: after the parse
+  from l2cds_jax.config import loader as config_lib  # JAX, brax: after the parse
   from l2cds_jax.policies import ppo
 
   config_path = pathlib.Path(args.config) if args.config else ppo.default_config_path(args.system)
@@ -40,14 +43,14 @@ def _train(args, extra):
   ppo.validate(cfg)
   out = pathlib.Path(args.out)
   # Every check before --out is touched; --force removes only what a policy training wrote.
-  paths.remove(paths.claim_dir(out, args.force, _ours, "policy train",
+  writing.remove(writing.claim_dir(out, args.force, _ours, "policy train",
                                hint="it may hold a policy; pass --force to train over it"))
   print(f"training {args.system} -> {out} with {config_path}", flush=True)
   print(cfg, flush=True)
   t0 = time.time()
   summary = ppo.train_and_save(cfg, out)
   command = "l2cds " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if args.command is None else args.command
-  paths.write_text(out / "COMMAND.txt",
+  writing.write_text(out / "COMMAND.txt",
       f"{command}\n\n"
       f"env steps: {summary.get('step')}\n"
       f"final eval reward (64 episodes, <=1000 steps, noise + pushes): {summary.get('eval/episode_reward')}\n"
@@ -61,7 +64,7 @@ def _evaluate(args):
   import jax  # JAX, MJX and MuJoCo's renderer: after the parse
   import numpy as np
 
-  from l2cds_jax import render
+  from l2cds_jax.io import render
   from l2cds_jax.policies import walk_eval
   from l2cds_jax.policies.resolve import resolve_policy
 
@@ -72,11 +75,11 @@ def _evaluate(args):
       args_lib.check_suffix(flag, value, suffixes)
   for flag_name in ("--json", "--png", "--mp4"):
     args_lib.not_an_input(flag_name, getattr(args, flag_name[2:]), args)
-  paths.refuse_existing([args.json, args.png, args.mp4], force)  # before minutes of rollouts
+  writing.refuse_existing([args.json, args.png, args.mp4], force)  # before minutes of rollouts
   system = systems.get(args.system)
   # What run_episodes holds: qpos, qvel, falls and offsets of every step, on the device and the host.
   floats = args.episodes * (args.steps + 1) * (system.nq + system.nv + 1 + system.action_dim)
-  resources.check(2 * 4 * floats, f"policy evaluate --episodes {args.episodes} --steps {args.steps}",
+  memory.check(2 * 4 * floats, f"policy evaluate --episodes {args.episodes} --steps {args.steps}",
                   "ask for fewer --episodes or --steps")
   policy, name = resolve_policy(system, args.policy)
   args_lib.status(args, f"policy evaluate: {args.episodes} episodes x {args.steps} steps of {args.system} "
@@ -90,7 +93,7 @@ def _evaluate(args):
             **walk_eval.metrics(system, qp, qv, fl, off, getattr(policy, "action_scale", None))}
   text = json.dumps(result, indent=2, allow_nan=False)  # strict JSON: metrics says null, never NaN
   if args.json:
-    with paths.atomic_path(args.json, force=force) as tmp:
+    with writing.atomic_path(args.json, force=force) as tmp:
       pathlib.Path(tmp).write_text(text + "\n")
   if args.png or args.mp4:
     ep = int(np.argmin(fl.any(1)))  # first episode that never falls, else episode 0

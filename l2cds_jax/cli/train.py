@@ -3,8 +3,8 @@
 import json
 import pathlib
 
-from l2cds_jax.cli import args as args_lib
 from l2cds_jax.errors import UserError
+from l2cds_jax.cli import args as args_lib
 
 
 def add_cli(subparsers):
@@ -26,9 +26,12 @@ def add_cli(subparsers):
 def run(args, extra):
   import numpy as np
 
-  from l2cds_jax import config as config_lib  # JAX and Flax: after the parse
-  from l2cds_jax import dataset, rundir, run_config, sharding
-  from l2cds_jax import train as train_lib
+  from l2cds_jax.config import loader as config_lib  # JAX and Flax: after the parse
+  from l2cds_jax.data import dataset
+  from l2cds_jax.core import rundir
+  from l2cds_jax.config import schema
+  from l2cds_jax.runtime import sharding
+  from l2cds_jax.core import train as train_lib
 
   if args.force and args.resume:
     raise UserError("--force and --resume exclude each other")
@@ -37,7 +40,7 @@ def run(args, extra):
     config = config_lib.from_file(args.config)
   elif args.resume:
     stored = rundir.read_json(pathlib.Path(args.workdir) / "config.json", "the run's config to resume with; or give --config")
-    config = config_lib.to_configdict(run_config.from_json(json.dumps(stored)))
+    config = config_lib.to_configdict(schema.from_json(json.dumps(stored)))
   else:
     raise UserError("--config is required (unless --resume)")
   config = config_lib.validate(config_lib.apply_overrides(config, extra))

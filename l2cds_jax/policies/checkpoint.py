@@ -14,8 +14,8 @@ from brax.training.acme import running_statistics
 from brax.training.agents.ppo import checkpoint as ppo_checkpoint
 from brax.training.agents.ppo import networks as ppo_networks
 
-from l2cds_jax import paths
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import writing
 
 CKPT = "checkpoint"
 CHECKSUMS = "checksums.json"
@@ -55,8 +55,8 @@ def save(policy_dir, params, step, obs_size, action_size, cfg):
 
 def record_checksums(policy_dir):
   """Writes checksums.json for the checkpoint in `policy_dir` (policy train does, after saving)."""
-  paths.write_text(pathlib.Path(policy_dir) / CHECKSUMS,
-                   json.dumps(paths.file_digests(pathlib.Path(policy_dir) / CKPT), indent=1) + "\n")
+  writing.write_text(pathlib.Path(policy_dir) / CHECKSUMS,
+                   json.dumps(writing.file_digests(pathlib.Path(policy_dir) / CKPT), indent=1) + "\n")
 
 
 def check_intact(policy_dir):
@@ -69,7 +69,7 @@ def check_intact(policy_dir):
     want = json.loads(sums.read_text())
   except (json.JSONDecodeError, OSError, UnicodeDecodeError) as e:
     raise UserError(f"{sums}: damaged ({type(e).__name__}); retrain the policy or restore the file") from None
-  have = paths.file_digests(pathlib.Path(policy_dir) / CKPT)
+  have = writing.file_digests(pathlib.Path(policy_dir) / CKPT)
   bad = sorted(set(want) - set(have)) or sorted(k for k in want if have[k] != want[k])
   if bad:
     what = "is missing" if bad[0] not in have else "differs from its checksum"

@@ -19,12 +19,13 @@ import jax
 import jax.numpy as jnp
 from brax.envs import base as brax_base
 
-from l2cds_jax import protocol, systems
-from l2cds_jax.policies import obs as obs_lib
-from l2cds_jax.policies import reward as reward_lib
-from l2cds_jax.systems.gaits import TARGET_SPEED
+from l2cds_jax import systems
 from l2cds_jax.systems import native
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
+from l2cds_jax.systems.gaits import TARGET_SPEED
+from l2cds_jax.data import protocol
+from l2cds_jax.policies import obs as obs_lib
+from l2cds_jax.policies import reward as reward_lib
 
 BACKENDS = ("mjx", "native")  # physics of training: MJX, or native MuJoCo (systems/native.py)
 LAG_LEAK = 0.98   # per control step: a setback is forgiven with a time constant of 2.5 s

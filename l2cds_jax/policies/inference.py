@@ -9,8 +9,9 @@ from typing import Callable
 
 import jax
 
-from l2cds_jax import paths, systems
+from l2cds_jax import systems
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import paths
 from l2cds_jax.policies import checkpoint
 from l2cds_jax.policies import obs as obs_lib
 

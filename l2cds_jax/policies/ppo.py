@@ -18,8 +18,9 @@ import time
 import jax
 from brax.training.agents.ppo import train as brax_ppo
 
-from l2cds_jax import curves, paths, run_config
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import tensorboard, paths, writing
+from l2cds_jax.config import schema
 from l2cds_jax.policies import checkpoint
 from l2cds_jax.policies import reward as reward_lib
 from l2cds_jax.policies.env import BipedEnv
@@ -86,7 +87,7 @@ def train_and_save(cfg, out_dir, log=print):
     total_s += summary["wall_s"]
     total_steps += summary.get("step", 0)
   summary.update(total_wall_s=round(total_s, 1), total_steps=total_steps, stages=len(plan))
-  paths.write_text(pathlib.Path(out_dir) / "summary.json", json.dumps(summary, indent=2) + "\n")
+  writing.write_text(pathlib.Path(out_dir) / "summary.json", json.dumps(summary, indent=2) + "\n")
   return summary
 
 
@@ -97,7 +98,7 @@ def train_stage(cfg, out_dir, log=print):
   env, eval_env = make_envs(cfg)
   progress_path = out_dir / "progress.jsonl"
   progress_path.write_text("")
-  board = curves.Curves(out_dir)  # TensorBoard events beside progress.jsonl
+  board = tensorboard.Curves(out_dir)  # TensorBoard events beside progress.jsonl
   t0 = time.time()
   last = {}
   progress = _progress_writer(progress_path, board, t0, last, log)
@@ -115,7 +116,7 @@ def train_stage(cfg, out_dir, log=print):
   step = int(last.get("step", cfg.num_timesteps))
   checkpoint.save(out_dir, params, step, env.observation_size, env.action_size, cfg)
   summary = dict(last, wall_s=round(time.time() - t0, 1))
-  paths.write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+  writing.write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
   return summary
 
 
@@ -161,7 +162,7 @@ def _progress_writer(progress_path, board, t0, last, log):
 def validate(cfg):
   """Refuses a PPO config that brax cannot train, in one line naming the key: every value
   typed and in range, and the batch arithmetic brax asserts (checked before any work)."""
-  num, choice = run_config.check_number, run_config.check_choice
+  num, choice = schema.check_number, schema.check_choice
 
   def get(key):
     if key not in cfg:
@@ -172,7 +173,7 @@ def validate(cfg):
           "unroll_length", "batch_size", "num_minibatches", "num_updates_per_batch")
   for key in ints:
     num(key, get(key), integer=True, lo=1, hi=10 ** 12)
-  num("seed", get("seed"), integer=True, lo=run_config.SEED_RANGE[0], hi=run_config.SEED_RANGE[1])
+  num("seed", get("seed"), integer=True, lo=schema.SEED_RANGE[0], hi=schema.SEED_RANGE[1])
   for key in ("learning_rate", "clipping_epsilon", "reward_scaling", "init_noise_std", "action_scale"):
     if not num(key, get(key), lo=0.0) > 0:
       raise UserError(f"config {key}: must be > 0, got {cfg[key]}")

@@ -2,8 +2,8 @@
 
 import sys
 
-from l2cds_jax import paths
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import paths
 from l2cds_jax.systems.biped import Biped
 
 

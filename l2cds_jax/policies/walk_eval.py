@@ -17,8 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from l2cds_jax import protocol
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
+from l2cds_jax.data import protocol
 
 # The layout of `policy evaluate`'s JSON; docs/policies.md lists its keys. Bumped when a key
 # changes meaning or goes.

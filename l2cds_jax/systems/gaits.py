@@ -20,12 +20,13 @@ p + CYCLE_STEPS // 2 is the mirror of phase p by construction (the symmetric pol
 
 import dataclasses
 import functools
+import pathlib
 
 import mujoco
 import numpy as np
 
-from l2cds_jax import paths
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import paths
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 
 TARGET_SPEED = 1.0  # m/s, v*: the root's speed in the reference and what the reward asks for
@@ -33,6 +34,7 @@ DUTY = 0.6          # fraction of a cycle a foot is planted: 0.1 of double suppo
 CLEARANCE = 0.08    # m, the swing foot's lift at mid-swing
 BOB = 0.02          # m, the root's rise from double support to mid-stance
 FINE = 40           # grid points per control step for the kinematics and the velocities
+ASSETS_DIR = pathlib.Path(__file__).resolve().parent / "assets"  # the original's keyframes (CSV)
 
 # The planted point of each leg (the body whose origin is on the floor line) and the height of
 # its origin above the floor, the radius of the sole capsule. `reach` is the hip-to-foot
@@ -189,7 +191,7 @@ def keyframe_gait(system: str) -> Gait:
   """The original's keyframe cycle: the first half interpolated linearly to CYCLE_STEPS // 2
   control steps, the second its mirror, velocities by periodic central differences. Which foot
   is planted is not stated by keyframes: `planted` marks the lower foot."""
-  path = paths.DATA_DIR / f"{system}_keyframes.csv"
+  path = ASSETS_DIR / f"{system}_keyframes.csv"
   if not path.is_file():
     raise UserError(f"no keyframes for {system!r} (looked for {path})")
   header, keys = _read_keyframes(path)

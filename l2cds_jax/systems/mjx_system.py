@@ -13,8 +13,8 @@ import mujoco
 with contextlib.redirect_stdout(io.StringIO()):
   from mujoco import mjx
 
-from l2cds_jax import paths
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import paths
 from l2cds_jax.systems.base import CONTROL_DT, State, System, next_phase
 
 

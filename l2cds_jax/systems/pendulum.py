@@ -9,7 +9,7 @@ torque (σ = 10 N·m in the original)."""
 import jax
 import jax.numpy as jnp
 
-from l2cds_jax import paths
+from l2cds_jax.io import paths
 from l2cds_jax.systems.base import CYCLE_STEPS, State, next_phase
 from l2cds_jax.systems.mjx_system import MjxSystem
 

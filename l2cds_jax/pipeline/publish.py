@@ -5,11 +5,13 @@ import shutil
 
 import numpy as np
 
-from l2cds_jax import dataset, paths, rundir
-from l2cds_jax import run_config
-from l2cds_jax.artefacts import Files
 from l2cds_jax.errors import UserError
-from l2cds_jax.progress import log
+from l2cds_jax.io import paths, writing
+from l2cds_jax.data import dataset
+from l2cds_jax.config import schema
+from l2cds_jax.core import rundir
+from l2cds_jax.pipeline.artefacts import Files
+from l2cds_jax.pipeline.progress import log
 
 ABLATION_TABLE = "ablation_walker_ostrich.md"  # experiments/results/: the published ablation table
 # Experiments whose trained model --publish also ships (experiments/models/NAME/): a few MB, so
@@ -63,12 +65,12 @@ def ship_model(files, target):
   for note in (shipped / str(step)).rglob("commit_success.txt"):
     note.write_text(f"Checkpoint commit was successful to {paths.display(target / note.parent.relative_to(staging))}")
   rundir.record_checksums(shipped, step)
-  config = run_config.from_json((run / "config.json").read_text())
+  config = schema.from_json((run / "config.json").read_text())
   for system in config.systems:
     s = dataset.load(files.data(system, "test")).s[:EXAMPLE_STATES]
     np.savez(staging / f"example_{system}.npz", s=s)
   a, b = config.systems[0], config.systems[1]
-  paths.write_text(staging / "README.md", (
+  writing.write_text(staging / "README.md", (
       f"# {target.name}: a trained model, shipped\n\n"
       f"The main job's trained model (`make train-walker-ostrich`, which remakes this folder), "
       f"checkpoint step {step}, with {EXAMPLE_STATES} held-out test states of each system. From a "

@@ -9,10 +9,11 @@ mean state norm (the error of mapping everything to the origin) for scale.
 import jax
 import numpy as np
 
-from l2cds_jax import paths, rundir
-from l2cds_jax import model as model_lib
-from l2cds_jax.correspond import correspond
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import writing
+from l2cds_jax.core import rundir
+from l2cds_jax.core import model as model_lib
+from l2cds_jax.core.correspond import correspond
 
 A, B = "wedges_a", "wedges_b"
 MIRROR = np.array([-1.0, 1.0], np.float32)
@@ -53,7 +54,7 @@ def draw(run, data_a, data_b, test_a, png, member=0, n_lines=150, seed=0, captio
   if caption:
     fig.suptitle(caption, fontsize=10)
   fig.tight_layout()
-  with paths.atomic_path(png, force=True) as tmp:
+  with writing.atomic_path(png, force=True) as tmp:
     fig.savefig(tmp, dpi=90, format="png")
   plt.close(fig)
 

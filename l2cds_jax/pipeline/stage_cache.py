@@ -12,10 +12,14 @@ import os
 import pathlib
 import zipfile
 
-from l2cds_jax import dataset, paths, rundir, run_config, sharding
-from l2cds_jax.artefacts import Files, names_an_entry
 from l2cds_jax.errors import UserError
-from l2cds_jax.progress import log
+from l2cds_jax.io import writing
+from l2cds_jax.runtime import sharding
+from l2cds_jax.data import dataset
+from l2cds_jax.config import schema
+from l2cds_jax.core import rundir
+from l2cds_jax.pipeline.artefacts import Files, names_an_entry
+from l2cds_jax.pipeline.progress import log
 
 MANIFEST = ".pipeline-manifest"
 STAGES = ".pipeline-stages.json"  # {stage: {file: sha256}} of what each finished stage wrote
@@ -52,7 +56,7 @@ class Manifest:
       for name in names + links:
         full = pathlib.Path(here) / name
         rel = full.relative_to(self.workdir)
-        if not paths.is_temporary(full) and str(rel) not in (MANIFEST, STAGES, paths.LOCK):
+        if not writing.is_temporary(full) and str(rel) not in (MANIFEST, STAGES, writing.LOCK):
           out.add(pathlib.PurePosixPath(rel.as_posix()))
     return out
 
@@ -86,7 +90,7 @@ class Manifest:
     lines = sorted({f"{c}/**" if c in pending else c for c in claims})
     if set(claims) != self.claims or pending or not self.path.is_file():
       self.claims = set(claims)
-      paths.write_text(self.path, "".join(f"{line}\n" for line in lines))
+      writing.write_text(self.path, "".join(f"{line}\n" for line in lines))
 
 
 def intact(files):
@@ -107,7 +111,7 @@ def intact(files):
 
 def stage_outputs(config, files):
   """{stage: the files that make it done}, for the stages after training, in their order."""
-  from l2cds_jax import analysis  # scipy (~0.4 s of import): not for a refused command line
+  from l2cds_jax.evaluation import analysis  # scipy (~0.4 s of import): not for a refused command line
 
   keys = [f"{src}>{dst}" for src, dst in analysis.ordered_pairs(config.systems)]
   out = {"evaluate": [files.eval]}
@@ -157,7 +161,7 @@ class Plan:
     self.redo = True
 
   def _write(self):
-    paths.write_text(self.path, json.dumps(self.record, indent=1, sort_keys=True) + "\n")
+    writing.write_text(self.path, json.dumps(self.record, indent=1, sort_keys=True) + "\n")
 
   def _unchanged(self, stage):
     files = self.outputs[stage]
@@ -221,14 +225,14 @@ def fingerprint(config):
   """The config's digest, as `pipeline.json` records it. Settings added after workdirs were first
   fingerprinted (run_config's `later` ones) are left out at their defaults, so a workdir made
   before they existed is still its own."""
-  d = run_config.to_dict(config)
-  for (*parents, key), default in run_config.later_keys().items():
+  d = schema.to_dict(config)
+  for (*parents, key), default in schema.later_keys().items():
     node = d
     for part in parents:
       node = node.get(part, {})
     if node.get(key, default) == default:
       node.pop(key, None)
-  return hashlib.sha1(run_config.dict_to_json(d).encode()).hexdigest()[:12]
+  return hashlib.sha1(schema.dict_to_json(d).encode()).hexdigest()[:12]
 
 
 def check_provenance(name, files, config, policies):
@@ -243,7 +247,7 @@ def check_provenance(name, files, config, policies):
       raise UserError(f"{files.root} was made with {json.dumps(had)}, not {json.dumps(wanted)}; "
                       "pass --force to start it over, or choose another --workdir")
   else:
-    paths.write_text(files.record, json.dumps(wanted, indent=1) + "\n")
+    writing.write_text(files.record, json.dumps(wanted, indent=1) + "\n")
 
 
 def claim(workdir, force):
@@ -252,7 +256,7 @@ def claim(workdir, force):
   refused too, so that the pipeline never writes among the user's files."""
   if Files(workdir).record.is_file() and not force:
     return []
-  return paths.claim_dir(workdir, force, Manifest(workdir).ours, "the pipeline",
+  return writing.claim_dir(workdir, force, Manifest(workdir).ours, "the pipeline",
                          hint="it holds no pipeline run (no pipeline.json); choose a new or empty --workdir")
 
 
@@ -275,8 +279,8 @@ def opened(name, files, config, policies, force):
     yield _Unrecorded()
     return
   stale = claim(files.root, force)
-  with paths.locked(files.root, "pipeline run"):
-    paths.remove(stale)
+  with writing.locked(files.root, "pipeline run"):
+    writing.remove(stale)
     manifest = Manifest(files.root)
     try:
       check_provenance(name, files, config, policies)

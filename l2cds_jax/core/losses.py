@@ -17,9 +17,9 @@ import itertools
 import jax
 import jax.numpy as jnp
 
-from l2cds_jax import model as model_lib
-from l2cds_jax import sinkhorn
-from l2cds_jax.run_config import LOSS_TERMS, MATCHES, REDUCTIONS, LossConfig
+from l2cds_jax.config.schema import LOSS_TERMS, MATCHES, REDUCTIONS, LossConfig
+from l2cds_jax.core import sinkhorn
+from l2cds_jax.core import model as model_lib
 
 
 def squared_error(diff, over="sum"):
@@ -206,7 +206,7 @@ def l2cds_loss(params, batch, key, *, spec, weights, noise, config=LossConfig(),
   decoders and of F only; the encoders and the NN/PV terms see clean codes. Every term is
   summed over systems (the speed term too: one (mean‖F‖ − 1)² per system, as the original).
   config: the LossConfig whose reduction, NN block and trim, speed target, decoder noise
-  factors and match settings apply (run_config.py says what each does); its weights, noise and
+  factors and match settings apply (config/schema.py says what each does); its weights, noise and
   schedule are the caller's (train_step.member_step), as they vary per member and step.
   trim_on: a traced boolean, whether this step trims (None: it does). with_match: whether the
   match term is computed (its weight may be traced, so the choice is made here, statically);

@@ -20,9 +20,9 @@ import numpy as np
 from scipy import stats
 
 from l2cds_jax import systems
-from l2cds_jax.correspond import correspond
-from l2cds_jax.losses import nearest_index
 from l2cds_jax.systems.base import CYCLE_STEPS
+from l2cds_jax.core.correspond import correspond
+from l2cds_jax.core.losses import nearest_index
 
 
 def ordered_pairs(systems):

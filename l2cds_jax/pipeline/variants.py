@@ -10,17 +10,22 @@ systems). A data folder holds SYSTEM_{train,val,test}.npz (SPLITS).
 
 import pathlib
 
-from l2cds_jax import collect, dataset, paths, pipeline, protocol, report, rundir, run_config, systems, tables
-from l2cds_jax import config as config_lib
-from l2cds_jax import model as model_lib
+from l2cds_jax import systems
+from l2cds_jax.io import writing
+from l2cds_jax.data import collect, dataset, protocol
+from l2cds_jax.config import schema
+from l2cds_jax.config import loader as config_lib
+from l2cds_jax.core import rundir
+from l2cds_jax.core import model as model_lib
 from l2cds_jax.policies.resolve import resolve_policy
+from l2cds_jax.pipeline import stages, report, tables
 
 SPECIAL = ("experiment", "steps", "systems")
 DEFAULT_EXPERIMENT = "walker_ostrich"
 
 # The splits of a data folder: training and test as the pipeline collects them (the base
 # config's data section), validation as test but from seed 2000.
-_DATA = run_config.DataConfig()  # the protocol's defaults
+_DATA = schema.DataConfig()  # the protocol's defaults
 SPLITS = {"train": protocol.for_split(_DATA, "train"), "val": protocol.for_split(_DATA, "test", seed=2000),
           "test": protocol.for_split(_DATA, "test")}
 
@@ -65,15 +70,15 @@ def score(run_dir, data_dir, split="val"):
   ratios (model.tempo). Nothing is written."""
   run_dir, data_dir = pathlib.Path(run_dir), pathlib.Path(data_dir)
   run = rundir.load_run(run_dir)
-  config = run_config.from_json((run_dir / "config.json").read_text())
+  config = schema.from_json((run_dir / "config.json").read_text())
   names = run.spec.systems
   data = {}
   for n in names:
     data[n, "test"] = dataset.load(data_dir / f"{n}_{split}.npz")
     data[n, "train"] = dataset.load(data_dir / f"{n}_train.npz")
   ev = report.evaluation(config, run, data)
-  summary = report.analyse(config, run, data, pipeline.export_arrays(config, run, data),
-                           pipeline.ROLLOUT_STEPS).summary
+  summary = report.analyse(config, run, data, stages.export_arrays(config, run, data),
+                           stages.ROLLOUT_STEPS).summary
   per_member = member_scores(run, summary["phase"], rundir.read_metrics(run_dir),
                              rows=tables.member_rows(ev, summary))
   first = per_member[run.members[0].name]
@@ -119,4 +124,4 @@ def emit_table(text, path=None):
   """Prints a table, and writes it to `path` too when given."""
   print(text)
   if path:
-    paths.write_text(path, text + "\n")
+    writing.write_text(path, text + "\n")

@@ -17,8 +17,8 @@ import pathlib
 
 import numpy as np
 
-from l2cds_jax import paths
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import writing
 from l2cds_jax.systems.base import CYCLE_STEPS
 
 KEYS = ("s", "s_next", "phase", "episode", "state_names", "meta")
@@ -46,7 +46,7 @@ def save(path, data: Dataset, force=False):
   path = pathlib.Path(path)
   if path.suffix != ".npz":
     raise UserError(f"{path}: a dataset file must end in .npz")
-  with paths.atomic_path(path, force=force) as tmp:
+  with writing.atomic_path(path, force=force) as tmp:
     with open(tmp, "wb") as f:
       np.savez(
           f,

@@ -14,8 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from l2cds_jax import rundir
-from l2cds_jax import model as model_lib
+from l2cds_jax.core import rundir
+from l2cds_jax.core import model as model_lib
 
 
 DECODE_BLOCK = model_lib.BLOCK  # states encoded, rollout steps decoded at a time (model.in_blocks)

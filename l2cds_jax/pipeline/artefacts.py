@@ -1,4 +1,4 @@
-"""An experiment workdir's files and the typed results its stages hand on (pipeline.py).
+"""An experiment workdir's files and the typed results its stages hand on (stages.py).
 
 `Files` names every file a pipeline run writes; nothing else in the pipeline spells a file
 name. A stage returns its result as a value (`Analysis`, a dict of arrays), which later stages
@@ -11,7 +11,8 @@ import pathlib
 
 import numpy as np
 
-from l2cds_jax import paths, rundir
+from l2cds_jax.io import writing
+from l2cds_jax.core import rundir
 
 
 # Every fixed file of a workdir, relative to it, by the attribute of `Files` that names it.
@@ -77,13 +78,13 @@ class Files:
 def save_array(path, **arrays):
   """One array (.npy, under the key "a") or several (.npz), written atomically."""
   path = pathlib.Path(path)
-  with paths.atomic_path(path, force=True) as tmp:
+  with writing.atomic_path(path, force=True) as tmp:
     with open(tmp, "wb") as f:
       np.save(f, arrays["a"]) if path.suffix == ".npy" else np.savez(f, **arrays)
 
 
 def save_json(path, value):
-  paths.write_text(path, json.dumps(value, indent=1))
+  writing.write_text(path, json.dumps(value, indent=1))
 
 
 @dataclasses.dataclass

@@ -16,13 +16,18 @@ import time
 
 import numpy as np
 
-from l2cds_jax import collect, dataset, export, paths, protocol, publish
-from l2cds_jax import report, rundir, sharding, stage_cache, systems, tables, train, wedges_experiment
-from l2cds_jax.artefacts import Analysis, Files, save_array, save_json
-from l2cds_jax import config as config_lib
+from l2cds_jax import systems
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import writing
+from l2cds_jax.runtime import sharding
+from l2cds_jax.data import collect, dataset, protocol
+from l2cds_jax.config import loader as config_lib
+from l2cds_jax.core import export, rundir, train
 from l2cds_jax.policies.resolve import resolve_policy
-from l2cds_jax.progress import log
+from l2cds_jax.evaluation import mirror
+from l2cds_jax.pipeline import publish, report, stage_cache, tables
+from l2cds_jax.pipeline.artefacts import Analysis, Files, save_array, save_json
+from l2cds_jax.pipeline.progress import log
 
 ROLLOUT_STEPS = 200
 
@@ -72,7 +77,7 @@ def stage_train(config, files, data):
               resume=resume, force=not resume)
   log(f"train: {time.time() - start:.0f} s")
   if sharding.is_writer():
-    paths.write_text(model_dir / "DONE", "")
+    writing.write_text(model_dir / "DONE", "")
   return model_dir, True
 
 
@@ -125,7 +130,7 @@ def stage_figures(config, files, run, data, evaluation, result, latents, plan):
   files.plots.mkdir(parents=True, exist_ok=True)
   log("figures: latent field, perturbation, phase offsets, filmstrips, videos")
   report.draw_figures(config, files, run, data, evaluation, result, latents)
-  paths.write_text(files.figures_done, "")
+  writing.write_text(files.figures_done, "")
 
 
 def stage_ablation_table(config, files, run, data, evaluation, result):
@@ -134,7 +139,7 @@ def stage_ablation_table(config, files, run, data, evaluation, result):
   text = tables.ablation_markdown(evaluation, result.summary, tables.ablation_note(
       config.scale, len(run.members), run.step, config.train.batch_size, n_train, evaluation["n"],
       config.data.test_seed))
-  paths.write_text(files.ablation, text)
+  writing.write_text(files.ablation, text)
   print(text)
   return text
 
@@ -144,7 +149,7 @@ def stage_mirror(config, files, run, data, plan):
   if plan.reuse("mirror"):
     return rundir.read_json(files.mirror, "the mirror score")
   a, b = config.systems
-  result = wedges_experiment.score(run, data[a, "train"], data[b, "train"], data[a, "test"].s,
+  result = mirror.score(run, data[a, "train"], data[b, "train"], data[a, "test"].s,
                                    data[b, "test"].s, files.mirror_plot)
   save_json(files.mirror, result)
   return result
@@ -216,7 +221,7 @@ def _stages(config, files, policies, manifest):
     summary["mirror"] = stage_mirror(config, files, run, data, plan)
   plan.finish()
   text = tables.summary_text(config, files.root.name, data, evaluation, summary)
-  paths.write_text(files.summary, text + "\n")
+  writing.write_text(files.summary, text + "\n")
   print(text)
   log(f"done in {time.time() - start:.0f} s")
   return evaluation, summary

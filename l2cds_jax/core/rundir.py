@@ -10,7 +10,7 @@
                    when training ends (outliers.py: the outlier scores of `l2cds correspond`)
 
 The read side (evaluate, correspond, export, analysis, figures) needs only this module; the
-write side is here too (model.json, metrics, checkpoints), TensorBoard curves in curves.py.
+write side is here too (model.json, metrics, checkpoints), TensorBoard curves in io/tensorboard.py.
 """
 
 import contextlib
@@ -27,9 +27,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from l2cds_jax import model as model_lib
-from l2cds_jax import paths, run_config
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import writing
+from l2cds_jax.config import schema
+from l2cds_jax.core import model as model_lib
 
 CHECKPOINT_DIR = "checkpoints"
 CHECKSUMS = "checksums"  # inside CHECKPOINT_DIR: one JSON of file hashes per step
@@ -68,7 +69,7 @@ def prepare(workdir, force, resume):
       raise UserError(f"{workdir}: no run to resume (no config.json or model.json); train it "
                       "without --resume")
     return workdir, leftovers(workdir)
-  return workdir, paths.claim_dir(workdir, force, writes, "l2cds train",
+  return workdir, writing.claim_dir(workdir, force, writes, "l2cds train",
                                   hint="pass --force to start over or --resume to continue")
 
 
@@ -94,7 +95,7 @@ def leftovers(workdir):
   checksums, orbax's unfinished checkpoint directories."""
   root = pathlib.Path(workdir) / CHECKPOINT_DIR
   unfinished = sorted(p for p in root.iterdir() if ".orbax-checkpoint-tmp" in p.name) if root.is_dir() else []
-  return [*paths.temporaries(workdir), *paths.temporaries(root / CHECKSUMS), *unfinished]
+  return [*writing.temporaries(workdir), *writing.temporaries(root / CHECKSUMS), *unfinished]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -128,14 +129,14 @@ def read_metrics(workdir):
 
 
 def append_metrics(workdir, line):
-  paths.append_text(pathlib.Path(workdir) / METRICS, json.dumps(line) + "\n")
+  writing.append_text(pathlib.Path(workdir) / METRICS, json.dumps(line) + "\n")
 
 
 def truncate_metrics(workdir, step):
   """Keeps the lines up to `step` (and drops a torn one), so a resumed log ends as an
   unbroken run's does."""
   kept = [l for l in read_metrics(workdir) if l["step"] <= step]
-  paths.write_text(pathlib.Path(workdir) / METRICS, "".join(json.dumps(l) + "\n" for l in kept))
+  writing.write_text(pathlib.Path(workdir) / METRICS, "".join(json.dumps(l) + "\n" for l in kept))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -234,7 +235,7 @@ def _quiet_threads():
 
 def record_checksums(root, step):
   """Writes the checksums of checkpoint `step` under the checkpoints directory `root`."""
-  paths.write_text(pathlib.Path(root) / CHECKSUMS / f"{step}.json", json.dumps(paths.file_digests(pathlib.Path(root) / str(step))))
+  writing.write_text(pathlib.Path(root) / CHECKSUMS / f"{step}.json", json.dumps(writing.file_digests(pathlib.Path(root) / str(step))))
 
 
 def checkpoint_steps(workdir):
@@ -254,7 +255,7 @@ def _check_intact(root, step):
     want = json.loads(sums.read_text())
   except (json.JSONDecodeError, OSError):
     return "its checksum file is damaged"
-  have = paths.file_digests(root / str(step))
+  have = writing.file_digests(root / str(step))
   missing = sorted(set(want) - set(have))
   if missing:
     return f"{missing[0]} is missing"
@@ -349,7 +350,7 @@ class Run:
 def write_model_json(workdir, spec, members, scalers, state_names, data_prints, holdout_states):
   """model.json: the spec, the members, each system's scaler and state names, the fingerprints
   of the datasets trained on and the count of held-out states (read_model_json reads it)."""
-  paths.write_text(pathlib.Path(workdir) / "model.json", json.dumps({
+  writing.write_text(pathlib.Path(workdir) / "model.json", json.dumps({
       "spec": dataclasses.asdict(spec),
       "members": [dataclasses.asdict(m) for m in members],
       "scalers": {n: scalers[n].to_dict() for n in spec.systems},
@@ -378,7 +379,7 @@ def read_model_json(workdir):
     sd = saved["spec"]
     spec = model_lib.Spec(**{**sd, "systems": tuple(sd["systems"]), "state_dims": tuple(sd["state_dims"]),
                              "hidden": tuple(sd["hidden"])})
-    members = [run_config.Member(**m) for m in saved["members"]]
+    members = [schema.Member(**m) for m in saved["members"]]
     scalers = {n: model_lib.Scaler.from_dict(saved["scalers"][n]) for n in spec.systems}
     for n in spec.systems:
       if scalers[n].mean.shape != (spec.dim(n),) or scalers[n].std.shape != (spec.dim(n),):
@@ -401,7 +402,7 @@ def _check_against_config(workdir, spec):
   if not (workdir / "config.json").is_file():
     return
   try:
-    want = model_lib.Spec.from_config(run_config.from_json(json.dumps(read_json(workdir / "config.json",
+    want = model_lib.Spec.from_config(schema.from_json(json.dumps(read_json(workdir / "config.json",
                                                                                 "the run's config"))))
   except (AttributeError, KeyError, TypeError, ValueError) as e:
     raise UserError(f"{workdir / 'config.json'}: damaged or from another version ({type(e).__name__}: {e})") from None

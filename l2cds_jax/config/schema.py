@@ -1,7 +1,7 @@
 """The run config, typed: frozen dataclasses whose fields hold each setting's default, its meaning
 and its check side by side.
 
-An experiment's ml_collections ConfigDict (config.py loads it and applies `--config.a.b=v`
+An experiment's ml_collections ConfigDict (loader.py loads it and applies `--config.a.b=v`
 overrides) becomes a `Config` once, at the edge (`from_dict`, which checks every value and
 names the key of the first bad one); everything after reads typed fields, and the loss takes
 its `LossConfig` whole. `to_dict` gives the config back as plain data, defaults filled in:
@@ -17,9 +17,9 @@ import json
 import math
 import types
 
-from l2cds_jax import protocol
 from l2cds_jax import systems as systems_lib
 from l2cds_jax.errors import UserError
+from l2cds_jax.data import protocol
 
 LOSS_TERMS = ("ae", "nn", "fd", "pv", "speed", "match")
 OPTIONAL_TERMS = ("match",)  # a full weights dict may leave these out: they weigh 0

@@ -1,5 +1,6 @@
-"""Where the repository's shipped files live, and writing files: atomic outputs that never
-overwrite what appeared meanwhile, our temporaries, claimed and locked directories."""
+"""Writing files: atomic outputs that never overwrite what appeared meanwhile, our temporaries,
+claimed and locked directories, and the digests of a directory's files. (Where the shipped files
+live: paths.py.)"""
 
 import contextlib
 import errno
@@ -12,26 +13,6 @@ import socket
 import tempfile
 
 from l2cds_jax.errors import UserError
-
-PACKAGE_DIR = pathlib.Path(__file__).resolve().parent
-REPO_DIR = PACKAGE_DIR.parent
-# Run from a clone (an editable install), the package reads the MJCF models and experiments/
-# beside its source tree; installed from a wheel, the copy its build put inside it (setup.py).
-IN_CLONE = (REPO_DIR / "pyproject.toml").is_file() and (REPO_DIR / "envs_xml").is_dir()
-SHIPPED_DIR = REPO_DIR if IN_CLONE else PACKAGE_DIR / "_shipped"
-XML_DIR = pathlib.Path(os.environ.get("L2CDS_XML_DIR", SHIPPED_DIR / "envs_xml"))
-DATA_DIR = PACKAGE_DIR / "data"
-EXPERIMENTS_DIR = SHIPPED_DIR / "experiments"
-
-
-def display(path) -> str:
-  """`path` relative to the repository when it lies inside it (so that files written here hold
-  no path of the machine they were made on), else as given."""
-  p = pathlib.Path(path)
-  try:
-    return str(p.resolve().relative_to(REPO_DIR))
-  except ValueError:
-    return str(path)
 
 
 def _umask():

@@ -1,10 +1,10 @@
 """The pipeline's text: the ablation table (paper Table 1) as markdown beside the paper's own
-figures, its note, and the summary of a run (pipeline.py writes them; this module formats);
+figures, its note, and the summary of a run (stages.py writes them; this module formats);
 and `l2cds evaluate`'s table of an evaluation."""
 
 import numpy as np
 
-from l2cds_jax.metrics import AGREEMENT_TRUST
+from l2cds_jax.core.metrics import AGREEMENT_TRUST
 
 
 # Paper Table 1 (DART states; ours are MuJoCo states, so only the pattern should carry over).

@@ -79,10 +79,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from l2cds_jax import metrics, paths, rundir, sharding
-from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
-from l2cds_jax.outlier_defaults import (CALIBRATIONS, DEFAULT_CALIBRATION, NEIGHBOUR_FACTOR, NOVELTY_QUANTILE,
+from l2cds_jax.io import writing
+from l2cds_jax.runtime import sharding
+from l2cds_jax.core import metrics, rundir
+from l2cds_jax.core import model as model_lib
+from l2cds_jax.core.outlier_defaults import (CALIBRATIONS, DEFAULT_CALIBRATION, NEIGHBOUR_FACTOR, NOVELTY_QUANTILE,
                                         QUANTILE, RECONSTRUCTION_QUANTILE)
 
 REFERENCE = rundir.REFERENCE
@@ -169,7 +171,7 @@ def build(spec, params, scalers, train_sets, held_sets, step, member_names, loss
 
 def write(workdir, arrays):
   """reference.npz in `workdir`, atomically (a run killed mid-write leaves the old one or none)."""
-  with paths.atomic_path(pathlib.Path(workdir) / REFERENCE, force=True) as tmp:
+  with writing.atomic_path(pathlib.Path(workdir) / REFERENCE, force=True) as tmp:
     with open(tmp, "wb") as f:
       np.savez(f, **arrays)
 

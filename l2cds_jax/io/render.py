@@ -12,8 +12,8 @@ import mujoco
 import numpy as np
 
 import l2cds_jax
-from l2cds_jax import paths
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import writing
 
 
 def renderer(model, height, width):
@@ -81,7 +81,7 @@ def save_filmstrip(frames, path, labels=None, row_labels=None, force=True, title
   if title:
     fig.suptitle(title, fontsize=9)
   fig.tight_layout(pad=0.2)
-  with paths.atomic_path(path, force=force) as tmp:
+  with writing.atomic_path(path, force=force) as tmp:
     fig.savefig(tmp, dpi=110, format="png")
   plt.close(fig)
 
@@ -105,7 +105,7 @@ def save_video(frames, path, fps=20, force=True):
   # imageio-ffmpeg starts ffmpeg as a subprocess; the fork happens before any JAX work in the
   # child, so JAX's fork warning does not apply.
   warnings.filterwarnings("ignore", message="os.fork\\(\\) was called")
-  with paths.atomic_path(path, force=force) as tmp:
+  with writing.atomic_path(path, force=force) as tmp:
     if str(path).endswith(".gif"):
       imageio.mimsave(tmp, list(frames), format="GIF", duration=1.0 / fps, loop=0)
     else:

@@ -1,7 +1,7 @@
 """Experiment configs: load `experiments/NAME.py`, apply `--config.a.b=v` overrides, check.
 
 A config file defines `get_config()` (or `get_config(scale)`) returning an ml_collections
-ConfigDict, best started from `base_config()`: the settings of run_config.py, where each one's
+ConfigDict, best started from `base_config()`: the settings of schema.py, where each one's
 default, meaning and check are written. The ConfigDict is what experiment files and overrides
 edit; `validate` turns it into the typed, frozen `run_config.Config` the library reads (which
 run_config.to_json / from_json write to and read from config.json).
@@ -17,16 +17,16 @@ import traceback
 import ml_collections
 from ml_collections.config_flags import config_path
 
-from l2cds_jax import paths
-from l2cds_jax import run_config
 from l2cds_jax import systems as systems_lib
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import paths
+from l2cds_jax.config import schema
 
 
 def base_config() -> ml_collections.ConfigDict:
   """Every setting at its default (the paper's model and optimiser), as a ConfigDict to edit.
   No state sizes: from_file fills in those of the systems the experiment chooses."""
-  return ml_collections.ConfigDict({**run_config.to_dict(run_config.Config()), "state_dims": {}})
+  return ml_collections.ConfigDict({**schema.to_dict(schema.Config()), "state_dims": {}})
 
 
 # A few steps of everything, for the pipeline's own test: not a result. (As many test episodes
@@ -81,8 +81,8 @@ def set_path(config, key, value):
 def at_scale(config, scale, cpu):
   """The config at `scale`: "full" as it is (the paper's), "cpu" with the experiment's `cpu`
   settings ({dotted key: value}, sized for a 2-core CPU), "smoke" shrunk to test size."""
-  if scale not in run_config.SCALES:
-    raise UserError(f"scale {scale!r}: not one of {', '.join(run_config.SCALES)}")
+  if scale not in schema.SCALES:
+    raise UserError(f"scale {scale!r}: not one of {', '.join(schema.SCALES)}")
   for key, value in {"full": {}, "cpu": cpu, "smoke": {**cpu, **SMOKE}}[scale].items():
     set_path(config, key, value)
   config.scale = scale
@@ -228,16 +228,16 @@ def apply_overrides(config, extras):
   return config
 
 
-def validate(config) -> run_config.Config:
+def validate(config) -> schema.Config:
   """The typed Config of a ConfigDict (every value checked; the first bad one named in one
   line); a Config is returned as it is."""
-  if isinstance(config, run_config.Config):
+  if isinstance(config, schema.Config):
     return config
   if not isinstance(config, ml_collections.ConfigDict):
     raise UserError(f"config: get_config() must return an ml_collections.ConfigDict, got {type(config).__name__}")
-  return run_config.from_dict(config.to_dict())
+  return schema.from_dict(config.to_dict())
 
 
-def to_configdict(config: run_config.Config) -> ml_collections.ConfigDict:
+def to_configdict(config: schema.Config) -> ml_collections.ConfigDict:
   """A Config as a ConfigDict again, to edit with set_path or overrides."""
-  return ml_collections.ConfigDict(run_config.to_dict(config))
+  return ml_collections.ConfigDict(schema.to_dict(config))

@@ -17,8 +17,10 @@ import numpy as np
 import optax
 from flax import struct
 
-from l2cds_jax import losses, run_config, sharding
-from l2cds_jax import model as model_lib
+from l2cds_jax.runtime import sharding
+from l2cds_jax.config import schema
+from l2cds_jax.core import losses
+from l2cds_jax.core import model as model_lib
 
 
 @struct.dataclass
@@ -108,7 +110,7 @@ def init_state(spec, members, opt, log_tempo=None) -> TrainState:
 def hyper(members) -> Hyper:
   return Hyper(
       weights={k: jnp.asarray([m.weights[k] for m in members], jnp.float32)
-               for k in run_config.LOSS_TERMS},
+               for k in schema.LOSS_TERMS},
       noise=jnp.asarray([m.noise for m in members], jnp.float32))
 
 

@@ -14,10 +14,10 @@ import itertools
 import jax
 import numpy as np
 
-from l2cds_jax import rundir
-from l2cds_jax import model as model_lib
 from l2cds_jax.errors import UserError
-from l2cds_jax.metrics import KNN_K, knn_accuracy, knn_defined, msnn, step_agreement, subsample
+from l2cds_jax.core import rundir
+from l2cds_jax.core import model as model_lib
+from l2cds_jax.core.metrics import KNN_K, knn_accuracy, knn_defined, msnn, step_agreement, subsample
 
 # The layout of evaluate's result (eval.json); docs/usage.md lists its keys. Bumped when a key
 # changes meaning or goes.

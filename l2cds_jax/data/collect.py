@@ -26,9 +26,11 @@ import jax.numpy as jnp
 import numpy as np
 import tqdm
 
-from l2cds_jax import __version__, dataset, protocol, sharding
+from l2cds_jax import __version__
 from l2cds_jax.errors import UserError
+from l2cds_jax.runtime import sharding
 from l2cds_jax.systems.base import CONTROL_DT
+from l2cds_jax.data import dataset, protocol
 
 
 

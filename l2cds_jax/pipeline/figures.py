@@ -6,15 +6,16 @@ import numpy as np
 # leaves the process's matplotlib backend as it was.
 from matplotlib.figure import Figure
 
-from l2cds_jax import paths, render, systems
-from l2cds_jax.analysis import phase_consistency
+from l2cds_jax import systems
+from l2cds_jax.io import writing, render
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
+from l2cds_jax.evaluation.analysis import phase_consistency
 
 COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 
 
 def _save(fig, path):
-  with paths.atomic_path(path, force=True) as tmp:
+  with writing.atomic_path(path, force=True) as tmp:
     fig.savefig(tmp, dpi=110, format="png")
 
 

@@ -19,8 +19,8 @@ writes the scores beside every mapped state (keys `outlier_score` and `outlier`,
 import jax
 import numpy as np
 
-from l2cds_jax import outlier_defaults, outliers, rundir
-from l2cds_jax import model as model_lib
+from l2cds_jax.core import outlier_defaults, outliers, rundir
+from l2cds_jax.core import model as model_lib
 
 
 def correspond(run, source, target, s, member=0):

@@ -1,12 +1,16 @@
-"""What the pipeline's stages make of their data and trained run (pipeline.py runs them and
+"""What the pipeline's stages make of their data and trained run (stages.py runs them and
 keeps what they make): a note on fallen episodes, the evaluation, the measures of analysis.py over
-every ordered pair of systems, and the figures and videos of viz.py."""
+every ordered pair of systems, and the figures and videos of figures.py."""
 
 import jax
 
-from l2cds_jax import correspond, evaluate, export, protocol, render, rundir, systems
-from l2cds_jax import model as model_lib
-from l2cds_jax.artefacts import Analysis
+from l2cds_jax import systems
+from l2cds_jax.io import render
+from l2cds_jax.data import protocol
+from l2cds_jax.core import correspond, export, rundir
+from l2cds_jax.core import model as model_lib
+from l2cds_jax.evaluation import evaluate
+from l2cds_jax.pipeline.artefacts import Analysis
 
 
 def falls(name, meta):
@@ -32,7 +36,7 @@ def analyse(config, run, data, latents, rollout_steps):
   every ordered pair of systems, and the gait of every member's decoded latent rollout of
   `rollout_steps` steps (member 0's from `latents`, the export's arrays; under "systems", and
   every member's under "members"). An Analysis, not yet saved."""
-  from l2cds_jax import analysis  # scipy (~0.4 s of import): not for a refused command line
+  from l2cds_jax.evaluation import analysis  # scipy (~0.4 s of import): not for a refused command line
 
   tests = {n: data[n, "test"] for n in config.systems}
   result = Analysis(summary={"phase": {}, "perturbation": {}, "rollout": {}}, phase_offsets={},
@@ -74,7 +78,7 @@ def draw_figures(config, files, run, data, evaluation, result, latents):
   """The latent field, the perturbation regressions, the phase offsets, and filmstrips and
   videos of the latent rollout and of the first system beside its correspondences, into the
   workdir's plots/ and videos/ (`files`)."""
-  from l2cds_jax import viz  # matplotlib (~0.5 s of import): only when figures are drawn
+  from l2cds_jax.pipeline import figures  # matplotlib (~0.5 s of import): only when figures are drawn
 
   plots = files.plots
   params = rundir.member_params(run, 0)
@@ -82,34 +86,34 @@ def draw_figures(config, files, run, data, evaluation, result, latents):
   codes = {n: latents[f"z_{n}"] for n in names}
   field = jax.jit(lambda z: model_lib.dynamics(run.spec, params, z))
   knn = evaluation["latent_overlap"]["members"][run.members[0].name]
-  viz.plot_latent(codes, latents["rollout_z"], field, plots / "latent_pca.png", knn_accuracy=knn)
+  figures.plot_latent(codes, latents["rollout_z"], field, plots / "latent_pca.png", knn_accuracy=knn)
   regs = {key: {**result.summary["perturbation"][key], **xy} for key, xy in result.perturbation.items()}
-  viz.plot_perturbation(regs, plots / "perturbation.png")
-  viz.plot_phase_offsets(result.phase_offsets, plots / "phase_offsets.png")
+  figures.plot_perturbation(regs, plots / "perturbation.png")
+  figures.plot_phase_offsets(result.phase_offsets, plots / "phase_offsets.png")
   # Appendix A: the latent rollout decoded into every system.
   frames = min(60, int(config.outputs.video_frames))
-  decoded = {n: viz.render_states(systems.get(n), latents[f"rollout_{n}"][:frames]) for n in names}
+  decoded = {n: figures.render_states(systems.get(n), latents[f"rollout_{n}"][:frames]) for n in names}
   render.save_filmstrip([decoded[n][::6][:10] for n in names], plots / "latent_rollout.png",
                         labels=[f"t={t}" for t in range(0, frames, 6)], row_labels=list(names),
                         title="the latent dynamics F run from one encoded state, decoded into each system "
                               "(t: control steps)")
   files.videos.mkdir(exist_ok=True)
-  render.save_video(viz.side_by_side([render.caption(decoded[n], f"{n}: decoded latent rollout") for n in names]),
+  render.save_video(figures.side_by_side([render.caption(decoded[n], f"{n}: decoded latent rollout") for n in names]),
                     files.videos / "latent_rollout.mp4")
   # Qualitative: the first system under its policy, with pushes, beside its correspondences.
   a = names[0]
   test = data[a, "test"]
   s_src = test.s[test.episode == test.episode[0]][:int(config.outputs.video_frames)]
-  frames = viz.side_by_side(
-      [render.caption(viz.render_states(systems.get(a), s_src), f"{a} (source, test states)")]
-      + [render.caption(viz.render_states(systems.get(b), correspond.correspond(run, a, b, s_src)),
+  frames = figures.side_by_side(
+      [render.caption(figures.render_states(systems.get(a), s_src), f"{a} (source, test states)")]
+      + [render.caption(figures.render_states(systems.get(b), correspond.correspond(run, a, b, s_src)),
                         f"{b} (mapped from {a})") for b in names[1:]])
   target = "_".join(names[1:])
   render.save_video(frames, files.videos / f"{a}_to_{target}.mp4")
   # One cycle's phases: 10 frames 2 control steps apart (a gait of 20), a row per body.
   shown = list(range(0, min(len(s_src), systems.cycle_steps(a)), 2))
-  rows = [viz.render_states(systems.get(a), s_src[shown])]
-  rows += [viz.render_states(systems.get(b), correspond.correspond(run, a, b, s_src[shown])) for b in names[1:]]
+  rows = [figures.render_states(systems.get(a), s_src[shown])]
+  rows += [figures.render_states(systems.get(b), correspond.correspond(run, a, b, s_src[shown])) for b in names[1:]]
   render.save_filmstrip(rows, plots / f"{a}_to_{target}.png", labels=[f"t={t}" for t in shown],
                         row_labels=[f"{a} (source)"] + [f"{b} (mapped)" for b in names[1:]],
                         title=f"{a} walking under its policy (top) and its correspondence in "

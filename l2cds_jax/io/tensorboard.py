@@ -6,7 +6,7 @@ import socket
 import struct
 import time
 
-from l2cds_jax import paths
+from l2cds_jax.io import writing
 
 
 class Curves:
@@ -27,7 +27,7 @@ class Curves:
     try:
       self._file = open(self.path, "ab", buffering=0)  # nothing held back for a close to retry
     except OSError as e:
-      raise paths.cannot_write(self.path, e) from None
+      raise writing.cannot_write(self.path, e) from None
     self._write([self._event(wall_time=time.time(), file_version="brain.Event:2")])
 
   def _record(self, event):
@@ -41,7 +41,7 @@ class Curves:
       while data:
         data = data[self._file.write(data):]
     except OSError as e:
-      raise paths.cannot_write(self.path, e) from None
+      raise writing.cannot_write(self.path, e) from None
 
   def write(self, step, members):
     from tensorboardX.summary import scalar

@@ -17,12 +17,16 @@ import numpy as np
 from flax import serialization
 from tqdm import tqdm
 
-from l2cds_jax import config as config_lib
-from l2cds_jax import curves, dataset, errors, outliers, paths, resources, rundir, run_config, sharding
-from l2cds_jax import train_step
-from l2cds_jax import metrics as metrics_lib
-from l2cds_jax import model as model_lib
+from l2cds_jax import errors
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import tensorboard, writing
+from l2cds_jax.runtime import memory, sharding
+from l2cds_jax.data import dataset
+from l2cds_jax.config import schema
+from l2cds_jax.config import loader as config_lib
+from l2cds_jax.core import outliers, rundir, train_step
+from l2cds_jax.core import metrics as metrics_lib
+from l2cds_jax.core import model as model_lib
 
 
 # ---------------------------------------------------------------------------------------------
@@ -90,7 +94,7 @@ def _check_memory(config, spec, n_members, datasets):
   data = sum(2 * d.s.nbytes for d in datasets.values())
   # vmapped members hold their temporaries side by side; mapped ones one member at a time
   at_once = 1 if config.train.members_loop == "map" else n_members
-  resources.check(4 * (at_once * (len(spec.systems) * per_system + nn) + params) + data,
+  memory.check(4 * (at_once * (len(spec.systems) * per_system + nn) + params) + data,
                   f"training {n_members} member(s) at batch {batch}",
                   "ask for a smaller train.batch_size or fewer members")
 
@@ -102,8 +106,8 @@ def _check_resume(workdir, config, spec, prints, names, params, from_checkpoint)
   model.json: it starts over from step 0 (None: its scalers are fitted again)."""
   stored = None
   if (workdir / "config.json").is_file() or from_checkpoint:
-    stored = run_config.from_json(json.dumps(rundir.read_json(workdir / "config.json", "the run's config")))
-    outside_train = lambda c: run_config.to_json(dataclasses.replace(c, train=run_config.TrainConfig()))
+    stored = schema.from_json(json.dumps(rundir.read_json(workdir / "config.json", "the run's config")))
+    outside_train = lambda c: schema.to_json(dataclasses.replace(c, train=schema.TrainConfig()))
     if outside_train(stored) != outside_train(config):
       raise UserError(f"{workdir}: config differs from the run's config.json outside train.*; "
                       "resume with the same config")
@@ -137,7 +141,7 @@ def _check_optimiser(workdir, stored, config, params):
     new, old = getattr(config.train, key), getattr(stored.train, key)
     # Only the optimiser is built from the trial, so its train section goes unchecked: a change
     # of one key alone may break a rule between keys (train.log_every's multiples).
-    trial = types.SimpleNamespace(train=types.SimpleNamespace(**{**run_config.to_dict(stored.train), key: new}))
+    trial = types.SimpleNamespace(train=types.SimpleNamespace(**{**schema.to_dict(stored.train), key: new}))
     if structure(trial) != structure(stored):
       raise UserError(f"{workdir}: config train.{key}={new!r} gives the optimiser another state than "
                       f"the run's ({old!r}), so its checkpoints cannot be resumed with it; resume "
@@ -170,14 +174,14 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
   workdir, stale = rundir.prepare(workdir, force, resume) if writer else (pathlib.Path(workdir), [])
   try:
     # One writer per run directory: a second `train` there is refused, not interleaved.
-    with paths.locked(workdir, "l2cds train") if writer else contextlib.nullcontext():
-      paths.remove(stale)
+    with writing.locked(workdir, "l2cds train") if writer else contextlib.nullcontext():
+      writing.remove(stale)
       # A signal stops the run between chunks (errors.deferred_signals), never inside a library's
       # threads (orbax's), where raising could leave one that never ends; a long chunk is left
       # running after errors.GRACE_S (errors.interruptible).
       with errors.deferred_signals():
         return _train(config, workdir, datasets, spec, mems, mesh, resume, progress)
-  except paths.WriteError as e:  # a full disk: what was written stays, the run can go on
+  except writing.WriteError as e:  # a full disk: what was written stays, the run can go on
     if (pathlib.Path(workdir) / "config.json").is_file():
       raise UserError(f"{e}; once there is room, --resume continues the run") from None
     raise
@@ -225,16 +229,16 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
     if writer:
       rundir.set_aside_newer(workdir, done)
       rundir.truncate_metrics(workdir, done)
-      paths.write_text(workdir / "config.json", run_config.to_json(config, runtime=sharding.describe(mesh)))
+      writing.write_text(workdir / "config.json", schema.to_json(config, runtime=sharding.describe(mesh)))
   else:
     if resume and writer:
       sys.stderr.write(f"{workdir}: no checkpoint yet; the run starts over from step 0\n")
     scalers = scalers or {n: model_lib.Scaler.fit(datasets[n].s) for n in spec.systems}
     if writer:  # config.json first: it is what --resume needs to know the run
-      paths.write_text(workdir / "config.json", run_config.to_json(config, runtime=sharding.describe(mesh)))
+      writing.write_text(workdir / "config.json", schema.to_json(config, runtime=sharding.describe(mesh)))
       rundir.write_model_json(workdir, spec, mems, scalers, {n: datasets[n].state_names for n in spec.systems},
                               prints, {n: 0 if held[n] is None else len(held[n]) for n in spec.systems})
-      paths.write_text(workdir / rundir.METRICS, "")
+      writing.write_text(workdir / rundir.METRICS, "")
     done = 0
   sharding.barrier("written")
   data = train_step.scale_data(datasets, scalers, mesh)
@@ -330,7 +334,7 @@ class MetricsLog:
   def __init__(self, workdir, mems, monitor, eval_every, steps, writer):
     self.workdir, self.mems, self.monitor = workdir, mems, monitor
     self.eval_every, self.steps, self.writer = eval_every, steps, writer
-    self.curves = curves.Curves(workdir) if writer else None
+    self.curves = tensorboard.Curves(workdir) if writer else None
     self.start = time.time()
 
   def __call__(self, done, state, metrics):

@@ -1,0 +1,2 @@
+"""The data: the collection protocol (light: the CLI's parsers read its constants before JAX
+loads), batched collection, and the transition datasets' file format."""
