@@ -20,7 +20,7 @@ from l2cds_jax.runtime import compile_cache
 
 # Compiles dominate the fast tests on a CPU: persist them across runs.
 compile_cache.enable()
-# The backend starts here, so that the CLI's check of the environment (sharding.check_backend,
+# The backend starts here, so that the CLI's check of the environment (backend.check_backend,
 # which forks a child to start one) never forks the test process.
 jax.devices()
 

@@ -12,7 +12,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 
 import l2cds_jax  # noqa: F401,E402
-from l2cds_jax.runtime import sharding  # noqa: E402
+from l2cds_jax.runtime import hosts  # noqa: E402
 
 
 def main():
@@ -22,7 +22,7 @@ def main():
   p.add_argument("--num-processes", type=int)
   p.add_argument("--process-id", type=int)
   args = p.parse_args()
-  sharding.initialize(args.coordinator, args.num_processes, args.process_id)
+  hosts.initialize(args.coordinator, args.num_processes, args.process_id)
 
   import jax
   import numpy as np
@@ -50,12 +50,12 @@ def main():
         continue  # the one-device reference is computed by a single-process run
       workdir = args.out / f"{name}_{label}"
       train.train(config, workdir, data, force=True, progress=False, devices=devices)
-      sharding.barrier(f"{name}_{label}")
+      hosts.barrier(f"{name}_{label}")
       outputs[label] = workdir
     if "one" in outputs:
       result[f"{name}_max_rel_diff"] = diff(params_of(outputs["all"]), params_of(outputs["one"]))
     result[f"{name}_runtime"] = json.loads((outputs["all"] / "config.json").read_text())["runtime"]
-  if sharding.is_writer():
+  if hosts.is_writer():
     print("RESULT " + json.dumps(result), flush=True)
 
 

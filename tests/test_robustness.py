@@ -1184,15 +1184,15 @@ def test_the_environment_is_checked_before_the_backend_starts(monkeypatch):
   that is not there) and JAX_PLATFORMS naming what this machine lacks are one line naming them
   (a forked child starts the backend first); a lone SLURM_JOB_ID, or a one-process MPI job, is a
   single process that joins nothing. (The CLI with each: a slow test.)"""
-  from l2cds_jax.runtime import sharding
+  from l2cds_jax.runtime import hosts
   script = ("import os, sys, jax\n"
-            "from l2cds_jax import sharding\n"
+            "from l2cds_jax.runtime import backend\n"
             "for flags in sys.argv[1:]:\n"
             "  os.environ['XLA_FLAGS'] = flags\n"
-            "  print(sharding._probe_backend())\n"
+            "  print(backend._probe_backend())\n"
             "os.environ['JAX_PLATFORMS'] = 'cuda'\n"
             "jax.config.update('jax_platforms', 'cuda')  # as jax reads JAX_PLATFORMS at its import\n"
-            "sharding.check_backend()\n")
+            "backend.check_backend()\n")
   done = subprocess.run([sys.executable, "-c", script, "--no_such_flag", "--xla_backend_optimization_level=abc",
                          "--xla_cpu_enable_fast_math=maybe", "nofile", "--xla_backend_optimization_level=1"],
                         capture_output=True, text=True, cwd=paths.REPO_DIR, timeout=120)
@@ -1207,15 +1207,15 @@ def test_the_environment_is_checked_before_the_backend_starts(monkeypatch):
                "OMPI_COMM_WORLD_SIZE", "OMPI_MCA_orte_hnp_uri", "JAX_COORDINATOR_ADDRESS"):
     monkeypatch.delenv(name, raising=False)
   monkeypatch.setenv("SLURM_JOB_ID", "123")
-  assert not sharding._cluster_run()
+  assert not hosts._cluster_run()
   for k, v in (("SLURM_STEP_NODELIST", "node1"), ("SLURM_NTASKS", "1"), ("SLURM_PROCID", "0"), ("SLURM_LOCALID", "0")):
     monkeypatch.setenv(k, v)
-  assert not sharding._cluster_run()  # a whole SLURM job, of one task
+  assert not hosts._cluster_run()  # a whole SLURM job, of one task
   monkeypatch.setenv("SLURM_NTASKS", "2")
-  assert sharding._cluster_run()
+  assert hosts._cluster_run()
   monkeypatch.delenv("SLURM_JOB_ID")
   monkeypatch.setenv("OMPI_COMM_WORLD_SIZE", "1")
-  assert not sharding._cluster_run()
+  assert not hosts._cluster_run()
 
 
 def test_a_closed_stdout_ends_a_verb_quietly(files, tmp_path, capsys, monkeypatch):

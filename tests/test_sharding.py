@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import core_helpers
-from l2cds_jax.runtime import sharding
+from l2cds_jax.runtime import hosts, sharding
 from l2cds_jax.core import rundir, train
 
 WORKER = pathlib.Path(__file__).with_name("sharding_worker.py")
@@ -94,9 +94,9 @@ def test_two_processes_equal_one_process(tmp_path):
 def test_initialize_checks_its_arguments():
   from l2cds_jax.errors import UserError
   with pytest.raises(UserError, match="go together"):
-    sharding.initialize("localhost:1", None, 0)
+    hosts.initialize("localhost:1", None, 0)
   with pytest.raises(UserError, match=r"process_id 5: must lie in \[0, num_processes=2\)"):
-    sharding.initialize("localhost:1", 2, 5)
+    hosts.initialize("localhost:1", 2, 5)
   # the CLI's check names its flags; the library's, its parameters
   import argparse
   from l2cds_jax.cli import args as cli_args
@@ -107,7 +107,7 @@ def test_initialize_checks_its_arguments():
 @pytest.mark.slow
 def test_two_process_cli_training_exits_0_in_both(tmp_path):
   """`l2cds train` over two localhost processes (the wedges experiment's model, 300 steps): both
-  leave the coordination service in order (sharding.finish) and exit 0. Before, both aborted
+  leave the coordination service in order (hosts.finish) and exit 0. Before, both aborted
   (exit 134): process 0 gathered the final step alone after process 1 had left. About a minute."""
   files = core_helpers.write_wedges(tmp_path)
   port = _free_port()

@@ -75,14 +75,14 @@ def main(argv=None):
     parser.error(f"unrecognized arguments: {' '.join(extra)}")
 
   def verb():
-    from l2cds_jax.runtime import sharding  # JAX: after the parse
+    from l2cds_jax.runtime import backend, hosts  # JAX: after the parse
 
     args_lib.check_encodable(args)
     compile_cache.enable()
-    sharding.check_backend()  # JAX_PLATFORMS and XLA_FLAGS, before any verb starts the backend
+    backend.check_backend()  # JAX_PLATFORMS and XLA_FLAGS, before any verb starts the backend
     rc = args.func(args, extra) if getattr(args, "accepts_overrides", False) else args.func(args)
     if rc == 0:
-      sharding.finish()
+      hosts.finish()
     return rc
   sub = getattr(args, "policy_verb", None)  # `l2cds policy train|evaluate`
   return run_reporting(f"l2cds {args.verb}" + (f" {sub}" if sub else ""), verb,

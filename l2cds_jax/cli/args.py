@@ -177,11 +177,11 @@ def several_processes(parser):
 
 
 def join_processes(args):
-  """Joins the multi-process run the flags of several_processes ask for (sharding.initialize),
+  """Joins the multi-process run the flags of several_processes ask for (hosts.initialize),
   a bad combination of them named by flag."""
-  from l2cds_jax.runtime import sharding  # JAX: after the parse
+  from l2cds_jax.runtime import hosts  # JAX: after the parse
 
   given = (args.coordinator, args.num_processes, args.process_id)
   if any(v is not None for v in given):
-    sharding.check_processes(*given, names=PROCESS_FLAGS)
-  sharding.initialize(*given)
+    hosts.check_processes(*given, names=PROCESS_FLAGS)
+  hosts.initialize(*given)

@@ -46,7 +46,7 @@ def add_cli(subparsers):
 def run(args):
   from l2cds_jax.data import collect as collect_lib  # JAX and MJX: after the parse
   from l2cds_jax.data import dataset
-  from l2cds_jax.runtime import sharding
+  from l2cds_jax.runtime import hosts
   from l2cds_jax.policies.resolve import resolve_policy
 
   out = pathlib.Path(args.out)
@@ -73,7 +73,7 @@ def run(args):
                   f"{system.name} (compiling the rollout first)")
   data = collect_lib.collect(system, policy, plan, chunk=args.chunk, policy_name=name,
                              progress=args_lib.show_progress(args))
-  if not sharding.is_writer():  # every process collected its share; process 0 writes
+  if not hosts.is_writer():  # every process collected its share; process 0 writes
     return 0
   dataset.save(out, data, force=args.force)
   fell, falls = data.meta["fallen_episodes"], data.meta["fall_resets"]

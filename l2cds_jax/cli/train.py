@@ -30,7 +30,7 @@ def run(args, extra):
   from l2cds_jax.data import dataset
   from l2cds_jax.core import rundir
   from l2cds_jax.config import schema
-  from l2cds_jax.runtime import sharding
+  from l2cds_jax.runtime import hosts, sharding
   from l2cds_jax.core import train as train_lib
 
   if args.force and args.resume:
@@ -51,6 +51,6 @@ def run(args, extra):
   state = train_lib.train(config, args.workdir, datasets, force=args.force, resume=args.resume,
                 progress=args_lib.show_progress(args))
   step = int(np.asarray(sharding.to_host(state.step))[0])  # a collective: every process gathers
-  if sharding.is_writer():
+  if hosts.is_writer():
     print(f"trained {len(config.runs)} member(s) to step {step} in {args.workdir}")
   return 0

@@ -20,7 +20,7 @@ from tqdm import tqdm
 from l2cds_jax import errors
 from l2cds_jax.errors import UserError
 from l2cds_jax.io import tensorboard, writing
-from l2cds_jax.runtime import memory, sharding
+from l2cds_jax.runtime import memory, hosts, sharding
 from l2cds_jax.data import dataset
 from l2cds_jax.config import schema
 from l2cds_jax.config import loader as config_lib
@@ -170,7 +170,7 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
   if config.train.members_loop == "map" and mesh.devices.size > 1:
     raise UserError(f"config train.members_loop: 'map' runs on one device, this run has "
                     f"{mesh.devices.size}; use 'vmap' (members then split over the devices)")
-  writer = sharding.is_writer()  # every process computes; process 0 writes
+  writer = hosts.is_writer()  # every process computes; process 0 writes
   workdir, stale = rundir.prepare(workdir, force, resume) if writer else (pathlib.Path(workdir), [])
   try:
     # One writer per run directory: a second `train` there is refused, not interleaved.
@@ -205,8 +205,8 @@ def initial_tempo(config, datasets):
 
 def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   """train(), in a checked run directory that this process holds."""
-  writer = sharding.is_writer()
-  sharding.barrier("prepare")
+  writer = hosts.is_writer()
+  hosts.barrier("prepare")
   prints = {name: dataset.fingerprint(datasets[name]) for name in spec.systems}
   split = {n: split_holdout(datasets[n], int(config.train.holdout_episodes)) for n in spec.systems}
   held = {n: split[n][1] for n in spec.systems}
@@ -225,7 +225,7 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
       raise UserError(f"{workdir}: the run is at step {done}, past train.steps={config.train.steps}; "
                       f"ask for at least {done} steps")
     state = train_step.place_members(serialization.from_state_dict(state, restored), mesh)
-    sharding.barrier("restored")
+    hosts.barrier("restored")
     if writer:
       rundir.set_aside_newer(workdir, done)
       rundir.truncate_metrics(workdir, done)
@@ -240,7 +240,7 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
                               prints, {n: 0 if held[n] is None else len(held[n]) for n in spec.systems})
       writing.write_text(workdir / rundir.METRICS, "")
     done = 0
-  sharding.barrier("written")
+  hosts.barrier("written")
   data = train_step.scale_data(datasets, scalers, mesh)
   t = config.train
   mngr = rundir.checkpointer(workdir)

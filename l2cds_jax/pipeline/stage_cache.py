@@ -14,7 +14,7 @@ import zipfile
 
 from l2cds_jax.errors import UserError
 from l2cds_jax.io import writing
-from l2cds_jax.runtime import sharding
+from l2cds_jax.runtime import hosts
 from l2cds_jax.data import dataset
 from l2cds_jax.config import schema
 from l2cds_jax.core import rundir
@@ -275,7 +275,7 @@ def opened(name, files, config, policies, force):
   """The workdir, claimed (--force: started over), locked and checked against what made it,
   while the body runs; yields its Manifest, recorded again when the body ends. The processes
   other than the writer touch nothing (their manifest records nothing)."""
-  if not sharding.is_writer():
+  if not hosts.is_writer():
     yield _Unrecorded()
     return
   stale = claim(files.root, force)

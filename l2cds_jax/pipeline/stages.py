@@ -19,7 +19,7 @@ import numpy as np
 from l2cds_jax import systems
 from l2cds_jax.errors import UserError
 from l2cds_jax.io import writing
-from l2cds_jax.runtime import sharding
+from l2cds_jax.runtime import hosts
 from l2cds_jax.data import collect, dataset, protocol
 from l2cds_jax.config import loader as config_lib
 from l2cds_jax.core import export, rundir, train
@@ -49,9 +49,9 @@ def stage_data(config, files, policies):
       # Both splits run chunks of one size, so the test split reuses the training one's program.
       chunk = min(protocol.CHUNK, int(config.data.train_episodes))
       collected = collect.collect(system, policy, plan, chunk=chunk, pad=True, policy_name=policy_name)
-      if sharding.is_writer():
+      if hosts.is_writer():
         dataset.save(path, collected, force=True)  # a damaged one of ours goes
-      sharding.barrier(f"data {path}")  # a multi-host run shares its workdir
+      hosts.barrier(f"data {path}")  # a multi-host run shares its workdir
       out[name, split] = dataset.load(path, expect_dim=system.state_dim)
   for note in filter(None, (report.falls(name, out[name, "train"].meta) for name in config.systems)):
     log(f"data: {note}")
@@ -76,7 +76,7 @@ def stage_train(config, files, data):
   train.train(config, model_dir, {n: data[n, "train"] for n in config.systems},
               resume=resume, force=not resume)
   log(f"train: {time.time() - start:.0f} s")
-  if sharding.is_writer():
+  if hosts.is_writer():
     writing.write_text(model_dir / "DONE", "")
   return model_dir, True
 
@@ -180,9 +180,9 @@ def run_experiment(name, workdir, scale="cpu", force=False, policies=None, publi
                       f"({', '.join(config.systems)})")
   files = Files(workdir)
   with stage_cache.opened(name, files, config, policies, force) as manifest:
-    sharding.barrier("workdir")
+    hosts.barrier("workdir")
     results = _stages(config, files, policies, manifest)
-    if publish_results and sharding.is_writer():
+    if publish_results and hosts.is_writer():
       publish.publish(name if seeds is None else f"{name}_seeds{seeds}", files.root,
                       ship=seeds is None)
     return results
@@ -198,7 +198,7 @@ def _stages(config, files, policies, manifest):
   manifest.expect(files.model)
   model_dir, retrained = stage_train(config, files, data)
   manifest.record()
-  if not sharding.is_writer():  # the other processes' share ends with training
+  if not hosts.is_writer():  # the other processes' share ends with training
     return None, None
   run = rundir.load_run(model_dir)
   outputs = stage_cache.stage_outputs(config, files)
