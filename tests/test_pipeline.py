@@ -11,7 +11,7 @@ import pytest
 from l2cds_jax import cli
 from l2cds_jax.errors import UserError
 from l2cds_jax.io import paths
-from l2cds_jax.core import correspond, rundir
+from l2cds_jax.core import correspond, checkpoint, rundir
 from l2cds_jax.evaluation import analysis
 from l2cds_jax.pipeline import stages, publish, stage_cache, tables
 
@@ -31,7 +31,7 @@ def test_pipeline_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
   shipped = tmp_path / "models" / "wp"
   publish.ship_model(stages.Files(workdir), shipped)
   assert not (shipped / "metrics.jsonl").exists() and (shipped / "README.md").is_file()
-  assert rundir.checkpoint_steps(shipped) == rundir.checkpoint_steps(workdir / "model")[:1]
+  assert checkpoint.checkpoint_steps(shipped) == checkpoint.checkpoint_steps(workdir / "model")[:1]
   example = np.load(shipped / "example_walker2d.npz")["s"]
   assert example.shape == (publish.EXAMPLE_STATES, 17)
   mapped = correspond.correspond(rundir.load_run(shipped), "walker2d", "pendulum", example)

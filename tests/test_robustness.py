@@ -743,7 +743,7 @@ def _status_bytes(key):
 def test_export_memory_estimate_holds_against_measured_peak(files, trained):
   """What export() adds to the process's resident memory at its peak (VmHWM, reset just before
   the call) lies within 2x of export.memory_bytes, at 2e6 and 8e6 steps. About a minute."""
-  from l2cds_jax.core import export, rundir
+  from l2cds_jax.core import export, checkpoint, rundir
   run = rundir.load_run(trained)
   states = {"wedges_a": dataset.load(files["wedges_a"][1]).s}
   export.export(run, states, 1000, "wedges_a")  # the first call's imports and set-up
@@ -824,7 +824,7 @@ def test_every_write_of_train_meets_a_full_disk_in_one_line(tmp_path, monkeypatc
   lock's holder line (only a refusal's message reads it: no error)."""
   import shutil as shutil_lib
   from l2cds_jax.io import tensorboard
-  from l2cds_jax.core import rundir
+  from l2cds_jax.core import checkpoint, rundir
   board = tensorboard.Curves(tmp_path)
 
   class Full:
@@ -834,9 +834,9 @@ def test_every_write_of_train_meets_a_full_disk_in_one_line(tmp_path, monkeypatc
   with pytest.raises(writing.WriteError, match="events.out.tfevents.*No space left"):
     board.write(5, {"run": {"loss": 1.0}})
   usage = shutil_lib.disk_usage(tmp_path)
-  monkeypatch.setattr(rundir.shutil, "disk_usage", lambda p: usage._replace(free=10_000))
+  monkeypatch.setattr(checkpoint.shutil, "disk_usage", lambda p: usage._replace(free=10_000))
   with pytest.raises(UserError, match="no room for checkpoint step 5 .*KiB free.*--resume"):
-    rundir._check_room(tmp_path / "checkpoints", {"a": np.zeros(10_000, np.float32)}, 5)
+    checkpoint._check_room(tmp_path / "checkpoints", {"a": np.zeros(10_000, np.float32)}, 5)
   real_write = os.write
   monkeypatch.setattr(os, "write", lambda fd, data: _full_disk() if data.startswith(b"process ") else real_write(fd, data))
   with writing.locked(tmp_path / "run", "l2cds train"):
@@ -894,7 +894,7 @@ def test_temporaries_a_kill_left_block_nothing(files, trained, tmp_path, run_cli
   fresh.mkdir()
   for n in ours:
     (fresh / n).write_text("half")
-  from l2cds_jax.core import rundir
+  from l2cds_jax.core import checkpoint, rundir
   assert [p.name for p in rundir.prepare(fresh, False, False)[1]] == sorted(ours)
   # The pipeline: a temporary at the top of its workdir, and one in its model directory.
   work = tmp_path / "pipe"
@@ -1144,7 +1144,7 @@ def test_memory_guards_of_correspond_and_export(files, trained, tmp_path, refuse
   """Class 10: correspond has a memory guard and export's counts the given states (both now map
   a block of rows at a time, which model.in_blocks does exactly)."""
   import jax
-  from l2cds_jax.core import correspond, model, rundir
+  from l2cds_jax.core import correspond, model, checkpoint, rundir
   from l2cds_jax.runtime import memory
   x = np.arange(46, dtype=np.float32).reshape(23, 2)
   double = jax.jit(lambda v: v * 2)

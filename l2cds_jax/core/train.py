@@ -24,7 +24,7 @@ from l2cds_jax.runtime import memory, hosts, sharding
 from l2cds_jax.data import dataset
 from l2cds_jax.config import schema
 from l2cds_jax.config import loader as config_lib
-from l2cds_jax.core import outliers, rundir, train_step
+from l2cds_jax.core import outliers, checkpoint, rundir, train_step
 from l2cds_jax.core import metrics as metrics_lib
 from l2cds_jax.core import model as model_lib
 
@@ -212,7 +212,7 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   held = {n: split[n][1] for n in spec.systems}
   datasets = {n: split[n][0] for n in spec.systems}
   # A run stopped before its first checkpoint resumes from step 0, as it began.
-  from_checkpoint = resume and bool(rundir.checkpoint_steps(workdir))
+  from_checkpoint = resume and bool(checkpoint.checkpoint_steps(workdir))
   state, hp, kw = train_step.setup(config, mesh, None if from_checkpoint else initial_tempo(config, datasets))
   scalers = None
   if resume:  # every check before anything of the run is changed
@@ -220,14 +220,14 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
     names = {n: datasets[n].state_names for n in spec.systems}
     scalers = _check_resume(workdir, config, spec, prints, names, member0, from_checkpoint)
   if from_checkpoint:
-    restored, done = rundir.restore_intact(workdir, rundir.abstract_of(serialization.to_state_dict(state)))
+    restored, done = checkpoint.restore_intact(workdir, checkpoint.abstract_of(serialization.to_state_dict(state)))
     if done > config.train.steps:  # config.json would record steps the run went past
       raise UserError(f"{workdir}: the run is at step {done}, past train.steps={config.train.steps}; "
                       f"ask for at least {done} steps")
     state = train_step.place_members(serialization.from_state_dict(state, restored), mesh)
     hosts.barrier("restored")
     if writer:
-      rundir.set_aside_newer(workdir, done)
+      checkpoint.set_aside_newer(workdir, done)
       rundir.truncate_metrics(workdir, done)
       writing.write_text(workdir / "config.json", schema.to_json(config, runtime=sharding.describe(mesh)))
   else:
@@ -243,7 +243,7 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   hosts.barrier("written")
   data = train_step.scale_data(datasets, scalers, mesh)
   t = config.train
-  mngr = rundir.checkpointer(workdir)
+  mngr = checkpoint.checkpointer(workdir)
   log = None
   try:
     checkpoints = Checkpoints(mngr, int(t.checkpoint_every), int(t.steps), last_saved=done or None)
@@ -305,7 +305,7 @@ class Checkpoints:
 
   def __call__(self, done, state, metrics):
     if done % self.every == 0 or done == self.steps:
-      rundir.save(self.mngr, state, done)
+      checkpoint.save(self.mngr, state, done)
       self.last_saved = done
 
 

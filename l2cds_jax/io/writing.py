@@ -288,7 +288,7 @@ def append_text(path, text):
 
 def file_digests(directory):
   """{relative path: sha256} of every file under `directory`: what a checkpoint's integrity
-  check compares (a run's, rundir.py; a policy's, policies/checkpoint.py)."""
+  check compares (a run's, core/checkpoint.py; a policy's, policies/checkpoint.py)."""
   directory = pathlib.Path(directory)
   return {str(f.relative_to(directory)): hashlib.sha256(f.read_bytes()).hexdigest()
           for f in sorted(p for p in directory.rglob("*") if p.is_file())}

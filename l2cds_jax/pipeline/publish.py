@@ -9,7 +9,7 @@ from l2cds_jax.errors import UserError
 from l2cds_jax.io import paths, writing
 from l2cds_jax.data import dataset
 from l2cds_jax.config import schema
-from l2cds_jax.core import rundir
+from l2cds_jax.core import checkpoint, rundir
 from l2cds_jax.pipeline.artefacts import Files
 from l2cds_jax.pipeline.progress import log
 
@@ -53,18 +53,18 @@ def ship_model(files, target):
   older checkpoint) to `target`, replacing what was there, with EXAMPLE_STATES held-out test
   states of each system as example_SYSTEM.npz (key `s`)."""
   run = files.model
-  step = rundir.checkpoint_steps(run)[0]
+  step = checkpoint.checkpoint_steps(run)[0]
   staging = target.with_name(f".{target.name}.new")
   shutil.rmtree(staging, ignore_errors=True)
-  (staging / rundir.CHECKPOINT_DIR / rundir.CHECKSUMS).mkdir(parents=True)
+  (staging / checkpoint.CHECKPOINT_DIR / checkpoint.CHECKSUMS).mkdir(parents=True)
   for name in ("config.json", "model.json", rundir.REFERENCE):
     shutil.copyfile(run / name, staging / name)
-  shipped = staging / rundir.CHECKPOINT_DIR
-  shutil.copytree(run / rundir.CHECKPOINT_DIR / str(step), shipped / str(step))
+  shipped = staging / checkpoint.CHECKPOINT_DIR
+  shutil.copytree(run / checkpoint.CHECKPOINT_DIR / str(step), shipped / str(step))
   # orbax's commit notes name the directory they were written to: this machine's, absolute.
   for note in (shipped / str(step)).rglob("commit_success.txt"):
     note.write_text(f"Checkpoint commit was successful to {paths.display(target / note.parent.relative_to(staging))}")
-  rundir.record_checksums(shipped, step)
+  checkpoint.record_checksums(shipped, step)
   config = schema.from_json((run / "config.json").read_text())
   for system in config.systems:
     s = dataset.load(files.data(system, "test")).s[:EXAMPLE_STATES]

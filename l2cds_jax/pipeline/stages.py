@@ -22,7 +22,7 @@ from l2cds_jax.io import writing
 from l2cds_jax.runtime import hosts
 from l2cds_jax.data import collect, dataset, protocol
 from l2cds_jax.config import loader as config_lib
-from l2cds_jax.core import export, rundir, train
+from l2cds_jax.core import export, checkpoint, rundir, train
 from l2cds_jax.policies.resolve import resolve_policy
 from l2cds_jax.evaluation import mirror
 from l2cds_jax.pipeline import publish, report, stage_cache, tables
@@ -62,7 +62,7 @@ def stage_train(config, files, data):
   """The trained run's directory, and whether it was trained now (not reused)."""
   model_dir = files.model
   same_data = stage_cache.trained_on(model_dir, {n: data[n, "train"] for n in config.systems})
-  steps = rundir.checkpoint_steps(model_dir)
+  steps = checkpoint.checkpoint_steps(model_dir)
   if (model_dir / "DONE").is_file() and same_data and steps:
     log(f"train: reusing {model_dir}")
     return model_dir, False
