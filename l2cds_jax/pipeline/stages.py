@@ -145,12 +145,17 @@ def stage_ablation_table(config, files, run, data, evaluation, result):
 
 
 def stage_mirror(config, files, run, data, plan):
-  """The wedges' true correspondence is the mirror map: score every member against it."""
+  """The wedges' true correspondence is the mirror map: score every member against it
+  (evaluation/mirror.py) and draw the member of the lowest error (figures.plot_wedges)."""
   if plan.reuse("mirror"):
     return rundir.read_json(files.mirror, "the mirror score")
+  from l2cds_jax.pipeline import figures  # matplotlib (~0.5 s of import): only when figures are drawn
+
   a, b = config.systems
-  result = mirror.score(run, data[a, "train"], data[b, "train"], data[a, "test"].s,
-                                   data[b, "test"].s, files.mirror_plot)
+  result = mirror.score(run, data[a, "test"].s, data[b, "test"].s)
+  figures.plot_wedges(run, data[a, "train"], data[b, "train"], data[a, "test"].s, files.mirror_plot,
+                      member=rundir.member_index(run, result["drawn"]), caption=tables.mirror_caption(result))
+  print("\n".join(tables.mirror_lines(result)))
   save_json(files.mirror, result)
   return result
 

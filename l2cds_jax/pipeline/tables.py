@@ -1,6 +1,6 @@
 """The pipeline's text: the ablation table (paper Table 1) as markdown beside the paper's own
-figures, its note, and the summary of a run (stages.py writes them; this module formats);
-and `l2cds evaluate`'s table of an evaluation."""
+figures, its note, the summary of a run and the wedges' mirror errors (stages.py writes them;
+this module formats); and `l2cds evaluate`'s table of an evaluation."""
 
 import numpy as np
 
@@ -118,6 +118,21 @@ def agreement_lines(result):
     lines.append(f"step agreement {key}: {st['mean']:.2f} ± {st['std']:.2f} (1 = the mapped steps go where "
                  f"the target's own go; {verdict})")
   return lines
+
+
+def mirror_lines(result):
+  """The wedges' mirror errors (evaluation/mirror.py), a line per member."""
+  return [f"{e['member']:>12s}: mirror error A>B {e['a>b']:.4f}  B>A {e['b>a']:.4f}  "
+          f"(mean |s| {e['mean_norm_a']:.4f})" for e in result["members"]]
+
+
+def mirror_caption(result, chosen=False):
+  """The caption of the wedges' figure: the drawn member's mirror errors, and why it is drawn
+  (`chosen`: asked for, else the lowest A->B error)."""
+  e = next(e for e in result["members"] if e["member"] == result["drawn"])
+  how = "chosen" if chosen else f"the lowest A->B error of {len(result['members'])} members"
+  return (f"member {e['member']} ({how}): mean |C(s) - mirror(s)| = {e['a>b']:.3f} A->B, "
+          f"{e['b>a']:.3f} B->A; mean |s| = {e['mean_norm_a']:.3f}")
 
 
 def _member_lines(rows):
