@@ -203,6 +203,22 @@ def initial_tempo(config, datasets):
   return {name: float(np.log(first / p)) for name, p in periods.items()}
 
 
+def _restored(config, workdir, state, mesh, writer):
+  """(state, step) of the newest intact checkpoint of the run to resume, placed on `mesh`; the
+  writer sets newer damaged ones aside, cuts the log back to that step and writes config.json."""
+  restored, done = checkpoint.restore_intact(workdir, checkpoint.abstract_of(serialization.to_state_dict(state)))
+  if done > config.train.steps:  # config.json would record steps the run went past
+    raise UserError(f"{workdir}: the run is at step {done}, past train.steps={config.train.steps}; "
+                    f"ask for at least {done} steps")
+  state = train_step.place_members(serialization.from_state_dict(state, restored), mesh)
+  hosts.barrier("restored")
+  if writer:
+    checkpoint.set_aside_newer(workdir, done)
+    rundir.truncate_metrics(workdir, done)
+    writing.write_text(workdir / "config.json", schema.to_json(config, runtime=sharding.describe(mesh)))
+  return state, done
+
+
 def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   """train(), in a checked run directory that this process holds."""
   writer = hosts.is_writer()
@@ -220,16 +236,7 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
     names = {n: datasets[n].state_names for n in spec.systems}
     scalers = _check_resume(workdir, config, spec, prints, names, member0, from_checkpoint)
   if from_checkpoint:
-    restored, done = checkpoint.restore_intact(workdir, checkpoint.abstract_of(serialization.to_state_dict(state)))
-    if done > config.train.steps:  # config.json would record steps the run went past
-      raise UserError(f"{workdir}: the run is at step {done}, past train.steps={config.train.steps}; "
-                      f"ask for at least {done} steps")
-    state = train_step.place_members(serialization.from_state_dict(state, restored), mesh)
-    hosts.barrier("restored")
-    if writer:
-      checkpoint.set_aside_newer(workdir, done)
-      rundir.truncate_metrics(workdir, done)
-      writing.write_text(workdir / "config.json", schema.to_json(config, runtime=sharding.describe(mesh)))
+    state, done = _restored(config, workdir, state, mesh, writer)
   else:
     if resume and writer:
       sys.stderr.write(f"{workdir}: no checkpoint yet; the run starts over from step 0\n")
