@@ -1,42 +1,59 @@
-"""The house's floors, read from the source with ast (nothing is imported): l2cds_jax's modules
-import only their own floor and those below, in no cycle, and use no other module's private
-names. Function-local imports count: they tie modules as much as those at the top."""
+"""The house's floors, read from the source with ast (nothing is imported): the rule is stated
+per folder (a subpackage of l2cds_jax, or one of its top-level modules), bottom up, and checked
+on every import, function-local ones too (they tie modules as much as those at the top):
+
+* a folder imports only folders on the floors below its own, never one above;
+* folders on one floor are siblings: they never import each other;
+* within a folder, its modules import each other in no cycle;
+* no module uses another module's private names.
+
+The folder rules are shown to fail on a copy of the package with such an import planted in it;
+the cycle and private-name finders on made-up graphs and sources."""
 
 import ast
 import pathlib
+import shutil
+
+import pytest
 
 PACKAGE = "l2cds_jax"
 PACKAGE_DIR = pathlib.Path(__file__).resolve().parent.parent / PACKAGE
 
-# Floors from the ground up. A name is a module of the package, or a subpackage standing on one
-# floor with all its modules ("__init__": the package's own __init__.py). A new module needs a
-# floor here, chosen on purpose: the test names any module the map does not place.
+# The folders' floors from the ground up ("__init__": the package's own __init__.py, whose lazy
+# API names its modules as strings). A folder may import the folders of the floors below its own,
+# none on its floor (its siblings) or above. A new folder, or a new top-level module, needs a
+# floor here, chosen on purpose: the test names any the map does not place.
 FLOORS = (
-    # The ground: errors, and the package's own __init__ (its lazy API names modules as strings).
+    # The ground: the errors a user sees, and the package's face.
     ("__init__", "errors"),
-    # Files: writing them, where the shipped ones live, rendering, TensorBoard curves.
+    # Files: writing them safely, where the shipped ones live, rendering, TensorBoard curves.
     ("io",),
-    # The process and its devices; the dynamical systems.
+    # The process and its devices (mesh, hosts, backend, compile cache, memory); the dynamical
+    # systems.
     ("runtime", "systems"),
     # The data protocol, collection, datasets.
     ("data",),
-    # Experiment configs: the typed settings and the files and overrides that make them.
+    # Experiment configs: the typed settings, the files and overrides that make them.
     ("config",),
-    # L2CDS itself (model, losses, training, the run directory, what reads a run); walking policies.
+    # L2CDS itself (model, losses, the step, training, the run directory and its checkpoints,
+    # outlier scores, correspondence, export); the walking policies.
     ("core", "policies"),
-    # What is measured on a trained run.
+    # What is measured on a trained run: MSNN and its floors, the analyses, the mirror score.
     ("evaluation",),
-    # One experiment end to end.
+    # One experiment end to end: its stages, workdir, figures, text, publishing, variants.
     ("pipeline",),
     # The `l2cds` command.
     ("cli",),
 )
+MAX_FLOORS = 10
+MAX_TOP_LEVEL_MODULES = 3  # beside the subpackages
 
-def _module_names():
-  """{dotted module name: path} of every module of the package."""
+
+def _module_names(package_dir=PACKAGE_DIR):
+  """{dotted module name: path} of every module of the package at `package_dir`."""
   out = {}
-  for path in sorted(PACKAGE_DIR.rglob("*.py")):
-    parts = path.relative_to(PACKAGE_DIR.parent).with_suffix("").parts
+  for path in sorted(package_dir.rglob("*.py")):
+    parts = path.relative_to(package_dir.parent).with_suffix("").parts
     if parts[-1] == "__init__":
       parts = parts[:-1]
     out[".".join(parts)] = path
@@ -46,51 +63,51 @@ def _module_names():
 MODULES = _module_names()
 
 
-def _resolve(name):
+def _resolve(name, modules=MODULES):
   """The module that `name` (a dotted path, perhaps to a name inside a module) lies in."""
-  while name not in MODULES and "." in name:
+  while name not in modules and "." in name:
     name = name.rsplit(".", 1)[0]
-  return name if name in MODULES else None
+  return name if name in modules else None
 
 
-def _package_of(module):
-  return module if MODULES[module].name == "__init__.py" else module.rsplit(".", 1)[0]
+def _package_of(module, modules=MODULES):
+  return module if modules[module].name == "__init__.py" else module.rsplit(".", 1)[0]
 
 
-def _source(module):
-  return MODULES[module].read_text()
+def _source(module, modules=MODULES):
+  return modules[module].read_text()
 
 
-def _imports(module, source=None):
+def _imports(module, source=None, modules=MODULES):
   """[(node, alias, target module, imported name or None)] for every name imported from the
   package in `module` (its file, or `source`), function-local ones too; relative imports are
   resolved."""
   out = []
-  for node in ast.walk(ast.parse(source or _source(module))):
+  for node in ast.walk(ast.parse(source or _source(module, modules))):
     if isinstance(node, ast.Import):
-      out += [(node, a, _resolve(a.name), None) for a in node.names
+      out += [(node, a, _resolve(a.name, modules), None) for a in node.names
               if a.name == PACKAGE or a.name.startswith(PACKAGE + ".")]
     elif isinstance(node, ast.ImportFrom):
       base = node.module or ""
       if node.level:
-        anchor = _package_of(module).split(".")
+        anchor = _package_of(module, modules).split(".")
         anchor = anchor[:len(anchor) - node.level + 1]
         base = ".".join(anchor + ([base] if base else []))
       if base != PACKAGE and not base.startswith(PACKAGE + "."):
         continue
       for a in node.names:
         full = f"{base}.{a.name}"
-        out.append((node, a, full, None) if full in MODULES else (node, a, _resolve(base), a.name))
+        out.append((node, a, full, None) if full in modules else (node, a, _resolve(base, modules), a.name))
   return out
 
 
-def _edges():
+def _edges(modules=MODULES):
   """{module: {modules it imports}}, itself left out."""
-  return {m: {t for _, _, t, _ in _imports(m) if t is not None and t != m} for m in MODULES}
+  return {m: {t for _, _, t, _ in _imports(m, modules=modules) if t is not None and t != m} for m in modules}
 
 
-def _place(module):
-  """The map's name for `module`: itself, or the subpackage it lies in."""
+def _folder(module):
+  """The folder `module` stands in: the subpackage it lies in, or itself (a top-level module)."""
   parts = module.split(".")
   return "__init__" if len(parts) == 1 else parts[1]
 
@@ -99,24 +116,95 @@ def _floor_of():
   return {name: i for i, names in enumerate(FLOORS) for name in names}
 
 
-def test_the_floor_map_places_every_module_once_and_only_modules_there_are():
+def _shown(folder):
+  """A folder as a message names it: `io/`, or `errors.py` for a top-level module."""
+  return f"{folder}/" if (PACKAGE_DIR / folder).is_dir() else f"{folder}.py"
+
+
+def _rule_breaks(edges):
+  """(the imports that run up the floors, those between siblings), as lines naming the modules
+  and their folders' floors; imports within a folder, and of folders the map does not place
+  (another test names those), are left to the other checks."""
+  floor = _floor_of()
+  upward, siblings = [], []
+  for m, targets in sorted(edges.items()):
+    for t in sorted(targets):
+      a, b = _folder(m), _folder(t)
+      if a == b or a not in floor or b not in floor:
+        continue
+      if floor[b] > floor[a]:
+        upward.append(f"{m} ({_shown(a)}, floor {floor[a]}) imports {t} ({_shown(b)}, floor {floor[b]})")
+      elif floor[b] == floor[a]:
+        siblings.append(f"{m} ({_shown(a)}) imports {t} ({_shown(b)}): siblings on floor {floor[a]}")
+  return upward, siblings
+
+
+def test_the_floor_map_places_every_folder_once_and_only_folders_there_are():
   placed = [name for names in FLOORS for name in names]
   twice = sorted({name for name in placed if placed.count(name) > 1})
   assert not twice, f"FLOORS places {', '.join(twice)} on more than one floor"
   floor = _floor_of()
-  unplaced = sorted(m for m in MODULES if _place(m) not in floor)
-  assert not unplaced, (f"module(s) {', '.join(unplaced)} stand on no floor: give each a floor in "
-                        "FLOORS (tests/test_layers.py), no lower than any module it imports")
-  gone = sorted(set(placed) - {_place(m) for m in MODULES})
+  unplaced = sorted(m for m in MODULES if _folder(m) not in floor)
+  assert not unplaced, (f"module(s) {', '.join(unplaced)} stand in no folder of the map: give the "
+                        "folder a floor in FLOORS (tests/test_layers.py), above every folder it imports")
+  gone = sorted(set(placed) - {_folder(m) for m in MODULES})
   assert not gone, f"FLOORS names {', '.join(gone)}, which the package does not have (renamed or removed?)"
 
 
-def test_no_module_imports_one_on_a_higher_floor():
-  floor = _floor_of()
-  upward = [f"{m} (floor {floor[_place(m)]}) imports {t} (floor {floor[_place(t)]})"
-            for m, targets in sorted(_edges().items()) for t in sorted(targets)
-            if _place(m) in floor and _place(t) in floor and floor[_place(t)] > floor[_place(m)]]
+def test_the_house_stays_low_and_its_top_level_small():
+  assert len(FLOORS) <= MAX_FLOORS, f"{len(FLOORS)} floors; at most {MAX_FLOORS}"
+  top = sorted(p.name for p in PACKAGE_DIR.glob("*.py"))
+  assert len(top) <= MAX_TOP_LEVEL_MODULES, (f"top-level modules {', '.join(top)}: at most "
+                                             f"{MAX_TOP_LEVEL_MODULES}; put a module in the folder of its job")
+
+
+def test_no_folder_imports_one_on_a_higher_floor():
+  upward, _ = _rule_breaks(_edges())
   assert not upward, "imports that run up the floors:\n  " + "\n  ".join(upward)
+
+
+def test_no_folder_imports_a_sibling():
+  _, siblings = _rule_breaks(_edges())
+  assert not siblings, "imports between folders of one floor:\n  " + "\n  ".join(siblings)
+
+
+def _planted(tmp_path, module, line):
+  """The import edges of a copy of the package with `line` added at the end of `module`'s file
+  (inside a function, as the lazy imports are)."""
+  copy = tmp_path / PACKAGE
+  shutil.copytree(PACKAGE_DIR, copy, ignore=shutil.ignore_patterns("__pycache__", "_shipped", "*.csv"))
+  modules = _module_names(copy)
+  with open(modules[module], "a") as f:
+    f.write(f"\n\ndef _planted():\n  {line}\n")
+  return _edges(modules)
+
+
+@pytest.mark.parametrize("module, line, needle", [
+    ("l2cds_jax.io.writing", "from l2cds_jax.core import rundir",
+     "l2cds_jax.io.writing (io/, floor 1) imports l2cds_jax.core.rundir (core/, floor 5)"),
+    ("l2cds_jax.errors", "import l2cds_jax.cli",
+     "l2cds_jax.errors (errors.py, floor 0) imports l2cds_jax.cli (cli/, floor 8)"),
+])
+def test_a_planted_import_of_a_higher_folder_is_caught(tmp_path, module, line, needle):
+  upward, siblings = _rule_breaks(_planted(tmp_path, module, line))
+  assert upward == [needle] and siblings == []
+
+
+@pytest.mark.parametrize("module, line, needle", [
+    ("l2cds_jax.core.model", "from l2cds_jax.policies import obs",
+     "l2cds_jax.core.model (core/) imports l2cds_jax.policies.obs (policies/): siblings on floor 5"),
+    ("l2cds_jax.systems.base", "from l2cds_jax.runtime.sharding import put",
+     "l2cds_jax.systems.base (systems/) imports l2cds_jax.runtime.sharding (runtime/): siblings on floor 2"),
+])
+def test_a_planted_import_of_a_sibling_is_caught(tmp_path, module, line, needle):
+  upward, siblings = _rule_breaks(_planted(tmp_path, module, line))
+  assert siblings == [needle] and upward == []
+
+
+def test_a_planted_import_within_a_folder_or_down_is_allowed(tmp_path):
+  edges = _planted(tmp_path, "l2cds_jax.pipeline.tables", "from l2cds_jax.pipeline import progress")
+  edges["l2cds_jax.io.writing"].add("l2cds_jax.errors")
+  assert _rule_breaks(edges) == ([], [])
 
 
 def _find_cycle(edges):
