@@ -11,7 +11,10 @@ import l2cds_jax
 
 import core_helpers
 from core_helpers import TINY, data_args, evaluate_args
-from l2cds_jax import cli, correspond, dataset, metrics, outlier_defaults, outliers, paths, rundir
+from l2cds_jax import cli
+from l2cds_jax.io import paths
+from l2cds_jax.data import dataset
+from l2cds_jax.core import correspond, metrics, outlier_defaults, outliers, rundir
 from l2cds_jax.cli import correspond as correspond_cli
 
 
@@ -29,23 +32,20 @@ def _imports(path):
 
 def test_the_library_knows_nothing_of_the_command_line():
   """Arrows run one way: cli/ calls the library; no library module imports argparse or a verb
-  module (the pipeline, an entry point of its own, takes only cli.Parser and the flags that
-  several commands share, cli/args.py)."""
+  module (the pipeline's flags too are a verb's, cli/pipeline.py)."""
   package = paths.REPO_DIR / "l2cds_jax"
   library = [f for f in package.rglob("*.py") if "cli" not in f.relative_to(package).parts]
   assert len(library) > 30
   for f in library:
     imported = _imports(f)
-    verbs = {n for n in imported if n.startswith("l2cds_jax.cli.")}
-    if f.name == "pipeline.py":
-      verbs -= {"l2cds_jax.cli.args"}
+    verbs = {n for n in imported if n == "l2cds_jax.cli" or n.startswith("l2cds_jax.cli.")}
     assert not verbs and "argparse" not in imported, (f, verbs)
   verb_modules = {f"l2cds_jax.cli.{f.stem}" for f in (package / "cli").glob("*.py")
                   if f.stem not in ("__init__", "__main__", "args")}
   assert set(cli.VERB_MODULES) == verb_modules
 
 
-@pytest.mark.parametrize("verb", ["train", "evaluate", "correspond", "export"])
+@pytest.mark.parametrize("verb", ["train", "evaluate", "correspond", "export", "pipeline"])
 def test_help(verb, capsys):
   with pytest.raises(SystemExit) as e:
     cli.main([verb, "--help"])
@@ -118,7 +118,7 @@ def test_a_wheel_maps_states_outside_the_clone(tmp_path):
                  check=True, capture_output=True)
   subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target),
                   *map(str, wheels.glob("*.whl"))], check=True, capture_output=True)
-  code = ("import sys, l2cds_jax.paths as p\n"
+  code = ("import sys, l2cds_jax.io.paths as p\n"
           f"assert p.PACKAGE_DIR.parent == __import__('pathlib').Path({str(target)!r}).resolve(), p.PACKAGE_DIR\n"
           "m = p.EXPERIMENTS_DIR / 'models' / 'walker_ostrich'\n"
           "from l2cds_jax import cli\n"
@@ -430,15 +430,15 @@ def test_correspond_report_lines_name_the_part_that_flagged_each_state():
 
 
 def test_the_compile_cache_goes_to_the_users_cache_directory(monkeypatch, tmp_path):
-  from l2cds_jax import cache
+  from l2cds_jax.runtime import compile_cache
   monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
   monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-  assert cache.directory() == str(tmp_path / "xdg" / "l2cds-jax" / "xla")
+  assert compile_cache.directory() == str(tmp_path / "xdg" / "l2cds-jax" / "xla")
   monkeypatch.delenv("XDG_CACHE_HOME")
   monkeypatch.setenv("HOME", str(tmp_path / "home"))
-  assert cache.directory() == str(tmp_path / "home" / ".cache" / "l2cds-jax" / "xla")
+  assert compile_cache.directory() == str(tmp_path / "home" / ".cache" / "l2cds-jax" / "xla")
   monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "mine"))
-  assert cache.directory() == str(tmp_path / "mine")
+  assert compile_cache.directory() == str(tmp_path / "mine")
 
 
 @pytest.mark.parametrize("verb", [["collect"], ["train"], ["evaluate"], ["correspond"], ["export"],

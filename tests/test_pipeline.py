@@ -8,13 +8,17 @@ import json
 import numpy as np
 import pytest
 
-from l2cds_jax import analysis, correspond, paths, pipeline, publish, rundir, stage_cache, tables
+from l2cds_jax import cli
 from l2cds_jax.errors import UserError
+from l2cds_jax.io import paths
+from l2cds_jax.core import correspond, checkpoint, rundir
+from l2cds_jax.evaluation import analysis
+from l2cds_jax.pipeline import stages, publish, stage_cache, tables
 
 
 def test_pipeline_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
   workdir = tmp_path / "wp"
-  assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "smoke"]) == 0
+  assert cli.main(["pipeline", "walker_pendulum", "--workdir", str(workdir), "--scale", "smoke"]) == 0
   for name in ("eval.json", "analysis.json", "latents.npz", "summary.txt",
                "plots/latent_pca.png", "plots/perturbation.png", "plots/phase_offsets.png",
                "plots/latent_rollout.png", "videos/walker2d_to_pendulum.mp4"):
@@ -25,25 +29,25 @@ def test_pipeline_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
   assert "MSNN" in first and "phase consistency" in first
   # What --publish ships of a main job's model: what correspond reads, one checkpoint, examples.
   shipped = tmp_path / "models" / "wp"
-  publish.ship_model(pipeline.Files(workdir), shipped)
+  publish.ship_model(stages.Files(workdir), shipped)
   assert not (shipped / "metrics.jsonl").exists() and (shipped / "README.md").is_file()
-  assert rundir.checkpoint_steps(shipped) == rundir.checkpoint_steps(workdir / "model")[:1]
+  assert checkpoint.checkpoint_steps(shipped) == checkpoint.checkpoint_steps(workdir / "model")[:1]
   example = np.load(shipped / "example_walker2d.npz")["s"]
   assert example.shape == (publish.EXAMPLE_STATES, 17)
   mapped = correspond.correspond(rundir.load_run(shipped), "walker2d", "pendulum", example)
   assert mapped.shape == (publish.EXAMPLE_STATES, 2) and np.isfinite(mapped).all()
   capsys.readouterr()
-  assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "smoke"]) == 0
+  assert cli.main(["pipeline", "walker_pendulum", "--workdir", str(workdir), "--scale", "smoke"]) == 0
   second = capsys.readouterr().out
   assert "reusing" in second and "collecting" not in second
   assert "evaluate:" not in second and "analysis:" not in second and "figures:" not in second
   # A smoke run is a test, never a published result.
-  assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "smoke", "--publish"]) == 2
+  assert cli.main(["pipeline", "walker_pendulum", "--workdir", str(workdir), "--scale", "smoke", "--publish"]) == 2
   assert "smoke" in capsys.readouterr().err
   with pytest.raises(UserError, match="smoke run"):
     publish.publish("walker_pendulum", workdir)
   # A workdir made at one scale is not silently reused at another.
-  assert pipeline.main(["walker_pendulum", "--workdir", str(workdir), "--scale", "cpu"]) == 2
+  assert cli.main(["pipeline", "walker_pendulum", "--workdir", str(workdir), "--scale", "cpu"]) == 2
   err = capsys.readouterr().err
   assert "was made with" in err and "--force" in err and err.count("\n") == 1
 
@@ -68,7 +72,7 @@ def test_publish_copies_a_finished_runs_small_results(tmp_path, monkeypatch):
 
 
 def test_pipeline_refuses_an_unknown_experiment(tmp_path, capsys):
-  assert pipeline.main(["nope", "--workdir", str(tmp_path / "x")]) == 2
+  assert cli.main(["pipeline", "nope", "--workdir", str(tmp_path / "x")]) == 2
   err = capsys.readouterr().err
   assert "unknown experiment 'nope'" in err and err.count("\n") == 1
 
@@ -98,7 +102,7 @@ def test_ablation_table_layout():
 
 def test_wedges_pipeline_smoke_scores_the_mirror(tmp_path, capsys):
   workdir = tmp_path / "wedges"
-  assert pipeline.main(["wedges", "--workdir", str(workdir), "--scale", "smoke"]) == 0
+  assert cli.main(["pipeline", "wedges", "--workdir", str(workdir), "--scale", "smoke"]) == 0
   mirror = json.loads((workdir / "mirror.json").read_text())
   assert len(mirror["members"]) == 4 and (workdir / "plots" / "wedges.png").stat().st_size > 0
   evaluation = json.loads((workdir / "eval.json").read_text())
@@ -107,7 +111,7 @@ def test_wedges_pipeline_smoke_scores_the_mirror(tmp_path, capsys):
   assert "latent 5-NN accuracy" in capsys.readouterr().out
   # A stage is done only when all its outputs are: a lost figure redoes the mirror stage.
   (workdir / "plots" / "wedges.png").unlink()
-  assert pipeline.main(["wedges", "--workdir", str(workdir), "--scale", "smoke"]) == 0
+  assert cli.main(["pipeline", "wedges", "--workdir", str(workdir), "--scale", "smoke"]) == 0
   assert (workdir / "plots" / "wedges.png").stat().st_size > 0
   assert "train: reusing" in capsys.readouterr().out
   # --force removes what the pipeline wrote (its manifest), and nothing else.
@@ -116,27 +120,27 @@ def test_wedges_pipeline_smoke_scores_the_mirror(tmp_path, capsys):
           "pipeline.json"} <= written
   assert not [line for line in written if line.endswith("/**")]  # every pending claim recorded file by file
   (workdir / "notes.txt").write_text("mine")
-  assert pipeline.main(["wedges", "--workdir", str(workdir), "--scale", "smoke", "--force"]) == 2
+  assert cli.main(["pipeline", "wedges", "--workdir", str(workdir), "--scale", "smoke", "--force"]) == 2
   assert "notes.txt" in capsys.readouterr().err
   (workdir / "notes.txt").unlink()
-  assert pipeline.main(["wedges", "--workdir", str(workdir), "--scale", "smoke", "--force"]) == 0
+  assert cli.main(["pipeline", "wedges", "--workdir", str(workdir), "--scale", "smoke", "--force"]) == 0
   assert "collecting" in capsys.readouterr().out
 
 
 def test_a_workdir_made_before_later_config_keys_is_still_recognised():
   """A workdir's record holds the digest of the config's dict as it was then, without the keys
   added since: the fingerprint of today's config, those keys at their defaults, is that digest."""
-  from l2cds_jax import config as config_lib
-  from l2cds_jax import run_config
+  from l2cds_jax.config import loader as config_lib
+  from l2cds_jax.config import schema
   config = config_lib.validate(config_lib.from_file("walker_ostrich", "cpu"))
   older = config_lib.from_file("walker_ostrich", "cpu").to_dict()  # as a config from before those keys
-  for (*parents, key), default in run_config.later_keys().items():
+  for (*parents, key), default in schema.later_keys().items():
     node = older
     for part in parents:
       node = node[part]
     if node[key] == default:  # a key the experiment sets away from its default was never absent
       del node[key]
-  recorded = hashlib.sha1(run_config.dict_to_json(older).encode()).hexdigest()[:12]
+  recorded = hashlib.sha1(schema.dict_to_json(older).encode()).hexdigest()[:12]
   assert stage_cache.fingerprint(config) == recorded
   # a later key away from its default does change the fingerprint
   trimmed = dataclasses.replace(config, loss=dataclasses.replace(config.loss, nn_trim=0.1))
