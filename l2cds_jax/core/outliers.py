@@ -95,17 +95,22 @@ REFERENCE_SIZE = 2048   # codes per system: the file stays well under 1 MB per m
 MIN_THRESHOLD = 1e-6    # codes collapsed to a point still give finite scores
 
 
+def _squared_distances(x, y, block):
+  """(rows, d2) for each block of x's rows: their squared Euclidean distances to every row of y."""
+  y_sq = np.sum(y ** 2, axis=1)
+  for i in range(0, len(x), block):
+    rows = slice(i, i + block)
+    yield rows, np.sum(x[rows] ** 2, axis=1, keepdims=True) - 2.0 * x[rows] @ y.T + y_sq[None]
+
+
 def nearest_other(x, groups, block=1024):
   """For each row of x, the Euclidean distance to its nearest row of another group (float64);
   with one group only, to its nearest other row (inf for a lone row)."""
   x, groups = np.asarray(x, np.float64), np.asarray(groups)
   if len(np.unique(groups)) < 2:
     groups = np.arange(len(x))
-  sq = np.sum(x ** 2, axis=1)
   out = np.empty(len(x))
-  for i in range(0, len(x), block):
-    rows = slice(i, i + block)
-    d2 = sq[rows, None] - 2.0 * x[rows] @ x.T + sq[None]
+  for rows, d2 in _squared_distances(x, x, block):
     d2[groups[rows, None] == groups[None]] = np.inf
     out[rows] = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
   return out
@@ -116,13 +121,10 @@ def median_of_nearest(x, y, values, k, block=1024):
   (all of them where y has no more than k), blockwise (float64)."""
   x, y, values = np.asarray(x, np.float64), np.asarray(y, np.float64), np.asarray(values, np.float64)
   k = min(int(k), len(y))
-  y_sq = np.sum(y ** 2, axis=1)
   out = np.empty(len(x))
-  for i in range(0, len(x), block):
-    xb = x[i:i + block]
-    d2 = np.sum(xb ** 2, axis=1, keepdims=True) - 2.0 * xb @ y.T + y_sq[None]
+  for rows, d2 in _squared_distances(x, y, block):
     index = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < len(y) else np.broadcast_to(np.arange(len(y)), d2.shape)
-    out[i:i + block] = np.median(values[index], axis=1)
+    out[rows] = np.median(values[index], axis=1)
   return out
 
 
