@@ -153,6 +153,12 @@ VARIANTS = {
         # ... the other way (round 13's pdec5 doubled PLP and every seed's WLP): less noise there.
         "r13_wp_pdec0.2": {"loss.decoder_noise_scale": {"pendulum": 0.2}},
         "r13_wp_anneal": ANNEAL,
+        # Round 14: the pair's objective again, its held-out label-free figures logged every 500
+        # steps: at which step does a seed that fails show it?
+        "r14_wp": {"train.eval_every": 500},
+        # ... and the second candidates of those seeds (seed + 1000: restarts.SEED_STRIDE), so that
+        # restarts of two candidates chosen at any logged step can be read off the two runs.
+        "r14_wp_c1": {"train.eval_every": 500, "seed": 1010},
     }),
     # walker2d <-> pendulum's round-7 recipe (latent 4, σ 0.1), without and with the match term.
     **based_on({**WP_R7, "loss.dynamics_start": 4000}, {

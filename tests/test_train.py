@@ -251,6 +251,16 @@ def test_holdout_episodes_are_not_trained_on_and_their_overlap_is_logged(wedges,
                                        run.scalers[n].scale(train.split_holdout(wedges[n], 2)[1].s)))
            for n in run.spec.systems]
   assert lines[1]["holdout_knn"] == pytest.approx(metrics.knn_accuracy(codes))
+  # ... and the cross maps' label-free figures on the held-out transitions
+  held = {n: train.split_holdout(wedges[n], 2)[1] for n in run.spec.systems}
+  mapped = [np.asarray(model_lib.map_along(run.spec, rundir.member_params(run, 0), run.scalers,
+                                           ("wedges_a", "wedges_b"), x)) for x in (held["wedges_a"].s, held["wedges_a"].s_next)]
+  floor = metrics.msnn(held["wedges_b"].s, train.split_holdout(wedges["wedges_b"], 2)[0].s[
+      metrics.subsample(np.arange(len(wedges["wedges_b"]) - 20), 20, seed=1)])
+  assert lines[1]["holdout_ratio/wedges_a>wedges_b"] == pytest.approx(metrics.msnn(held["wedges_b"].s, mapped[0]) / floor, rel=1e-4)
+  agreement = metrics.step_agreement(*mapped, held["wedges_b"].s, held["wedges_b"].s_next, scale=np.asarray(run.scalers["wedges_b"].std))
+  assert lines[1]["holdout_agreement/wedges_a>wedges_b"] == pytest.approx(agreement, rel=1e-4)
+  assert {"holdout_ratio/wedges_b>wedges_a", "holdout_agreement/wedges_b>wedges_a"} <= set(lines[1])
   # the scaler is fit on the training part only
   mean = np.asarray(saved["scalers"]["wedges_a"]["mean"])
   np.testing.assert_allclose(mean, train.split_holdout(data, 2)[0].s.mean(0), rtol=1e-5)

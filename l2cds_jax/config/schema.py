@@ -248,6 +248,11 @@ class TrainConfig(Section):
                                  lo=0, hi=10 ** 6)
   eval_every: int = number(500, "how often the held-out latent overlap is logged (a multiple of "
                            "log_every)", integer=True, lo=1, hi=10 ** 9)
+  candidates: int = number(1, "restarts per member: each trains this many candidates (seeds seed, "
+                           "seed + 1000, ...) to train.choose_at and keeps the one of the best held-out "
+                           "label-free figures (core/holdout.py)", integer=True, lo=1, hi=64, later=True)
+  choose_at: int = number(0, "the step at which the candidates are compared (a multiple of log_every, "
+                          "below train.steps; with candidates > 1)", integer=True, lo=0, hi=10 ** 9, later=True)
   members_loop: str = choice("vmap", MEMBERS_LOOPS, "'vmap': the members batched into one program's "
                              "products; 'map': one after another in it (the same numbers, whichever "
                              "is faster on the device)", later=True)
@@ -259,6 +264,14 @@ class TrainConfig(Section):
                         f"train.log_every ({self.log_every})")
     if not self.lr > 0:
       raise UserError(f"config train.lr: must be > 0, got {self.lr}")
+    if self.candidates > 1:
+      if not 0 < self.choose_at < self.steps or self.choose_at % self.log_every:
+        raise UserError(f"config train.choose_at ({self.choose_at}): with train.candidates "
+                        f"{self.candidates} it must be a positive multiple of train.log_every "
+                        f"({self.log_every}) below train.steps ({self.steps})")
+      if self.holdout_episodes < 1:
+        raise UserError("config train.candidates: the candidates are compared on held-out episodes; "
+                        "train.holdout_episodes must be at least 1")
 
 
 _DATA = protocol.data_config()  # the protocol's defaults (protocol.py states them)

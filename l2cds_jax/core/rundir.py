@@ -27,14 +27,15 @@ from flax import serialization
 from l2cds_jax.errors import UserError
 from l2cds_jax.io import writing
 from l2cds_jax.config import schema
-from l2cds_jax.core import checkpoint
+from l2cds_jax.core import checkpoint, restarts
 from l2cds_jax.core import model as model_lib
 from l2cds_jax.core.checkpoint import CHECKPOINT_DIR, CHECKSUMS, DAMAGED_DIR
 
 METRICS = "metrics.jsonl"
 EVENTS_PREFIX = "events.out.tfevents."
 REFERENCE = "reference.npz"
-OUR_FILES = ("config.json", "model.json", METRICS, CHECKPOINT_DIR, DAMAGED_DIR, REFERENCE)
+OUR_FILES = ("config.json", "model.json", METRICS, CHECKPOINT_DIR, DAMAGED_DIR, REFERENCE,
+             restarts.DIR, restarts.CHOICE)
 
 
 def read_json(path, what):
@@ -79,6 +80,8 @@ def writes(relative):
     return is_ours(pathlib.Path(parts[0]))
   if parts[0] == DAMAGED_DIR:
     return True
+  if parts[0] == restarts.DIR:  # the candidates' run directory: a run's own layout, one level down
+    return parts[1] == restarts.MEMBERS or writes(pathlib.PurePath(*parts[1:]))
   if parts[0] != CHECKPOINT_DIR:
     return False
   if parts[1].isdigit() or ".orbax-checkpoint-tmp" in parts[1]:

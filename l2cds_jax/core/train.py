@@ -24,7 +24,7 @@ from l2cds_jax.runtime import memory, hosts, sharding
 from l2cds_jax.data import dataset
 from l2cds_jax.config import schema
 from l2cds_jax.config import loader as config_lib
-from l2cds_jax.core import outliers, checkpoint, rundir, train_step
+from l2cds_jax.core import holdout, outliers, checkpoint, restarts, rundir, train_step
 from l2cds_jax.core import metrics as metrics_lib
 from l2cds_jax.core import model as model_lib
 
@@ -53,21 +53,6 @@ def split_holdout(data, episodes):
     return dataset.Dataset(s=data.s[mask], s_next=data.s_next[mask], phase=data.phase[mask],
                            episode=data.episode[mask], state_names=data.state_names, meta=data.meta)
   return part(~held), part(held)
-
-
-def _holdout_monitor(spec, scalers, held):
-  """A function of the stacked params giving, per member, the k-NN accuracy of telling the
-  systems apart from the codes of their held-out states (None when any system has none, or no
-  more than the classifier's k)."""
-  if any(h is None for h in held.values()) or not metrics_lib.knn_defined([len(h) for h in held.values()]):
-    return None
-  encode = outliers.member_encoder(spec, {n: scalers[n].scale(held[n].s) for n in spec.systems})
-
-  def monitor(params):
-    codes = encode(params)
-    codes = [codes[n] for n in spec.systems]
-    return [metrics_lib.knn_accuracy([c[i] for c in codes]) for i in range(codes[0].shape[0])]
-  return monitor
 
 
 def _on_chunk(step):
@@ -157,16 +142,18 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
   model.json, metrics.jsonl and TensorBoard events (one point per chunk of train.log_every
   steps), orbax checkpoints, and when training ends reference.npz (outliers.py). The last
   train.holdout_episodes episodes of each dataset are not trained on: every train.eval_every
-  steps the log gets `holdout_knn`, the k-NN accuracy of telling the systems apart from their
-  held-out codes (1/len(systems) = fused, 1 = disjoint).
+  steps the log gets their label-free figures (holdout.py): `holdout_knn`, the k-NN accuracy of
+  telling the systems apart from their codes (1/len(systems) = fused, 1 = disjoint), and per
+  cross path `holdout_ratio/a>b` (MSNN over the floor) and `holdout_agreement/a>b`.
   Every device (`devices`, default all, of every process) trains: members split over them,
   and each member's batch too when devices are left over (sharding.py).
   """
   config = config_lib.validate(config)
   spec = model_lib.Spec.from_config(config)
   mems = config.runs
-  _check_memory(config, spec, len(mems), datasets)
+  _check_memory(config, spec, len(mems) * int(config.train.candidates), datasets)
   mesh = sharding.mesh_for(len(mems), int(config.train.batch_size), devices)
+  candidates_mesh = sharding.mesh_for(len(mems) * int(config.train.candidates), int(config.train.batch_size), devices)
   if config.train.members_loop == "map" and mesh.devices.size > 1:
     raise UserError(f"config train.members_loop: 'map' runs on one device, this run has "
                     f"{mesh.devices.size}; use 'vmap' (members then split over the devices)")
@@ -180,7 +167,7 @@ def train(config, workdir, datasets, *, force=False, resume=False, progress=True
       # threads (orbax's), where raising could leave one that never ends; a long chunk is left
       # running after errors.GRACE_S (errors.interruptible).
       with errors.deferred_signals():
-        return _train(config, workdir, datasets, spec, mems, mesh, resume, progress)
+        return _train(config, workdir, datasets, spec, mems, (mesh, candidates_mesh), resume, progress)
   except writing.WriteError as e:  # a full disk: what was written stays, the run can go on
     if (pathlib.Path(workdir) / "config.json").is_file():
       raise UserError(f"{e}; once there is room, --resume continues the run") from None
@@ -219,8 +206,10 @@ def _restored(config, workdir, state, mesh, writer):
   return state, done
 
 
-def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
-  """train(), in a checked run directory that this process holds."""
+def _train(config, workdir, datasets, spec, mems, meshes, resume, progress):
+  """train(), in a checked run directory that this process holds. meshes: (the members', the
+  restarts' candidates')."""
+  mesh, candidates_mesh = meshes
   writer = hosts.is_writer()
   hosts.barrier("prepare")
   prints = {name: dataset.fingerprint(datasets[name]) for name in spec.systems}
@@ -229,7 +218,8 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   datasets = {n: split[n][0] for n in spec.systems}
   # A run stopped before its first checkpoint resumes from step 0, as it began.
   from_checkpoint = resume and bool(checkpoint.checkpoint_steps(workdir))
-  state, hp, kw = train_step.setup(config, mesh, None if from_checkpoint else initial_tempo(config, datasets))
+  log_tempo = None if from_checkpoint else initial_tempo(config, datasets)
+  state, hp, kw = train_step.setup(config, mesh, log_tempo)
   scalers = None
   if resume:  # every check before anything of the run is changed
     member0 = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), state.params)
@@ -238,7 +228,7 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   if from_checkpoint:
     state, done = _restored(config, workdir, state, mesh, writer)
   else:
-    if resume and writer:
+    if resume and writer and not checkpoint.checkpoint_steps(workdir / restarts.DIR):
       sys.stderr.write(f"{workdir}: no checkpoint yet; the run starts over from step 0\n")
     scalers = scalers or {n: model_lib.Scaler.fit(datasets[n].s) for n in spec.systems}
     if writer:  # config.json first: it is what --resume needs to know the run
@@ -250,11 +240,21 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   hosts.barrier("written")
   data = train_step.scale_data(datasets, scalers, mesh)
   t = config.train
+  monitor = holdout.monitor(spec, scalers, held, datasets)
   mngr = checkpoint.checkpointer(workdir)
   log = None
   try:
+    if int(t.candidates) > 1 and not from_checkpoint:
+      if monitor is None:
+        raise UserError(f"config train.candidates {t.candidates}: the candidates are compared on "
+                        "held-out episodes, and a system's data are too few to hold out "
+                        f"train.holdout_episodes={t.holdout_episodes} of them")
+      kept = _train_candidates(config, workdir, data, mems, monitor, candidates_mesh, log_tempo, progress)
+      state = train_step.place_members(kept, mesh)
+      done = int(t.choose_at)
+      checkpoint.save(mngr, state, done)
     checkpoints = Checkpoints(mngr, int(t.checkpoint_every), int(t.steps), last_saved=done or None)
-    log = MetricsLog(workdir, mems, _holdout_monitor(spec, scalers, held), int(t.eval_every), int(t.steps), writer)
+    log = MetricsLog(workdir, mems, monitor, int(t.eval_every), int(t.steps), writer)
     callbacks = (FiniteCheck(mems, workdir, checkpoints), log, checkpoints,
                  lambda step, *_: _on_chunk(step))
     errors.raise_if_signalled()  # one that came while the run was set up
@@ -271,6 +271,58 @@ def _train(config, workdir, datasets, spec, mems, mesh, resume, progress):
   if writer:
     outliers.write(workdir, reference)
   return state
+
+
+def _train_candidates(config, workdir, data, mems, monitor, mesh, log_tempo, progress):
+  """Restarts (restarts.py): trains every member's train.candidates candidates to
+  train.choose_at in workdir/candidates (resuming its checkpoint when there is one), chooses by
+  `monitor`'s held-out figures, writes choice.json and the kept candidates' log as the run's
+  own metrics.jsonl; returns the kept candidates' state (stacked in the members' order, on the
+  host)."""
+  t, writer = config.train, hosts.is_writer()
+  k, at = int(t.candidates), int(t.choose_at)
+  cands = restarts.candidates(mems, k)
+  root = workdir / restarts.DIR
+  state, hp, kw = train_step.setup(config, mesh, log_tempo, members=cands)
+  listed = [{"name": m.name, "seed": int(m.seed)} for m in cands]
+  done = 0
+  if checkpoint.checkpoint_steps(root):
+    stored = json.loads((root / restarts.MEMBERS).read_text()) if (root / restarts.MEMBERS).is_file() else None
+    if stored != listed:
+      raise UserError(f"{root}: its candidates ({', '.join(c['name'] for c in stored or [])}) are not "
+                      f"this config's ({', '.join(c['name'] for c in listed)}); resume with the "
+                      "run's train.candidates, or train again with --force")
+    restored, done = checkpoint.restore_intact(root, checkpoint.abstract_of(serialization.to_state_dict(state)))
+    state = train_step.place_members(serialization.from_state_dict(state, restored), mesh)
+    if writer:
+      checkpoint.set_aside_newer(root, done)
+      rundir.truncate_metrics(root, done)
+    sys.stderr.write(f"{workdir}: resuming the restarts' {len(cands)} candidates at step {done}\n")
+  elif writer:
+    root.mkdir(exist_ok=True)
+    writing.write_text(root / restarts.MEMBERS, json.dumps(listed, indent=1))
+    writing.write_text(root / rundir.METRICS, "")
+  hosts.barrier("candidates")
+  mngr = checkpoint.checkpointer(root)
+  log = None
+  try:
+    checkpoints = Checkpoints(mngr, int(t.checkpoint_every), at, last_saved=done or None)
+    # No FiniteCheck: a candidate that diverges ranks last (restarts.rank) instead of stopping the run.
+    log = MetricsLog(root, cands, monitor, int(t.eval_every), at, writer)
+    state = loop(state, data, hp, kw, steps=at, log_every=int(t.log_every), done=done,
+                 callbacks=(log, checkpoints, lambda step, *_: _on_chunk(step)), progress=progress)
+  finally:
+    if log is not None:
+      log.close()
+    mngr.close()
+  kept, record = restarts.choose(mems, k, monitor(state.params), at)
+  if writer:
+    lines = restarts.kept_lines(rundir.read_metrics(root), mems, k, kept)
+    writing.write_text(workdir / rundir.METRICS, "".join(json.dumps(l) + "\n" for l in lines))
+    restarts.write_choice(workdir, record)
+    for line in restarts.describe(record):
+      sys.stderr.write(f"restarts: {line}\n")
+  return restarts.select(sharding.to_host(state), kept)
 
 
 def loop(state, data, hp, kw, *, steps, log_every, done=0, callbacks=(), progress=True):
@@ -335,8 +387,8 @@ class FiniteCheck:
 
 class MetricsLog:
   """Callback: a line of metrics.jsonl and a TensorBoard point per chunk (this process writes
-  when `writer`), with the held-out k-NN accuracy (`monitor`) every `eval_every` steps and at
-  the last one. close() when done."""
+  when `writer`), with the held-out figures (`monitor`: holdout.monitor) every `eval_every`
+  steps and at the last one. close() when done."""
 
   def __init__(self, workdir, mems, monitor, eval_every, steps, writer):
     self.workdir, self.mems, self.monitor = workdir, mems, monitor
@@ -348,8 +400,8 @@ class MetricsLog:
     line = {"step": done, "wall_s": round(time.time() - self.start, 3), "members": {
         m.name: {k: float(v[i]) for k, v in metrics.items()} for i, m in enumerate(self.mems)}}
     if self.monitor is not None and (done % self.eval_every == 0 or done == self.steps):
-      for m, acc in zip(self.mems, self.monitor(state.params)):
-        line["members"][m.name]["holdout_knn"] = acc
+      for m, figures in zip(self.mems, self.monitor(state.params)):
+        line["members"][m.name].update({f"holdout_{k}": v for k, v in figures.items()})
     if self.writer:
       rundir.append_metrics(self.workdir, line)
       self.curves.write(done, line["members"])

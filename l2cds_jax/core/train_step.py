@@ -114,12 +114,14 @@ def hyper(members) -> Hyper:
       noise=jnp.asarray([m.noise for m in members], jnp.float32))
 
 
-def setup(config, mesh=None, log_tempo=None):
+def setup(config, mesh=None, log_tempo=None, members=None):
   """What a training step needs besides data, for a Config: (the initial stacked TrainState,
   the per-member Hyper, the step's static keyword arguments), placed on `mesh` (sharding.py:
-  members over its "members" axis) when given. `log_tempo`: where model.tempo's rates start."""
+  members over its "members" axis) when given. `log_tempo`: where model.tempo's rates start;
+  `members`: the members to set up (default config.runs; restarts.py's candidates)."""
   kw = step_kwargs(config, mesh=mesh)
-  state, hp = init_state(kw["spec"], config.runs, kw["opt"], log_tempo), hyper(config.runs)
+  members = config.runs if members is None else members
+  state, hp = init_state(kw["spec"], members, kw["opt"], log_tempo), hyper(members)
   if mesh is not None:
     state, hp = place_members(state, mesh), place_members(hp, mesh)
   return state, hp, kw

@@ -9,7 +9,7 @@ from l2cds_jax.errors import UserError
 from l2cds_jax.io import paths, writing
 from l2cds_jax.data import dataset
 from l2cds_jax.config import schema
-from l2cds_jax.core import checkpoint, rundir
+from l2cds_jax.core import checkpoint, restarts, rundir
 from l2cds_jax.pipeline.artefacts import Files
 from l2cds_jax.pipeline.progress import log
 
@@ -36,7 +36,8 @@ def publish(name, workdir, ship=True):
                     "from a wheel: run without --publish (the results stay in the workdir)")
   target = paths.EXPERIMENTS_DIR / "results" / name
   target.mkdir(parents=True, exist_ok=True)
-  for src in [files.eval, files.analysis, files.mirror, files.summary, *sorted(files.plots.glob("*.png"))]:
+  for src in [files.eval, files.analysis, files.mirror, files.summary, files.model / restarts.CHOICE,
+              *sorted(files.plots.glob("*.png"))]:
     if src.exists():
       shutil.copyfile(src, target / src.name)
   if files.ablation.is_file():

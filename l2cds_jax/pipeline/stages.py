@@ -22,7 +22,7 @@ from l2cds_jax.io import writing
 from l2cds_jax.runtime import hosts
 from l2cds_jax.data import collect, dataset, protocol
 from l2cds_jax.config import loader as config_lib
-from l2cds_jax.core import export, checkpoint, rundir, train
+from l2cds_jax.core import export, checkpoint, restarts, rundir, train
 from l2cds_jax.policies.resolve import resolve_policy
 from l2cds_jax.evaluation import mirror
 from l2cds_jax.pipeline import publish, report, stage_cache, tables
@@ -67,9 +67,11 @@ def stage_train(config, files, data):
     log(f"train: reusing {model_dir}")
     return model_dir, False
   (model_dir / "DONE").unlink(missing_ok=True)
-  resume = same_data and bool(steps)
+  # A run stopped among its restarts' candidates has their checkpoints only.
+  resume = same_data and bool(steps or checkpoint.checkpoint_steps(model_dir / restarts.DIR))
   t = config.train
   log(f"train: {len(config.runs)} member(s), {t.steps} steps at batch {t.batch_size}"
+      + (f", {t.candidates} candidates each to step {t.choose_at}" if t.candidates > 1 else "")
       + (" (resuming)" if resume else ""))
   start = time.time()
   # Killed before its first checkpoint: nothing to keep, so start over.
@@ -225,7 +227,7 @@ def _stages(config, files, policies, manifest):
   if config.outputs.mirror:
     summary["mirror"] = stage_mirror(config, files, run, data, plan)
   plan.finish()
-  text = tables.summary_text(config, files.root.name, data, evaluation, summary)
+  text = tables.summary_text(config, files.root.name, data, evaluation, summary, restarts.read_choice(files.model))
   writing.write_text(files.summary, text + "\n")
   print(text)
   log(f"done in {time.time() - start:.0f} s")

@@ -4,6 +4,7 @@ this module formats); and `l2cds evaluate`'s table of an evaluation."""
 
 import numpy as np
 
+from l2cds_jax.core import restarts
 from l2cds_jax.core.metrics import AGREEMENT_TRUST
 
 
@@ -151,16 +152,18 @@ def _slope_cell(row, key):
   return f" slope {w['beta']:+.3f} (p {w['p']:.0e})" if w else ""
 
 
-def summary_text(config, name, data, evaluation, result):
-  """The run's summary (summary.txt): the data, every path's MSNN with the floors, the latent
-  overlap, and from `result` (the analysis summary) phase consistency, the perturbation
-  regressions and the decoded rollout's gait."""
+def summary_text(config, name, data, evaluation, result, choice=None):
+  """The run's summary (summary.txt): the data, the restarts' `choice` (restarts.py's record,
+  when the run had restarts), every path's MSNN with the floors, the latent overlap, and from
+  `result` (the analysis summary) phase consistency, the perturbation regressions and the
+  decoded rollout's gait."""
   lines = [f"== {name} (scale {config.scale}, {evaluation['step']} training steps) =="]
   for n in config.systems:
     meta = data[n, "train"].meta
     lines.append(f"data {n}: {meta['episodes']} episodes x {meta['horizon']} steps, policy "
                  f"{meta['policy']}, {meta.get('fallen_episodes', 0)} episodes fell"
                  + (" (reset, not recorded)" if meta.get("reset_on_fall") else ""))
+  lines += [f"restarts {line}" for line in (restarts.describe(choice) if choice else [])]
   lines.append(f"MSNN (raw state space, n={evaluation.get('n')}), mean ± std over members"
                " (cross paths: / the target's sampling floor):")
   for key, v in evaluation["paths"].items():
