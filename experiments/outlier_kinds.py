@@ -5,8 +5,8 @@ built from clean held-out walking states, beside the fallen states they were cho
       [--split val|test] [--out FILE.json]
 
 DIR holds walker2d_{train,val,test}.npz (the clean splits of variants.SPLITS, collected when
-missing; train: the run's own training data, for the joints' ranges and the dynamics residual's
-held-out states) and walker2d_fallen_{val,test}.npz (`l2cds collect --policy reference
+missing; train: the run's training split, for the joints' ranges and, for comparison, a dynamics
+threshold at the largest residual of its held-out episodes) and walker2d_fallen_{val,test}.npz (`l2cds collect --policy reference
 --record-falls --push-scale 3`, seeds FALLEN_SEEDS, collected when missing). The kinds (KINDS),
 each applied to s and to s_next alike so a transition stays one of a kind:
   offset    one leg joint's angle (a random one per state) set beyond the training data's range
@@ -21,25 +21,24 @@ each applied to s and to s_next alike so a transition stays one of a kind:
 Each kind meets the same clean states it was built from: all of them (1,000 of a split),
 beside PER_KIND of the kind's states (--per-kind; a fixed random draw of the kind's, one per
 clean state; 0: all of them), and precision and recall count the kind's states as the
-positives. Per part of the default
-("combined") it also gives the area under the ROC curve of the raw score, and that of a
-dynamics residual, the RMS of scale(s_next) − D(E(s) + F(E(s))), beside it (measured, not in
-the flags). The reconstruction part's quantile is chosen on validation, on the clean and fallen
-states only (RECONSTRUCTION_GRID, best F1); the kinds choose nothing.
+positives. The flags are the default's ("combined") with all four parts, the dynamics part
+(the residual of outliers.dynamics_residual over the largest of the residuals reference.npz
+stores: `l2cds calibrate`'s clean transitions, or the held-out episodes') where the reference
+holds it. Per part it also gives the area under the ROC curve of the raw score, and the flags
+with the dynamics threshold at the largest residual of the training split's held-out episodes
+instead (the first measurement's). The reconstruction part's quantile is chosen on validation, on
+the clean and fallen states only (RECONSTRUCTION_GRID, best F1); the kinds choose nothing.
 """
 
 import argparse
 import json
 import pathlib
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from l2cds_jax import systems
 from l2cds_jax.data import collect, dataset, protocol
 from l2cds_jax.core import correspond, outlier_defaults, outliers, rundir, train
-from l2cds_jax.core import model as model_lib
 from l2cds_jax.pipeline import variants
 
 SOURCE, TARGET = "walker2d", "ostrich2d"
@@ -50,6 +49,7 @@ NOISE_SCALE = 0.5
 RECONSTRUCTION_GRID = (0.99, 0.995, 1.0)
 PER_KIND = 200  # outlier states of a kind beside the 1,000 clean ones of a split (the flags' bars are set at that)
 LEGS, VELOCITIES = np.arange(2, 8), np.arange(8, 17)  # walker2d: q_thigh_r .. q_foot_l; v_root_x .. v_foot_l
+PARTS = ("novelty", "neighbour", "reconstruction", "dynamics")
 
 
 def fallen_states(seed, episodes=5, horizon=200):
@@ -95,27 +95,14 @@ def make_kind(kind, data, lo, hi, std, seed=0, noise_scale=NOISE_SCALE):
   return s.astype(np.float32), nxt.astype(np.float32)
 
 
-def dynamics_residual(run, s, s_next):
-  """Per transition: the RMS over coordinates of scale(s_next) − D(E(s) + F(E(s))), the source's
-  one-step prediction, in its scaler's units."""
-  params, scaler = rundir.member_params(run, 0), run.scalers[SOURCE]
-  spec = run.spec
-
-  @jax.jit
-  def fn(x):
-    z = model_lib.encode(spec, params, SOURCE, scaler.scale(x[:, :spec.dim(SOURCE)]))
-    pred = model_lib.decode(spec, params, SOURCE, z + model_lib.dynamics(spec, params, z))
-    return jnp.sqrt(jnp.mean((pred - scaler.scale(x[:, spec.dim(SOURCE):])) ** 2, axis=1))
-  return model_lib.in_blocks(fn, np.concatenate([s, s_next], axis=1).astype(np.float32))
-
-
 def raw_scores(run, reference, s, s_next):
-  """{name: per-state value}: the default's parts (scores), the raw reconstruction error and the
-  dynamics residual."""
+  """{name: per-state value}: the default's parts (scores; its dynamics part where the reference
+  holds it), the raw reconstruction error and the raw dynamics residual."""
   errors = correspond.reconstruction_errors(run, SOURCE, s)
+  residuals = correspond.dynamics_residuals(run, SOURCE, s, s_next)
   z = correspond.encode(run, SOURCE, s)
-  parts = reference.parts(TARGET, z, calibration="combined", source=SOURCE, errors=errors)
-  return {**parts, "error": errors, "residual": dynamics_residual(run, s, s_next)}
+  parts = reference.parts(TARGET, z, calibration="combined", source=SOURCE, errors=errors, residuals=residuals)
+  return {**parts, "error": errors, "residual": residuals}
 
 
 def auc(clean, far):
@@ -128,11 +115,16 @@ def auc(clean, far):
   return float((ranks[len(clean):].sum() - len(far) * (len(far) + 1) / 2) / (len(clean) * len(far)))
 
 
-def flags(scores, recon_threshold, base_threshold):
-  """The default's flags with its reconstruction part over `recon_threshold` instead of the
-  reference's own (base_threshold: the one the part's scores were divided by)."""
-  recon = scores["reconstruction"] * base_threshold / recon_threshold
-  return np.maximum(np.maximum(scores["novelty"], scores["neighbour"]), recon) > 1.0
+def flags(scores, recon_threshold, base_threshold, dynamics=None):
+  """The default's flags, every part it has, with its reconstruction part over `recon_threshold`
+  instead of the reference's own (base_threshold: the one the part's scores were divided by);
+  `dynamics`: the dynamics part's threshold on the raw residual instead of the reference's (inf:
+  without the part)."""
+  parts = {k: scores[k] for k in PARTS if k in scores}
+  parts["reconstruction"] = scores["reconstruction"] * base_threshold / recon_threshold
+  if dynamics is not None:
+    parts["dynamics"] = scores["residual"] / dynamics
+  return np.max(np.stack(list(parts.values())), axis=0) > 1.0
 
 
 def counts(clean_flags, far_flags):
@@ -142,17 +134,20 @@ def counts(clean_flags, far_flags):
 
 def table(out):
   """The figures of `main` as a markdown table, a row per kind."""
-  rows = [f"clean {out['split']} states flagged: {100 * out['clean_flagged']:.1f} % (without the reconstruction "
-          f"part {100 * out['clean_flagged_without_reconstruction']:.1f} %)", "",
-          "| kind | precision / recall | without the reconstruction part | recall by novelty / neighbour / "
-          "reconstruction | AUC novelty / error / residual | residual's recall | with the residual as a fourth part |",
-          "|---|---|---|---|---|---|---|"]
+  by = out["clean_flagged_by_part"]
+  rows = [f"clean {out['split']} states flagged: {100 * out['clean_flagged']:.1f} % (by "
+          + " / ".join(f"{k} {100 * by[k]:.1f}" for k in PARTS if k in by)
+          + f"; without the dynamics part {100 * out['clean_flagged_without_dynamics']:.1f} %, with it at the "
+          f"held-out maximum {100 * out['clean_flagged_holdout_dynamics']:.1f} %)", "",
+          "| kind | precision / recall | without the dynamics part | recall by novelty / neighbour / "
+          "reconstruction / dynamics | AUC novelty / error / residual | dynamics at the held-out maximum |",
+          "|---|---|---|---|---|---|"]
   for kind, r in out["kinds"].items():
-    b, a, w, wo = r["by_part"], r["auc"], r["with_residual"], r["without_reconstruction"]
+    b, a, h, wo = r["by_part"], r["auc"], r["holdout_dynamics"], r["without_dynamics"]
     rows.append(f"| {kind} | {r['precision']:.2f} / {r['recall']:.2f} | {wo['precision']:.2f} / {wo['recall']:.2f} "
-                f"| {b['novelty']:.2f} / {b['neighbour']:.2f} / "
-                f"{b['reconstruction']:.2f} | {a['novelty']:.3f} / {a['error']:.3f} / {a['residual']:.3f} "
-                f"| {r['residual_recall']:.2f} | {w['precision']:.2f} / {w['recall']:.2f} |")
+                f"| {' / '.join(f'{b[k]:.2f}' if k in b else '-' for k in PARTS)} "
+                f"| {a['novelty']:.3f} / {a['error']:.3f} / {a['residual']:.3f} "
+                f"| {h['precision']:.2f} / {h['recall']:.2f} |")
   return "\n".join(rows)
 
 
@@ -174,14 +169,18 @@ def main(argv=None):
       dataset.save(path, fallen_states(seed))
   run = rundir.load_run(args.workdir)
   reference = outliers.read(run)
+  if SOURCE not in reference.dynamics:
+    print(f"{args.workdir}/{outliers.REFERENCE} holds no dynamics residuals: the flags have three parts "
+          f"(`l2cds calibrate --workdir {args.workdir} --system {SOURCE} --in CLEAN.npz` stores them)", flush=True)
   training = dataset.load(args.data / f"{SOURCE}_train.npz", expect_system=SOURCE)
   lo, hi, std = training.s.min(0), training.s.max(0), np.asarray(run.scalers[SOURCE].std)
   clean = dataset.load(args.data / f"{SOURCE}_{args.split}.npz", expect_system=SOURCE)
   fallen = dataset.load(args.data / f"{SOURCE}_fallen_{args.split}.npz", expect_system=SOURCE)
-  # The dynamics residual's calibration: the run's held-out episodes (those of its reference).
+  # For comparison, a dynamics threshold at the largest residual of the training split's held-out
+  # episodes (today's collection of the training seed; not the run's own held-out data).
   _, held = train.split_holdout(training, int(json.loads((args.workdir / "config.json").read_text())
                                               ["train"]["holdout_episodes"]))
-  held_residual = dynamics_residual(run, held.s, held.s_next)
+  held_max = float(np.max(correspond.dynamics_residuals(run, SOURCE, held.s, held.s_next)))
   sets = {"clean": (clean.s, clean.s_next), "fallen": (fallen.s, fallen.s_next),
           **{k: make_kind(k, clean, lo, hi, std, seed=i, noise_scale=args.noise_scale) for i, k in enumerate(KINDS)}}
   if args.per_kind:  # the outlier sets only; the clean states stay whole
@@ -190,31 +189,32 @@ def main(argv=None):
             tuple(x[np.sort(draw.choice(len(v[0]), args.per_kind, replace=False))] for x in v) for k, v in sets.items()}
   scores = {k: raw_scores(run, reference, *v) for k, v in sets.items()}
   base = reference.reconstruction_threshold(SOURCE)
+  dyn = reference.dynamics_threshold(SOURCE) if SOURCE in reference.dynamics else None
   out = {"split": args.split, "workdir": str(args.workdir), "noise_scale": args.noise_scale,
          "clean_states": len(sets["clean"][0]), "per_kind": {k: len(v[0]) for k, v in sets.items() if k != "clean"},
          "reconstruction_threshold": base, "reconstruction_quantile": outlier_defaults.RECONSTRUCTION_QUANTILE,
+         "dynamics_threshold": dyn, "dynamics_quantile": outlier_defaults.DYNAMICS_QUANTILE,
+         "dynamics_from": reference.dynamics_meta.get(SOURCE), "holdout_dynamics_threshold": held_max,
          "clean_flagged": float(np.mean(flags(scores["clean"], base, base))),
          "clean_flagged_by_part": {part: float(np.mean(scores["clean"][part] > 1.0))
-                                   for part in ("novelty", "neighbour", "reconstruction")},
-         "clean_flagged_without_reconstruction": float(np.mean(flags(scores["clean"], np.inf, base))),
+                                   for part in PARTS if part in scores["clean"]},
+         "clean_flagged_without_dynamics": float(np.mean(flags(scores["clean"], base, base, np.inf))),
+         "clean_flagged_holdout_dynamics": float(np.mean(flags(scores["clean"], base, base, held_max))),
          "kinds": {}, "grid": {}}
-  for q in RECONSTRUCTION_GRID:  # the choice: on the clean and fallen states only
+  for q in RECONSTRUCTION_GRID:  # the choice: on the clean and fallen states only, as made (three parts)
     t = reference.reconstruction_threshold(SOURCE, quantile=q)
-    out["grid"][str(q)] = {"threshold": t, "clean_flagged": float(np.mean(flags(scores["clean"], t, base))),
-                           **counts(flags(scores["clean"], t, base), flags(scores["fallen"], t, base))}
+    clean_q, fallen_q = (flags(scores[k], t, base, np.inf) for k in ("clean", "fallen"))
+    out["grid"][str(q)] = {"threshold": t, "clean_flagged": float(np.mean(clean_q)), **counts(clean_q, fallen_q)}
   f1 = {q: 2 * g["precision"] * g["recall"] / max(g["precision"] + g["recall"], 1e-12) for q, g in out["grid"].items()}
   out["chosen_quantile"] = max((v, float(q)) for q, v in f1.items())[1]  # best F1; of ties, the highest
   clean_flags = flags(scores["clean"], base, base)
   for kind in ("fallen",) + KINDS:
     sc = scores[kind]
     row = counts(clean_flags, flags(sc, base, base))
-    row["without_reconstruction"] = counts(flags(scores["clean"], np.inf, base), flags(sc, np.inf, base))
-    row["by_part"] = {part: float(np.mean(sc[part] > 1.0)) for part in ("novelty", "neighbour", "reconstruction")}
+    row["without_dynamics"] = counts(flags(scores["clean"], base, base, np.inf), flags(sc, base, base, np.inf))
+    row["holdout_dynamics"] = counts(flags(scores["clean"], base, base, held_max), flags(sc, base, base, held_max))
+    row["by_part"] = {part: float(np.mean(sc[part] > 1.0)) for part in PARTS if part in sc}
     row["auc"] = {part: auc(scores["clean"][part], sc[part]) for part in ("novelty", "neighbour", "error", "residual")}
-    # The residual at the largest held-out one: what it would catch as a fourth part.
-    row["residual_recall"] = float(np.mean(sc["residual"] > held_residual.max()))
-    row["with_residual"] = counts(clean_flags | (scores["clean"]["residual"] > held_residual.max()),
-                                  flags(sc, base, base) | (sc["residual"] > held_residual.max()))
     out["kinds"][kind] = row
   print(json.dumps({k: v for k, v in out.items() if k != "kinds"}, indent=1))
   print(table(out))

@@ -45,7 +45,7 @@ def test_the_library_knows_nothing_of_the_command_line():
   assert set(cli.VERB_MODULES) == verb_modules
 
 
-@pytest.mark.parametrize("verb", ["train", "evaluate", "correspond", "export", "pipeline"])
+@pytest.mark.parametrize("verb", ["train", "evaluate", "correspond", "calibrate", "export", "pipeline"])
 def test_help(verb, capsys):
   with pytest.raises(SystemExit) as e:
     cli.main([verb, "--help"])
@@ -278,6 +278,9 @@ def test_correspond_outlier_scores(trained, files, tmp_path, run_cli, refused):
   assert rc == 0, err
   rc, out, err = run_cli([*base, "--out", tmp_path / "report.npz", "--outliers", "report"])
   assert rc == 0, err
+  # A bare file of states has no successors: no dynamics part, and one line saying so.
+  assert err.strip().splitlines() == [f"--in {states}: holds no s_next, so the flags leave out the dynamics score "
+                                      "(it needs each state's successor: a dataset, or an npz with s and s_next)"], err
   with np.load(tmp_path / "plain.npz") as plain, np.load(tmp_path / "report.npz") as report:
     np.testing.assert_array_equal(report["s"], plain["s"])  # the mapped states are unchanged
     assert "outlier_score" not in plain.files
@@ -334,6 +337,18 @@ def test_correspond_outlier_scores(trained, files, tmp_path, run_cli, refused):
                                     calibration="reconstruction")
   np.testing.assert_allclose(recon, parts["reconstruction"], rtol=1e-5)
   np.testing.assert_allclose(score, np.maximum(np.maximum(novelty, neighbour), recon), rtol=1e-5)
+  # A dataset (s and s_next) adds it: each transition's residual over the largest stored one.
+  test = dataset.load(files["wedges_a"][1])
+  rc, out, err = run_cli(["correspond", "--workdir", trained, "--source", "wedges_a", "--target", "wedges_b", "--in",
+                          files["wedges_a"][1], "--out", tmp_path / "steps.npz", "--outliers", "report"])
+  assert rc == 0 and "s_next" not in err, err
+  with np.load(tmp_path / "steps.npz") as z:
+    meta = json.loads(str(z["meta"]))["outliers"]
+    assert meta["parts"] == ["novelty", "neighbour", "reconstruction", "dynamics"] and meta["dynamics_quantile"] == 1.0
+    residuals = correspond.dynamics_residuals(run, "wedges_a", test.s, test.s_next)
+    np.testing.assert_allclose(z["outlier_score_dynamics"], residuals / reference.dynamics_threshold("wedges_a"),
+                               rtol=1e-5)
+    assert meta["threshold"]["dynamics"] == pytest.approx(float(np.max(reference.dynamics["wedges_a"][0])))
   refused([*base, "--out", tmp_path / "q.npz", "--outlier-quantile", "0.9"], "--outlier-quantile", "--outliers")
   refused([*base, "--out", tmp_path / "q.npz", "--outliers", "report", "--outlier-quantile", "1.5"],
            "--outlier-quantile", "(0, 1]")
@@ -416,6 +431,66 @@ def test_correspond_outliers_refused_for_a_run_without_reference(trained, files,
   refused([*base, "--out", tmp_path / "f.npz", "--outliers", "report", "--outlier-calibration", "reconstruction"],
           "reconstruction errors", "--resume")
   assert not (tmp_path / "f.npz").exists()
+  # One stored before the dynamics residuals reads, and scores a dataset's states with three
+  # parts, saying in one line how to store the fourth.
+  with np.load(trained / "reference.npz") as z:
+    arrays = {k: z[k] for k in z.files if not k.startswith("dynamics_")}
+  np.savez(old / "reference.npz", **arrays)
+  data_in = ["correspond", "--workdir", old, "--source", "wedges_a", "--target", "wedges_b", "--in", files["wedges_a"][1]]
+  rc, _, err = run_cli([*data_in, "--out", tmp_path / "g.npz", "--outliers", "report"])
+  assert rc == 0 and len(err.strip().splitlines()) == 1 and "dynamics" in err and "l2cds calibrate" in err, err
+  with np.load(tmp_path / "g.npz") as z:
+    assert json.loads(str(z["meta"]))["outliers"]["parts"] == ["novelty", "neighbour", "reconstruction"]
+
+
+def _zip_members(path):
+  """{member name: its bytes} of an npz."""
+  import zipfile
+  with zipfile.ZipFile(path) as z:
+    return {m: z.read(m) for m in z.namelist()}
+
+
+def test_calibrate_refuses_bad_input_and_rewrites_only_the_dynamics_keys(trained, files, tmp_path, run_cli, refused,
+                                                                         monkeypatch):
+  run_dir = tmp_path / "run"
+  shutil.copytree(trained, run_dir)
+  clean = tmp_path / "clean.npz"  # clean transitions of another seed than training's
+  dataset.save(clean, core_helpers.wedges_dataset("wedges_a", episodes=25, seed=7))
+  base = ["calibrate", "--workdir", run_dir, "--system", "wedges_a"]
+  before = _zip_members(run_dir / "reference.npz")
+  np.savez(tmp_path / "bare.npz", s=dataset.load(clean).s)
+  dataset.save(tmp_path / "short.npz", core_helpers.wedges_dataset("wedges_a", episodes=5, seed=7))
+  dataset.save(tmp_path / "wide.npz", core_helpers.synthetic_dataset("wedges_a", 3, n=300))
+  for argv, needles in [
+      ([*base, "--in", files["wedges_b"][0]], ("holds system", "wedges_b")),      # another system's file
+      ([*base, "--in", tmp_path / "bare.npz"], ("no s_next", "transitions")),
+      ([*base, "--in", tmp_path / "short.npz"], ("50 transition(s)", f"at least {outlier_defaults.MIN_CALIBRATION_TRANSITIONS}")),
+      ([*base, "--in", tmp_path / "wide.npz"], ("state size 3, expected 2",)),
+      ([*base, "--in", files["wedges_a"][0]], ("the run's own wedges_a training data",)),
+      (["calibrate", "--workdir", run_dir, "--system", "pendulum", "--in", clean], ("--system 'pendulum'", "not in this run"))]:
+    refused(argv, *needles)
+  assert _zip_members(run_dir / "reference.npz") == before  # untouched
+  # A write that fails half-way leaves the old file and no temporary.
+  monkeypatch.setattr(outliers, "_npy_bytes", lambda a: (_ for _ in ()).throw(OSError(28, "No space left on device")))
+  refused([*base, "--in", clean], "reference.npz", "No space left")
+  monkeypatch.undo()
+  assert _zip_members(run_dir / "reference.npz") == before
+  assert sorted(p.name for p in run_dir.iterdir()) == sorted(p.name for p in trained.iterdir())
+  rc, out, err = run_cli([*base, "--in", clean, "--no-progress"])
+  assert rc == 0 and err == "", err
+  assert "calibrated the dynamics part of wedges_a on 250 transitions" in out
+  after = _zip_members(run_dir / "reference.npz")
+  changed = {k for k in before if before[k] != after.get(k)}
+  assert changed == {"dynamics_wedges_a.npy", "dynamics_meta.npy"} and set(after) == set(before), changed
+  run = rundir.load_run(run_dir)
+  reference = outliers.read(run)
+  data = dataset.load(clean)
+  want = np.sort(correspond.dynamics_residuals(run, "wedges_a", data.s, data.s_next))
+  np.testing.assert_allclose(reference.dynamics["wedges_a"][0], want, rtol=1e-5)
+  assert reference.dynamics_meta["wedges_a"] == {"from": "calibrate", "transitions": 250, "input": str(clean),
+                                                 "fingerprint": dataset.fingerprint(data), "seed": 7}
+  assert reference.dynamics_meta["wedges_b"]["from"] == outliers.read(rundir.load_run(trained)).dynamics_meta["wedges_b"]["from"]
+  assert sorted(p.name for p in run_dir.iterdir()) == sorted(p.name for p in trained.iterdir())
 
 
 def test_correspond_report_lines_name_the_part_that_flagged_each_state():
@@ -441,7 +516,7 @@ def test_the_compile_cache_goes_to_the_users_cache_directory(monkeypatch, tmp_pa
   assert compile_cache.directory() == str(tmp_path / "mine")
 
 
-@pytest.mark.parametrize("verb", [["collect"], ["train"], ["evaluate"], ["correspond"], ["export"],
+@pytest.mark.parametrize("verb", [["collect"], ["train"], ["evaluate"], ["correspond"], ["calibrate"], ["export"],
                                   ["policy", "train"], ["policy", "evaluate"]])
 def test_every_verb_takes_no_progress(verb):
   parser = cli.build_parser()

@@ -178,6 +178,17 @@ def test_load_named_is_the_one_path_for_state_files(tmp_path):
     dataset.load_named(bare, dims, "--data", require_all=False, states=True)
   with pytest.raises(UserError, match=r"bare.npz: key 's' must have shape \(N >= 1, 3\), got \(3, 2\)"):
     dataset.load_named(bare, {"wedges_a": 3}, "--in", min_rows=1, states=True, bare=True)
+  # with successors: (s, s_next), s_next None where a bare file holds none, checked where it does
+  both = dict(states=True, bare=True, require_all=False, min_rows=1, successors=True)
+  s, s_next = dataset.load_named({"wedges_a": files["wedges_a"]}, dims, "--in", **both)["wedges_a"]
+  np.testing.assert_array_equal(s_next, a.s_next)
+  assert dataset.load_named(bare, dims, "--in", **both)["wedges_a"][1] is None
+  np.savez(tmp_path / "pairs.npz", s=a.s[:3], s_next=a.s_next[:3])
+  np.testing.assert_array_equal(dataset.load_named({"wedges_a": tmp_path / "pairs.npz"}, dims, "--in", **both)
+                                ["wedges_a"][1], a.s_next[:3])
+  np.savez(tmp_path / "odd.npz", s=a.s[:3], s_next=a.s_next[:2])
+  with pytest.raises(UserError, match=r"odd.npz: key 's_next' must hold real numbers of the shape of 's'"):
+    dataset.load_named({"wedges_a": tmp_path / "odd.npz"}, dims, "--in", **both)
 
 
 def test_cli_refuses_to_overwrite(tmp_path, capsys):

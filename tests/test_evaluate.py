@@ -212,6 +212,10 @@ def test_outlier_scores_flag_states_far_from_the_training_data(tmp_path):
   for member in (0, 1):
     want = np.sort(correspond.reconstruction_errors(run, "wedges_b", held.s, member=member))
     np.testing.assert_allclose(ref.reconstruction["wedges_b"][member], want, rtol=1e-4, atol=1e-6)
+    # and their transitions' one-step dynamics residuals
+    want = np.sort(correspond.dynamics_residuals(run, "wedges_b", held.s, held.s_next, member=member))
+    np.testing.assert_allclose(ref.dynamics["wedges_b"][member], want, rtol=1e-4, atol=1e-6)
+  assert ref.dynamics_meta["wedges_b"] == {"from": "holdout", "transitions": len(held)}
   tests = {n: core_helpers.wedges_dataset(n, episodes=10, seed=50 + i).s for i, n in enumerate(run.spec.systems)}
   # states of A far outside its wedge (other quadrants, 3-7x its largest radius)
   angles = np.linspace(2.0, 6.0, 12)
@@ -312,7 +316,41 @@ def test_pair_threshold_is_a_quantile_of_the_sources_distances():
   assert np.all(scores[:20] > 1) and np.all(scores[20:] <= 1)
 
 
-def _regime_reference(reconstruction=None):
+def test_the_dynamics_part_flags_transitions_whose_successor_does_not_follow(tmp_path):
+  """A clean state whose s_next is not its successor (the true one turned half a turn about the
+  origin: a jump across it, where A's points only contract and turn a little): the novelty,
+  neighbour and reconstruction parts see s only and score it as the clean transition; the
+  dynamics part, over the largest of A's held-out residuals, flags it, and few clean ones (this
+  300-step model predicts a step poorly: the threshold is 1.6 of the scaler's std)."""
+  data = {n: core_helpers.wedges_dataset(n, episodes=40, seed=i) for i, n in enumerate(("wedges_a", "wedges_b"))}
+  train.train(core_helpers.tiny_config(steps=300, holdout_episodes=5), tmp_path / "run", data, progress=False)
+  run = rundir.load_run(tmp_path / "run")
+  ref = outliers.read(run)
+  test = core_helpers.wedges_dataset("wedges_a", episodes=10, seed=50)
+  swapped = -test.s_next
+  clean, mixed = (correspond.outlier_parts(run, "wedges_a", "wedges_b", test.s, reference=ref, s_next=x)
+                  for x in (test.s_next, swapped))
+  assert list(clean) == ["novelty", "neighbour", "reconstruction", "dynamics"]
+  for part in ("novelty", "neighbour", "reconstruction"):  # the same states: the same scores
+    np.testing.assert_array_equal(clean[part], mixed[part])
+  assert np.mean(clean["dynamics"] > 1) <= 0.1 and np.mean(mixed["dynamics"] > 1) >= 0.9, (clean["dynamics"],
+                                                                                           mixed["dynamics"])
+  # Without successors the default has no dynamics part.
+  assert list(correspond.outlier_parts(run, "wedges_a", "wedges_b", test.s, reference=ref)) == [
+      "novelty", "neighbour", "reconstruction"]
+
+
+def test_dynamics_residual_is_the_rms_of_the_one_step_prediction():
+  run_spec = model_lib.Spec(systems=("a",), state_dims=(3,), latent_dim=2, hidden=(4,))
+  params = model_lib.init(run_spec, jax.random.PRNGKey(0))
+  x, y = np.random.default_rng(0).normal(size=(2, 5, 3)).astype(np.float32)
+  z = model_lib.encode(run_spec, params, "a", x)
+  pred = model_lib.decode(run_spec, params, "a", z + model_lib.dynamics(run_spec, params, z))
+  np.testing.assert_allclose(outliers.dynamics_residual(run_spec, params, "a", x, y),
+                             np.sqrt(np.mean((np.asarray(pred) - y) ** 2, axis=1)), rtol=1e-5)
+
+
+def _regime_reference(reconstruction=None, dynamics=None):
   """A reference on a line (A's own calibration distances 0.1 ... 0.2), one target code at 0.5.
   A's codes: a walking cluster of 20 at 0 ... 0.19 (pair distances 0.31 ... 0.5), a regime of
   NEIGHBOUR_K codes at 10 ... 10.1 without counterpart (pair distances about 9.5), and one lone
@@ -322,7 +360,7 @@ def _regime_reference(reconstruction=None):
   target = np.asarray([[[0.5]]], np.float32)
   cal = {"a": np.linspace(0.1, 0.2, 11, dtype=np.float32)[None], "b": np.ones((1, 3), np.float32)}
   return outliers.Reference(codes={"a": source.astype(np.float32), "b": target}, calibration=cal, meta={},
-                            reconstruction=reconstruction or {})
+                            reconstruction=reconstruction or {}, dynamics=dynamics or {})
 
 
 def test_combined_scores_are_the_larger_of_novelty_and_neighbour():
@@ -389,6 +427,28 @@ def test_combined_scores_take_the_reconstruction_part_where_the_reference_holds_
   assert list(old.parts("b", z, source="a", errors=errors)) == ["novelty", "neighbour"]
   with pytest.raises(UserError, match="--resume"):
     old.scores("a", None, calibration="reconstruction", errors=errors)
+
+
+def test_combined_scores_take_the_dynamics_part_where_the_residuals_are_given():
+  """The reference above with A's stored residuals 0.1 ... 0.4: a state neither new, without
+  counterpart nor badly reconstructed, whose residual is 1.2, is flagged by the dynamics part
+  alone; without residuals (no s_next), or with a reference stored before them, the default
+  has three parts."""
+  recon = {"a": np.linspace(0.1, 0.5, 5, dtype=np.float32)[None]}
+  ref = _regime_reference(recon, {"a": np.linspace(0.1, 0.4, 4, dtype=np.float32)[None]})
+  z, errors, residuals = np.asarray([[0.1], [0.1], [0.1]]), np.asarray([0.25, 0.25, 0.25]), np.asarray([0.2, 1.2, np.inf])
+  _, thresholds = ref.calibrated("b", source="a")
+  assert thresholds["dynamics"] == pytest.approx(0.4)  # the largest stored residual
+  parts = ref.parts("b", z, source="a", errors=errors, residuals=residuals)
+  assert list(parts) == ["novelty", "neighbour", "reconstruction", "dynamics"]
+  np.testing.assert_allclose(parts["dynamics"], [0.5, 3.0, np.inf], rtol=1e-6)
+  assert (ref.scores("b", z, source="a", errors=errors, residuals=residuals) > 1).tolist() == [False, True, True]
+  assert list(ref.parts("b", z, source="a", errors=errors)) == ["novelty", "neighbour", "reconstruction"]
+  old = _regime_reference(recon)
+  assert list(old.parts("b", z, source="a", errors=errors, residuals=residuals)) == [
+      "novelty", "neighbour", "reconstruction"]
+  with pytest.raises(UserError, match="l2cds calibrate"):
+    old.dynamics_threshold("a")
 
 
 def test_reconstruction_error_is_the_rms_of_the_own_round_trip():

@@ -1440,7 +1440,7 @@ def test_a_pipeline_redoes_outputs_that_parse_but_are_wrong(tmp_path, capsys):
 
 @pytest.mark.parametrize("key, value", [("codes_wedges_b", np.nan), ("codes_wedges_a", np.inf),
                                         ("calibration_wedges_b", np.nan), ("reconstruction_wedges_a", np.nan),
-                                        ("calibration_wedges_a", -1.0)])
+                                        ("calibration_wedges_a", -1.0), ("dynamics_wedges_a", np.nan)])
 def test_a_reference_with_values_that_cannot_score_is_refused(files, trained, tmp_path, refused, key, value):
   """Issue 54, class 3: NaN codes once gave "0 of 20 flagged" (report) and dropped every state
   (drop), exit 0. Any array the scores use that holds NaN (codes: anything not finite), or a

@@ -20,7 +20,9 @@ def add_cli(subparsers):
                           "same order) through the learned latent space.")
   p.add_argument("--source", required=True, help="system of the input states")
   p.add_argument("--target", required=True, help="system to map them to")
-  p.add_argument("--in", dest="inp", required=True, metavar="FILE.npz", help="npz with key `s`")
+  p.add_argument("--in", dest="inp", required=True, metavar="FILE.npz",
+                 help="npz with key `s` (a dataset, or a bare file; with `s_next` too, each state's successor, "
+                      "the default outlier flags have their dynamics part)")
   args_lib.output(p, ".npz", "npz to write (key `s`)")
   args_lib.member(p)
   p.add_argument("--outliers", choices=("report", "drop"),
@@ -30,7 +32,9 @@ def add_cli(subparsers):
   p.add_argument("--outlier-calibration", choices=outlier_defaults.CALIBRATIONS,
                  help="what scores 1: combined (the default), the largest of SOURCE's novelty (a quantile "
                       "of SOURCE's own spread), the neighbour score (of the median over SOURCE's "
-                      f"{outlier_defaults.NEIGHBOUR_K} training states nearest) and the reconstruction score; "
+                      f"{outlier_defaults.NEIGHBOUR_K} training states nearest), the reconstruction score and, "
+                      "where --in holds s_next, the dynamics score (a transition's one-step residual over the "
+                      "largest of SOURCE's clean calibration transitions'); "
                       "reconstruction, a state's error through SOURCE's own encoder and decoder over a "
                       "quantile of SOURCE's held-out states' errors; target, a quantile of TARGET's own "
                       "spread; pair, a quantile of SOURCE's training states' distances to TARGET's codes (for "
@@ -60,8 +64,8 @@ def run(args):
       raise UserError(f"{flag} {name!r}: not in this run ({', '.join(trained.spec.systems)})")
   calibration, q, factor = _outlier_options(args)
   index = rundir.member_index(trained, args.member, "--member")
-  s = dataset.load_named({args.source: args.inp}, trained.spec.dims, "--in", require_all=False, min_rows=1,
-                         states=True, bare=True, names=trained.state_names)[args.source]
+  s, s_next = dataset.load_named({args.source: args.inp}, trained.spec.dims, "--in", require_all=False, min_rows=1,
+                                 states=True, bare=True, names=trained.state_names, successors=True)[args.source]
   # The reference is read before --out is touched: a run without one writes nothing.
   reference = outliers.read(trained) if args.outliers else None
   if reference is not None and args.source not in reference.reconstruction:  # stored before the errors
@@ -71,6 +75,8 @@ def run(args):
       sys.stderr.write(f"{trained.workdir / outliers.REFERENCE}: stored before the reconstruction errors, so "
                        "the flags leave out the reconstruction score; `l2cds train --workdir ... --data ... "
                        "--resume` with the run's data stores them without training further\n")
+  if reference is not None and calibration == "combined":
+    _note_dynamics(args, trained, reference, s_next)
   memory.check(correspond_lib.memory_bytes(trained.spec, args.source, args.target, len(s), reference is not None),
                   f"correspond of {len(s)} state(s)", "map fewer states at a time (split --in)")
   args_lib.status(args, f"correspond: {len(s)} {args.source} state(s) to {args.target}"
@@ -88,7 +94,7 @@ def run(args):
   extra, dropped = {}, 0
   if reference is not None:
     out, extra, dropped, meta["outliers"] = errors.interruptible(
-        _score_outliers, args, trained, index, s, out, reference, calibration, q, factor)
+        _score_outliers, args, trained, index, s, out, reference, calibration, q, factor, s_next)
   names = trained.state_names.get(args.target, [])
   with writing.atomic_path(args.out, force=args.force) as tmp:
     with open(tmp, "wb") as f:
@@ -119,15 +125,31 @@ def _outlier_options(args):
   return calibration, q, factor
 
 
-def _score_outliers(args, trained, index, s, out, reference, calibration, q, factor):
+def _note_dynamics(args, trained, reference, s_next):
+  """One line on stderr where the default's dynamics part does not apply: a reference stored
+  before the residuals, or an input without s_next."""
+  from l2cds_jax.core import outliers
+
+  if args.source not in reference.dynamics:
+    sys.stderr.write(f"{trained.workdir / outliers.REFERENCE}: holds no dynamics residuals of {args.source} "
+                     f"(stored before them), so the flags leave out the dynamics score; `l2cds calibrate --workdir "
+                     f"{args.workdir} --system {args.source} --in CLEAN.npz` stores them from clean transitions\n")
+  elif s_next is None:
+    sys.stderr.write(f"--in {args.inp}: holds no s_next, so the flags leave out the dynamics score (it needs "
+                     "each state's successor: a dataset, or an npz with s and s_next)\n")
+
+
+def _score_outliers(args, trained, index, s, out, reference, calibration, q, factor, s_next=None):
   """(the mapped states kept, the npz's extra keys, how many were dropped, the meta's "outliers")
   for --outliers report or drop. Beside the score, each part's (outlier_score_<part>)."""
   from l2cds_jax.core import correspond as correspond_lib
 
   parts = correspond_lib.outlier_parts(trained, args.source, args.target, s, member=index, quantile=q,
-                                       reference=reference, calibration=calibration, factor=factor)
+                                       reference=reference, calibration=calibration, factor=factor, s_next=s_next)
   score = np.max(np.stack(list(parts.values())), axis=0)
   q, threshold = reference.calibrated(args.target, index, q, calibration, args.source, factor)
+  if calibration == "combined":  # the parts that applied (no dynamics part without s_next)
+    threshold = {k: v for k, v in threshold.items() if k in parts}
   meta = {"mode": args.outliers, "calibration": calibration, "quantile": q, "threshold": threshold,
           "parts": list(parts)}
   if calibration == "combined" and "neighbour" in threshold:  # threshold: its parts' dict
@@ -135,6 +157,9 @@ def _score_outliers(args, trained, index, s, out, reference, calibration, q, fac
     meta["neighbours"] = outlier_defaults.NEIGHBOUR_K
   if calibration == "combined" and "reconstruction" in threshold:
     meta["reconstruction_quantile"] = outlier_defaults.RECONSTRUCTION_QUANTILE
+  if calibration == "combined" and "dynamics" in threshold:
+    meta["dynamics_quantile"] = outlier_defaults.DYNAMICS_QUANTILE
+    meta["dynamics_from"] = reference.dynamics_meta.get(args.source, {}).get("from")
   elif calibration not in ("combined", "reconstruction") and q is None:  # --outlier-factor or the run's nn_trim_factor
     meta["median_factor"] = reference.pair_factor() if factor is None else factor
   rows = np.flatnonzero(score <= 1.0) if args.outliers == "drop" else np.arange(len(s))

@@ -25,3 +25,12 @@ NEIGHBOUR_K = 11
 # main job's clean model's validation states, clean and fallen only (best F1 of 0.99, 0.995 and
 # 1; the other kinds of experiments/outlier_kinds.py chose nothing).
 RECONSTRUCTION_QUANTILE = 1.0
+# The dynamics part: a transition's one-step residual, the RMS over coordinates of
+# scale(s_next) - D(E(s) + F(E(s))), beyond the largest of the source's clean calibration
+# transitions' residuals (the held-out episodes' at training time; `l2cds calibrate` stores
+# those of clean transitions of another seed). Not varied: the one value measured
+# (experiments/results/outliers.md).
+DYNAMICS_QUANTILE = 1.0
+# The fewest clean transitions `l2cds calibrate` takes: a threshold at their largest residual
+# needs more than a few (one episode of the validation and test splits' 200 steps).
+MIN_CALIBRATION_TRANSITIONS = 200

@@ -11,11 +11,14 @@ state of that system shows.
 It also stores each system's reconstruction errors (`reconstruction_error`: a state through its
 own encoder and decoder, s -> E -> D, in the units of the run's scaler) of the same held-out
 states, or of the reference states where none were held out (states it trained on: their errors
-run smaller than a new state's, so the threshold is tighter).
+run smaller than a new state's, so the threshold is tighter), and their one-step dynamics
+residuals (`dynamics_residual`: the RMS over coordinates of scale(s_next) - D(E(s) + τF(E(s))),
+in the same units) of those transitions. `l2cds calibrate` replaces a system's residuals with
+those of clean transitions of another seed (`write_dynamics`), the file's other keys unchanged.
 
 A code's score in system B is its distance to B's nearest reference code over a threshold;
 above 1, B has no counterpart for it. Five calibrations of the threshold:
-  "combined" (the default), for states of a source system A: the largest of three scores, so a
+  "combined" (the default), for states of a source system A: the largest of four scores, so a
             state is flagged when any holds. Novelty: its distance to A's own nearest
             reference code over the `quantile` (NOVELTY_QUANTILE) of A's calibration distances (a
             state new to the model, farther from A's codes than that fraction of A's held-out
@@ -30,6 +33,11 @@ above 1, B has no counterpart for it. Five calibrations of the threshold:
             the codes of A's own states, which the two code-space scores pass, comes back far
             from itself). A reference stored before it lacks the errors: combined then has its
             two code-space parts only (`l2cds train --resume` stores them).
+            Dynamics, where the state's successor s_next is given: its one-step residual over
+            the `DYNAMICS_QUANTILE` of A's stored residuals (a transition that A's learnt
+            dynamics do not predict; small noise over every coordinate, which the other parts
+            mostly pass, lands the successor off the predicted one). Without s_next, or with a
+            reference stored before the residuals, it does not apply.
   "reconstruction" for states of A: its reconstruction error through A's own encoder and
             decoder over the `quantile` (RECONSTRUCTION_QUANTILE) of A's held-out errors.
   "target"  the `quantile` (QUANTILE) of B's calibration distances: the code lies farther from
@@ -59,7 +67,8 @@ above 1, B has no counterpart for it. Five calibrations of the threshold:
   Both "pair" and "neighbour" take a `factor` instead of a quantile: the threshold is then
   factor × the median of A's reference codes' distances to B.
 Which to pick: "combined" needs no knowledge of which kind of outlier a set holds, and is right
-on the kinds measured but small state noise (experiments/results/outliers.md); "reconstruction"
+on the kinds measured, small state noise only through its dynamics part, which needs the states'
+successors (experiments/results/outliers.md); "reconstruction"
 alone for states off the learnt ones in state space; "neighbour" or "pair" alone when only
 states without a counterpart matter and the model may meet states new to it that still map well,
 and "target" for a model whose codes are fused, where nearness to B's own codes is what counts.
@@ -69,14 +78,22 @@ Keys of reference.npz (M members, R reference codes, C calibration distances):
   calibration_<system>    (M, C) float32, each row sorted
   reconstruction_<system> (M, C) float32, each row sorted: the errors of the same states as the
                           calibration distances (absent in references stored before it)
+  dynamics_<system>       (M, C') float32, each row sorted: the one-step residuals of those states'
+                          transitions, or of the clean transitions `l2cds calibrate` was given
+                          (absent in references stored before it)
+  dynamics_meta           JSON: {system: {"from": "holdout" | "training" | "calibrate", "transitions":
+                          C', and for "calibrate" "input", "fingerprint", "seed"}}, where any
+                          dynamics_<system> is stored
   meta                    JSON: step, members, systems, calibration {system: "holdout" | "training"},
                         nn_trim, nn_trim_factor (the run's loss.nn_trim and loss.nn_trim_factor;
                         the "pair" calibration's default)
 """
 
 import dataclasses
+import io
 import json
 import pathlib
+import zipfile
 
 import jax
 import jax.numpy as jnp
@@ -87,11 +104,12 @@ from l2cds_jax.io import writing
 from l2cds_jax.runtime import sharding
 from l2cds_jax.core import metrics, rundir
 from l2cds_jax.core import model as model_lib
-from l2cds_jax.core.outlier_defaults import (CALIBRATIONS, DEFAULT_CALIBRATION, NEIGHBOUR_FACTOR, NEIGHBOUR_K,
-                                             NOVELTY_QUANTILE, QUANTILE, RECONSTRUCTION_QUANTILE)
+from l2cds_jax.core.outlier_defaults import (CALIBRATIONS, DEFAULT_CALIBRATION, DYNAMICS_QUANTILE, NEIGHBOUR_FACTOR,
+                                             NEIGHBOUR_K, NOVELTY_QUANTILE, QUANTILE, RECONSTRUCTION_QUANTILE)
 
 REFERENCE = rundir.REFERENCE
 REFERENCE_SIZE = 2048   # codes per system: the file stays well under 1 MB per member
+DYNAMICS_META = "dynamics_meta"  # the key saying where each system's dynamics residuals come from
 MIN_THRESHOLD = 1e-6    # codes collapsed to a point still give finite scores
 
 
@@ -144,6 +162,25 @@ def member_reconstruction(spec, states):
   return lambda params: {n: np.asarray(c) for n, c in sharding.to_host(fn(params)).items()}
 
 
+def dynamics_residual(spec, params, system, x, x_next):
+  """Per scaled transition (x, x_next), each (N, d): the root mean square over coordinates of
+  x_next - D(E(x) + τ F(E(x))), the system's one-step prediction through the latent dynamics
+  (τ: its tempo, 1 without model.tempo), in its scaler's units."""
+  z = model_lib.encode(spec, params, system, x)
+  step = model_lib.tempo(spec, params, system) * model_lib.dynamics(spec, params, z)
+  return jnp.sqrt(jnp.mean((model_lib.decode(spec, params, system, z + step) - x_next) ** 2, axis=-1))
+
+
+def member_dynamics(spec, transitions):
+  """As member_encoder, for {system: (M, N)} dynamics residuals of the scaled `transitions`
+  ({system: (x, x_next)})."""
+  if not transitions:
+    return lambda params: {}
+  xs = {n: (jnp.asarray(x), jnp.asarray(y)) for n, (x, y) in transitions.items()}
+  fn = jax.jit(jax.vmap(lambda p: {n: dynamics_residual(spec, p, n, x, y) for n, (x, y) in xs.items()}))
+  return lambda params: {n: np.asarray(c) for n, c in sharding.to_host(fn(params)).items()}
+
+
 def member_encoder(spec, states):
   """A function of stacked params giving {system: (M, N, latent)} codes of the scaled `states`
   under every member's params, on the host; compiled once, for calls at several steps. The
@@ -161,16 +198,20 @@ def build(spec, params, scalers, train_sets, held_sets, step, member_names, loss
   (held-out: or None)}, the parts the run trained on and held out; `loss`: the run's LossConfig,
   whose NN trim the pair calibration divides by. Every process calls it (the codes come back to
   the host by an all-gather)."""
-  ref, episodes, held = {}, {}, {}
+  ref, episodes, held, steps = {}, {}, {}, {}
   for n in spec.systems:
     idx = metrics.subsample(np.arange(len(train_sets[n])), size)
     ref[n] = np.asarray(scalers[n].scale(train_sets[n].s[idx]), np.float32)
     episodes[n] = train_sets[n].episode[idx]
+    data, rows = train_sets[n], idx
     if held_sets[n] is not None:
-      held[n] = np.asarray(scalers[n].scale(metrics.subsample(held_sets[n].s, size)), np.float32)
+      data, rows = held_sets[n], metrics.subsample(np.arange(len(held_sets[n])), size)  # subsample(s)'s rows
+      held[n] = np.asarray(scalers[n].scale(data.s[rows]), np.float32)
+    steps[n] = (held.get(n, ref[n]), np.asarray(scalers[n].scale(data.s_next[rows]), np.float32))
   codes, held_codes = member_encoder(spec, ref)(params), member_encoder(spec, held)(params)
-  # The reconstruction errors of the states the calibration distances come from.
+  # The reconstruction errors and dynamics residuals of the states the calibration distances come from.
   errors = member_reconstruction(spec, {n: held.get(n, ref[n]) for n in spec.systems})(params)
+  residuals = member_dynamics(spec, steps)(params)
   out, source = {}, {}
   for n in spec.systems:
     c = np.asarray(codes[n], np.float32)
@@ -183,6 +224,9 @@ def build(spec, params, scalers, train_sets, held_sets, step, member_names, loss
     out[f"codes_{n}"] = c
     out[f"calibration_{n}"] = np.sort(np.stack(cal), axis=1).astype(np.float32)
     out[f"reconstruction_{n}"] = np.sort(np.asarray(errors[n]), axis=1).astype(np.float32)
+    out[f"dynamics_{n}"] = np.sort(np.asarray(residuals[n]), axis=1).astype(np.float32)
+  out[DYNAMICS_META] = np.asarray(json.dumps({n: {"from": source[n], "transitions": int(out[f"dynamics_{n}"].shape[1])}
+                                              for n in spec.systems}))
   out["meta"] = np.asarray(json.dumps({"step": int(step), "members": list(member_names),
                                        "systems": list(spec.systems), "calibration": source,
                                        "nn_trim": loss.nn_trim, "nn_trim_factor": loss.nn_trim_factor}))
@@ -196,12 +240,39 @@ def write(workdir, arrays):
       np.savez(f, **arrays)
 
 
+def _npy_bytes(array):
+  """The .npy file of `array`, as np.savez writes it into an npz."""
+  buf = io.BytesIO()
+  np.lib.format.write_array(buf, np.asanyarray(array), allow_pickle=False)
+  return buf.getvalue()
+
+
+def write_dynamics(workdir, reference, system, residuals, info):
+  """Replaces `system`'s dynamics residuals in workdir's reference.npz (read as `reference`,
+  by `read`) with `residuals` (M, C), sorted here, and its entry of dynamics_meta with `info`,
+  atomically (write_dynamics killed half-way leaves the old file). Every other member of the
+  npz is copied byte for byte: the codes, calibration distances and errors stay the ones the
+  other parts' constants were chosen on."""
+  path = pathlib.Path(workdir) / REFERENCE
+  new = {f"dynamics_{system}.npy": np.sort(np.asarray(residuals, np.float32), axis=1),
+         f"{DYNAMICS_META}.npy": np.asarray(json.dumps({**reference.dynamics_meta, system: info}))}
+  with zipfile.ZipFile(path) as old, writing.atomic_path(path, force=True) as tmp:
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as out:
+      for member in old.infolist():
+        if member.filename not in new:
+          out.writestr(member, old.read(member.filename))
+      for name, array in new.items():
+        out.writestr(name, _npy_bytes(array))
+
+
 @dataclasses.dataclass(frozen=True)
 class Reference:
   codes: dict          # {system: (M, R, latent)}
   calibration: dict    # {system: (M, C)}, rows sorted
   meta: dict
   reconstruction: dict = dataclasses.field(default_factory=dict)  # {system: (M, C)}, rows sorted; {}: not stored
+  dynamics: dict = dataclasses.field(default_factory=dict)  # {system: (M, C')}, rows sorted; {}: not stored
+  dynamics_meta: dict = dataclasses.field(default_factory=dict)  # {system: where its residuals come from}
 
   def threshold(self, system, member=0, quantile=QUANTILE):
     """The `quantile` of `system`'s calibration distances (the distance a score divides by)."""
@@ -223,6 +294,18 @@ class Reference:
       raise UserError(f"{REFERENCE}: system {system!r} has no finite reconstruction errors")
     q = RECONSTRUCTION_QUANTILE if quantile is None else quantile
     return max(float(np.quantile(err.astype(np.float64), q)), MIN_THRESHOLD)
+
+  def dynamics_threshold(self, system, member=0, quantile=None):
+    """The `quantile` (None: DYNAMICS_QUANTILE) of `system`'s stored dynamics residuals."""
+    if system not in self.dynamics:
+      raise UserError(f"{REFERENCE}: stored before it held dynamics residuals; `l2cds calibrate --workdir ... "
+                      f"--system {system} --in CLEAN.npz` stores them from clean transitions")
+    res = self.dynamics[system][member]
+    res = res[np.isfinite(res)]
+    if not len(res):
+      raise UserError(f"{REFERENCE}: system {system!r} has no finite dynamics residuals")
+    q = DYNAMICS_QUANTILE if quantile is None else quantile
+    return max(float(np.quantile(res.astype(np.float64), q)), MIN_THRESHOLD)
 
   def pair_quantile(self):
     """The "pair" calibration's default quantile: 1 − the run's nn_trim, or QUANTILE."""
@@ -263,8 +346,9 @@ class Reference:
     or None itself where the run's nn_trim_factor sets the threshold); "combined", for states
     of `source`, a dict of its thresholds: "novelty" (of `source`'s spread at `quantile`, None:
     NOVELTY_QUANTILE), where `source` is not `system` "neighbour" (at `factor`, None:
-    NEIGHBOUR_FACTOR, × the median), and where the reference holds `source`'s errors
-    "reconstruction" (at RECONSTRUCTION_QUANTILE)."""
+    NEIGHBOUR_FACTOR, × the median), where the reference holds `source`'s errors
+    "reconstruction" (at RECONSTRUCTION_QUANTILE), and where it holds `source`'s residuals
+    "dynamics" (at DYNAMICS_QUANTILE; `parts` leaves it out for states without successors)."""
     if calibration not in CALIBRATIONS:
       raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {calibration!r}")
     if calibration in ("target", "reconstruction"):
@@ -285,30 +369,37 @@ class Reference:
                                                       factor=NEIGHBOUR_FACTOR if factor is None else factor)
       if source in self.reconstruction:
         thresholds["reconstruction"] = self.reconstruction_threshold(source, member)
+      if source in self.dynamics:
+        thresholds["dynamics"] = self.dynamics_threshold(source, member)
       return q, thresholds
     if quantile is None and factor is None and self.pair_factor() == 0:
       quantile = self.pair_quantile()
     return quantile, self.pair_threshold(source, system, member, quantile, factor)
 
   def scores(self, system, z, member=0, quantile=None, calibration=DEFAULT_CALIBRATION, source=None,
-             factor=None, errors=None):
+             factor=None, errors=None, residuals=None):
     """Per state, its score over the threshold of `calibrated`: the largest of `parts`."""
     return np.max(np.stack(list(self.parts(system, z, member, quantile, calibration, source, factor,
-                                           errors).values())), axis=0)
+                                           errors, residuals).values())), axis=0)
 
   def parts(self, system, z, member=0, quantile=None, calibration=DEFAULT_CALIBRATION, source=None,
-            factor=None, errors=None):
-    """{part: per-state scores} of `calibration` for codes z (N, latent) and the states'
+            factor=None, errors=None, residuals=None):
+    """{part: per-state scores} of `calibration` for codes z (N, latent), the states'
     reconstruction errors `errors` (N,) (reconstruction_error; needed by "reconstruction", and by
-    "combined" where the reference holds the source's). The parts: a code's distance to
+    "combined" where the reference holds the source's) and their transitions' dynamics residuals
+    `residuals` (N,) (dynamics_residual; "combined" scores them where the reference holds the
+    source's, and has no dynamics part without them). The parts: a code's distance to
     `system`'s nearest reference code ("target", "pair"); its nearest reference code of
     `source`'s pair distance ("neighbour"); its error ("reconstruction"); "combined": its
     novelty score (its distance to `source`'s nearest reference code), the neighbour score (the
-    median pair distance of `source`'s NEIGHBOUR_K nearest reference codes) and the
-    reconstruction score, where each applies. A code or error that is not finite scores inf."""
+    median pair distance of `source`'s NEIGHBOUR_K nearest reference codes), the
+    reconstruction score and the dynamics score, where each applies. A code, error or residual
+    that is not finite scores inf."""
     _, threshold = self.calibrated(system, member, quantile, calibration, source, factor)
     if calibration != "combined":
       threshold = {calibration: threshold}
+    elif residuals is None:
+      threshold.pop("dynamics", None)
     if "reconstruction" in threshold:
       if errors is None:
         raise ValueError("give the states' reconstruction errors (errors): the reconstruction score needs them")
@@ -331,6 +422,9 @@ class Reference:
       if "neighbour" in threshold:
         pair = self.pair_distances(source, system, member)
         code["neighbour"] = median_of_nearest(z, self.codes[source][member], pair, NEIGHBOUR_K) / threshold["neighbour"]
+    if "dynamics" in threshold:
+      residuals = np.asarray(residuals, np.float64)
+      out["dynamics"] = np.where(np.isfinite(residuals), residuals, np.inf) / threshold["dynamics"]
     return {**{k: np.where(finite, v, np.inf) for k, v in code.items()}, **out}
 
 
@@ -350,6 +444,9 @@ def read(run):
       # A reference stored before the reconstruction errors lacks them (combined: two parts).
       recon = {n: np.asarray(z[f"reconstruction_{n}"], np.float32) for n in run.spec.systems
                if f"reconstruction_{n}" in z.files}
+      # One stored before the dynamics residuals lacks them too (combined: no dynamics part).
+      dyn = {n: np.asarray(z[f"dynamics_{n}"], np.float32) for n in run.spec.systems if f"dynamics_{n}" in z.files}
+      dyn_meta = json.loads(str(z[DYNAMICS_META])) if DYNAMICS_META in z.files else {}
     m, latent = len(run.members), run.spec.latent_dim
     if meta["systems"] != list(run.spec.systems) or meta["members"] != [x.name for x in run.members]:
       raise ValueError(f"it lists systems {meta['systems']} and members {meta['members']}")
@@ -360,14 +457,19 @@ def read(run):
         raise ValueError(f"calibration of {n} has shape {cal[n].shape}")
       if n in recon and (recon[n].ndim != 2 or recon[n].shape[0] != m):
         raise ValueError(f"reconstruction errors of {n} have shape {recon[n].shape}")
+      if n in dyn and (dyn[n].ndim != 2 or dyn[n].shape[0] != m or not dyn[n].shape[1]):
+        raise ValueError(f"dynamics residuals of {n} have shape {dyn[n].shape}")
       # Every score divides by or compares with these: a NaN gives a verdict without a warning.
       # (A calibration distance may be inf: a training state with no other episode to meet.)
       if not np.isfinite(codes[n]).all():
         raise ValueError(f"codes_{n} holds {np.size(codes[n]) - np.isfinite(codes[n]).sum()} value(s) "
                          "that are not finite")
-      for key, a in ((f"calibration_{n}", cal[n]), (f"reconstruction_{n}", recon.get(n))):
+      for key, a in ((f"calibration_{n}", cal[n]), (f"reconstruction_{n}", recon.get(n)),
+                     (f"dynamics_{n}", dyn.get(n))):
         if a is not None and (np.isnan(a).any() or (a < 0).any()):
           raise ValueError(f"{key} holds NaN or negative distances")
+    if not isinstance(dyn_meta, dict):
+      raise ValueError(f"{DYNAMICS_META} is not a JSON object")
     step = int(meta["step"])
     if "nn_trim" not in meta:  # written before the reference recorded it: the run's config has it
       meta["nn_trim"] = float(rundir.read_json(pathlib.Path(run.workdir) / "config.json",
@@ -381,4 +483,5 @@ def read(run):
   if step != run.step:
     raise UserError(f"{path}: holds the codes of step {step}, but the run's checkpoint is step "
                     f"{run.step} (a run stores them when its training ends: finish it with --resume)")
-  return Reference(codes=codes, calibration=cal, meta=meta, reconstruction=recon)
+  return Reference(codes=codes, calibration=cal, meta=meta, reconstruction=recon, dynamics=dyn,
+                   dynamics_meta=dyn_meta)

@@ -206,7 +206,7 @@ def parse_named_files(items, flag):
 
 
 def load_named(files, dims, flag, *, what="dataset", require_all=True, min_rows=2, states=False,
-               bare=False, names=None):
+               bare=False, names=None, successors=False):
   """The one way the verbs read their state files: {system: Dataset} for `files` ({system:
   path}), in the order given, every problem a UserError naming flag, file, key or shape.
 
@@ -216,7 +216,9 @@ def load_named(files, dims, flag, *, what="dataset", require_all=True, min_rows=
   states: each file's `s` array instead of its Dataset. bare (with states): a file holding only
   `s`, states to map rather than a dataset, is taken too. names: {system: state names} of the
   run that reads them (model.json's): a file that names its columns must name them so, in that
-  order (a file of reordered or other columns would be mapped as if it were the run's)."""
+  order (a file of reordered or other columns would be mapped as if it were the run's).
+  successors (with states): each value is (s, s_next), s_next None for a bare file without
+  `s_next` (a bare file's `s_next`, where it has one, gets the checks of its `s`)."""
   systems = tuple(dims)
   unknown = [n for n in files if n not in dims]
   if unknown:
@@ -226,14 +228,17 @@ def load_named(files, dims, flag, *, what="dataset", require_all=True, min_rows=
     raise UserError(f"{flag}: no {what} for system(s) {', '.join(missing)}")
   if bare and not states:
     raise ValueError("load_named: a bare file holds states only; pass states=True with bare=True")
+  if successors and not states:
+    raise ValueError("load_named: successors go with states=True")
   out = {}
   for name, path in files.items():
     dim = int(dims[name])
     if bare:
-      out[name], got = _states_or_dataset(path, dim, name, min_rows)
+      s, got, s_next = _states_or_dataset(path, dim, name, min_rows, successors)
     else:
       data = load(path, expect_dim=dim, expect_system=name, min_rows=min_rows)
-      out[name], got = (data.s if states else data), data.state_names
+      s, got, s_next = (data.s if states else data), data.state_names, data.s_next
+    out[name] = (s, s_next) if successors else s
     expected = tuple((names or {}).get(name) or ())
     if expected and got is not None and tuple(got) != expected:
       raise UserError(f"{path}: state_names ({', '.join(got)}) differ from the run's {name} states "
@@ -241,10 +246,11 @@ def load_named(files, dims, flag, *, what="dataset", require_all=True, min_rows=
   return out
 
 
-def _states_or_dataset(path, dim, system, min_rows):
-  """(the `s` array, its state names or None) of an npz of `system`'s states: a full dataset is
-  validated by `load` (its meta must name `system`); a bare file holding `s` (and maybe
-  `state_names`, as correspond writes) gets the same shape, type and finiteness checks here."""
+def _states_or_dataset(path, dim, system, min_rows, successors=False):
+  """(the `s` array, its state names or None, the `s_next` array or None) of an npz of
+  `system`'s states: a full dataset is validated by `load` (its meta must name `system`); a bare
+  file holding `s` (and maybe `state_names`, as correspond writes) gets the same shape, type
+  and finiteness checks here, and with `successors` its `s_next` too, where it holds one."""
   path = pathlib.Path(path)
   if not path.is_file():
     raise UserError(f"{path}: no such file")
@@ -252,6 +258,7 @@ def _states_or_dataset(path, dim, system, min_rows):
     with np.load(path, allow_pickle=False) as z:
       keys = set(z.files)
       s = z["s"] if "s" in keys else None
+      s_next = z["s_next"] if successors and "s_next" in keys else None
       names = z["state_names"] if "state_names" in keys else None
   except Exception as e:
     raise UserError(f"{path}: not a readable npz file ({type(e).__name__}: {e})") from None
@@ -259,7 +266,7 @@ def _states_or_dataset(path, dim, system, min_rows):
     _refuse_raw_members(path, {"s": s})
   if set(KEYS) <= keys:
     data = load(path, expect_dim=dim, expect_system=system, min_rows=min_rows)
-    return data.s, data.state_names
+    return data.s, data.state_names, data.s_next
   if names is not None:
     _refuse_raw_members(path, {"state_names": names})
     if names.dtype.kind not in "US" or names.ndim != 1:
@@ -277,4 +284,13 @@ def _states_or_dataset(path, dim, system, min_rows):
     raise UserError(f"{path}: key 's' holds non-finite values (in float32)")
   if names is not None and len(names) != dim:
     raise UserError(f"{path}: key 'state_names' has {len(names)} names for state size {dim}")
-  return s, names
+  if s_next is not None:  # each state's successor, beside it
+    _refuse_raw_members(path, {"s_next": s_next})
+    if s_next.dtype.kind not in "fiu" or s_next.shape != s.shape:
+      raise UserError(f"{path}: key 's_next' must hold real numbers of the shape of 's' {s.shape}, got "
+                      f"{s_next.dtype} {s_next.shape}")
+    with np.errstate(over="ignore"):
+      s_next = s_next.astype(np.float32)
+    if not np.isfinite(s_next).all():
+      raise UserError(f"{path}: key 's_next' holds non-finite values (in float32)")
+  return s, names, s_next
