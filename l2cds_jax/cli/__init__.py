@@ -28,6 +28,7 @@ VERB_MODULES = (
     "l2cds_jax.cli.correspond",
     "l2cds_jax.cli.calibrate",
     "l2cds_jax.cli.export",
+    "l2cds_jax.cli.retarget",
     "l2cds_jax.cli.policy",
     "l2cds_jax.cli.pipeline",
 )

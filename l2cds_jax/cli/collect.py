@@ -24,6 +24,9 @@ def add_cli(subparsers):
   p.add_argument("--out", required=True, help="output .npz file")
   p.add_argument("--policy", default=None,
                  help="policy directory, or 'reference' for open-loop PD tracking (default: the shipped policy)")
+  p.add_argument("--reference", metavar="GAIT.npz", default=None,
+                 help="the reference cycle a biped tracks (`l2cds retarget`; default: the one --policy was "
+                      "trained on, else the built reference)")
   p.add_argument("--action-noise", type=float, default=None, help="σ of the Gaussian action noise, in the action's units (rad on a biped's servo targets, N·m on the "
                       "pendulum's torque) (default: the system's own, 0.05 / 10)")
   p.add_argument("--push-every", type=args_lib.at_least(0), default=protocol.Protocol.push_every,
@@ -47,7 +50,7 @@ def run(args):
   from l2cds_jax.data import collect as collect_lib  # JAX and MJX: after the parse
   from l2cds_jax.data import dataset
   from l2cds_jax.runtime import hosts
-  from l2cds_jax.policies.resolve import resolve_policy
+  from l2cds_jax.policies.resolve import resolve_policy, system_for
 
   out = pathlib.Path(args.out)
   if out.suffix != ".npz":
@@ -55,7 +58,7 @@ def run(args):
   args_lib.not_an_input("--out", out, args)
   writing.refuse_existing([out], args.force)  # a link too: with --force, written where it points
   args_lib.join_processes(args)
-  system = systems.get(args.system)
+  system = system_for(args.system, args.policy, args.reference)
   plan = protocol.Protocol(episodes=args.episodes, horizon=args.horizon, burn_in=args.burn_in,
                   action_noise=args.action_noise, push_every=args.push_every,
                   push_scale=args.push_scale, seed=args.seed, noise_shape=args.noise_shape,
@@ -75,6 +78,8 @@ def run(args):
                              progress=args_lib.show_progress(args))
   if not hosts.is_writer():  # every process collected its share; process 0 writes
     return 0
+  if getattr(system, "reference_path", None):  # which cycle the biped tracked
+    data.meta["reference"] = system.reference_path
   dataset.save(out, data, force=args.force)
   fell, falls = data.meta["fallen_episodes"], data.meta["fall_resets"]
   # Recorded through falls, an episode is never reset, so falls are not counted.

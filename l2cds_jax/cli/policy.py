@@ -7,7 +7,7 @@ import shlex
 import sys
 import time
 
-from l2cds_jax import errors, systems
+from l2cds_jax import errors
 from l2cds_jax.errors import UserError
 from l2cds_jax.io import writing
 from l2cds_jax.runtime import memory
@@ -18,7 +18,8 @@ from l2cds_jax.cli import args as args_lib
 # evaluations `make policies` writes beside it (stale once the policy is retrained, so --force
 # removes them too).
 OURS = ("checkpoint", ".checkpoint.tmp", ".checkpoint.old", "checksums.json", "config.json",
-        "progress.jsonl", "summary.json", "COMMAND.txt", "walk", "evaluation.json", "evaluation_walk.json")
+        "progress.jsonl", "summary.json", "COMMAND.txt", "walk", "evaluation.json", "evaluation_walk.json",
+        "reference.npz")  # the last: the copy of --reference (systems/reference.py POLICY_COPY)
 
 
 def _ours(relative):
@@ -40,8 +41,13 @@ def _train(args, extra):
   cfg = config_lib.apply_overrides(config_lib.from_file(str(config_path)), extra)
   if cfg.get("system") != args.system:
     raise UserError(f"{config_path} is a config for {cfg.get('system')!r}, not {args.system!r}")
-  ppo.validate(cfg)
   out = pathlib.Path(args.out)
+  if args.reference:  # the policy tracks this cycle instead of the built reference
+    cfg.reference = str(pathlib.Path(args.reference).resolve())
+    if out.resolve() in pathlib.Path(cfg.reference).parents:
+      raise UserError(f"--reference {args.reference}: lies in --out {out}, which policy train clears; "
+                      "copy it elsewhere first")
+  ppo.validate(cfg)
   # Every check before --out is touched; --force removes only what a policy training wrote.
   writing.remove(writing.claim_dir(out, args.force, _ours, "policy train",
                                hint="it may hold a policy; pass --force to train over it"))
@@ -66,7 +72,7 @@ def _evaluate(args):
 
   from l2cds_jax.io import render
   from l2cds_jax.policies import walk_eval
-  from l2cds_jax.policies.resolve import resolve_policy
+  from l2cds_jax.policies.resolve import resolve_policy, system_for
 
   force = args.force
   for flag, value, suffixes in (("--json", args.json, (".json",)), ("--png", args.png, (".png",)),
@@ -76,7 +82,7 @@ def _evaluate(args):
   for flag_name in ("--json", "--png", "--mp4"):
     args_lib.not_an_input(flag_name, getattr(args, flag_name[2:]), args)
   writing.refuse_existing([args.json, args.png, args.mp4], force)  # before minutes of rollouts
-  system = systems.get(args.system)
+  system = system_for(args.system, args.policy, args.reference)
   # What run_episodes holds: qpos, qvel, falls and offsets of every step, on the device and the host.
   floats = args.episodes * (args.steps + 1) * (system.nq + system.nv + 1 + system.action_dim)
   memory.check(2 * 4 * floats, f"policy evaluate --episodes {args.episodes} --steps {args.steps}",
@@ -87,7 +93,8 @@ def _evaluate(args):
   qp, qv, fl, off = errors.interruptible(walk_eval.run_episodes, system, policy, jax.random.PRNGKey(args.seed),
                                          args.episodes, args.steps, push_every=args.push_every)
   plan = protocol.Protocol().resolved(system)  # the protocol's noise and push of the system
-  result = {"schema": walk_eval.SCHEMA, "system": args.system, "policy": name, "seed": args.seed,
+  result = {"schema": walk_eval.SCHEMA, "system": args.system, "policy": name,
+            "reference": system.reference_path or "built", "seed": args.seed,
             "action_noise": plan.action_noise, "push_scale": plan.push_scale,
             "push_period": args.push_every,
             **walk_eval.metrics(system, qp, qv, fl, off, getattr(policy, "action_scale", None))}
@@ -123,6 +130,9 @@ def add_cli(subparsers):
   t.add_argument("--out", required=True, help="policy directory to write")
   t.add_argument("--config", help="config file with get_config() "
                                   "(default experiments/policies/ppo_<system>.py)")
+  t.add_argument("--reference", metavar="GAIT.npz", help="track this reference cycle (`l2cds retarget`) "
+                                                        "instead of the built reference; its servo feedforward "
+                                                        "is fitted for it and --out keeps a copy")
   t.add_argument("--force", action="store_true", help="train over a policy already in --out")
   args_lib.progress(t)
   t.add_argument("--command", help=argparse.SUPPRESS, default=None)
@@ -131,6 +141,8 @@ def add_cli(subparsers):
   e = sub.add_parser("evaluate", help="fall rate, speed and gait period under noise and pushes")
   e.add_argument("--system", required=True, choices=("walker2d", "ostrich2d"))
   e.add_argument("--policy", help="policy directory (default: the shipped one), or 'reference'")
+  e.add_argument("--reference", metavar="GAIT.npz", help="the reference cycle the biped tracks (default: the one "
+                                                        "--policy was trained on, else the built reference)")
   e.add_argument("--episodes", type=args_lib.at_least(1), default=64, help="episodes, each from a reset")
   e.add_argument("--steps", type=args_lib.at_least(2 * protocol.BURN_IN + 1), default=1000,
                  help="control steps per episode (0.05 s each)")

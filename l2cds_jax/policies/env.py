@@ -11,6 +11,11 @@ forgiven over a few seconds: lag <- max(0, leak * lag + (TARGET_SPEED * dt - dx)
 speed v it settles at (1 - v) dt / (1 - leak), so a limit L ends every episode slower than
 1 - L (1 - leak) / dt m/s (0.8 m/s at the defaults): stepping in place no longer pays.
 
+The reference is the biped's built one, or the cycle in a reference file (`reference`:
+systems/reference.py, its servo feedforward fitted for it). The speed asked for, in the reward
+and in the lag, is the reference's own root speed (Biped.target_speed: TARGET_SPEED for the
+built references) unless `target_speed` names another.
+
 brax's training wrapper (vmap, episode length, auto-reset) goes on top; `pipeline_state` holds
 our System State, so the auto-reset `where` works on it as on any pytree.
 """
@@ -21,6 +26,7 @@ from brax.envs import base as brax_base
 
 from l2cds_jax import systems
 from l2cds_jax.systems import native
+from l2cds_jax.systems import reference as reference_lib
 from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS
 from l2cds_jax.systems.gaits import TARGET_SPEED
 from l2cds_jax.data import protocol
@@ -31,10 +37,11 @@ BACKENDS = ("mjx", "native")  # physics of training: MJX, or native MuJoCo (syst
 LAG_LEAK = 0.98   # per control step: a setback is forgiven with a time constant of 2.5 s
 
 
-def update_lag(lag, dx, t):
-  """The leaky lag after a control step that moved the root by dx and left the clock at t."""
+def update_lag(lag, dx, t, speed=TARGET_SPEED):
+  """The leaky lag after a control step that moved the root by dx and left the clock at t,
+  behind a point moving at `speed` (m/s)."""
   lag = jnp.where(t == 1, 0.0, lag)  # brax's auto-reset restores pipeline_state, not info
-  return jnp.maximum(0.0, LAG_LEAK * lag + TARGET_SPEED * CONTROL_DT - dx)
+  return jnp.maximum(0.0, LAG_LEAK * lag + speed * CONTROL_DT - dx)
 
 
 class BipedEnv(brax_base.Env):
@@ -42,11 +49,16 @@ class BipedEnv(brax_base.Env):
   def __init__(self, system_name: str, action_scale: float = obs_lib.ACTION_SCALE,
                action_noise: float = 0.0, push_scale: float = 0.0,
                push_prob: float = 1.0 / protocol.PUSH_EVERY, lag_limit: float = 0.0, weights=None,
-               backend: str = "mjx", mirror: bool = False, action_rate: float = 0.0):
+               backend: str = "mjx", mirror: bool = False, action_rate: float = 0.0,
+               reference=None, target_speed=None):
     if backend not in BACKENDS:
       raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     self._backend = backend
-    self.system = systems.get(system_name) if backend == "mjx" else native.get(system_name)
+    if reference:  # a reference file: the biped tracks its cycle
+      self.system = reference_lib.system(system_name, reference, backend)
+    else:
+      self.system = systems.get(system_name) if backend == "mjx" else native.get(system_name)
+    self.target_speed = float(target_speed or self.system.target_speed)  # m/s
     self.weights = weights or reward_lib.WEIGHTS[system_name]  # default: the original's
     self.action_scale = action_scale
     self.action_noise = action_noise  # std of Gaussian noise on the PD targets (rad)
@@ -84,8 +96,8 @@ class BipedEnv(brax_base.Env):
     x_before = ps.data.qpos[0]
     ps = self.system.step(ps, target)
     qpos, qvel = ps.data.qpos, ps.data.qvel
-    lag = update_lag(state.info["lag"], qpos[0] - x_before, ps.t)
-    r, terms = imitation_reward(qpos, qvel, self.system.ref_qpos[ps.phase], self.weights)
+    lag = update_lag(state.info["lag"], qpos[0] - x_before, ps.t, self.target_speed)
+    r, terms = imitation_reward(qpos, qvel, self.system.ref_qpos[ps.phase], self.weights, self.target_speed)
     r = r - self.action_rate * rate
     fallen = self.system.fallen(ps)
     # Physics that blew up counts as a fall, so a NaN never reaches the learner.

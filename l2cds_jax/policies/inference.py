@@ -14,6 +14,7 @@ from l2cds_jax.errors import UserError
 from l2cds_jax.io import paths
 from l2cds_jax.policies import checkpoint
 from l2cds_jax.policies import obs as obs_lib
+from l2cds_jax.systems import reference as reference_lib
 
 
 def default_policy_dir(system_name: str) -> pathlib.Path:
@@ -41,11 +42,14 @@ def load_raw(system_name: str, policy_dir) -> Callable[[jax.Array], jax.Array]:
   return act, train_cfg
 
 
-def load_policy(system_name: str, policy_dir) -> Callable:
-  """State -> absolute PD targets (reference + scaled offset, clipped to the ctrl range); the
-  function's `action_scale` is the offset at |action| = 1 (rad)."""
-  system = systems.get(system_name)
+def load_policy(system_name: str, policy_dir, system=None) -> Callable:
+  """State -> absolute PD targets (reference + scaled offset, clipped to the ctrl range) of
+  `system` (default: the biped on its built reference); the function's `action_scale` is the
+  offset at |action| = 1 (rad). A policy trained on another reference than the system's is
+  refused: its offsets are corrections of the reference it learned."""
+  system = systems.get(system_name) if system is None else system
   act, train_cfg = load_raw(system_name, policy_dir)
+  check_reference(policy_dir, train_cfg, system)
   scale = float(train_cfg.get("action_scale", obs_lib.ACTION_SCALE))
   mirror = bool(train_cfg.get("mirror", False))  # policies trained before the mirror have none
 
@@ -55,3 +59,18 @@ def load_policy(system_name: str, policy_dir) -> Callable:
 
   policy.action_scale = scale  # read by `l2cds policy evaluate` for the share of offsets at the bound
   return policy
+
+
+def check_reference(policy_dir, train_cfg, system):
+  """A UserError unless `system` tracks the reference the policy was trained on (the file whose
+  sha256 its config records; none: the built reference)."""
+  have, want = train_cfg.get("reference_sha256"), getattr(system, "reference_sha256", None)
+  if have == want:
+    return
+
+  def said(sha, path):
+    return f"reference {path} (sha256 {sha[:12]})" if sha else f"{system.name}'s built reference"
+  hint = (f"give --reference the file it was trained on (its copy: {pathlib.Path(policy_dir) / reference_lib.POLICY_COPY})"
+          if have else "train one on it (`l2cds policy train --reference`) or leave out --reference")
+  raise UserError(f"{policy_dir}: policy was trained on {said(have, train_cfg.get('reference'))}, not on "
+                  f"{said(want, system.reference_path)}; {hint}")

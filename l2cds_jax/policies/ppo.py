@@ -9,6 +9,12 @@ Walking first, pushes after: with `walk_timesteps` > 0 a first stage trains with
 stage starts from it (normaliser, policy and value) with the config's pushes and trains for
 `num_timesteps` more. Calm walking is quick to learn; recovering from pushes is the hard part,
 and learning it from a policy that already walks costs far fewer steps than from scratch.
+
+A reference file (`reference` in the config, `policy train --reference`: systems/reference.py)
+replaces the biped's built reference: its digest goes into the config as `reference_sha256`,
+and every stage's directory keeps a copy (reference.POLICY_COPY) that its envs train on and that
+evaluation and collection read back (policies/resolve.py), so a policy always runs on the cycle
+it learned. `target_speed` (m/s, optional) replaces the reference's own root speed in the reward.
 """
 
 import json
@@ -24,6 +30,7 @@ from l2cds_jax.config import schema
 from l2cds_jax.policies import checkpoint
 from l2cds_jax.policies import reward as reward_lib
 from l2cds_jax.policies.env import BipedEnv
+from l2cds_jax.systems import reference as reference_lib
 
 BIPEDS = ("walker2d", "ostrich2d")
 
@@ -39,12 +46,15 @@ def reward_weights(cfg):
                       if f"reward_{k}" in cfg})
 
 
-def make_envs(cfg):
+def make_envs(cfg, reference=None):
+  """(training env, evaluation env) of `cfg`, on the reference file `reference` (None: the
+  biped's built reference)."""
   w = reward_weights(cfg)
   lag = float(cfg.get("lag_limit", 0.0))
   common = dict(action_scale=cfg.action_scale, lag_limit=lag, weights=w,
                 action_rate=float(cfg.get("reward_action_rate", 0.0)),
-                backend=cfg.get("backend", "mjx"), mirror=bool(cfg.get("mirror", False)))
+                backend=cfg.get("backend", "mjx"), mirror=bool(cfg.get("mirror", False)),
+                reference=reference, target_speed=float(cfg.get("target_speed", 0.0)) or None)
   kw = dict(common, action_noise=cfg.train_action_noise, push_scale=cfg.train_push_scale)
   # Evaluation runs the perturbations the stage aims at, so its reward tracks that bar.
   eval_kw = dict(common, action_noise=cfg.eval_action_noise, push_scale=cfg.eval_push_scale)
@@ -77,6 +87,9 @@ def train_and_save(cfg, out_dir, log=print):
   last stage's summary, with the summed wall time and env steps of all stages."""
   if cfg.system not in BIPEDS:
     raise UserError(f"policy training is for the bipeds {BIPEDS}, not {cfg.system!r}")
+  if cfg.get("reference"):  # every stage's config records which file it trains on
+    cfg = cfg.copy_and_resolve_references()
+    cfg.reference_sha256 = reference_lib.read(cfg.reference)[1]
   plan = stages(cfg, out_dir)
   total_s, total_steps, summary = 0.0, 0, {}
   for i, (stage_cfg, stage_dir) in enumerate(plan):
@@ -95,7 +108,7 @@ def train_stage(cfg, out_dir, log=print):
   """Trains one stage into `out_dir`: its checkpoint, progress.jsonl, curves and summary.json."""
   out_dir = pathlib.Path(out_dir)
   out_dir.mkdir(parents=True, exist_ok=True)
-  env, eval_env = make_envs(cfg)
+  env, eval_env = make_envs(cfg, keep_reference(cfg, out_dir))
   progress_path = out_dir / "progress.jsonl"
   progress_path.write_text("")
   board = tensorboard.Curves(out_dir)  # TensorBoard events beside progress.jsonl
@@ -118,6 +131,21 @@ def train_stage(cfg, out_dir, log=print):
   summary = dict(last, wall_s=round(time.time() - t0, 1))
   writing.write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
   return summary
+
+
+def keep_reference(cfg, out_dir):
+  """The copy of cfg.reference kept in `out_dir` (reference.POLICY_COPY), written there after
+  its digest is checked against cfg.reference_sha256; None for the built reference."""
+  if not cfg.get("reference"):
+    return None
+  data, sha, _ = reference_lib.read(cfg.reference)
+  if sha != cfg.get("reference_sha256", sha):
+    raise UserError(f"{cfg.reference}: changed since the training started (sha256 {sha[:12]}, "
+                    f"was {str(cfg.get('reference_sha256'))[:12]}); retrain")
+  copy = pathlib.Path(out_dir) / reference_lib.POLICY_COPY
+  with writing.atomic_path(copy, force=True) as tmp:
+    tmp.write_bytes(data)
+  return copy
 
 
 # The config keys handed to brax's ppo.train under their own names.
@@ -183,7 +211,7 @@ def validate(cfg):
               "eval_push_scale"):
     num(key, get(key), lo=0.0)
   for key in ("lag_limit", "reward_velocity", "reward_orientation", "reward_pose", "reward_velocity_width",
-              "reward_action_rate", "walk_reward_action_rate"):
+              "reward_action_rate", "walk_reward_action_rate", "target_speed"):
     if key in cfg:
       num(key, cfg[key], lo=0.0)
   if get("max_grad_norm") is not None and not num("max_grad_norm", cfg.max_grad_norm, lo=0.0) > 0:
@@ -201,6 +229,11 @@ def validate(cfg):
   walk = num("walk_timesteps", cfg.get("walk_timesteps", 0), integer=True, lo=0, hi=10 ** 12)
   if walk:
     num("walk_num_evals", get("walk_num_evals"), integer=True, lo=1, hi=10 ** 6)
+  ref = cfg.get("reference", "")
+  if not isinstance(ref, str):
+    raise UserError(f"config reference: expected a reference cycle file, got {ref!r}")
+  if ref:
+    reference_lib.load(ref, cfg.system)  # refused here, before any output is touched
   restore = cfg.get("restore_from", "")
   if not isinstance(restore, str) or (restore and not (pathlib.Path(restore) / "checkpoint").is_dir()):
     raise UserError(f"config restore_from: {restore!r} is no policy directory (no checkpoint/ in it)")

@@ -29,14 +29,15 @@ WEIGHTS = {
 }
 
 
-def imitation_reward(qpos, qvel, ref_qpos, w: RewardWeights):
-  """Reward for a physics state (qpos, qvel) against the reference pose of its phase.
+def imitation_reward(qpos, qvel, ref_qpos, w: RewardWeights, speed=TARGET_SPEED):
+  """Reward for a physics state (qpos, qvel) against the reference pose of its phase and the
+  reference's root speed (v* = 1 m/s for the built references; a retargeted one's own).
 
   Returns (reward, terms) with each weighted-out term in [0, 1] for logging."""
   c = jnp.asarray(w.joint, jnp.float32)
   c = c / jnp.sum(c)
   pose = jnp.exp(-10.0 * jnp.sum(c * (ref_qpos[3:] - qpos[3:]) ** 2))
   orient = jnp.exp(-qpos[2] ** 2)
-  vel = jnp.exp(-((qvel[0] - TARGET_SPEED) / w.velocity_width) ** 2)
+  vel = jnp.exp(-((qvel[0] - speed) / w.velocity_width) ** 2)
   r = w.velocity * vel + w.orientation * orient + w.pose * pose
   return r, {"r_pose": pose, "r_orient": orient, "r_vel": vel}

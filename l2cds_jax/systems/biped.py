@@ -3,7 +3,10 @@
 The default controller sends the reference's feedforward targets (systems/servo.py: the PD
 targets under which the servos reproduce the reference when the root is carried along it).
 Open loop, with nothing to balance it, it falls within a few steps; a trained policy adds
-offsets to these targets."""
+offsets to these targets.
+
+The reference is the body's built one (gaits.build) unless another Gait is given (a retargeted
+cycle read by systems/reference.py): its feedforward is then fitted for it the same way."""
 
 import functools
 
@@ -12,7 +15,7 @@ import jax.numpy as jnp
 import mujoco
 
 from l2cds_jax.systems import gaits, servo
-from l2cds_jax.systems.base import State
+from l2cds_jax.systems.base import CONTROL_DT, CYCLE_STEPS, State
 from l2cds_jax.systems.mjx_system import MjxSystem
 
 RESET_NOISE = 0.02   # uniform noise on the reference pose and velocity at reset
@@ -23,16 +26,23 @@ FALL_TILT = 1.0      # root rotation beyond which a biped has fallen (rad)
 class Biped(MjxSystem):
   action_noise = 0.05
   push_scale = 1.0
+  # The reference file tracked (systems/reference.py sets them); None: the built reference.
+  reference_sha256 = None
+  reference_path = None
 
-  def __init__(self, xml_path=None):
+  def __init__(self, xml_path=None, gait=None):
     super().__init__(xml_path)
-    gait = gaits.build(self.name, self.mj_model)
+    built = gait is None
+    gait = gaits.build(self.name, self.mj_model) if built else gait
     if gait.joint_names != self.joint_names:
       raise ValueError(f"gait joints {gait.joint_names} != model joints {self.joint_names}")
     self.gait = gait
     self.ref_qpos = jnp.asarray(gait.qpos)
     self.ref_qvel = jnp.asarray(gait.qvel)
-    ctrl, act = _feedforward(self.name, str(self.xml_path))
+    # The root speed the reward and the lag ask for: the reference's own (v* for the built one).
+    self.target_speed = float(gait.advance / (CYCLE_STEPS * CONTROL_DT))
+    ctrl, act = (_feedforward(self.name, str(self.xml_path)) if built
+                 else feedforward(self.mj_model, gait))
     self.ref_ctrl, self.ref_act = jnp.asarray(ctrl), jnp.asarray(act)
     # The servos' first-order filter on their targets (MJCF `timeconst`): its state is
     # part of the physics state (data.act), so collection and resets carry it like qpos.
@@ -63,11 +73,15 @@ class Biped(MjxSystem):
     return (qpos[1] < FALL_HEIGHT) | (jnp.abs(qpos[2]) > FALL_TILT)
 
 
-@functools.cache
-def _feedforward(name, xml_path):
-  """The servo target table of a biped's reference on its MJCF and the filter states of its
-  railed cycle (built once per process)."""
-  model = mujoco.MjModel.from_xml_path(xml_path)
-  gait = gaits.build(name, model)
+def feedforward(model, gait):
+  """The servo target table of `gait` on MjModel `model` and the filter states of its railed
+  cycle: what a reference gets fitted before a policy tracks it."""
   table = servo.learn_targets(model, gait)
   return table, servo.rail_activations(model, gait, table)
+
+
+@functools.cache
+def _feedforward(name, xml_path):
+  """feedforward() of a biped's built reference on its MJCF (built once per process)."""
+  model = mujoco.MjModel.from_xml_path(xml_path)
+  return feedforward(model, gaits.build(name, model))

@@ -45,6 +45,14 @@ _LEGS = {
     "ostrich2d": dict(links=("thigh", "shin", "foot", "toe"), planted="toe", reach=0.95),
 }
 
+SYSTEMS = tuple(_LEGS)  # the bipeds that have a reference gait
+
+
+def planted_body(system):
+  """The planted body of `system`'s right leg: its origin is the foot's point on the floor, at
+  the height of its sole capsule's radius when planted."""
+  return f"{_LEGS[system]['planted']}_r"
+
 
 @dataclasses.dataclass(frozen=True)
 class Gait:
