@@ -124,3 +124,14 @@ reference-gaits: $(STAMP)
 	$(PY) experiments/reference_gaits.py --png-dir docs
 
 .PHONY: reference-gaits
+
+# Transfer (docs/transfer.md): walker2d -> ostrich2d and ostrich2d -> walker2d through the shipped
+# model: retarget, train on the gait (the shipped PPO config: walking 8M steps, then pushes 6M),
+# evaluate calm and pushed, the transferred states against the target's floor, the side-by-side
+# video and the learning curves beside `make policies`' (the issue asks <= 1 hour each, 2-core CPU).
+# Writes runs/transfer/<source>_to_<target>/ (TRANSFER_DIR=DIR overrides runs/transfer); a run cut
+# off resumes at its stage; ROLLOUT=1 adds each direction's --rollout reference (<run>_rollout/).
+transfer: $(STAMP)
+	$(PY) experiments/transfer.py --out-root $(or $(TRANSFER_DIR),runs/transfer) $(if $(ROLLOUT),--rollout,)
+
+.PHONY: transfer
