@@ -159,6 +159,23 @@ VARIANTS = {
         # ... and the second candidates of those seeds (seed + 1000: restarts.SEED_STRIDE), so that
         # restarts of two candidates chosen at any logged step can be read off the two runs.
         "r14_wp_c1": {"train.eval_every": 500, "seed": 1010},
+        # Round 15: round 14's logs show every seed's held-out maps at 1.8-1.9x / 1.2x before step
+        # 4,000 and two of three thrown to 8-9x / 3.5x the step after FD/PV switch on at weight
+        # 1e3: is the switch what loses a seed? FD/PV ramped in over 1,000 steps instead.
+        "r15_wp_ramp1k": {"train.eval_every": 500, "loss.dynamics_ramp": 1000},
+        "r15_wp_ramp3k": {"train.eval_every": 500, "loss.dynamics_ramp": 3000},
+        # Round 17: ramped in, FD/PV still throw every seed (the codes rebuilt for PV: the match
+        # value 0.006 -> 0.10 within 200 steps). FD/PV on from the first step instead, beside the
+        # match term (round 1's warm-up was chosen before there was a match term).
+        "r17_wp_dyn0": {"train.eval_every": 500, "loss.dynamics_start": 0},
+        # Round 18: with FD/PV on (from 0, or after the switch) the match value sits at 0.04-0.07
+        # against 0.006 without them: at weight 1 beside FD/PV's 1e3 it cannot hold the codes
+        # together while PV rebuilds them. The match term at weight 10.
+        "r18_wp_match10": {"train.eval_every": 500, "loss.weights.match": 10.0},
+        # Round 16: restarts as the pipeline runs them: two candidates per seed (s and s + 1000,
+        # the seeds of r14_wp and r14_wp_c1) trained to step 5,000 (the first logged step after
+        # every seed's disruption at 4,500 in round 14), the better by held-out figures kept.
+        "r16_wp_k2": {"train.eval_every": 500, "train.candidates": 2, "train.choose_at": 5000},
     }),
     # walker2d <-> pendulum's round-7 recipe (latent 4, σ 0.1), without and with the match term.
     **based_on({**WP_R7, "loss.dynamics_start": 4000}, {
