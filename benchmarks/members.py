@@ -16,23 +16,12 @@ import os
 import sys
 
 import jax
-import numpy as np
 
 from l2cds_jax.config import loader as config_lib
 from l2cds_jax.core import train_step
-from timing import chunk_runner, round_robin
+from timing import chunk_runner, round_robin, synthetic_data
 
 SHAPES = {"ablation": dict(members=30, batch=256), "seeds": dict(members=5, batch=2048)}
-N_DATA = 100_000
-
-
-def synthetic_data(config, seed=0):
-  rng = np.random.default_rng(seed)
-  out = {}
-  for name in config.systems:
-    s = rng.normal(size=(N_DATA, config.state_dims[name])).astype(np.float32)
-    out[name] = (s, (0.95 * s + 0.05 * rng.normal(size=s.shape)).astype(np.float32))
-  return jax.tree_util.tree_map(jax.numpy.asarray, out)
 
 
 def runner(members, batch, loop, steps):

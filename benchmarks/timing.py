@@ -4,6 +4,7 @@ import statistics
 import time
 
 import jax
+import numpy as np
 
 
 def warm(fn):
@@ -36,3 +37,14 @@ def chunk_runner(chunk, state, data, hp, out=None):
       out["metrics"] = metrics
 
   return warm(go)
+
+
+def synthetic_data(config, n=100_000, seed=0):
+  """{system: (s, s_next)} of `n` random transitions for `config`'s systems: a training step's
+  cost does not depend on the values."""
+  rng = np.random.default_rng(seed)
+  out = {}
+  for name in config.systems:
+    s = rng.normal(size=(n, config.state_dims[name])).astype(np.float32)
+    out[name] = (s, (0.95 * s + 0.05 * rng.normal(size=s.shape)).astype(np.float32))
+  return jax.tree_util.tree_map(jax.numpy.asarray, out)
