@@ -265,6 +265,14 @@ def write_dynamics(workdir, reference, system, residuals, info):
         out.writestr(name, _npy_bytes(array))
 
 
+def _finite_quantile(values, system, what, quantile):
+  """A stored calibration's `quantile` over its finite values, at least MIN_THRESHOLD."""
+  values = values[np.isfinite(values)]
+  if not len(values):
+    raise UserError(f"{REFERENCE}: system {system!r} has no finite {what}")
+  return max(float(np.quantile(values.astype(np.float64), quantile)), MIN_THRESHOLD)
+
+
 @dataclasses.dataclass(frozen=True)
 class Reference:
   codes: dict          # {system: (M, R, latent)}
@@ -288,24 +296,16 @@ class Reference:
     if system not in self.reconstruction:
       raise UserError(f"{REFERENCE}: stored before it held reconstruction errors; `l2cds train --workdir "
                       "... --data ... --resume` with the run's data stores them without training further")
-    err = self.reconstruction[system][member]
-    err = err[np.isfinite(err)]
-    if not len(err):
-      raise UserError(f"{REFERENCE}: system {system!r} has no finite reconstruction errors")
-    q = RECONSTRUCTION_QUANTILE if quantile is None else quantile
-    return max(float(np.quantile(err.astype(np.float64), q)), MIN_THRESHOLD)
+    return _finite_quantile(self.reconstruction[system][member], system, "reconstruction errors",
+                            RECONSTRUCTION_QUANTILE if quantile is None else quantile)
 
   def dynamics_threshold(self, system, member=0, quantile=None):
     """The `quantile` (None: DYNAMICS_QUANTILE) of `system`'s stored dynamics residuals."""
     if system not in self.dynamics:
       raise UserError(f"{REFERENCE}: stored before it held dynamics residuals; `l2cds calibrate --workdir ... "
                       f"--system {system} --in CLEAN.npz` stores them from clean transitions")
-    res = self.dynamics[system][member]
-    res = res[np.isfinite(res)]
-    if not len(res):
-      raise UserError(f"{REFERENCE}: system {system!r} has no finite dynamics residuals")
-    q = DYNAMICS_QUANTILE if quantile is None else quantile
-    return max(float(np.quantile(res.astype(np.float64), q)), MIN_THRESHOLD)
+    return _finite_quantile(self.dynamics[system][member], system, "dynamics residuals",
+                            DYNAMICS_QUANTILE if quantile is None else quantile)
 
   def pair_quantile(self):
     """The "pair" calibration's default quantile: 1 − the run's nn_trim, or QUANTILE."""

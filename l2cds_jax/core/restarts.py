@@ -2,8 +2,10 @@
 seed + SEED_STRIDE, ..., to step train.choose_at, and keeps the one whose held-out label-free
 figures (holdout.py) are best; the run then goes on with the kept ones alone.
 
-A candidate batched with others trains as it would alone (train_step.py), so the kept one's run
-is that seed's run: the choice only decides which seed. Ranking (`rank`): a candidate whose
+A candidate batched with others trains as it would alone (train_step.py) to rounding, so the
+kept one's run is that seed's run: the choice only decides which seed. (Where training is
+chaotic, as through walker2d <-> pendulum's FD/PV switch, rounding can grow into another
+outcome: recipe_search.md, round 16.) Ranking (`rank`): a candidate whose
 cross maps all keep their steps (held-out step agreement >= metrics.AGREEMENT_TRUST on every
 cross path) comes before one that does not; among those alike, the lower worst cross-path ratio
 (held-out MSNN over the target's floor) wins. Neither figure needs phase labels or test states.
@@ -28,9 +30,14 @@ CHOICE = "choice.json"
 MEMBERS = "members.json"  # the candidates' run: its members, so a resume can check them
 
 
+def candidate_seed(seed, j):
+  """Candidate j's seed, of a member of seed `seed`."""
+  return (int(seed) + j * SEED_STRIDE) % 2 ** 32
+
+
 def candidates(members, k):
-  """The K candidates of every member, member by member: "NAME~j" at seed + j * SEED_STRIDE."""
-  return tuple(dataclasses.replace(m, name=f"{m.name}~{j}", seed=(int(m.seed) + j * SEED_STRIDE) % 2 ** 32)
+  """The K candidates of every member, member by member: "NAME~j" at candidate_seed(seed, j)."""
+  return tuple(dataclasses.replace(m, name=f"{m.name}~{j}", seed=candidate_seed(m.seed, j))
                for m in members for j in range(int(k)))
 
 
@@ -57,8 +64,8 @@ def choose(members, k, rows, step):
     j = min(range(k), key=lambda j: rank(mine[j]))
     kept.append(i * k + j)
     record["members"][m.name] = {
-        "kept": j, "seed": (int(m.seed) + j * SEED_STRIDE) % 2 ** 32,
-        "figures": [{"seed": (int(m.seed) + c * SEED_STRIDE) % 2 ** 32,
+        "kept": j, "seed": candidate_seed(m.seed, j),
+        "figures": [{"seed": candidate_seed(m.seed, c),
                      "worst_ratio": worst(mine[c], "ratio"), "worst_agreement": worst(mine[c], "agreement")}
                     for c in range(k)]}
   return np.asarray(kept), record
